@@ -1,0 +1,1 @@
+"""groundviz: the inspection app (Rerun recordings and a Viser web viewer)."""
