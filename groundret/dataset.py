@@ -59,7 +59,8 @@ def parse_pose_numbers(text: str, path: Path | str, line: int) -> np.ndarray:
     if len(values) == 6:
         values = values + [0.0, 0.0, 1.0]
     matrix = np.asarray(values, dtype=np.float64).reshape(3, 3)
-    det = np.linalg.det(matrix[:2, :2])
+    with np.errstate(all="ignore"):
+        det = np.linalg.det(matrix[:2, :2])
     if not np.isfinite(det) or abs(det) < 1e-12:
         raise InputError(path, "pose matrix is degenerate (its 2x2 part has zero determinant)", line)
     return matrix

@@ -33,3 +33,36 @@ def tiny_copy(tiny_data, tmp_path) -> Path:
     dst = tmp_path / "data"
     shutil.copytree(tiny_data, dst)
     return dst
+
+
+class CliResult:
+    def __init__(self, proc) -> None:
+        self.code = proc.returncode
+        self.stdout = proc.stdout
+        self.stderr = proc.stderr
+
+    def assert_input_error(self, *fragments: str) -> str:
+        """Exit 2, exactly one line on stderr (no traceback) containing every fragment."""
+        lines = [ln for ln in self.stderr.splitlines() if ln.strip() and "warning:" not in ln]
+        assert self.code == 2, (self.code, self.stderr)
+        assert len(lines) == 1, self.stderr
+        assert "Traceback" not in self.stderr
+        for fragment in fragments:
+            assert fragment in lines[0], (fragment, lines[0])
+        return lines[0]
+
+
+@pytest.fixture
+def run_cli():
+    """Run ``groundret``/``groundviz`` in a subprocess, as a user would."""
+    import subprocess
+    import sys
+
+    def run(prog: str, *args, timeout: float = 300, **kwargs) -> CliResult:
+        module = {"groundret": "groundret.cli", "groundviz": "groundviz.cli"}[prog]
+        code = f"import sys; from {module} import main; sys.argv[0] = {prog!r}; main()"
+        proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                              timeout=timeout, env={**os.environ, **kwargs.pop("env", {})}, **kwargs)
+        return CliResult(proc)
+
+    return run

@@ -1,0 +1,80 @@
+"""Shared helpers of the benchmark sections: timing, peak memory, power-law fits."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass
+class Row:
+    """One measured figure of a section."""
+
+    section: str
+    name: str
+    value: float
+    unit: str
+    note: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def best_time(fn: Callable[[], object], repeat: int = 5, warmup: int = 1) -> float:
+    """Minimum wall time of ``fn`` over ``repeat`` runs, in seconds."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def latencies(fn: Callable[[int], object], n: int) -> np.ndarray:
+    """Per-call wall times (s) of fn(i) for i in range(n)."""
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn(i)
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def growth_exponent(sizes: list[float], times: list[float]) -> float:
+    """Exponent b of the least-squares fit time = a * size**b (log-log)."""
+    if len(sizes) < 2:
+        return float("nan")
+    b, _ = np.polyfit(np.log(sizes), np.log(times), 1)
+    return float(b)
+
+
+def rigid(x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rigid poses."""
+    c, s = np.cos(theta), np.sin(theta)
+    out = np.zeros((len(x), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = c, -s, x
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = s, c, y
+    out[:, 2, 2] = 1.0
+    return out
+
+
+def microgps_layout(n_refs: int = 4043, area_m2: float = 41.76, n_queries: int = 500, seed: int = 0,
+                    size: tuple[int, int] = (1288, 964), mm_per_px: float = 0.155) -> tuple[np.ndarray, np.ndarray]:
+    """Reference poses on a lawn-mower grid of ``n_refs`` over ``area_m2``, and random queries inside it.
+
+    Returns (reference poses (R, 3, 3), query poses (Q, 3, 3)) in map pixels.
+    """
+    rng = np.random.default_rng(seed)
+    aspect = 4 / 3
+    side_y = np.sqrt(area_m2 / aspect) * 1000 / mm_per_px
+    side_x = side_y * aspect
+    cols = int(np.ceil(np.sqrt(n_refs * aspect)))
+    rows = int(np.ceil(n_refs / cols))
+    gx, gy = np.meshgrid(np.linspace(0, side_x - size[0], cols), np.linspace(0, side_y - size[1], rows))
+    gx, gy = gx.ravel()[:n_refs], gy.ravel()[:n_refs]
+    refs = rigid(gx + rng.normal(0, 5, n_refs), gy + rng.normal(0, 5, n_refs), rng.normal(0, 0.01, n_refs))
+    qx, qy = rng.uniform(0, side_x - size[0], n_queries), rng.uniform(0, side_y - size[1], n_queries)
+    queries = rigid(qx, qy, rng.uniform(-np.pi, np.pi, n_queries))
+    return refs, queries
