@@ -78,3 +78,21 @@ def microgps_layout(n_refs: int = 4043, area_m2: float = 41.76, n_queries: int =
     qx, qy = rng.uniform(0, side_x - size[0], n_queries), rng.uniform(0, side_y - size[1], n_queries)
     queries = rigid(qx, qy, rng.uniform(-np.pi, np.pi, n_queries))
     return refs, queries
+
+
+def bench_dataset(preset: str, textures: str, seed: int = 0, **overrides) -> "Path":
+    """A synthetic dataset for the benchmarks, generated once under the groundret cache
+    (keyed by everything that made it, ``done.json`` written last) and reused."""
+    import json
+    from pathlib import Path
+
+    from groundret.cache import cache_root, make_key
+    from groundret.synth import generate
+
+    key = make_key(kind="bench-data", preset=preset, textures=textures, seed=seed, overrides=overrides)
+    out = cache_root() / "bench-data" / f"{preset}-{key[:12]}"
+    done = out / "done.json"
+    if not done.is_file():
+        generate(out, preset=preset, textures=textures, seed=seed, **overrides)
+        done.write_text(json.dumps({"preset": preset, "textures": textures, "seed": seed, "overrides": overrides}))
+    return out

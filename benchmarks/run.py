@@ -1,11 +1,12 @@
 """`make bench`: every benchmark section, side by side in one run -> benchmarks/results.{md,json}.
 
-    python -m benchmarks.run [--only overlap,index] [--quick] [--out benchmarks]
+    python -m benchmarks.run [--only overlap,index] [--quick | --full] [--out benchmarks]
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import json
 import platform
 import sys
@@ -20,6 +21,12 @@ from .common import Row
 # section -> module (each has run(quick: bool) -> list[Row])
 SECTIONS: dict[str, str] = {
     "overlap": "benchmarks.bench_overlap",
+    "index": "benchmarks.bench_index",
+    "embed": "benchmarks.bench_embed",
+    "bow": "benchmarks.bench_bow",
+    "localize": "benchmarks.bench_localize",
+    "scale": "benchmarks.bench_scale",
+    "groundviz": "benchmarks.bench_groundviz",
 }
 
 
@@ -39,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__)
     parser.add_argument("--only", help="comma-separated sections (default: all): " + ", ".join(SECTIONS))
     parser.add_argument("--quick", action="store_true", help="fewer repetitions and smaller sizes")
+    parser.add_argument("--full", action="store_true",
+                        help="also the largest sizes (10^6 references, the whole 1,000 m^2 warehouse): long")
     parser.add_argument("--out", type=Path, default=Path("benchmarks"))
     args = parser.parse_args(argv)
     names = args.only.split(",") if args.only else list(SECTIONS)
@@ -50,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         t0 = time.perf_counter()
         print(f"[bench] {name} ...", file=sys.stderr, flush=True)
-        rows.extend(importlib.import_module(SECTIONS[name]).run(quick=args.quick))
+        fn = importlib.import_module(SECTIONS[name]).run
+        full = {"full": True} if args.full and "full" in inspect.signature(fn).parameters else {}
+        rows.extend(fn(quick=args.quick, **full))
         print(f"[bench] {name} done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     given = sys.argv[1:] if argv is None else argv
     meta = {"command": "python -m benchmarks.run " + " ".join(given) if given else "make bench",

@@ -1,6 +1,6 @@
 """Local features from OpenCV, by name: a small registry checked at load time.
 
-``extract(image, conf)`` returns the ``n`` strongest keypoints by detector response and their
+``Extractor(conf)(image)`` returns the ``n`` strongest keypoints by detector response and their
 descriptors. ``texture_features`` extracts every image of a list once and caches the result
 keyed by the texture fingerprint and the feature configuration.
 """
@@ -15,16 +15,26 @@ import numpy as np
 from .cache import cached_arrays, make_key
 from .errors import InputError
 
-# name -> (detector factory name, descriptor factory name, descriptor kind)
-# A factory name is resolved in cv2 (or cv2.xfeatures2d) only when the feature is used.
-FEATURES: dict[str, tuple[str, str, str]] = {
-    "sift": ("SIFT_create", "SIFT_create", "float"),
-    "akaze": ("AKAZE_create", "AKAZE_create", "binary"),
-    "orb": ("ORB_create", "ORB_create", "binary"),
-    "brisk": ("BRISK_create", "BRISK_create", "binary"),
+# name -> (detector factories, descriptor factories, descriptor kind). A factory is a dotted
+# name resolved in cv2 only when the feature is used; the first one found wins, since
+# OpenCV 5 moved AKAZE and BRISK into the contrib module (cv2.xfeatures2d).
+FEATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...], str]] = {
+    "sift": (("SIFT_create",), ("SIFT_create",), "float"),
+    "akaze": (("AKAZE_create", "xfeatures2d.AKAZE_create"), ("AKAZE_create", "xfeatures2d.AKAZE_create"), "binary"),
+    "orb": (("ORB_create",), ("ORB_create",), "binary"),
+    "brisk": (("BRISK_create", "xfeatures2d.BRISK_create"), ("BRISK_create", "xfeatures2d.BRISK_create"), "binary"),
     # Descriptor-only extractors (opencv-contrib): detected with SIFT's detector.
-    "latch": ("SIFT_create", "xfeatures2d.LATCH_create", "binary"),
-    "brief": ("SIFT_create", "xfeatures2d.BriefDescriptorExtractor_create", "binary"),
+    "latch": (("SIFT_create",), ("xfeatures2d.LATCH_create",), "binary"),
+    "brief": (("SIFT_create",), ("xfeatures2d.BriefDescriptorExtractor_create",), "binary"),
+}
+
+# Detector arguments that lift the detectors' own caps: ORB keeps only ``nfeatures`` points
+# (500 by default, split over pyramid levels, not the strongest overall), which would cut
+# keypoints before our strongest-by-response selection.
+EXTRACTION_VERSION = 2  # bump when extraction changes: part of every feature cache key
+
+DETECTOR_KWARGS: dict[str, dict] = {
+    "orb": {"nfeatures": 100_000},
 }
 
 
@@ -40,15 +50,28 @@ class FeatureConf:
         return asdict(self)
 
 
-def _factory(path: str) -> Callable:
+def _resolve(path: str):
     import cv2
 
     obj = cv2
     for part in path.split("."):
         obj = getattr(obj, part, None)
         if obj is None:
-            raise InputError(None, f"this OpenCV ({cv2.__version__}) has no {path}; install opencv-contrib-python-headless for it")
+            return None
     return obj
+
+
+def _factory(paths: tuple[str, ...] | str) -> Callable:
+    """The first of ``paths`` this OpenCV has; an InputError naming the fix where none is."""
+    import cv2
+
+    paths = (paths,) if isinstance(paths, str) else paths
+    for path in paths:
+        obj = _resolve(path)
+        if obj is not None:
+            return obj
+    raise InputError(None, f"this OpenCV ({cv2.__version__}) has no {' or '.join('cv2.' + p for p in paths)}; "
+                     "install opencv-contrib-python-headless (the same version, in place of opencv-python-headless) for it")
 
 
 def check_feature(name: str) -> str:
@@ -84,8 +107,14 @@ class Extractor:
         det, desc, _ = FEATURES[conf.name]
         self.conf = conf
         # Detect generously, then keep the strongest: detectors' own caps are not by response.
-        self.detector = _factory(det)()
+        self.detector = _factory(det)(**DETECTOR_KWARGS.get(conf.name, {}))
         self.descriptor = self.detector if desc == det else _factory(desc)()
+        # (D, dtype) of the descriptors, so that empty results concatenate with full ones.
+        self.descriptor_dim = int(self.descriptor.descriptorSize())
+        self.descriptor_dtype = np.float32 if not is_binary(conf.name) else np.uint8
+
+    def empty(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros((0, 4), np.float32), np.zeros((0, self.descriptor_dim), self.descriptor_dtype)
 
     def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Keypoints and descriptors of one (H, W) uint8 image.
@@ -93,27 +122,33 @@ class Extractor:
         Returns:
             keypoints (n, 4) float32: x, y (full-resolution pixels), response, angle (degrees);
             descriptors (n, D): float32 (SIFT) or uint8 (binary). n <= conf.max_keypoints.
+            Rows are sorted by response, strongest first.
         """
         import cv2
 
         scale = self.conf.downscale
         work = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        n = self.conf.max_keypoints
         kps = self.detector.detect(work, None)
-        if len(kps) > self.conf.max_keypoints:
-            order = np.argsort([-k.response for k in kps], kind="stable")[: self.conf.max_keypoints]
+        # A separate descriptor drops keypoints near the border: describe a margin more, then cut.
+        want = n if self.descriptor is self.detector else 2 * n
+        if len(kps) > want:
+            order = np.argsort([-k.response for k in kps], kind="stable")[:want]
             kps = [kps[i] for i in order]
         if not kps:
-            return _empty(self.conf.name)
+            return self.empty()
         kps, desc = self.descriptor.compute(work, kps)
         if desc is None or not kps:
-            return _empty(self.conf.name)
+            return self.empty()
+        # Strongest first, always: the first m rows of an image are then its m strongest.
+        order = np.argsort([-k.response for k in kps], kind="stable")[:n]
+        kps, desc = [kps[i] for i in order], desc[order]
         pts = np.array([(k.pt[0] / scale, k.pt[1] / scale, k.response, k.angle) for k in kps], dtype=np.float32)
         return pts, desc
 
 
 def _empty(name: str) -> tuple[np.ndarray, np.ndarray]:
-    dim, dtype = (128, np.float32) if not is_binary(name) else (32, np.uint8)
-    return np.zeros((0, 4), np.float32), np.zeros((0, dim), dtype)
+    return Extractor(FeatureConf(name)).empty()
 
 
 @dataclass(frozen=True)
@@ -150,7 +185,7 @@ def extract_images(load: Callable[[str], np.ndarray], paths: list[str] | tuple[s
         kps.append(k)
         descs.append(d)
         counts.append(len(k))
-    empty_k, empty_d = _empty(conf.name)
+    empty_k, empty_d = extractor.empty()
     return FeatureSet(
         np.concatenate(kps) if kps else empty_k,
         np.concatenate(descs) if descs else empty_d,
@@ -163,7 +198,8 @@ def texture_features(texture, paths: list[str] | tuple[str, ...] | None = None, 
     import cv2
 
     paths = tuple(texture.database.paths if paths is None else paths)
-    key = make_key(kind="features", texture=texture.fingerprint(), paths=paths, conf=conf.key(), opencv=cv2.__version__)
+    key = make_key(kind="features", version=EXTRACTION_VERSION, texture=texture.fingerprint(), paths=paths,
+                   conf=conf.key(), opencv=cv2.__version__)
 
     def compute() -> dict[str, np.ndarray]:
         fs = extract_images(texture.load_image, paths, conf, desc=f"{conf.name} {texture.name}")

@@ -232,7 +232,9 @@ _numbers = st.floats(allow_nan=False, allow_infinity=False, width=64)
 def test_property_nine_numbers_round_trip(values):
     text = " ".join(repr(v) for v in values)
     m = np.asarray(values).reshape(3, 3)
-    if abs(np.linalg.det(m[:2, :2])) < 1e-12 or not np.isfinite(np.linalg.det(m[:2, :2])):
+    with np.errstate(all="ignore"):
+        det = np.linalg.det(m[:2, :2])
+    if abs(det) < 1e-12 or not np.isfinite(det):
         with pytest.raises(InputError, match="degenerate"):
             parse_pose_numbers(text, "p.txt", 7)
     else:

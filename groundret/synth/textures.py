@@ -7,9 +7,12 @@ the block is centred on map pixel ``(x0 + j + 0.5, y0 + i + 0.5)``) from
 * multi-octave lattice noise: uniform values on an integer lattice, hashed from
   ``(ix, iy, salt)`` and interpolated with cubic B-splines (separable, evaluated on the
   block's rows and columns only), and
-* discrete objects (stones, grains, pores, tufts, speckle, knots) that live in world cells:
-  each cell hashes ``(cell ix, cell iy, salt)`` into its object's parameters and every
-  object stays inside its own cell, so a pixel only ever looks at the one cell it lies in.
+* discrete objects (grains, pores, tufts, speckle, knots, planks, tiles) that live in world
+  cells: each cell hashes ``(cell ix, cell iy, salt)`` into its object's parameters and
+  every object stays inside its own cell, so a pixel only ever looks at the one cell it
+  lies in (layers of different, incommensurate cell sizes hide the lattice), and
+* Worley (Voronoi) fields for packed aggregate (asphalt stones): one hashed feature point
+  per cell, nearest and second-nearest searched in the 3x3 neighbouring cells.
 
 Nothing global is held: two blocks that overlap show the same ground in the shared part,
 whatever their size, so a map of any area is rendered one camera footprint at a time.
@@ -58,11 +61,10 @@ def _as_u64(a: np.ndarray | int) -> np.ndarray:
 
 
 def hash_u64(ix: np.ndarray | int, iy: np.ndarray | int, salt: int) -> np.ndarray:
-    """splitmix64 of (ix, iy, salt); ix and iy broadcast; returns uint64."""
+    """splitmix64-style hash of (ix, iy, salt); ix and iy broadcast; returns uint64."""
     with np.errstate(over="ignore"):
-        z = _mix(_as_u64(ix) + _U(salt & 0xFFFFFFFFFFFFFFFF) * _GOLD)
-        z = _mix(z ^ (_as_u64(iy) * _M2 + _GOLD))
-        return _mix(z + _GOLD)
+        z = _mix(_as_u64(ix) * _GOLD + _U(salt & 0xFFFFFFFFFFFFFFFF))
+        return _mix(z ^ (_as_u64(iy) * _M2 + _GOLD))
 
 
 def hash_unit(ix: np.ndarray | int, iy: np.ndarray | int, salt: int) -> np.ndarray:
@@ -120,10 +122,18 @@ def lattice_noise(p: Patch, sx_mm: float, sy_mm: float | None, salt: int) -> np.
     grid = hash_unit(np.arange(i0, i0 + nx)[None, :], np.arange(j0, j0 + ny)[:, None], salt)
     grid = ((grid * 2.0 - 1.0) * _NOISE_GAIN).astype(np.float32)
     rows = iy - j0 - 1
+    cols = ix - i0 - 1
+    if nx <= 48 and ny <= 48:
+        # coarse lattice: two small dense products (B-spline matrices have 4 entries a row)
+        my = np.zeros((p.h, ny), np.float32)
+        mx = np.zeros((p.w, nx), np.float32)
+        for k in range(4):
+            my[np.arange(p.h), rows + k] = wy[k]
+            mx[np.arange(p.w), cols + k] = wx[k]
+        return (my @ grid) @ mx.T
     a = wy[0][:, None] * grid[rows]
     for k in range(1, 4):
         a += wy[k][:, None] * grid[rows + k]
-    cols = ix - i0 - 1
     out = wx[0][None, :] * a[:, cols]
     for k in range(1, 4):
         out += wx[k][None, :] * a[:, cols + k]
@@ -223,11 +233,14 @@ def blobs(p: Patch, cell_mm: float, salt: int, presence: float, r_min: float, r_
     qa = np.where(absent, np.float32(1e6), qa).astype(np.float32)
     dx = c.lx[None, :] - c.expand(mx)
     dy = c.ly[:, None] - c.expand(my)
-    d2 = c.expand(qa) * dx * dx + c.expand(qb.astype(np.float32)) * dx * dy + c.expand(qc.astype(np.float32)) * dy * dy
+    d2 = c.expand(qa) * (dx * dx)
+    d2 += c.expand(qb.astype(np.float32)) * (dx * dy)
+    d2 += c.expand(qc.astype(np.float32)) * (dy * dy)
     d = np.sqrt(d2)
-    soft = c.expand((edge_px * p.mm_per_px / b).astype(np.float32))
-    cover = np.clip((1.0 - d) / np.maximum(soft, 1e-3), 0.0, 1.0)
-    profile = np.clip(1.0 - d2, 0.0, 1.0)
+    # coverage with an anti-aliased rim: from 1 to 0 over one pixel centred on the outline
+    inv_soft = c.expand((b / (edge_px * p.mm_per_px)).astype(np.float32))
+    cover = clip01((1.0 - d) * inv_soft + 0.5)
+    profile = np.maximum(1.0 - d2, 0.0, out=d2)
     ia = c.expand((1.0 / a).astype(np.float32))
     return Blobs(cover, profile, c.expand(u_v), dx * ia, dy * ia)
 
@@ -290,18 +303,15 @@ def voronoi(p: Patch, cell_mm: float, salt: int) -> Voronoi:
     return Voronoi(f1, f2, u, v, bx, by)
 
 
+def clip01(x: np.ndarray) -> np.ndarray:
+    """Clip to [0, 1] in place (faster than np.clip)."""
+    np.maximum(x, 0.0, out=x)
+    return np.minimum(x, 1.0, out=x)
+
+
 def smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
-    t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
+    t = clip01((x - e0) * (1.0 / (e1 - e0)))
     return t * t * (3 - 2 * t)
-
-
-def _blur(img: np.ndarray, sigma_px: float, sigma_y_px: float | None = None) -> np.ndarray:
-    import cv2
-
-    sy = sigma_px if sigma_y_px is None else sigma_y_px
-    if sigma_px < 0.2 and sy < 0.2:
-        return img
-    return cv2.GaussianBlur(img, (0, 0), sigmaX=max(sigma_px, 0.01), sigmaY=max(sy, 0.01), borderType=cv2.BORDER_REFLECT)
 
 
 # ----------------------------------------------------------------------------- families
@@ -341,11 +351,15 @@ def _carpet(p: Patch, s: int) -> np.ndarray:
     tx = (p.xs[None, :] + row_shift[:, None]) / pitch_x
     col = np.floor(tx).astype(np.int64)
     lx = (tx - col).astype(np.float32)
-    rows2 = np.broadcast_to(row[:, None], col.shape)
-    u1 = hash_unit(col, rows2, sub_salt(s, "tuft")).astype(np.float32)
-    u2 = hash_unit(col, rows2, sub_salt(s, "tuft2")).astype(np.float32)
+    # per-tuft random numbers: hash the small (row, column) grid, then look pixels up
+    c0 = int(col.min())
+    ncol = int(col.max()) - c0 + 1
+    gcol = np.arange(c0, c0 + ncol)[None, :]
+    flat = np.arange(len(row))[:, None] * ncol + (col - c0)
+    u1 = hash_unit(gcol, row[:, None], sub_salt(s, "tuft")).astype(np.float32).ravel().take(flat)
+    u2 = hash_unit(gcol, row[:, None], sub_salt(s, "tuft2")).astype(np.float32).ravel().take(flat)
     # heathered yarn: a strand keeps its colour over a few consecutive tufts of a row
-    run = hash_unit(col // 3, rows2, sub_salt(s, "strand")).astype(np.float32)
+    run = hash_unit(gcol // 3, row[:, None], sub_salt(s, "strand")).astype(np.float32).ravel().take(flat)
     value = 0.46 + 0.12 * (u2 - 0.5)
     value = value + (run < 0.14) * (0.22 + 0.12 * u2) - ((run > 0.88) * 0.18)
     # a tuft is a loop leaning to +x: its centre shifts with the row position, its size
@@ -394,7 +408,7 @@ def _coarse_asphalt(p: Patch, s: int) -> np.ndarray:
     value = value * (1.0 - 0.85 * pit.cover * (0.5 + 0.5 * pit.prof))
     value += 0.04 * pixel_noise(p, sub_salt(s, "grit"))
     value *= 1.0 + 0.12 * fbm(p, 150.0, 3, sub_salt(s, "tone"))
-    return value
+    return value * 1.15
 
 
 def _fine_asphalt(p: Patch, s: int) -> np.ndarray:
@@ -405,7 +419,7 @@ def _fine_asphalt(p: Patch, s: int) -> np.ndarray:
     value += 0.05 * pixel_noise(p, sub_salt(s, "grit"))
     value *= 1.0 + 0.10 * fbm(p, 140.0, 3, sub_salt(s, "tone"))
     value += 0.03 * fbm(p, 20.0, 2, sub_salt(s, "patch"))
-    return value
+    return value * 1.3
 
 
 def _concrete(p: Patch, s: int) -> np.ndarray:
@@ -419,12 +433,14 @@ def _concrete(p: Patch, s: int) -> np.ndarray:
     spot = blobs(p, 60.0, sub_salt(s, "spot"), presence=0.3, r_min=6.0, r_max=22.0, elong=(1.0, 2.0), edge_px=6.0)
     value += 0.05 * (spot.u - 0.6) * spot.cover
     # aggregate that shows through: faint lighter flecks
-    fleck = blobs(p, 3.0, sub_salt(s, "fleck"), presence=0.35, r_min=0.25, r_max=0.7)
-    value += 0.05 * (fleck.u - 0.3) * fleck.cover
+    fleck = blobs(p, 1.9, sub_salt(s, "fleck"), presence=0.7, r_min=0.2, r_max=0.6, elong=(1.0, 1.8))
+    value += np.where(fleck.u < 0.55, 0.10, -0.08) * (0.4 + 0.6 * fleck.u) * fleck.cover
+    grain = blobs(p, 6.0, sub_salt(s, "grain"), presence=0.7, r_min=0.9, r_max=2.4, elong=(1.0, 1.8), edge_px=1.5)
+    value += np.where(grain.u < 0.5, 0.08, -0.07) * (0.5 + 0.5 * grain.u) * grain.cover
     # pores: small dark holes, two sizes
-    for k, (cell, pr, r0, r1) in enumerate(((5.0, 0.35, 0.2, 0.7), (14.0, 0.35, 0.6, 1.6))):
+    for k, (cell, pr, r0, r1) in enumerate(((4.5, 0.3, 0.3, 0.8), (11.0, 0.4, 0.6, 1.8))):
         pore = blobs(p, cell, sub_salt(s, "pore", k), presence=pr, r_min=r0, r_max=r1, elong=(1.0, 1.5))
-        value = value * (1.0 - (0.35 + 0.3 * pore.u) * pore.cover * (0.6 + 0.4 * pore.prof))
+        value = value * (1.0 - (0.4 + 0.35 * pore.u) * pore.cover * (0.6 + 0.4 * pore.prof))
     return value
 
 
@@ -433,12 +449,14 @@ def _tiles(p: Patch, s: int) -> np.ndarray:
     pitch, grout = 120.0, 3.0
     cx = Cells(p, pitch, pitch, sub_salt(s, "tile"))
     tone = cx.expand(0.52 + 0.10 * (cx.rand(0) - 0.5))
-    cloud_amp = cx.expand(0.02 + 0.05 * cx.rand(1))
+    cloud_amp = cx.expand(0.015 + 0.035 * cx.rand(1))
     value = tone + cloud_amp * fbm(p, 25.0, 3, sub_salt(s, "cloud"))
     # speckle (terrazzo-like chips), dark and light, several sizes
-    for k, (cell, pr, r0, r1, amp) in enumerate(((1.6, 0.55, 0.2, 0.55, -0.22), (2.2, 0.35, 0.2, 0.6, 0.2),
-                                                  (6.0, 0.35, 0.6, 1.8, -0.18))):
-        sp = blobs(p, cell, sub_salt(s, "speck", k), presence=pr, r_min=r0, r_max=r1, elong=(1.0, 1.8))
+    # (cell sizes are incommensurate and sparse so that no lattice shows)
+    for k, (cell, pr, r0, r1, amp) in enumerate(((2.3, 0.45, 0.25, 0.7, -0.2), (3.7, 0.3, 0.25, 0.8, 0.16),
+                                                  (8.3, 0.35, 0.6, 2.2, -0.15))):
+        sp = blobs(p, cell, sub_salt(s, "speck", k), presence=pr, r_min=r0, r_max=r1, elong=(1.0, 2.2),
+                   offset=(0.37 * k * cell, 0.61 * k * cell))
         value = value + amp * (0.4 + 0.6 * sp.u) * sp.cover
     value += 0.025 * pixel_noise(p, sub_salt(s, "grit"))
     # grout: distance to the nearest grid line, a little wavy; a bevel darkens tile edges
@@ -465,27 +483,34 @@ def _wood(p: Patch, s: int) -> np.ndarray:
     tx = (p.xs[None, :] + shift[:, None]) / length[:, None]
     seg = np.floor(tx).astype(np.int64)
     lx = ((tx - seg) * length[:, None]).astype(np.float32)               # mm along the plank
-    rows2 = np.broadcast_to(row[:, None], seg.shape)
-    u_tone = hash_unit(seg, rows2, sub_salt(s, "ptone")).astype(np.float32)
-    u_per = hash_unit(seg, rows2, sub_salt(s, "pper")).astype(np.float32)
-    u_ph = hash_unit(seg, rows2, sub_salt(s, "pph")).astype(np.float32)
-    period = 2.2 + 2.5 * u_per
-    warp = 9.0 * fbm(p, 160.0, 3, sub_salt(s, "warp"), aspect=4.0)
-    # knots: a bump in the grain field around them and a dark core
-    knot = blobs(p, 240.0, sub_salt(s, "knot"), presence=0.3, r_min=10.0, r_max=26.0, elong=(1.2, 1.9),
-                 angle=(0.0, 0.3), cell_y_mm=width, edge_px=4.0)
-    core = smoothstep(0.80, 0.88, knot.prof)
-    phase = (ly[:, None] + warp + 12.0 * knot.prof ** 2 * knot.cover) / period + u_ph * 10.0
+    # per-plank random numbers: hash the small (pixel row, plank) grid, then look up
+    s0 = int(seg.min())
+    nseg = int(seg.max()) - s0 + 1
+    gseg = np.arange(s0, s0 + nseg)[None, :]
+    flat = np.arange(len(row))[:, None] * nseg + (seg - s0)
+    u_tone, u_per, u_ph = (hash_unit(gseg, row[:, None], sub_salt(s, key)).astype(np.float32).ravel().take(flat)
+                           for key in ("ptone", "pper", "pph"))
+    period = 2.5 + 4.0 * u_per
+    # the grain field: distance across the plank, bent by a slow warp and around knots
+    warp = 14.0 * fbm(p, 220.0, 3, sub_salt(s, "warp"), aspect=3.0)
+    knot = blobs(p, 240.0, sub_salt(s, "knot"), presence=0.35, r_min=10.0, r_max=24.0, elong=(1.3, 2.0),
+                 angle=(0.0, 0.25), cell_y_mm=width, edge_px=4.0)
+    core = smoothstep(0.55, 0.65, knot.prof)
+    # grain lines part around a knot (pushed away from its centre line)
+    field = ly[:, None] + warp + 9.0 * knot.dy * knot.prof * knot.prof * np.minimum(knot.cover * 2, 1.0)
+    phase = field / period + u_ph * 10.0
     ring = 0.5 + 0.5 * np.cos(2 * np.pi * phase)
-    grain = ring ** 3  # thin dark latewood lines
+    grain = ring ** 4  # thin dark latewood lines
+    earlywood = 0.5 + 0.5 * np.cos(2 * np.pi * (field / (period * 5.3) + u_ph))  # broad light/dark bands
     streak = fbm(p, 40.0, 3, sub_salt(s, "streak"), aspect=12.0)
-    value = 0.50 + 0.10 * (u_tone - 0.5) + 0.035 * streak - 0.13 * grain
-    value += 0.03 * lattice_noise(p, 12.0, 0.5, sub_salt(s, "fine"))
+    value = 0.52 + 0.10 * (u_tone - 0.5) + 0.03 * streak - 0.16 * grain - 0.05 * earlywood
+    value += 0.025 * lattice_noise(p, 12.0, 0.5, sub_salt(s, "fine"))
     # pores: short dark dashes along the grain
-    pore = blobs(p, 3.0, sub_salt(s, "pore"), presence=0.35, r_min=0.18, r_max=0.35, elong=(3.0, 4.0),
+    pore = blobs(p, 3.0, sub_salt(s, "pore"), presence=0.15, r_min=0.18, r_max=0.3, elong=(3.0, 4.0),
                  angle=(0.0, 0.08), cell_y_mm=1.2)
-    value = value * (1 - 0.35 * pore.cover)
-    value = value * (1 - 0.45 * core) - 0.04 * knot.cover * (1 - core)
+    value = value * (1 - 0.25 * pore.cover)
+    knot_rings = 0.5 + 0.5 * np.cos(2 * np.pi * 5.0 * np.sqrt(np.maximum(1.0 - knot.prof, 0.0)))
+    value = value * (1 - core * (0.35 + 0.2 * knot_rings)) - 0.04 * knot.cover * (1 - core)
     value += 0.015 * pixel_noise(p, sub_salt(s, "grit"))
     # seams: along the row boundaries and at the plank ends
     d_row = np.minimum(ly, width - ly)[:, None]
@@ -517,4 +542,4 @@ def render_patch(family: str, salt: int, x0: int, y0: int, w: int, h: int, mm_pe
     if family not in _RENDERERS:
         raise KeyError(family)
     out = _RENDERERS[family](Patch(int(x0), int(y0), int(w), int(h), float(mm_per_px)), int(salt))
-    return np.clip(out, 0.0, 1.0).astype(np.float32, copy=False)
+    return clip01(out.astype(np.float32, copy=False))

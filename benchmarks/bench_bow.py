@@ -1,0 +1,93 @@
+"""BoW: feature extraction against OpenCV's bare detectAndCompute, query time, growth with the map.
+
+On the demo preset's concrete texture (~220 references at 320x240): the project's
+``features.Extractor`` (strongest-n selection included) against the same configured OpenCV
+detector's ``detectAndCompute`` on the same images, interleaved; the BoW query given the
+features (quantization, TF-IDF, inverted-index scoring, top-k) from ``bow.time_queries``;
+and the inverted-index scoring alone on random sparse TF-IDF maps of growing size.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy import sparse
+
+from .common import Row, bench_dataset, growth_exponent
+
+SECTION = "bow"
+
+
+def _interleaved(fns: dict, items: list) -> dict[str, np.ndarray]:
+    times = {name: np.empty(len(items)) for name in fns}
+    for fn in fns.values():
+        fn(items[0])
+    for i, item in enumerate(items):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn(item)
+            times[name][i] = time.perf_counter() - t0
+    return times
+
+
+def random_bow_index(n_refs: int, words: int = 10_000, per_image: int = 300, seed: int = 0):
+    """A BowIndex over random L2-normalised sparse histograms (no vocabulary: scoring only)."""
+    from groundret.bow import BowConf, BowIndex
+
+    rng = np.random.default_rng(seed)
+
+    def rows(n: int) -> sparse.csr_matrix:
+        cols = rng.integers(0, words, (n, per_image))
+        m = sparse.csr_matrix((rng.random(n * per_image), cols.ravel(), np.arange(0, n * per_image + 1, per_image)),
+                              shape=(n, words))
+        m.sum_duplicates()
+        norms = np.sqrt(np.asarray(m.multiply(m).sum(axis=1)).ravel())
+        return (sparse.diags(1.0 / norms) @ m).tocsr()
+
+    refs = rows(n_refs)
+    return BowIndex(None, np.ones(words), refs, refs.T.tocsr(), BowConf()), rows(64)
+
+
+def run(quick: bool = False, full: bool = False) -> list[Row]:
+    from groundret import bow
+    from groundret.dataset import load_dataset
+    from groundret.features import Extractor
+
+    rows: list[Row] = []
+    data = bench_dataset("demo", "concrete")
+    tex = load_dataset(data).textures["concrete"]
+    queries = list(tex.sequences["test"].paths)[: 8 if quick else 40]
+    conf = bow.BowConf() if not quick else bow.BowConf(vocab_size=1000, vocab_images=50, vocab_features=300, keypoints=300)
+    extractor = Extractor(conf.extraction())
+    images = [tex.load_image(p) for p in queries]
+    t = _interleaved({"bare": lambda im: extractor.detector.detectAndCompute(im, None), "ours": extractor}, images)
+    bare, ours = np.median(t["bare"]) * 1000, np.median(t["ours"]) * 1000
+    size = f"{images[0].shape[1]}x{images[0].shape[0]}"
+    rows.append(Row(SECTION, f"OpenCV {conf.feature} detectAndCompute, {size} (bare)", bare, "ms/image", "median"))
+    rows.append(Row(SECTION, f"features.Extractor {conf.feature}, strongest {conf.extraction().max_keypoints}", ours, "ms/image",
+                    f"{ours / bare:.2f}x the bare extraction (speed rule: <= 2x)"))
+    t0 = time.perf_counter()
+    index = bow.build_index(tex, conf)
+    build_s = time.perf_counter() - t0
+    rows.append(Row(SECTION, f"BoW map build ({len(tex.database)} refs, {index.vocab.size:,} words; cached after the first run)",
+                    build_s, "s", "features + vocabulary + histograms; 0 when the cache already held them"))
+    rep = bow.time_queries(tex, queries, 100, conf, index)
+    rows.append(Row(SECTION, "BoW query extraction (uncached)", rep["extraction_ms"], "ms/query"))
+    rows.append(Row(SECTION, "BoW query given features (quantize, TF-IDF, score, top-100)", rep["query_ms"], "ms/query",
+                    f"{rep['references']} references"))
+    pts = []
+    for n in ([1_000, 10_000] if quick else [1_000, 10_000, 100_000]):
+        idx, qs = random_bow_index(n)
+        idx.search(qs[:1], 100)
+        per = []
+        for i in range(16):
+            t0 = time.perf_counter()
+            idx.search(qs[i:i + 1], 100)
+            per.append(time.perf_counter() - t0)
+        p50 = float(np.median(per)) * 1000
+        pts.append((n, p50))
+        rows.append(Row(SECTION, f"inverted-index scoring + top-100, R={n:,} (random sparse, 300 words/image)", p50, "ms/query"))
+    ns, ts = zip(*pts)
+    rows.append(Row(SECTION, "growth exponent of BoW scoring latency", growth_exponent(list(ns), list(ts)), "",
+                    f"fit over R = {', '.join(f'{v:,}' for v in ns)}"))
+    return rows

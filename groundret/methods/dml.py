@@ -1,0 +1,65 @@
+"""Deep metric learning retrieval: embed references and queries, k nearest by L2 distance.
+
+The default model is the shipped one, ``assets/models/dml_demo.pt``, found at
+``Path(__file__).resolve().parents[2] / "assets/models/dml_demo.pt"``: the repository root
+of a source checkout or an editable install (``pip install -e .``). A wheel install does
+not carry ``assets/``; pass ``--model`` there.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from ..dataset import Sequence, Texture
+from ..errors import InputError
+
+DEFAULT_INDEX = "brute"
+
+
+def default_model() -> Path:
+    return Path(__file__).resolve().parents[2] / "assets" / "models" / "dml_demo.pt"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", type=Path, default=None,
+                        help="DML checkpoint (default: the shipped assets/models/dml_demo.pt, trained on the demo preset)")
+    parser.add_argument("--index", choices=["kdtree", "brute", "faiss", "faiss-hnsw"], default=DEFAULT_INDEX,
+                        help="nearest-neighbour index (exact: kdtree = brute = faiss; faiss-hnsw approximate; default brute)")
+    parser.add_argument("--batch-size", type=int, default=256, help="images per forward pass when embedding (default 256)")
+
+
+def _model_path(args: argparse.Namespace) -> Path:
+    path = getattr(args, "model", None)
+    if path is None:
+        path = default_model()
+        if not path.is_file():
+            raise InputError(path, "the shipped default model is missing (source checkout or editable install needed); pass --model CKPT")
+    return Path(path)
+
+
+def describe(args: argparse.Namespace) -> dict:
+    from ..cache import file_digest
+
+    path = _model_path(args)
+    return {"model": str(path), "model_sha256": file_digest(path) if path.is_file() else None,
+            "index": getattr(args, "index", DEFAULT_INDEX)}
+
+
+def retrieve_texture(texture: Texture, sequences: list[Sequence], k: int, args: argparse.Namespace) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    from ..embed import embed_texture, load_model
+    from ..index import build_index
+
+    batch = int(getattr(args, "batch_size", 256) or 256)
+    if batch <= 0:
+        raise InputError(None, f"--batch-size must be positive, got {batch}")
+    loaded = load_model(_model_path(args))
+    refs = embed_texture(texture, texture.database.paths, loaded, batch)
+    index = build_index(getattr(args, "index", DEFAULT_INDEX), refs)
+    out = {}
+    for seq in sequences:
+        queries = embed_texture(texture, seq.paths, loaded, batch)
+        dist, idx = index.search(queries, k)
+        out[seq.name] = (idx.astype(np.int64), dist.astype(np.float64))
+    return out

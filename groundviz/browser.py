@@ -1,0 +1,125 @@
+"""Headless Chromium (Debian's ``chromium`` package) driven by Playwright: tests and README screenshots.
+
+``python -m groundviz.browser DATA --retrievals A.tsv [--localization DIR] --out assets/`` writes
+viewer_map.png, viewer_failure.png, viewer_overlap_debug.png and viewer_coverage.png.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update", "--no-first-run"]
+
+
+def chromium_path() -> str | None:
+    """Debian's chromium, or None where it is not installed."""
+    if Path(CHROMIUM).exists():
+        return CHROMIUM
+    return shutil.which("chromium")
+
+
+def launch(playwright, **kwargs):
+    path = chromium_path()
+    if path is None:
+        raise RuntimeError("Debian's chromium is not installed (run: make browser-deps)")
+    return playwright.chromium.launch(executable_path=path, args=CHROMIUM_ARGS, **kwargs)
+
+
+def open_viewer(browser, url: str, width: int = 1280, height: int = 820, timeout_s: float = 60.0):
+    """A page connected to the viewer, its GUI shown and the software-WebGL notice closed."""
+    page = browser.new_page(viewport={"width": width, "height": height})
+    page.goto(url)
+    page.get_by_text("Texture", exact=True).first.wait_for(timeout=timeout_s * 1000)
+    page.get_by_text("Connected").first.wait_for(timeout=timeout_s * 1000)
+    try:  # software WebGL (swiftshader) raises a notice over the map: close it
+        page.locator("#webgl-software-rendering button").first.click(timeout=8000)
+    except Exception:  # no notice (hardware WebGL): nothing to close
+        pass
+    return page
+
+
+def wait_for_text(page, text: str, timeout_s: float = 20.0) -> None:
+    page.get_by_text(text).first.wait_for(timeout=timeout_s * 1000)
+
+
+def save_small_png(png: bytes, path: Path, colors: int = 256) -> Path:
+    """A screenshot as a palette PNG (README-sized: a few hundred KB), written atomically."""
+    import io
+
+    from PIL import Image
+
+    from groundret.io import atomic_write_bytes
+
+    image = Image.open(io.BytesIO(png)).convert("RGB").quantize(colors=colors, method=Image.Quantize.FASTOCTREE,
+                                                                   dither=Image.Dither.NONE)
+    buf = io.BytesIO()
+    image.save(buf, format="PNG", optimize=True)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def screenshots(viewer, out: Path, texture_map: str, texture_failure: str, settle_s: float = 3.0) -> list[Path]:
+    """The four README views of ``viewer`` as PNGs under ``out``."""
+    from playwright.sync_api import sync_playwright
+
+    out.mkdir(parents=True, exist_ok=True)
+    made = []
+    with sync_playwright() as p:
+        browser = launch(p)
+        page = open_viewer(browser, viewer.url)
+
+        def shot(name: str) -> None:
+            time.sleep(settle_s)
+            path = out / name
+            save_small_png(page.screenshot(), path)
+            made.append(path)
+
+        viewer.set_texture(texture_map)
+        viewer.set_position(0)
+        shot("viewer_map.png")
+        viewer.set_texture(texture_failure)
+        viewer.set_order(sort="recall", failures_only=True)
+        shot("viewer_failure.png")
+        viewer.set_order(sort="file", failures_only=False)
+        viewer.set_position(0)
+        qv = viewer.view.query_view(viewer.method, viewer.texture, viewer.current_query())
+        partial = [int(r) for r, o in zip(qv.ranked, qv.overlaps) if 0.2 < o < 0.6]
+        viewer.set_mode("overlap debug")
+        if partial:
+            viewer.select_reference(partial[0])
+        page.get_by_text("Query and candidates").first.click()
+        page.get_by_text("Overlap debug", exact=True).first.click()
+        shot("viewer_overlap_debug.png")
+        page.get_by_text("Overlap debug", exact=True).first.click()
+        viewer.set_mode("coverage")
+        shot("viewer_coverage.png")
+        browser.close()
+    return made
+
+
+def main(argv=None) -> int:
+    from .app import serve
+    from .data import split_paths
+
+    parser = argparse.ArgumentParser(prog="python -m groundviz.browser", description=__doc__.splitlines()[0])
+    parser.add_argument("data", type=Path)
+    parser.add_argument("--retrievals", action="append", required=True)
+    parser.add_argument("--localization", action="append", default=[])
+    parser.add_argument("--map-texture", default="concrete")
+    parser.add_argument("--failure-texture", default="wood")
+    parser.add_argument("--out", type=Path, default=Path("assets"))
+    args = parser.parse_args(argv)
+    viewer = serve(args.data, split_paths(args.retrievals), split_paths(args.localization), "127.0.0.1", 8090)
+    try:
+        for path in screenshots(viewer, args.out, args.map_texture, args.failure_texture):
+            print(path)
+    finally:
+        viewer.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,177 @@
+"""The catalogue of bad input, end to end through the command line (README: "Bad input").
+
+Every case: exit status 2, one line on stderr naming the file (and line where there is one)
+and what is wrong, no traceback, and no output file left behind.
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+TEX = "carpet"
+
+
+def _retrieve(run_cli, data: Path, out: Path, *extra: str):
+    return run_cli("groundret", "retrieve", data, "--method", "random", "--textures", TEX, "--out", out, *extra)
+
+
+def _set(path: Path, content: bytes | str) -> None:
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+
+
+def _first_ref(data: Path) -> Path:
+    rel = (data / TEX / "database.txt").read_text().splitlines()[0]
+    return data / TEX / rel
+
+
+def _first_query(data: Path) -> Path:
+    rel = (data / TEX / "test.test").read_text().splitlines()[0]
+    return data / TEX / rel
+
+
+# (id, damage(data) -> None, fragments expected in the one stderr line)
+DATA_CASES = [
+    ("pose-truncated", lambda d: _set(d / TEX / "database.txt", (d / TEX / "database.txt").read_text().splitlines()[0] + "\n"),
+     ["database.txt:1:", "odd number"]),
+    ("pose-empty", lambda d: _set(d / TEX / "database.txt", ""), ["database.txt", "empty"]),
+    ("pose-non-utf8", lambda d: _set(d / TEX / "database.txt", b"\xff\xfe\x00garbage\n"), ["database.txt:1:", "UTF-8"]),
+    ("pose-wrong-count", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 0 0 1 0 0 0\n"), ["database.txt:2:", "8 numbers"]),
+    ("pose-nan", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 nan 0 1 0 0 0 1\n"), ["database.txt:2:", "non-finite"]),
+    ("pose-inf", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 0 0 1 inf\n"), ["database.txt:2:", "non-finite"]),
+    ("pose-duplicate", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 0 0 1 0\n" * 2), ["database.txt:3:", "twice"]),
+    ("pose-escape", lambda d: _set(d / TEX / "database.txt", "../../etc/passwd\n1 0 0 0 1 0\n"), ["database.txt:1:", "leaves the texture folder"]),
+    ("sequence-pose-missing", lambda d: _set(d / TEX / "test.txt", "\n".join((d / TEX / "test.txt").read_text().splitlines()[:2]) + "\n"),
+     ["test.txt", "has no pose"]),
+    ("test-list-empty", lambda d: _set(d / TEX / "test.test", ""), ["test.test", "empty"]),
+    ("test-list-non-utf8", lambda d: _set(d / TEX / "test.test", b"test/\xff.png\n"), ["test.test:1:", "UTF-8"]),
+    ("calibration-broken", lambda d: _set(d / TEX / "calibration.json", "{\"mm_per_px\": "), ["calibration.json:1:", "invalid JSON"]),
+    ("calibration-zero", lambda d: _set(d / TEX / "calibration.json", "{\"mm_per_px\": 0}"), ["calibration.json", "positive"]),
+    ("splits-unknown", lambda d: _set(d / TEX / "splits.json", "{\"test\": [\"nosuch\"]}"), ["splits.json", "nosuch"]),
+    ("image-missing", lambda d: _first_ref(d).unlink(), ["000000.png", "missing"]),
+    ("image-zero-bytes", lambda d: _set(_first_ref(d), b""), ["000000.png", "0 bytes"]),
+    ("image-unreadable", lambda d: _set(_first_ref(d), b"GIF89a not an image"), ["000000.png", "unreadable"]),
+    ("image-other-size", lambda d: cv2.imwrite(str(_first_query(d)), np.zeros((10, 12), np.uint8)), ["must share one size"]),
+    ("image-16-bit", lambda d: cv2.imwrite(str(_first_ref(d)), np.zeros((120, 160), np.uint16)), ["000000.png", "8-bit"]),
+]
+
+
+@pytest.mark.parametrize("case,damage,fragments", DATA_CASES, ids=[c[0] for c in DATA_CASES])
+def test_bad_dataset_input(run_cli, tiny_copy, tmp_path, case, damage, fragments):
+    damage(tiny_copy)
+    out = tmp_path / "out" / "r.tsv"
+    _retrieve(run_cli, tiny_copy, out).assert_input_error(*fragments)
+    assert not out.exists()
+    assert not out.parent.exists() or not any(out.parent.iterdir())  # no temporary file left either
+
+
+def test_color_images_are_read_as_gray(run_cli, tiny_copy, tmp_path):
+    img = cv2.imread(str(_first_ref(tiny_copy)), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(_first_ref(tiny_copy)), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    result = _retrieve(run_cli, tiny_copy, tmp_path / "r.tsv")
+    assert result.code == 0, result.stderr
+
+
+@pytest.mark.parametrize("args,fragments", [
+    (["--k", "0"], ["--k must be a positive integer"]),
+    (["--k", "-3"], ["--k must be a positive integer"]),
+    (["--sequence", "nosuch"], ["no sequence named 'nosuch'"]),
+], ids=["k-zero", "k-negative", "unknown-sequence"])
+def test_bad_arguments(run_cli, tiny_data, tmp_path, args, fragments):
+    out = tmp_path / "r.tsv"
+    _retrieve(run_cli, tiny_data, out, *args).assert_input_error(*fragments)
+    assert not out.exists()
+
+
+def test_unknown_texture(run_cli, tiny_data, tmp_path):
+    out = tmp_path / "r.tsv"
+    run_cli("groundret", "retrieve", tiny_data, "--method", "random", "--textures", "lino", "--out", out) \
+        .assert_input_error("no texture named 'lino'")
+    assert not out.exists()
+
+
+def test_missing_dataset(run_cli, tmp_path):
+    _retrieve(run_cli, tmp_path / "nowhere", tmp_path / "r.tsv").assert_input_error("nowhere", "not found")
+
+
+def test_k_larger_than_the_map_is_clipped_with_a_warning(run_cli, tiny_data, tmp_path):
+    out = tmp_path / "r.tsv"
+    result = _retrieve(run_cli, tiny_data, out, "--k", "100000")
+    assert result.code == 0 and "larger than the map" in result.stderr
+    from groundret.retrievals import read_retrievals
+
+    n_refs = len((tiny_data / TEX / "database.txt").read_text().split()) // 10
+    assert all(len(r.references) <= n_refs for b in read_retrievals(out).blocks.values() for r in b.values())
+
+
+def test_unwritable_output(run_cli, tiny_data, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file, not a folder")
+    _retrieve(run_cli, tiny_data, blocker / "r.tsv").assert_input_error("file", "cannot create output folder")
+
+
+# ----------------------------------------------------------------------------- RETRIEVALS.tsv
+@pytest.fixture
+def good_tsv(run_cli, tiny_data, tmp_path) -> Path:
+    out = tmp_path / "good.tsv"
+    assert _retrieve(run_cli, tiny_data, out, "--k", "3").code == 0
+    return out
+
+
+def _lines(path: Path) -> list[str]:
+    return path.read_text().splitlines()
+
+
+TSV_CASES = [
+    ("empty", lambda p: _set(p, ""), ["empty"]),
+    ("bad-header", lambda p: _set(p, "query\trank\n"), [":1:", "bad header"]),
+    ("non-utf8", lambda p: _set(p, (_lines(p)[0] + "\n").encode() + b"\xff\n"), [":2:", "UTF-8"]),
+    ("wrong-columns", lambda p: _set(p, "\n".join(_lines(p)[:2] + ["carpet\ttest\tx"]) + "\n"), [":3:", "6 tab-separated"]),
+    ("nan-distance", lambda p: _set(p, "\n".join(_lines(p)[:1] + [_lines(p)[1].rsplit("\t", 1)[0] + "\tnan"]) + "\n"), [":2:", "not finite"]),
+    ("duplicate-rank", lambda p: _set(p, "\n".join(_lines(p)[:2] + [_lines(p)[1]]) + "\n"), [":3:", "duplicate rank"]),
+    ("missing-rank", lambda p: _set(p, "\n".join(_lines(p)[:1] + _lines(p)[2:]) + "\n"), [":2:", "missing rank"]),
+    ("truncated", lambda p: _set(p, "\n".join(_lines(p)[:1])[: len(_lines(p)[0])] + "\n"), ["no rows"]),
+    ("unknown-query", lambda p: _set(p, "\n".join([_lines(p)[0]] + [ln.replace("test/", "test/x") for ln in _lines(p)[1:]]) + "\n"),
+     ["query", "not listed"]),
+]
+
+
+@pytest.mark.parametrize("case,damage,fragments", TSV_CASES, ids=[c[0] for c in TSV_CASES])
+def test_bad_retrievals_file(run_cli, tiny_data, good_tsv, tmp_path, case, damage, fragments):
+    damage(good_tsv)
+    out = tmp_path / "report"
+    run_cli("groundret", "evaluate", tiny_data, good_tsv, "--out", out).assert_input_error("good.tsv", *fragments)
+    assert not (out / "report.json").exists()
+
+
+def test_corrupt_checkpoint_is_one_line(run_cli, tiny_data, tmp_path):
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(b"PK\x03\x04 this is not a checkpoint")
+    out = tmp_path / "r.tsv"
+    run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", bad, "--textures", TEX, "--out", out) \
+        .assert_input_error("model.pt")
+    assert not out.exists()
+
+
+def test_missing_checkpoint_is_one_line(run_cli, tiny_data, tmp_path):
+    out = tmp_path / "r.tsv"
+    run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", tmp_path / "none.pt", "--textures", TEX,
+            "--out", out).assert_input_error("none.pt")
+    assert not out.exists()
+
+
+def test_corrupt_cache_entry_is_recomputed(tiny_data, tmp_path, monkeypatch):
+    from groundret.cache import cached_arrays
+
+    monkeypatch.setenv("GROUNDRET_CACHE", str(tmp_path / "cache"))
+    first = cached_arrays("demo", "k1", lambda: {"a": np.arange(3)})
+    path = tmp_path / "cache" / "demo" / "k1.npz"
+    path.write_bytes(path.read_bytes()[:20])  # a killed writer cannot do this (atomic), a disk can
+    again = cached_arrays("demo", "k1", lambda: {"a": np.arange(3) + 1})
+    assert np.array_equal(first["a"], np.arange(3)) and np.array_equal(again["a"], np.arange(3) + 1)
+    # An intact file with a foreign key is not trusted either.
+    shutil.copy(path, tmp_path / "cache" / "demo" / "k2.npz")
+    assert np.array_equal(cached_arrays("demo", "k2", lambda: {"a": np.zeros(1)})["a"], np.zeros(1))

@@ -1,0 +1,58 @@
+"""`groundret benchmark` end to end on the tiny preset, and its resumability."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from groundret.benchmark import main as benchmark_main
+
+
+def _conf(**kw):
+    conf = {"textures": ["carpet", "wood"], "sweep_features": ["orb", "sift"], "sweep_keypoints": [100, 200],
+            "sweep_queries": 10, "timing_queries": 2, "k": 3, "cnn_backbone": "smallcnn"}
+    conf.update(kw)
+    return conf
+
+
+@pytest.mark.slow
+def test_benchmark_tiny_end_to_end_and_resume(tiny_data, tmp_path):
+    out = tmp_path / "bench"
+    report = benchmark_main(_conf(), tiny_data, out)
+    text = report.read_text()
+    bench = json.loads((out / "benchmark.json").read_text())
+    assert bench["k"] == 3
+    assert {"bow", "random"} <= set(bench["retrieval"])
+    assert any(label.startswith("cnn (untrained") for label in bench["retrieval"])
+    for name in ("all", "bow", "random"):
+        assert name in bench["localization"]
+    # BoW clearly beats random (tiny maps: 16 references, so the margin is modest).
+    assert bench["retrieval"]["bow"]["recall"]["0"] > bench["retrieval"]["random"]["recall"]["0"]
+    assert "| bow |" in text and "R_0@3" in text and "## Localization" in text and "extraction (ms/image)" in text
+    assert (out / "evaluation" / "recall_at_k.png").exists() and (out / "sweep" / "sweep.json").exists()
+    tuned = json.loads((out / "sweep" / "sweep.json").read_text())["best"]
+    assert set(tuned) == {"carpet", "wood"}
+
+    # Second run: every stage is reused.
+    benchmark_main(_conf(), tiny_data, out)
+    again = json.loads((out / "benchmark.json").read_text())
+    assert set(again["reused"]) == set(again["stage_seconds"])
+
+    # A lost output re-runs its stage and those that read it, nothing else.
+    (out / "retrievals" / "random.tsv").unlink()
+    benchmark_main(_conf(), tiny_data, out)
+    third = json.loads((out / "benchmark.json").read_text())
+    rerun = set(third["stage_seconds"]) - set(third["reused"])
+    # The seeded baseline rewrites the same bytes, so the stages reading it (keyed by its digest) are reused.
+    assert rerun == {"retrieve-random"}
+    assert "sweep-bow" in third["reused"] and "retrieve-bow" in third["reused"]
+
+
+def test_benchmark_cli_errors(tiny_data, tmp_path):
+    res = subprocess.run([sys.executable, "-m", "groundret", "benchmark", str(tiny_data), "--out", str(tmp_path / "b"),
+                          "--bow-tuned", str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and "missing.json" in res.stderr
+    assert not (tmp_path / "b").exists()

@@ -1,0 +1,112 @@
+"""Embeddings: cached by checkpoint digest + texture + preprocessing; checkpoints; the dml method."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundret.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpts(tiny_data, tmp_path_factory) -> tuple[Path, Path]:
+    """Two checkpoints of the tiny preset: after 2 and after 4 steps."""
+    from groundret.train import main
+
+    root = tmp_path_factory.mktemp("ckpt")
+    conf = {"input_size": [32, 24], "batch_size": 8, "val_every": 100, "threads": 1, "textures": ["concrete", "wood"]}
+    a, b = root / "a.pt", root / "b.pt"
+    main({**conf, "steps": 2}, tiny_data, a)
+    shutil.copy(a, b)
+    main({**conf, "steps": 4}, tiny_data, b, resume=True)
+    return a, b
+
+
+def test_embed_texture_is_cached_and_never_stale(tiny_data, tiny_ckpts, tmp_path):
+    from groundret.cache import cache_root
+    from groundret.dataset import load_dataset
+    from groundret.embed import embed_pixels, embed_texture, load_model, texture_images
+
+    tex = load_dataset(tiny_data, ["concrete"])["concrete"]
+    a, b = tiny_ckpts
+    paths = list(tex.database.paths)
+    ea = embed_texture(tex, paths, a)
+    assert ea.shape == (len(paths), 128) and ea.dtype == np.float32
+    loaded = load_model(a)
+    store = texture_images(tex, loaded.input_size)
+    assert np.allclose(ea, embed_pixels(loaded.model, store.pixels[store.rows(paths)]), atol=1e-6)
+    n_files = len(list((cache_root() / "embeddings").glob("*.npz")))
+    assert np.array_equal(embed_texture(tex, paths, a), ea)
+    assert len(list((cache_root() / "embeddings").glob("*.npz"))) == n_files  # served from the cache
+    eb = embed_texture(tex, paths, b)
+    assert not np.allclose(ea, eb)  # another model: new embeddings
+    # The same file content under another name shares the cache; changed content does not.
+    copy = tmp_path / "copy.pt"
+    shutil.copy(a, copy)
+    assert np.array_equal(embed_texture(tex, paths, copy), ea)
+    shutil.copy(b, copy)
+    assert np.array_equal(embed_texture(tex, paths, copy), eb)
+    assert embed_texture(tex, [], a).shape == (0, 128)
+    seq = tex.sequences[tex.test_sequences[0]]
+    assert np.allclose(embed_texture(tex, paths[:3], a), ea[:3], atol=1e-6)  # batch composition: float rounding only
+    assert embed_texture(tex, seq.paths, a).shape == (len(seq), 128)
+
+
+def test_bad_checkpoints_are_one_line_input_errors(tmp_path, tiny_ckpts):
+    import torch
+
+    from groundret.embed import load_model
+
+    with pytest.raises(InputError, match="not found"):
+        load_model(tmp_path / "nope.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_text("hello")
+    with pytest.raises(InputError, match="not a readable"):
+        load_model(junk)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weight": torch.zeros(2)}, foreign)
+    with pytest.raises(InputError, match="not a groundret DML checkpoint"):
+        load_model(foreign)
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(tiny_ckpts[0].read_bytes()[:5000])
+    with pytest.raises(InputError) as info:
+        load_model(cut)
+    assert "\n" not in str(info.value)
+
+
+def test_retrieve_method_dml_writes_retrievals_and_indexes_agree(tiny_data, tiny_ckpts, tmp_path):
+    from groundret.cli import VERBS, run_verbs
+
+    outs = {}
+    for kind in ("brute", "kdtree", "faiss"):
+        out = tmp_path / f"{kind}.tsv"
+        code = run_verbs("groundret", VERBS, "", ["retrieve", str(tiny_data), "--method", "dml", "--model", str(tiny_ckpts[1]),
+                                                   "--index", kind, "--k", "5", "--textures", "concrete,wood", "--out", str(out)])
+        assert code == 0
+        outs[kind] = out.read_text().splitlines()
+    assert outs["brute"][0].split("\t") == ["texture", "sequence", "query", "rank", "reference", "distance"]
+    assert len(outs["brute"]) > 10
+    assert outs["brute"] == outs["kdtree"] == outs["faiss"]
+
+
+def test_default_model_location_and_missing_default(monkeypatch, tiny_data, tmp_path, capsys):
+    import groundret.methods.dml as dml
+    from groundret.cli import VERBS, run_verbs
+
+    assert dml.default_model() == Path(dml.__file__).resolve().parents[2] / "assets" / "models" / "dml_demo.pt"
+    monkeypatch.setattr(dml, "default_model", lambda: tmp_path / "absent.pt")
+    out = tmp_path / "r.tsv"
+    assert run_verbs("groundret", VERBS, "", ["retrieve", str(tiny_data), "--method", "dml", "--out", str(out)]) == 2
+    assert "absent.pt" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_throughput_report_measures_both_paths():
+    from groundret.embed import throughput_report
+
+    rep = throughput_report(batch_size=8, input_size=(32, 24), repeats=1, threads=1)
+    for key in ("forward_s", "embed_s", "forward_backward_s", "train_step_s"):
+        assert rep[key] > 0
+    assert rep["embed_ratio"] == pytest.approx(rep["embed_s"] / rep["forward_s"])

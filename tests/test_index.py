@@ -1,0 +1,72 @@
+"""Index back-ends: exact ones agree (kd-tree = brute force = faiss flat), ties by index."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from groundret.index import EXACT_INDEXES, INDEXES, build_index, recall_against
+
+
+def _literal(refs, queries, k):
+    out_d, out_i = [], []
+    for q in queries.astype(np.float64):
+        d = np.sqrt(((refs.astype(np.float64) - q) ** 2).sum(1))
+        order = sorted(range(len(refs)), key=lambda j: (d[j], j))[:k]
+        out_i.append(order)
+        out_d.append(d[order])
+    return np.array(out_d), np.array(out_i)
+
+
+@pytest.mark.parametrize("dim", [3, 64])
+def test_exact_indexes_agree_with_a_literal_search(dim):
+    rng = np.random.default_rng(dim)
+    refs = rng.normal(size=(500, dim)).astype(np.float32)
+    queries = rng.normal(size=(40, dim)).astype(np.float32)
+    exp_d, exp_i = _literal(refs, queries, 25)
+    for kind in EXACT_INDEXES:
+        dist, idx = build_index(kind, refs).search(queries, 25)
+        assert idx.dtype == np.int64 and idx.shape == (40, 25)
+        assert np.array_equal(idx, exp_i), kind
+        assert np.allclose(dist, exp_d, rtol=1e-9), kind
+        assert np.all(np.diff(dist, axis=1) >= 0)
+
+
+def test_ties_are_broken_by_reference_index():
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(50, 8)).astype(np.float32)
+    refs = np.concatenate([base, base, base])  # every vector three times
+    queries = base[:10] + 0.01
+    results = {kind: build_index(kind, refs).search(queries, 4) for kind in EXACT_INDEXES}
+    for kind, (dist, idx) in results.items():
+        # The nearest vector comes three times: indices j, j+50, j+100 in that order.
+        assert np.array_equal(idx[:, :3], np.stack([np.arange(10), np.arange(10) + 50, np.arange(10) + 100], 1)), kind
+        assert np.array_equal(idx, results["brute"][1])
+
+
+def test_k_larger_than_the_map_and_empty_queries():
+    refs = np.random.default_rng(1).normal(size=(5, 4)).astype(np.float32)
+    for kind in INDEXES:
+        index = build_index(kind, refs)
+        dist, idx = index.search(refs[:2], 10)
+        assert idx.shape == (2, 5) and sorted(idx[0].tolist()) == list(range(5))
+        assert idx[0, 0] == 0 and dist[0, 0] == 0.0
+        d0, i0 = index.search(np.zeros((0, 4), np.float32), 3)
+        assert d0.shape == (0, 3) and i0.shape == (0, 3)
+
+
+def test_hnsw_recall_against_exact():
+    rng = np.random.default_rng(2)
+    refs = rng.normal(size=(3000, 32)).astype(np.float32)
+    queries = rng.normal(size=(50, 32)).astype(np.float32)
+    _, exact = build_index("brute", refs).search(queries, 20)
+    _, approx = build_index("faiss-hnsw", refs).search(queries, 20)
+    assert recall_against(approx, exact) >= 0.95
+    assert recall_against(exact, exact) == 1.0
+    assert recall_against(exact[:, ::-1][:, :10], exact[:, :10]) < 1.0  # not trivially 1
+
+
+def test_unknown_index_and_bad_query_shape():
+    with pytest.raises(ValueError, match="unknown index"):
+        build_index("annoy", np.zeros((3, 2)))
+    with pytest.raises(ValueError):
+        build_index("brute", np.zeros((3, 2))).search(np.zeros((1, 3)), 1)

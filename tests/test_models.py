@@ -1,0 +1,79 @@
+"""Backbone registry, gray input, embedding head, local ImageNet weights."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from groundret.errors import InputError
+from groundret.models import BACKBONES, build_model, default_input_size, parse_size
+
+
+@pytest.mark.parametrize("name", ["smallcnn", "resnet18"])
+def test_forward_shapes_on_gray_input(name):
+    import torch
+
+    model = build_model(name, embedding_dim=24).eval()
+    x = torch.rand(3, 1, 64, 48)
+    with torch.no_grad():
+        e, f = model(x), model.features(x)
+    assert e.shape == (3, 24) and f.shape == (3, BACKBONES[name].features)
+    with pytest.raises(ValueError, match="gray"):
+        model(torch.rand(2, 3, 64, 48))
+
+
+def test_registry_defaults_follow_the_paper():
+    for name in ("resnet18", "resnet50", "densenet161"):
+        assert BACKBONES[name].embedding_dim == 1000
+    assert BACKBONES["resnet50"].features == 2048 and BACKBONES["densenet161"].features == 2208
+    with pytest.raises(InputError, match="unknown backbone"):
+        build_model("vgg7", 10)
+
+
+@pytest.mark.slow
+def test_big_backbones_build_and_run():
+    import torch
+
+    for name in ("resnet50", "densenet161"):
+        model = build_model(name).eval()
+        with torch.no_grad():
+            assert model(torch.rand(1, 1, 64, 64)).shape == (1, 1000)
+
+
+def test_imagenet_weights_from_a_local_file(tmp_path):
+    import torch
+    import torchvision
+
+    torch.manual_seed(5)
+    reference = torchvision.models.resnet18(weights=None)
+    path = tmp_path / "resnet18.pth"
+    torch.save(reference.state_dict(), path)
+    model = build_model("resnet18", 8, weights=path)
+    assert torch.equal(model.trunk[0].weight, reference.conv1.weight)
+    assert torch.equal(model.trunk[7][1].bn2.running_var, reference.layer4[1].bn2.running_var)
+    fresh = build_model("resnet18", 8)
+    assert not torch.equal(fresh.trunk[0].weight, reference.conv1.weight)
+
+
+def test_bad_weight_files_are_input_errors(tmp_path):
+    import torch
+
+    with pytest.raises(InputError, match="not found"):
+        build_model("resnet18", 8, weights=tmp_path / "missing.pth")
+    junk = tmp_path / "junk.pth"
+    junk.write_bytes(b"not a torch file")
+    with pytest.raises(InputError, match="cannot read"):
+        build_model("resnet18", 8, weights=junk)
+    other = tmp_path / "other.pth"
+    torch.save({"conv1.weight": torch.zeros(3)}, other)
+    with pytest.raises(InputError, match="not a resnet18 state dict"):
+        build_model("resnet18", 8, weights=other)
+    with pytest.raises(InputError, match="no ImageNet weights"):
+        build_model("smallcnn", 8, weights=other)
+
+
+def test_sizes():
+    assert parse_size("128x96") == (128, 96)
+    with pytest.raises(InputError):
+        parse_size("12")
+    assert default_input_size("smallcnn", (320, 240)) == (128, 96)
+    assert default_input_size("smallcnn", (160, 160)) == (128, 128)

@@ -1,0 +1,228 @@
+"""Training: augmentation truth, data order, exact resume, time budget, DDP with two processes."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dml_world import IMAGE_WH, make_dataset, make_world, pose, render
+
+
+@pytest.fixture(scope="module")
+def world_data(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("dmlworld") / "data")
+
+
+SMALL = {"input_size": [32, 24], "batch_size": 16, "val_every": 3, "threads": 1}
+
+
+# ----------------------------------------------------------------------------- augmentation
+def test_warped_image_shows_what_the_augmented_pose_sees():
+    import torch
+
+    from groundret.train import augmented_pose, warp_images
+
+    world = make_world(3)
+    T = pose(200.0, 150.0, 0.4)
+    wh = np.array([IMAGE_WH], float)
+    img = torch.from_numpy(render(world, T))[None, None] / 255.0
+    for flip, angle in [(False, 0.5), (True, 0.0), (True, -0.7), (False, -0.3)]:
+        out = warp_images(img, np.array([flip]), np.array([angle]), wh)[0, 0].numpy() * 255.0
+        _, t_aug = augmented_pose(T[None], wh, np.array([flip]), np.array([angle]))
+        if flip:
+            # A flipped pair lives in the mirrored world: render it there.
+            shift = np.array([[1.0, 0, world.shape[1]], [0, 1, 0], [0, 0, 1]])  # map x -> -x, then back into the array
+            expect = render(world[:, ::-1].copy(), shift @ t_aug[0])
+        else:
+            expect = render(world, t_aug[0])
+        # Compare where the rotated frame still shows the original image (away from the filled corners).
+        h, w = out.shape
+        yy, xx = np.mgrid[0:h, 0:w]
+        inner = (np.hypot(xx + 0.5 - w / 2, yy + 0.5 - h / 2) < h / 2 - 2)
+        err = np.abs(out - expect)[inner]
+        assert err.mean() < 2.0, (flip, angle, err.mean())
+        # And it is not trivially true: the unaugmented image differs.
+        if angle != 0:
+            assert np.abs(img[0, 0].numpy() * 255 - expect)[inner].mean() > 5 * err.mean()
+
+
+def _raster_overlap(q_pose, r_pose, wh, flip, aq, ar, n=200):
+    """Literal check: sample the augmented query image's pixels, keep those that show real ground,
+    and count those whose ground point is seen (as real ground) by the augmented reference."""
+    from groundret.train import augmented_pose
+
+    qf, qa = augmented_pose(q_pose[None], wh[None], np.array([flip]), np.array([aq]))
+    rf, ra = augmented_pose(r_pose[None], wh[None], np.array([flip]), np.array([ar]))
+    u, v = np.meshgrid((np.arange(n) + 0.5) / n * wh[0], (np.arange(n) + 0.5) / n * wh[1])
+    pts = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+
+    def inside(p):
+        return (p[0] >= 0) & (p[0] <= wh[0]) & (p[1] >= 0) & (p[1] <= wh[1])
+
+    world = qa[0] @ pts
+    seen_q = inside(np.linalg.inv(qf[0]) @ world)  # a real pixel of the original query
+    in_r = np.linalg.inv(ra[0]) @ world
+    seen_r = inside(in_r) & inside(np.linalg.inv(rf[0]) @ world)
+    return np.sum(seen_q & seen_r) / np.sum(seen_q)
+
+
+def test_augmented_overlap_against_raster_count():
+    from groundret.train import AugmentParams, augmented_overlap
+
+    rng = np.random.default_rng(1)
+    wh = np.array([48.0, 36.0])
+    for _ in range(12):
+        q = pose(100, 100, rng.uniform(-3, 3))
+        r = pose(100 + rng.uniform(-25, 25), 100 + rng.uniform(-20, 20), rng.uniform(-3, 3))
+        flip = bool(rng.random() < 0.5)
+        aq, ar = rng.uniform(-0.8, 0.8, 2)
+        got = augmented_overlap(q[None], r[None], wh[None], AugmentParams(np.array([flip]), np.array([aq]), np.array([ar])))[0]
+        assert got == pytest.approx(_raster_overlap(q, r, wh, flip, aq, ar), abs=0.015)
+
+
+def test_unrotated_overlap_equals_spec_overlap_and_negatives_stay_zero():
+    from groundret.overlap import overlap_matrix
+    from groundret.train import AugmentParams, augmented_overlap
+
+    wh = np.array([[48.0, 36.0]])
+    q, r = pose(100, 100, 0.3), pose(120, 110, -0.5)
+    spec = overlap_matrix(q[None], r[None], (48, 36)).toarray()[0, 0]
+    for flip in (False, True):
+        got = augmented_overlap(q[None], r[None], wh, AugmentParams(np.array([flip]), np.zeros(1), np.zeros(1)))[0]
+        assert got == pytest.approx(spec, abs=1e-9)
+    far = pose(300, 100, 0.0)
+    got = augmented_overlap(q[None], far[None], wh, AugmentParams(np.array([True]), np.array([0.7]), np.array([-0.7])))[0]
+    assert got == 0.0
+
+
+# ----------------------------------------------------------------------------- data order
+def test_batch_ids_visit_every_pair_once_per_epoch_and_repeat():
+    from groundret.train import batch_ids
+
+    n, b = 23, 5
+    stream = np.concatenate([batch_ids(n, 4, p, b) for p in range(0, 10 * b, b)])
+    assert sorted(stream[:n].tolist()) == list(range(n))
+    assert sorted(stream[n:2 * n].tolist()) == list(range(n))
+    assert not np.array_equal(stream[:n], stream[n:2 * n])  # epochs reshuffle
+    assert np.array_equal(batch_ids(n, 4, 17, b), stream[17:22])  # a pure function of the position
+    assert not np.array_equal(batch_ids(n, 5, 0, b), stream[:5])
+
+
+def test_recall_at_k_against_literal_definition():
+    from scipy import sparse
+
+    from groundret.train import recall_at_k
+
+    rng = np.random.default_rng(0)
+    dense = np.where(rng.random((30, 50)) < 0.1, rng.random((30, 50)), 0.0)
+    dense[3] = 0  # a query with nothing relevant
+    topk = np.stack([rng.permutation(50)[:7] for _ in range(30)])
+    rec, fail = recall_at_k(topk, sparse.csr_matrix(dense), (0, 20, 60))
+    for x in (0, 20, 60):
+        num = den = 0
+        for q in range(30):
+            rel = {j for j in range(50) if (dense[q, j] > 0 if x == 0 else dense[q, j] >= x / 100)}
+            num += len(rel & set(topk[q].tolist()))
+            den += min(7, len(rel))
+        assert rec[x] == pytest.approx(num / den)
+    assert fail == sum(1 for q in range(30) if not any(dense[q, j] > 0 for j in topk[q]))
+
+
+# ----------------------------------------------------------------------------- runs
+def _state(path):
+    from groundret.embed import read_checkpoint
+
+    return read_checkpoint(path)
+
+
+def test_resume_reproduces_the_uninterrupted_run(world_data, tmp_path):
+    from groundret.train import main
+
+    full, half = tmp_path / "full.pt", tmp_path / "half.pt"
+    main({**SMALL, "steps": 6}, world_data, full)
+    main({**SMALL, "steps": 3}, world_data, half)
+    mid = _state(half)
+    assert mid["step"] == 3
+    main({**SMALL, "steps": 6}, world_data, half, resume=True)
+    a, b = _state(full), _state(half)
+    assert a["step"] == b["step"] == 6 and a["position"] == b["position"] == 6 * 16
+    for key in a["model"]:
+        assert np.array_equal(a["model"][key].numpy(), b["model"][key].numpy()), key
+    for pid, st in a["optimizer"]["state"].items():
+        for name, value in st.items():
+            assert np.array_equal(np.asarray(value), np.asarray(b["optimizer"]["state"][pid][name])), (pid, name)
+    # The run really trained: weights moved from the 3-step state.
+    assert any(not np.array_equal(mid["model"][k].numpy(), a["model"][k].numpy()) for k in a["model"])
+    # Losses logged after the resume equal those of the uninterrupted run.
+    assert a["history"]["loss"] == b["history"]["loss"]
+
+
+def test_resume_refuses_a_different_configuration_or_dataset(world_data, tmp_path):
+    from groundret.errors import InputError
+    from groundret.train import main
+
+    out = tmp_path / "c.pt"
+    main({**SMALL, "steps": 2}, world_data, out)
+    with pytest.raises(InputError, match="backbone"):
+        main({**SMALL, "steps": 4, "backbone": "resnet18"}, world_data, out, resume=True)
+    with pytest.raises(InputError, match="pairs differ"):
+        main({**SMALL, "steps": 4}, world_data / "world0", out, resume=True)
+
+
+def test_cli_train_with_time_budget_then_resume(world_data, tmp_path, capsys):
+    from groundret.cli import run_verbs, VERBS
+    from groundret.embed import load_model
+
+    out = tmp_path / "m.pt"
+    args = [str(world_data), "--out", str(out), "--input-size", "32x24", "--batch-size", "8", "--threads", "1"]
+    assert run_verbs("groundret", VERBS, "", ["train", *args, "--minutes", "0.02"]) == 0
+    first = _state(out)["step"]
+    assert first >= 1 and out.exists()
+    assert run_verbs("groundret", VERBS, "", ["train", *args, "--resume", "--steps", str(first + 2)]) == 0
+    assert _state(out)["step"] == first + 2
+    loaded = load_model(out)
+    assert loaded.input_size == (32, 24)
+    assert not list(tmp_path.glob(".*tmp"))  # no temporary file left behind
+
+
+def test_cli_bad_options_are_one_line_errors(world_data, tmp_path, capsys):
+    from groundret.cli import run_verbs, VERBS
+
+    out = tmp_path / "x.pt"
+    assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--out", str(out), "--weights", str(tmp_path / "none.pth"), "--backbone", "resnet18"]) == 2
+    err = capsys.readouterr().err
+    assert "none.pth" in err and len(err.strip().splitlines()) == 1
+    assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--out", str(out), "--input-size", "3x"]) == 2
+    assert not out.exists()
+
+
+def test_curve_png_is_written(world_data, tmp_path):
+    from groundret.train import main
+
+    png = tmp_path / "curve.png"
+    main({**SMALL, "steps": 20, "val_every": 10, "curve": str(png)}, world_data, tmp_path / "c.pt")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    hist = _state(tmp_path / "c.pt")["history"]
+    assert [v["step"] for v in hist["val"]] == [10, 20]
+    assert all(0.0 <= v["R0"] <= 1.0 for v in hist["val"])
+
+
+@pytest.mark.slow
+def test_torchrun_two_cpu_processes(world_data, tmp_path):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    if not torchrun.exists():
+        pytest.skip("torchrun not installed beside the interpreter")
+    out = tmp_path / "ddp.pt"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "groundret", "train", str(world_data),
+           "--out", str(out), "--steps", "4", "--input-size", "32x24", "--batch-size", "8", "--val-every", "2", "--threads", "1"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert _state(out)["step"] == 4
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["ddp.pt"], files  # rank 0 only, no temporary leftovers
