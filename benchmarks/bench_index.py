@@ -175,13 +175,13 @@ def measure(sizes: list[int], dims: tuple[int, ...], n_single: int, kd_max: int,
                 del ivf
             if hnsw and dim == 1000 and n == 10_000:
                 t0 = time.perf_counter()
-                hnsw = build_index("faiss-hnsw", refs)
+                graph = build_index("faiss-hnsw", refs)
                 build_s = time.perf_counter() - t0
                 for ef in (256, 1024):
-                    hnsw.index.hnsw.efSearch = ef
-                    rec = recall_against(hnsw.search(queries[:BATCH], K)[1], exact)
-                    _approx_rows(rows, label + " random", "faiss-hnsw", hnsw, build_s, rec, queries, f"M 32, efSearch {ef}", n_single)
-                del hnsw
+                    graph.index.hnsw.efSearch = ef
+                    rec = recall_against(graph.search(queries[:BATCH], K)[1], exact)
+                    _approx_rows(rows, label + " random", "faiss-hnsw", graph, build_s, rec, queries, f"M 32, efSearch {ef}", n_single)
+                del graph
             del refs, brute, fns, times
             if faiss_ok:
                 del flat

@@ -87,7 +87,7 @@ def step_index(data: Path) -> dict:
 STEPS = {"generate": step_generate, "embed": step_embed, "index": step_index}
 
 
-def measured(step: str, *args: str) -> tuple[float, float, dict]:
+def measured(step: str, *args: str, timeout_s: float = 4 * 3600) -> tuple[float, float, dict]:
     """Run one step in a child process: (seconds, peak RSS of its process tree in MiB, its result)."""
     import psutil
 
@@ -97,6 +97,9 @@ def measured(step: str, *args: str) -> tuple[float, float, dict]:
     root = psutil.Process(proc.pid)
     peak = 0
     while proc.poll() is None:
+        if time.perf_counter() - t0 > timeout_s:
+            proc.kill()
+            raise RuntimeError(f"{' '.join(cmd)} ran past {timeout_s:.0f} s")
         try:
             tree = [root] + root.children(recursive=True)
             peak = max(peak, sum(p.memory_info().rss for p in tree if p.is_running()))
@@ -115,7 +118,7 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="groundret-scale-") as tmp:
         data = Path(tmp) / "data"
-        t_gen, m_gen, _ = measured("generate", str(data), str(area))
+        t_gen, m_gen, _ = measured("generate", str(data), str(area), timeout_s=4 * 3600 if full else 1200)
         t_emb, m_emb, emb = measured("embed", str(data))
         t_idx, m_idx, idx = measured("index", str(data))
         n = emb["references"]

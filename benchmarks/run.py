@@ -1,6 +1,6 @@
 """`make bench`: every benchmark section, side by side in one run -> benchmarks/results.{md,json}.
 
-    python -m benchmarks.run [--only overlap,index] [--quick | --full] [--out benchmarks]
+    python -m benchmarks.run [--only overlap,index] [--quick | --full [index,scale]] [--out benchmarks]
 """
 from __future__ import annotations
 
@@ -46,8 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__)
     parser.add_argument("--only", help="comma-separated sections (default: all): " + ", ".join(SECTIONS))
     parser.add_argument("--quick", action="store_true", help="fewer repetitions and smaller sizes")
-    parser.add_argument("--full", action="store_true",
-                        help="also the largest sizes (10^6 references, the whole 1,000 m^2 warehouse): long")
+    parser.add_argument("--full", nargs="?", const="all", default=None, metavar="SECTIONS",
+                        help="also the largest sizes (10^6 references, the whole 1,000 m^2 warehouse): long; "
+                             "optionally only for some sections, e.g. --full index")
     parser.add_argument("--out", type=Path, default=Path("benchmarks"))
     args = parser.parse_args(argv)
     names = args.only.split(",") if args.only else list(SECTIONS)
@@ -60,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         print(f"[bench] {name} ...", file=sys.stderr, flush=True)
         fn = importlib.import_module(SECTIONS[name]).run
-        full = {"full": True} if args.full and "full" in inspect.signature(fn).parameters else {}
+        wants_full = args.full is not None and (args.full == "all" or name in args.full.split(","))
+        full = {"full": True} if wants_full and "full" in inspect.signature(fn).parameters else {}
         rows.extend(fn(quick=args.quick, **full))
         print(f"[bench] {name} done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     given = sys.argv[1:] if argv is None else argv

@@ -37,8 +37,9 @@ from .dataset import load_dataset, parse_name_list
 from .errors import InputError
 from .io import atomic_write_json, atomic_write_text
 
+METHODS = ("dml", "bow", "cnn", "random")
 DEFAULT_RERANK_FACTOR = 3
-DEFAULT_SWEEP_FEATURES = ("sift", "orb", "akaze", "brisk")
+DEFAULT_SWEEP_FEATURES = ("sift", "orb")  # the full six-feature sweep is `groundret sweep-bow` (minutes per texture)
 DEFAULT_SWEEP_KEYPOINTS = (250, 500, 1000)
 DEFAULT_SWEEP_QUERIES = 60
 DEFAULT_TIMING_QUERIES = 10
@@ -149,8 +150,12 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     cnn_weights = conf.get("cnn_weights")
     if cnn_weights is not None and not Path(cnn_weights).is_file():
         raise InputError(cnn_weights, "weights file not found")
-    have_dml = model_path.is_file()
-    if not have_dml:
+    methods = list(conf.get("methods") or METHODS)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise InputError(None, f"--methods: unknown method {unknown[0]!r} (known: {', '.join(METHODS)})")
+    have_dml = "dml" in methods and model_path.is_file()
+    if "dml" in methods and not have_dml:
         _say(f"warning: no DML model ({model_path} missing; pass --model CKPT): dml stages skipped")
 
     rdir, ldir, edir = out / "retrievals", out / "localization", out / "evaluation"
@@ -183,10 +188,11 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         files["dml-wide"] = retrieval_stage("dml-wide", "dml", k_wide, ["--model", str(model_path)], dml_key)
     files["bow"] = retrieval_stage("bow", "bow", k, ["--bow-tuned", str(sweep_json)],
                                    {"tuned": (lambda: _digest(sweep_json))})
-    cnn_extra = ["--cnn-backbone", conf.get("cnn_backbone") or "resnet18"]
-    if cnn_weights:
-        cnn_extra += ["--cnn-weights", str(cnn_weights)]
-    files["cnn"] = retrieval_stage("cnn", "cnn", k, cnn_extra, {"weights": _digest(cnn_weights) if cnn_weights else None})
+    if "cnn" in methods:
+        cnn_extra = ["--cnn-backbone", conf.get("cnn_backbone") or "resnet18"]
+        if cnn_weights:
+            cnn_extra += ["--cnn-weights", str(cnn_weights)]
+        files["cnn"] = retrieval_stage("cnn", "cnn", k, cnn_extra, {"weights": _digest(cnn_weights) if cnn_weights else None})
     files["random"] = retrieval_stage("random", "random", k, [], {})
 
     timing_path = out / "bow_timing.json"
@@ -321,7 +327,7 @@ def write_report(out: Path, data: Path, k: int, k_wide: int, factor: int, sweep_
              f"{int(sorted(n_refs)[len(n_refs) // 2])} references)" if not conf.get("k") else
              f"Dataset `{data}`: {len(n_refs)} textures, {min(n_refs)}–{max(n_refs)} references each, {queries} evaluation queries. k = {k} (given).",
              "", f"Machine: {os.cpu_count()} CPU cores, {platform.machine()}, Python {platform.python_version()}. "
-             f"Total stage time {sum(runner.times.values()) / 60:.1f} min"
+             f"Stage time, summed as each stage was computed: {sum(runner.times.values()) / 60:.1f} min"
              + (f" (reused stages: {', '.join(runner.reused)})" if runner.reused else "") + ".", "",
              "## Retrieval (evaluation sequences)", "", evaluate.comparison_table(reports), "",
              "`dml+rerank`: DML top-" + str(k_wide) + f" ({factor} x k) verified by feature matching and re-ranked by inlier count, "
@@ -370,6 +376,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder (report.md; rerun to resume)")
     parser.add_argument("--k", type=int, default=None, help="references per query (default: scaled to the map size, 100 per 2,014)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help="retrieval methods to run (default: all four; bow and random always run, the others may be left out)")
     parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_demo.pt)")
     parser.add_argument("--bow-tuned", type=Path, default=None, help="sweep.json with BoW settings (default: run a sweep)")
     parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the sweep tries")
@@ -385,7 +393,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = {"k": args.k, "textures": parse_name_list(args.textures), "model": args.model, "bow_tuned": args.bow_tuned,
+    conf = {"k": args.k, "textures": parse_name_list(args.textures), "methods": parse_name_list(args.methods), "model": args.model, "bow_tuned": args.bow_tuned,
             "sweep_features": parse_name_list(args.sweep_features), "sweep_keypoints": args.sweep_keypoints,
             "sweep_queries": args.sweep_queries, "cnn_backbone": args.cnn_backbone, "cnn_weights": args.cnn_weights,
             "localization": not args.no_localization, "loc_sequence": args.loc_sequence,

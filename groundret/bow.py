@@ -28,7 +28,7 @@ from .cache import cached_arrays, make_key
 from .errors import InputError
 from .features import FeatureConf, FeatureSet, check_feature, is_binary, texture_features
 
-BOW_VERSION = 1  # bump when the vocabulary or weighting changes: part of every cache key
+BOW_VERSION = 2  # bump when the vocabulary or weighting changes: part of every cache key
 QUANTIZE_BLOCK = 1 << 23  # floats in the (chunk, B, D) gathered-centroid temporary
 
 
@@ -197,8 +197,9 @@ def _kmeans(x: np.ndarray, k: int, iters: int, seed: int) -> np.ndarray:
     c = np.stack(centres)
     for _ in range(iters):
         lab = np.argmin(_sq_dists(sample, c), axis=1)
-        sums = np.zeros_like(c)
-        np.add.at(sums, lab, sample)
+        onehot = np.zeros((len(sample), k), np.float32)
+        onehot[np.arange(len(sample)), lab] = 1.0
+        sums = onehot.T @ sample  # per-cluster sums through BLAS (np.add.at is slow)
         counts = np.bincount(lab, minlength=k)[:, None]
         new = np.where(counts > 0, sums / np.maximum(counts, 1), c)
         if np.allclose(new, c):

@@ -100,12 +100,27 @@ class BruteIndex(Index):
 
     def __init__(self, vectors: np.ndarray) -> None:
         super().__init__(vectors)
-        self.norms = np.einsum("rd,rd->r", self.vectors, self.vectors)
+        norms = np.einsum("rd,rd->r", self.vectors, self.vectors)
+        mean = self.vectors.mean(axis=0, dtype=np.float64)
+        offset2 = float(mean @ mean)
+        spread2 = float(norms.mean(dtype=np.float64)) - offset2
+        # Vectors far from the origin (untrained embeddings) make ||r||^2 - 2 q.r cancel in
+        # float32; distances do not change under a shift, so search a centred copy then.
+        if offset2 > 0.25 * max(spread2, 0.0):
+            self.offset: np.ndarray | None = mean.astype(np.float32)
+            self.search_vectors = self.vectors - self.offset
+            norms = np.einsum("rd,rd->r", self.search_vectors, self.search_vectors)
+        else:
+            self.offset = None
+            self.search_vectors = self.vectors
+        self.norms = norms
 
     def _candidates(self, queries: np.ndarray, m: int) -> np.ndarray:
         n = len(self)
         if m >= n:
             return np.broadcast_to(np.arange(n), (len(queries), n)).copy()
+        if self.offset is not None:
+            queries = queries - self.offset
         out = np.empty((len(queries), m), np.int64)
         for start in range(0, len(queries), QUERY_BLOCK):
             out[start:start + QUERY_BLOCK] = self._block_candidates(queries[start:start + QUERY_BLOCK], m)
@@ -121,7 +136,7 @@ class BruteIndex(Index):
         step = max(m, BRUTE_BLOCK_ELEMENTS // len(q))
         best_d, best_i = [], []
         for a in range(0, n, step):
-            block = self.vectors[a:a + step]
+            block = self.search_vectors[a:a + step]
             if len(q) == 1:
                 d = (block @ q2[0])[None, :]  # matrix-vector: one pass over the map
             else:

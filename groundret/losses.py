@@ -42,3 +42,58 @@ def overlap_loss(emb_q: "torch.Tensor", emb_r: "torch.Tensor", overlap: "torch.T
     if reduction == "mean":
         return per_pair.sum() / max(1, per_pair.numel())
     raise ValueError(f"unknown reduction {reduction!r}")
+
+
+def all_pair_distances(emb: "torch.Tensor") -> "torch.Tensor":
+    """L2 distances of every pair of a batch: (B, D) -> (B, B) (finite gradient on the diagonal)."""
+    import torch
+
+    diff = emb[:, None, :] - emb[None, :, :]
+    return torch.sqrt((diff ** 2).sum(dim=2) + DISTANCE_EPS)
+
+
+def allpairs_weights(overlap: "torch.Tensor", mask: "torch.Tensor", positive_min: float = 0.2) -> "torch.Tensor":
+    """Weights (B, B) of the in-batch pairs i < j where ``mask``: half the total weight on the
+    pairs with ``o >= positive_min``, half on the rest (mostly zeros), each group uniformly,
+    so the many zero pairs of a batch do not drown the few overlapping ones. Sums to 1
+    (to the one group's 1 where the other is empty; all zero where no pair is valid)."""
+    import torch
+
+    b = overlap.shape[0]
+    upper = torch.triu(torch.ones(b, b, dtype=torch.bool, device=overlap.device), diagonal=1) & mask
+    pos = upper & (overlap >= positive_min)
+    rest = upper & ~(overlap >= positive_min)
+    n_pos, n_rest = int(pos.sum()), int(rest.sum())
+    groups = (n_pos > 0) + (n_rest > 0)
+    w = torch.zeros(b, b, dtype=overlap.dtype, device=overlap.device)
+    if n_pos:
+        w[pos] = 1.0 / (groups * n_pos)
+    if n_rest:
+        w[rest] = 1.0 / (groups * n_rest)
+    return w
+
+
+def allpairs_overlap_loss(emb: "torch.Tensor", overlap: "torch.Tensor", mask: "torch.Tensor | None" = None,
+                          positive_min: float = 0.2) -> "torch.Tensor":
+    """Overlap loss over ALL pairs i < j of a batch, positives and the rest balanced.
+
+    ``L = sum_ij w_ij (d_ij - (1 - o_ij))^2`` with ``w = allpairs_weights(overlap, mask)``.
+
+    Args:
+        emb: (B, D) embeddings.
+        overlap: (B, B) symmetric true overlaps in [0, 1] (only i < j is read).
+        mask: (B, B) bool, pairs that count (e.g. same texture); default all.
+    Returns:
+        Scalar loss; 0 where no pair counts.
+    """
+    import torch
+
+    b = emb.shape[0]
+    if emb.ndim != 2 or overlap.shape != (b, b) or (mask is not None and mask.shape != (b, b)):
+        raise ValueError(f"shapes {tuple(emb.shape)}, {tuple(overlap.shape)}: expected (B,D), (B,B)")
+    overlap = overlap.to(emb.dtype)
+    if mask is None:
+        mask = torch.ones(b, b, dtype=torch.bool, device=emb.device)
+    w = allpairs_weights(overlap, mask.to(emb.device), positive_min)
+    per_pair = (all_pair_distances(emb) - (1.0 - overlap)) ** 2
+    return (w * per_pair).sum()

@@ -70,7 +70,10 @@ DEFAULTS: dict[str, Any] = {
     "val_fraction": 0.1,
     "val_max_queries": 100,     # per texture
     "val_k": None,              # default: the paper's k / R = 100 / 2,014 applied to each map, at most 100
+    "loss": "allpairs",         # "allpairs": every in-batch pair (see AllPairsSampler); "pairs": the paper's pair list
+    "group_size": 4,            # allpairs: images per group (an anchor and group_size - 1 of its positives)
 }
+LOSSES = ("allpairs", "pairs")
 # May change on --resume: they do not alter what the next step computes.
 RUN_KEYS = ("steps", "minutes", "val_every", "checkpoint_every", "threads", "curve", "card")
 DEFAULT_STEPS = 10_000
@@ -91,6 +94,7 @@ class PairTable:
     q_pose: np.ndarray
     r_pose: np.ndarray
     image_wh: np.ndarray
+    texture: np.ndarray | None = None  # (P,) texture index of each pair; not part of the digest
 
     def __len__(self) -> int:
         return len(self.overlap)
@@ -140,7 +144,7 @@ def build_data(conf: dict, data: Path) -> tuple[list[Texture], "Any", PairTable,
     textures = list(dataset.textures.values())
     size = tuple(conf["input_size"])
     stores, offsets, offset = [], [], 0
-    parts = {k: [] for k in ("q_rows", "r_rows", "overlap", "q_pose", "r_pose", "image_wh")}
+    parts = {k: [] for k in ("q_rows", "r_rows", "overlap", "q_pose", "r_pose", "image_wh", "texture")}
     val_sets: list[ValSet] = []
     for tex in textures:
         store = texture_images(tex, size)
@@ -160,6 +164,7 @@ def build_data(conf: dict, data: Path) -> tuple[list[Texture], "Any", PairTable,
         parts["q_pose"].append(np.array([pose_of[p] for p in qp]).reshape(-1, 3, 3))
         parts["r_pose"].append(tex.database.poses[pairs.reference_index[keep]].reshape(-1, 3, 3))
         parts["image_wh"].append(np.tile(np.array(tex.image_size, np.float64), (len(qp), 1)))
+        parts["texture"].append(np.full(len(qp), len(stores), np.int64))
         if held:
             held_list = [p for p in store.paths if p in held]
             ov = overlap_matrix(np.array([pose_of[p] for p in held_list]), tex.database.poses, tex.image_size)
@@ -311,6 +316,111 @@ def make_batch(store: "Any", table: PairTable, ids: np.ndarray, params: AugmentP
     return x, torch.from_numpy(overlap.astype(np.float32))
 
 
+# ----------------------------------------------------------------------------- all-pairs batches
+class AllPairsSampler:
+    """Batches of images whose every pair is supervised (``--loss allpairs``).
+
+    A batch is made of groups: an anchor (a training image with positives) and
+    ``group_size - 1`` of its positive references (o >= 0.2), drawn from the pair table, so
+    each batch holds many overlapping pairs besides the zero ones between groups. The
+    overlap of every pair of the same texture is computed exactly from the (augmented)
+    poses; pairs of different textures are masked out (their maps are unrelated).
+
+    Batch ``s`` is a pure function of ``default_rng([seed, 13, s])``: exact resume needs
+    only the step.
+    """
+
+    def __init__(self, table: PairTable, group_size: int = 4) -> None:
+        from .pairs import POSITIVE_MIN_OVERLAP
+
+        rows = np.concatenate([table.q_rows, table.r_rows])
+        uniq, first = np.unique(rows, return_index=True)
+        n = len(table)
+        poses = np.concatenate([table.q_pose, table.r_pose])
+        wh = np.concatenate([table.image_wh, table.image_wh])
+        tex = np.concatenate([table.texture, table.texture]) if table.texture is not None else np.zeros(2 * n, np.int64)
+        self.row_index = {int(r): i for i, r in enumerate(uniq)}
+        self.rows, self.pose, self.wh, self.tex = uniq, poses[first], wh[first], tex[first]
+        pos = np.flatnonzero(table.overlap >= POSITIVE_MIN_OVERLAP)
+        pos = pos[np.argsort(table.q_rows[pos], kind="stable")]
+        self.anchors, starts = np.unique(table.q_rows[pos], return_index=True)
+        self.pos_start = np.append(starts, len(pos))
+        self.pos_rows = table.r_rows[pos]
+        self.group_size = max(1, int(group_size))
+        if len(self.anchors) == 0:
+            raise InputError(None, "no positive training pairs: --loss allpairs needs overlapping images")
+
+    def draw(self, seed: int, step: int, batch: int, aug: Augment) -> tuple[np.ndarray, AugmentParams]:
+        """Store rows (B,) and their augmentation (flip per texture, rotation per image)."""
+        rng = np.random.default_rng([seed, 13, step])
+        out: list[int] = []
+        while len(out) < batch:
+            a = int(rng.integers(len(self.anchors)))
+            cand = self.pos_rows[self.pos_start[a]:self.pos_start[a + 1]]
+            take = min(self.group_size - 1, batch - len(out) - 1)
+            out.append(int(self.anchors[a]))
+            if take > 0:
+                out.extend(rng.choice(cand, take, replace=len(cand) < take).tolist())
+        rows = np.asarray(out, np.int64)
+        idx = np.array([self.row_index[int(r)] for r in rows])
+        # A flip mirrors the world: it must be shared by every image of a texture to keep overlaps true.
+        flip_tex = rng.random(int(self.tex.max()) + 1) < aug.flip_p
+        lim = math.radians(aug.rotate_deg)
+        angle = rng.uniform(-lim, lim, len(rows)) * (rng.random(len(rows)) < aug.rotate_p)
+        if not aug.enabled:
+            return rows, AugmentParams(np.zeros(len(rows), bool), np.zeros(len(rows)), np.zeros(len(rows)))
+        return rows, AugmentParams(flip_tex[self.tex[idx]], angle, angle)
+
+    def overlaps(self, rows: np.ndarray, params: AugmentParams) -> tuple[np.ndarray, np.ndarray]:
+        """Symmetric overlaps (B, B) of the augmented images and the same-texture mask (B, B).
+
+        ``o_ij`` is the mean of the two directed overlaps of the ground the images actually
+        show (``V = footprint(T A^-1) ∩ footprint(T)``, as ``augmented_overlap``); they are
+        equal unless a rotation hid some ground.
+        """
+        import shapely
+
+        idx = np.array([self.row_index[int(r)] for r in rows], np.int64)
+        b = len(rows)
+        wh = self.wh[idx]
+        tf, ta = augmented_pose(self.pose[idx], wh, params.flip, params.angle_q)
+        vis = shapely.intersection(shapely.polygons(_quads(ta, wh)), shapely.polygons(_quads(tf, wh)))
+        area = np.maximum(shapely.area(vis), 1e-12)
+        mask = self.tex[idx][:, None] == self.tex[idx][None, :]
+        iu, ju = np.triu_indices(b, 1)
+        keep = mask[iu, ju]
+        iu, ju = iu[keep], ju[keep]
+        shared = shapely.area(shapely.intersection(vis[iu], vis[ju]))
+        o = np.zeros((b, b))
+        o[iu, ju] = np.clip(0.5 * (shared / area[iu] + shared / area[ju]), 0.0, 1.0)
+        o = o + o.T
+        np.fill_diagonal(o, 1.0)
+        return o, mask
+
+
+def make_allpairs_batch(store: "Any", sampler: AllPairsSampler, rows: np.ndarray, params: AugmentParams) -> tuple["Any", "Any", "Any"]:
+    """Images (B, 1, h, w) float [0, 1], overlaps (B, B) float32 and the pair mask (B, B) bool."""
+    import torch
+
+    x = store.index_select(0, torch.from_numpy(rows)).unsqueeze(1).float().mul_(1.0 / 255.0)
+    wh = sampler.wh[[sampler.row_index[int(r)] for r in rows]]
+    x = warp_images(x, params.flip, params.angle_q, wh)
+    o, mask = sampler.overlaps(rows, params)
+    return x, torch.from_numpy(o.astype(np.float32)), torch.from_numpy(mask)
+
+
+def train_step_allpairs(model: "Any", optimizer: "Any", x: "Any", overlap: "Any", mask: "Any") -> float:
+    """One Adam step on a batch from ``make_allpairs_batch``; returns the loss."""
+    from .losses import allpairs_overlap_loss
+
+    optimizer.zero_grad(set_to_none=True)
+    emb = model(x)
+    loss = allpairs_overlap_loss(emb, overlap.to(emb.device), mask.to(emb.device))
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach())
+
+
 def train_step(model: "Any", optimizer: "Any", x: "Any", overlap: "Any") -> float:
     """One Adam step on a batch from ``make_batch``; returns the loss."""
     from .losses import overlap_loss
@@ -452,6 +562,8 @@ def resolve_conf(conf: dict, data: Path) -> dict:
         raise InputError(None, f"--batch-size must be positive, got {conf['batch_size']}")
     if conf["weights"] is not None:
         conf["weights"] = str(conf["weights"])
+    if conf["loss"] not in LOSSES:
+        raise InputError(None, f"unknown loss {conf['loss']!r} (known: {', '.join(LOSSES)})")
     return conf
 
 
@@ -524,6 +636,8 @@ def main(conf: dict, data: Path, out: Path, resume: bool = False) -> Path:
     aug = Augment(enabled=bool(mconf["augment"]), rotate_deg=float(mconf["rotate_deg"]))
     batch = int(mconf["batch_size"])
     order_cache: dict = {}
+    loss_kind = mconf.get("loss", "pairs")  # checkpoints from before the option trained on pairs
+    sampler = AllPairsSampler(table, int(mconf.get("group_size", 4))) if loss_kind == "allpairs" else None
     t_start = time.perf_counter()
     last_ckpt_step = step
 
@@ -550,11 +664,17 @@ def main(conf: dict, data: Path, out: Path, resume: bool = False) -> Path:
                 stop = bool(flag.item())
             if stop:
                 break
-            ids = batch_ids(len(table), mconf["seed"], position, batch, order_cache)
-            params = draw_augment(aug, np.random.default_rng([mconf["seed"], 11, step]), len(ids))
-            shard = np.array_split(np.arange(len(ids)), world)[rank]
-            x, o = make_batch(store, table, ids[shard], params.take(shard))
-            loss = train_step(net, optimizer, x.to(device), o)
+            if sampler is not None:
+                ids, params = sampler.draw(mconf["seed"], step, batch, aug)
+                shard = np.array_split(np.arange(len(ids)), world)[rank]  # each rank: the pairs within its shard
+                x, o, m = make_allpairs_batch(store, sampler, ids[shard], params.take(shard))
+                loss = train_step_allpairs(net, optimizer, x.to(device), o, m)
+            else:
+                ids = batch_ids(len(table), mconf["seed"], position, batch, order_cache)
+                params = draw_augment(aug, np.random.default_rng([mconf["seed"], 11, step]), len(ids))
+                shard = np.array_split(np.arange(len(ids)), world)[rank]
+                x, o = make_batch(store, table, ids[shard], params.take(shard))
+                loss = train_step(net, optimizer, x.to(device), o)
             step += 1
             position += batch
             history["loss"].append([step, loss])  # every step: the history is the same however the run was split
@@ -624,7 +744,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue the run stored in --out exactly where it stopped")
     parser.add_argument("--steps", type=int, help=f"stop at this total step count (default {DEFAULT_STEPS} unless --minutes)")
     parser.add_argument("--minutes", type=float, help="time budget of this invocation; stops cleanly and writes the checkpoint")
-    parser.add_argument("--batch-size", type=int, help="pairs per step, over all processes (default 64)")
+    parser.add_argument("--batch-size", type=int, help="per step, over all processes: images (allpairs) or pairs (pairs) (default 64)")
+    parser.add_argument("--loss", choices=list(LOSSES), help="allpairs: overlap loss on every in-batch pair, positives and zeros balanced (default); pairs: the paper's pair list")
+    parser.add_argument("--group-size", type=int, help="allpairs: an anchor and group-size - 1 of its positives per group (default 4)")
     parser.add_argument("--lr", type=float, help="Adam learning rate (default 1e-4)")
     parser.add_argument("--weight-decay", type=float, help="Adam weight decay (default 1e-5)")
     parser.add_argument("--seed", type=int, help="seed of pairs, data order, augmentation and initial weights (default 0)")
@@ -648,13 +770,13 @@ def run(args: argparse.Namespace) -> int:
             "weights": str(args.weights) if args.weights else None, "batch_size": args.batch_size, "lr": args.lr,
             "weight_decay": args.weight_decay, "seed": args.seed, "textures": parse_name_list(args.textures),
             "augment": False if args.no_augment else None, "rotate_deg": args.rotate_deg,
-            "val_fraction": args.val_fraction, "val_k": args.val_k,
+            "val_fraction": args.val_fraction, "val_k": args.val_k, "loss": args.loss, "group_size": args.group_size,
             "steps": args.steps, "minutes": args.minutes, "val_every": args.val_every,
             "checkpoint_every": args.checkpoint_every, "threads": args.threads,
             "curve": args.curve, "card": args.card}
     if args.weights is not None and not args.weights.is_file():
         raise InputError(args.weights, "weights file not found (weights are only read from a local file; nothing is downloaded)")
-    for name in ("steps", "batch_size", "val_every", "checkpoint_every", "threads", "val_k"):
+    for name in ("steps", "batch_size", "group_size", "val_every", "checkpoint_every", "threads", "val_k"):
         value = getattr(args, name)
         if value is not None and value <= 0:
             raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")

@@ -12,7 +12,10 @@ from pathlib import Path
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update", "--no-first-run"]
+                 "--disable-background-networking", "--disable-component-update", "--no-first-run",
+                 # Several viewer pages at once: background pages must keep handling messages.
+                 "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+                 "--disable-backgrounding-occluded-windows"]
 
 
 def chromium_path() -> str | None:
@@ -29,12 +32,14 @@ def launch(playwright, **kwargs):
     return playwright.chromium.launch(executable_path=path, args=CHROMIUM_ARGS, **kwargs)
 
 
-def open_viewer(browser, url: str, width: int = 1280, height: int = 820, timeout_s: float = 60.0):
+def open_viewer(browser, url: str, width: int = 1280, height: int = 820, timeout_s: float = 60.0, close_notice: bool = True):
     """A page connected to the viewer, its GUI shown and the software-WebGL notice closed."""
     page = browser.new_page(viewport={"width": width, "height": height})
     page.goto(url)
     page.get_by_text("Texture", exact=True).first.wait_for(timeout=timeout_s * 1000)
     page.get_by_text("Connected").first.wait_for(timeout=timeout_s * 1000)
+    if not close_notice:
+        return page
     try:  # software WebGL (swiftshader) raises a notice over the map: close it
         page.locator("#webgl-software-rendering button").first.click(timeout=8000)
     except Exception:  # no notice (hardware WebGL): nothing to close

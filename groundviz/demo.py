@@ -27,7 +27,9 @@ from groundret.io import atomic_write_json
 
 DEFAULTS = {
     "preset": "demo",
-    "textures": None,            # None: every texture of the preset
+    # The two hardest textures and an easy one keep `make demo` to minutes on 2 cores;
+    # `--textures all` runs every texture of the preset.
+    "textures": ["concrete", "wood", "carpet"],
     "seed": 0,
     "methods": ["dml", "bow"],
     "localize": ["dml"],         # methods whose retrievals are localized
@@ -100,6 +102,8 @@ def main(conf: dict, out: Path) -> dict:
     from groundret.dataset import load_dataset
 
     conf = {**DEFAULTS, **{k: v for k, v in conf.items() if v is not None}}
+    if conf["textures"] == "all":
+        conf["textures"] = None  # the preset's own list
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(out)
@@ -143,7 +147,11 @@ def main(conf: dict, out: Path) -> dict:
         retrievals[m] = path
 
     localizations: dict[str, Path] = {}
-    for m in [m for m in conf["localize"] if m in retrievals]:
+    wanted = [m for m in conf["localize"] if m in retrievals]
+    if conf["localize"] and not wanted:  # e.g. DML skipped for a missing model: localize what there is
+        wanted = [methods[0]]
+        _say(f"localizing the {methods[0]} retrievals instead of {', '.join(conf['localize'])}")
+    for m in wanted:
         folder = out / "localization" / m
         key = make_key(stage="localize", retrievals=file_digest(retrievals[m]), k=conf["localize_k"], data=prints)
 
@@ -173,7 +181,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-serve", action="store_true", help="write the outputs and exit")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind the viewer (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="viewer port (default 8080; a taken port moves to the next free one)")
-    parser.add_argument("--textures", help="comma-separated textures of the demo preset (default: all)")
+    parser.add_argument("--textures", default=",".join(DEFAULTS["textures"]),
+                        help="comma-separated textures of the preset, or 'all' (default: concrete,wood,carpet)")
     parser.add_argument("--methods", default=",".join(DEFAULTS["methods"]),
                         help="retrieval methods (default dml,bow; dml needs the shipped assets/models/dml_demo.pt)")
     parser.add_argument("--localize", default=",".join(DEFAULTS["localize"]), help="methods whose retrievals are localized (default dml; '' for none)")
@@ -184,7 +193,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from groundret.dataset import parse_name_list
 
-    conf = {"textures": parse_name_list(args.textures), "methods": parse_name_list(args.methods),
+    textures = parse_name_list(args.textures)
+    conf = {"textures": "all" if textures == ["all"] else textures, "methods": parse_name_list(args.methods),
             "localize": parse_name_list(args.localize) or [], "preset": args.preset, "k": args.k}
     t0 = time.perf_counter()
     made = main(conf, args.out)

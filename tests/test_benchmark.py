@@ -12,7 +12,8 @@ from groundret.benchmark import main as benchmark_main
 
 def _conf(**kw):
     conf = {"textures": ["carpet", "wood"], "sweep_features": ["orb", "sift"], "sweep_keypoints": [100, 200],
-            "sweep_queries": 10, "timing_queries": 2, "k": 3, "cnn_backbone": "smallcnn"}
+            "sweep_queries": 10, "timing_queries": 2, "k": 3, "cnn_backbone": "smallcnn",
+            "methods": ["bow", "cnn", "random"]}  # dml has its own tests; the shipped model may be retrained meanwhile
     conf.update(kw)
     return conf
 

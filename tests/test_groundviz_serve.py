@@ -204,7 +204,11 @@ def test_several_pages_and_one_that_drops_mid_update(chromium, viewer):
     with sync_playwright() as p:
         browser = launch(p)
         try:
-            pages = [open_viewer(browser, viewer.url, 900, 600) for _ in range(3)]
+            pages = [browser.new_page(viewport={"width": 900, "height": 600}) for _ in range(3)]
+            for page in pages:  # all three load at once
+                page.goto(viewer.url, wait_until="commit")
+            for page in pages:
+                wait_for_text(page, "test/00000.png", 90)
             deadline = time.time() + 20
             while len(viewer.server.get_clients()) < 3 and time.time() < deadline:
                 time.sleep(0.1)
@@ -238,7 +242,7 @@ def test_several_pages_and_one_that_drops_mid_update(chromium, viewer):
             for page in pages[1:]:
                 wait_for_text(page, "test/00004.png")
             # A fresh page still connects and sees the current query.
-            late = open_viewer(browser, viewer.url, 900, 600)
+            late = open_viewer(browser, viewer.url, 900, 600, close_notice=False)
             wait_for_text(late, "test/00004.png")
         finally:
             browser.close()

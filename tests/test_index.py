@@ -70,3 +70,15 @@ def test_unknown_index_and_bad_query_shape():
         build_index("annoy", np.zeros((3, 2)))
     with pytest.raises(ValueError):
         build_index("brute", np.zeros((3, 2))).search(np.zeros((1, 3)), 1)
+
+
+def test_brute_force_is_exact_far_from_the_origin():
+    """Untrained embeddings share a large offset; float32 ||r||^2 - 2 q.r would cancel."""
+    from groundret.index import build_index
+
+    rng = np.random.default_rng(5)
+    refs = (rng.normal(size=(3000, 64)) * 0.01 + 10.0).astype(np.float32)
+    queries = (rng.normal(size=(20, 64)) * 0.01 + 10.0).astype(np.float32)
+    exact = np.argsort(((refs[None].astype(np.float64) - queries[:, None]) ** 2).sum(-1), axis=1, kind="stable")[:, :50]
+    _, idx = build_index("brute", refs).search(queries, 50)
+    assert np.array_equal(np.sort(idx, axis=1), np.sort(exact, axis=1))

@@ -54,3 +54,54 @@ def test_overlap_loss_shapes_and_empty_batch():
         overlap_loss(torch.zeros(3, 4), torch.zeros(3, 5), torch.zeros(3))
     with pytest.raises(ValueError):
         overlap_loss(torch.zeros(3, 4), torch.zeros(3, 4), torch.zeros(2))
+
+
+def _literal_allpairs(e, o, mask, positive_min=0.2):
+    """Slow reference: loop over i < j, balance the o >= positive_min group and the rest."""
+    b = len(e)
+    pos, rest = [], []
+    for i in range(b):
+        for j in range(i + 1, b):
+            if not mask[i][j]:
+                continue
+            d = math.sqrt(sum((e[i][k] - e[j][k]) ** 2 for k in range(len(e[i]))))
+            (pos if o[i][j] >= positive_min else rest).append((d - (1 - o[i][j])) ** 2)
+    groups = [g for g in (pos, rest) if g]
+    return sum(sum(g) / len(g) for g in groups) / len(groups) if groups else 0.0
+
+
+def test_allpairs_loss_matches_literal_loop():
+    import torch
+
+    from groundret.losses import allpairs_overlap_loss
+
+    rng = np.random.default_rng(3)
+    b = 9
+    e = rng.normal(size=(b, 4))
+    o = np.where(rng.random((b, b)) < 0.5, 0.0, rng.random((b, b)))
+    o = np.triu(o, 1) + np.triu(o, 1).T
+    mask = rng.random((b, b)) < 0.8
+    mask = np.triu(mask, 1) | np.triu(mask, 1).T
+    emb = torch.tensor(e, requires_grad=True)
+    loss = allpairs_overlap_loss(emb, torch.tensor(o), torch.tensor(mask))
+    assert float(loss.detach()) == pytest.approx(_literal_allpairs(e.tolist(), o.tolist(), mask.tolist()), rel=1e-9)
+    # Unbalanced check: positives weigh as much in total as the (more numerous) rest.
+    assert float(allpairs_overlap_loss(emb, torch.tensor(o))) == pytest.approx(
+        _literal_allpairs(e.tolist(), o.tolist(), np.ones((b, b), bool).tolist()), rel=1e-9)
+    loss.backward()
+    assert torch.isfinite(emb.grad).all()  # the diagonal (d = 0) is never differentiated into NaN
+
+
+def test_allpairs_loss_one_group_and_empty():
+    import torch
+
+    from groundret.losses import allpairs_overlap_loss
+
+    e = torch.tensor([[0.0, 0.0], [3.0, 4.0], [0.0, 1.0]])
+    o = torch.zeros(3, 3)
+    # Only zero-overlap pairs (0,1), (0,2), (1,2): d = 5, 1, sqrt(18); target 1.
+    expect = ((5 - 1) ** 2 + 0.0 + (math.sqrt(18) - 1) ** 2) / 3
+    assert float(allpairs_overlap_loss(e, o)) == pytest.approx(expect, rel=1e-6)
+    assert float(allpairs_overlap_loss(e, o, torch.zeros(3, 3, dtype=torch.bool))) == 0.0
+    with pytest.raises(ValueError):
+        allpairs_overlap_loss(e, torch.zeros(2, 2))

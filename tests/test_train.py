@@ -1,6 +1,7 @@
 """Training: augmentation truth, data order, exact resume, time budget, DDP with two processes."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -100,6 +101,47 @@ def test_unrotated_overlap_equals_spec_overlap_and_negatives_stay_zero():
     assert got == 0.0
 
 
+def test_allpairs_batch_overlaps_are_the_directed_overlaps_of_each_pair(world_data):
+    from groundret.overlap import overlap_matrix
+    from groundret.train import Augment, AugmentParams, AllPairsSampler, augmented_overlap, build_data, resolve_conf
+
+    conf = resolve_conf({"input_size": [32, 24]}, world_data)
+    _, _, table, _ = build_data(conf, world_data)
+    sampler = AllPairsSampler(table, group_size=4)
+    rows, params = sampler.draw(0, 5, 12, Augment(rotate_deg=40.0))
+    assert len(rows) == 12 and np.array_equal(sampler.draw(0, 5, 12, Augment(rotate_deg=40.0))[0], rows)
+    idx = np.array([sampler.row_index[int(r)] for r in rows])
+    # Flips are shared by every image of a texture (a mirrored world), rotations are per image.
+    for t in np.unique(sampler.tex[idx]):
+        assert len(set(params.flip[sampler.tex[idx] == t].tolist())) == 1
+    o, mask = sampler.overlaps(rows, params)
+    assert np.array_equal(o, o.T) and np.all(np.diag(o) == 1.0)
+    n_checked = n_pos = 0
+    for i in range(12):
+        for j in range(i + 1, 12):
+            if sampler.tex[idx[i]] != sampler.tex[idx[j]]:
+                assert not mask[i, j]
+                continue
+            pij = AugmentParams(params.flip[[i]], params.angle_q[[i]], params.angle_q[[j]])
+            pji = AugmentParams(params.flip[[i]], params.angle_q[[j]], params.angle_q[[i]])
+            a = augmented_overlap(sampler.pose[idx[[i]]], sampler.pose[idx[[j]]], sampler.wh[idx[[i]]], pij)[0]
+            b = augmented_overlap(sampler.pose[idx[[j]]], sampler.pose[idx[[i]]], sampler.wh[idx[[j]]], pji)[0]
+            assert o[i, j] == pytest.approx((a + b) / 2, abs=1e-9)
+            n_checked += 1
+            n_pos += o[i, j] >= 0.2
+    assert n_checked > 0 and n_pos >= 3  # groups bring overlapping images into the batch
+    # Without augmentation the batch overlaps are the SPEC overlaps (symmetric for equal footprints).
+    rows, params = sampler.draw(0, 6, 8, Augment(enabled=False))
+    o, mask = sampler.overlaps(rows, params)
+    idx = np.array([sampler.row_index[int(r)] for r in rows])
+    for i in range(8):
+        for j in range(8):
+            if i != j and mask[i, j]:
+                wh = tuple(int(v) for v in sampler.wh[idx[i]])
+                spec = overlap_matrix(sampler.pose[idx[[i]]], sampler.pose[idx[[j]]], wh).toarray()[0, 0]
+                assert o[i, j] == pytest.approx(spec, abs=1e-9)
+
+
 # ----------------------------------------------------------------------------- data order
 def test_batch_ids_visit_every_pair_once_per_epoch_and_repeat():
     from groundret.train import batch_ids
@@ -140,14 +182,16 @@ def _state(path):
     return read_checkpoint(path)
 
 
-def test_resume_reproduces_the_uninterrupted_run(world_data, tmp_path):
+@pytest.mark.parametrize("loss", ["allpairs", "pairs"])
+def test_resume_reproduces_the_uninterrupted_run(world_data, tmp_path, loss):
     from groundret.train import main
 
     full, half = tmp_path / "full.pt", tmp_path / "half.pt"
-    main({**SMALL, "steps": 6}, world_data, full)
-    main({**SMALL, "steps": 3}, world_data, half)
+    main({**SMALL, "steps": 6, "loss": loss}, world_data, full)
+    main({**SMALL, "steps": 3, "loss": loss}, world_data, half)
     mid = _state(half)
     assert mid["step"] == 3
+    assert json.loads(mid["config"])["loss"] == loss
     main({**SMALL, "steps": 6}, world_data, half, resume=True)
     a, b = _state(full), _state(half)
     assert a["step"] == b["step"] == 6 and a["position"] == b["position"] == 6 * 16

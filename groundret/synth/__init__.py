@@ -113,9 +113,31 @@ def _tune_allocator() -> None:
         pass
 
 
-def _init_worker() -> None:
+def _exit_with_parent(parent: int) -> None:
+    """A worker must not outlive the run (a killed parent leaves no orphans behind)."""
+    import signal
+    import threading
+    import time
+
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG (Linux)
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _init_worker(parent: int) -> None:
     import cv2
 
+    _exit_with_parent(parent)
     cv2.setNumThreads(1)
     _tune_allocator()
     try:
@@ -262,7 +284,7 @@ def generate(out: Path | str, preset: str = "tiny", textures=None, seed: int = 0
             import multiprocessing
 
             pool = ProcessPoolExecutor(max_workers=p.jobs, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_init_worker)
+                                       initializer=_init_worker, initargs=(os.getpid(),))
         for plan in plans:
             root = out / plan.name
             root.mkdir(parents=True, exist_ok=True)

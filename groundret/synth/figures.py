@@ -82,14 +82,16 @@ def query_sheet(ds) -> np.ndarray:
     return _sheet(tiles)
 
 
-def mosaic(tex, max_refs: int = 60, scale: float = 0.5) -> np.ndarray:
-    """References pasted into one canvas by their poses (the lower-left block of the map)."""
+def mosaic(tex, size_mm: tuple[float, float] = (900.0, 700.0), scale: float = 0.5) -> np.ndarray:
+    """References pasted into one canvas by their poses: a ``size_mm`` block of the map's corner."""
     import cv2
 
     w, h = tex.image_size
     poses = tex.database.poses
     centres = poses[:, :2, :2] @ np.array([w / 2, h / 2]) + poses[:, :2, 2]
-    order = np.argsort(np.hypot(*(centres - centres.min(0)).T))[:max_refs]
+    lo = centres.min(0)
+    box = np.array(size_mm) / tex.mm_per_px
+    order = np.flatnonzero(((centres - lo) <= box).all(1))
     corners = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float).T
     pts = np.concatenate([(poses[i] @ corners)[:2].T for i in order])
     lo, hi = pts.min(0), pts.max(0)

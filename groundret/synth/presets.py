@@ -1,22 +1,21 @@
 """Dataset presets: frozen descriptions of what ``groundret synth`` generates.
 
-======================  =========  ==================  ============================  ==========
-preset                  textures   images              per texture                   resolution
-======================  =========  ==================  ============================  ==========
-``tiny`` (tests)        all six    160x120             0.26 m^2, 16 refs, 30 train,  seconds
-                                                       16 test
-``demo``                all six    320x240             2.5 m^2, ~220 refs, 300       < 2 min
-                                                       train, 120 test (5 conds)
-``microgps``            all six    640x480 (use        12.75-41.76 m^2, 2,014-4,043  hours
-                                   ``--resolution      refs, 500 test + 4x100
-                                   1288x964`` for the  condition tests, 2x500 train
-                                   real size)
-``warehouse``           concrete   160x120             1,000 m^2, ~41,000 refs,      ~1 h
-                                                       200 train, 100 test
-======================  =========  ==================  ============================  ==========
+Per texture (the footprint is always 200 mm wide, so ``mm_per_px = 200 / W``):
 
-The Micro-GPS sizes per texture (area, references) span the real database's range
-(12.75 to 41.76 m^2, 2,014 to 4,043 images); the grid overlap follows from them.
+- ``tiny`` (tests): 160x120, all six, 0.26 m^2, 4x4 = 16 references, ``train`` (30,
+  mixed conditions) and ``test`` (16, normal). About 4 s of CPU for all six.
+- ``demo``: 320x240, all six, 2.5 m^2, 15x15 = 225 references (40 % overlap),
+  ``train_a`` (150, normal) and ``train_b`` (150, mixed), ``test`` (40) and ``test_otherday``,
+  ``test_night``, ``test_occlusion``, ``test_blur`` (20 each). About 100 s of CPU for all
+  six, run on 2 processes by default.
+- ``microgps``: 640x480 by default (``--resolution 1288x964`` for the real camera), the
+  real database's sizes: 12.75 to 41.76 m^2 and 2,014 to 4,043 references per texture (the
+  grid overlap follows from area and count: 42-55 %), a 500-image ``test`` sequence, 100
+  images per condition test and 2 x 500 training images. About 60 ms of CPU an image at
+  640x480 (some 30 CPU minutes for all six).
+- ``warehouse``: 160x120, concrete, 1,000 m^2 with ~41,000 references (10 % overlap),
+  ``train`` (200) and ``test`` (100). About 8 ms of CPU an image; memory stays flat (only
+  poses are held, images stream to disk).
 """
 from __future__ import annotations
 

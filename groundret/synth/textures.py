@@ -509,7 +509,8 @@ def _wood(p: Patch, s: int) -> np.ndarray:
     pore = blobs(p, 3.0, sub_salt(s, "pore"), presence=0.15, r_min=0.18, r_max=0.3, elong=(3.0, 4.0),
                  angle=(0.0, 0.08), cell_y_mm=1.2)
     value = value * (1 - 0.25 * pore.cover)
-    knot_rings = 0.5 + 0.5 * np.cos(2 * np.pi * 5.0 * np.sqrt(np.maximum(1.0 - knot.prof, 0.0)))
+    ring_r = np.sqrt(np.maximum(1.0 - knot.prof, 0.0)) + 0.06 * lattice_noise(p, 3.0, None, sub_salt(s, "kring"))
+    knot_rings = 0.5 + 0.5 * np.cos(2 * np.pi * 3.5 * ring_r)
     value = value * (1 - core * (0.35 + 0.2 * knot_rings)) - 0.04 * knot.cover * (1 - core)
     value += 0.015 * pixel_noise(p, sub_salt(s, "grit"))
     # seams: along the row boundaries and at the plank ends

@@ -344,7 +344,7 @@ def _water(img: np.ndarray, rng: np.random.Generator, mm_per_px: float) -> None:
 
     h, w = img.shape
     field = _low_frequency(rng, w, h, 3) + 0.35 * _low_frequency(rng, w, h, 7)
-    level = rng.uniform(0.2, 1.0)
+    level = rng.uniform(0.5, 1.4)
     m = np.clip((field - level) * 3.0, 0.0, 1.0)
     m = cv2.GaussianBlur(m, (0, 0), 1.5)
     wet = img * rng.uniform(0.5, 0.75)
@@ -408,7 +408,7 @@ def capture(family: str, salt: int, pose: np.ndarray, width: int, height: int, c
     rng = np.random.default_rng(seed)
     mm_per_px = FOOTPRINT_W_MM / width
     if condition == "blur":
-        length = rng.uniform(0.02, 0.05) * width
+        length = rng.uniform(0.01, 0.03) * width
         k = motion_kernel(length, travel_in_image)
         pad = k.shape[0] // 2 + 1
         shift = np.array([[1.0, 0.0, -pad], [0.0, 1.0, -pad], [0.0, 0.0, 1.0]])
