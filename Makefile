@@ -12,6 +12,8 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	@# opencv-contrib replaces opencv-python-headless (both own cv2/): never keep the two side by side.
+	-$(PY) -m pip uninstall -q -y opencv-python-headless 2>/dev/null
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 

@@ -7,6 +7,14 @@ table; epoch e visits it in the order ``default_rng([seed, 7, e]).permutation(P)
 data order is a pure function of (seed, stream position): a checkpoint stores the position
 and ``--resume`` continues with exactly the next batch.
 
+Losses (``--loss``): ``allpairs`` (default, beyond the paper) supervises every pair of a
+batch of ``batch_size`` images, built from groups of an anchor training image and
+``group_size - 1`` of its positive references (``AllPairsSampler``); the overlaps of all
+same-texture pairs are computed exactly from the augmented poses and the positives
+(o >= 0.2) and the rest get equal total weight (``losses.allpairs_overlap_loss``). The
+batch of step s is drawn from ``default_rng([seed, 13, s])``. ``pairs`` is the paper's:
+``batch_size`` pairs of the pair table per step, in the order below.
+
 Augmentation, and why the overlap stays true:
 
 * **Flip** (probability 0.5): both images of a pair are mirrored together. Mirroring both
@@ -726,7 +734,9 @@ def write_card(path: Path, ckpt: Path, conf: dict, history: dict, seconds: float
     """The model card: command, time, data, configuration and last validation recall."""
     last = history["val"][-1] if history.get("val") else None
     card = {"checkpoint": ckpt.name, "command": "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else "",
-            "training_minutes": round(seconds / 60.0, 2), "steps": step, "pairs_seen": step * conf["batch_size"],
+            "training_minutes": round(seconds / 60.0, 2), "steps": step,
+            # allpairs batches are images (every same-texture pair of them supervised); pairs batches are pairs
+            ("images_seen" if conf.get("loss") == "allpairs" else "pairs_seen"): step * conf["batch_size"],
             "data": {"folder": str(data), "textures": history.get("textures"), "training_pairs": history.get("pairs")},
             "config": conf, "validation": last, "size_bytes": ckpt.stat().st_size if ckpt.exists() else None}
     return atomic_write_json(path, card)

@@ -1,7 +1,6 @@
 """Training: augmentation truth, data order, exact resume, time budget, DDP with two processes."""
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
@@ -191,7 +190,7 @@ def test_resume_reproduces_the_uninterrupted_run(world_data, tmp_path, loss):
     main({**SMALL, "steps": 3, "loss": loss}, world_data, half)
     mid = _state(half)
     assert mid["step"] == 3
-    assert json.loads(mid["config"])["loss"] == loss
+    assert mid["config"]["loss"] == loss
     main({**SMALL, "steps": 6}, world_data, half, resume=True)
     a, b = _state(full), _state(half)
     assert a["step"] == b["step"] == 6 and a["position"] == b["position"] == 6 * 16
@@ -270,3 +269,42 @@ def test_torchrun_two_cpu_processes(world_data, tmp_path):
     assert _state(out)["step"] == 4
     files = sorted(p.name for p in tmp_path.iterdir())
     assert files == ["ddp.pt"], files  # rank 0 only, no temporary leftovers
+
+
+def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data, tmp_path):
+    """A training process killed with SIGKILL leaves its last whole checkpoint; --resume from
+    it ends with exactly the weights of a run that was never interrupted."""
+    import signal
+    import time
+
+    from groundret.train import main
+
+    steps = 30
+    full = tmp_path / "full.pt"
+    main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, full)
+
+    killed = tmp_path / "killed.pt"
+    args = [str(world_data), "--out", str(killed), "--input-size", "32x24", "--batch-size", "16", "--threads", "1",
+            "--steps", str(steps), "--val-every", "1000", "--checkpoint-every", "2"]
+    code = "import sys; from groundret.cli import main; sys.argv[0] = 'groundret'; main()"
+    proc = subprocess.Popen([sys.executable, "-c", code, "train", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        # Kill once a checkpoint exists and the run is still going.
+        while time.monotonic() < deadline and proc.poll() is None:
+            if killed.exists() and _state(killed)["step"] >= 4:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "training finished before it could be killed; make the run longer"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    mid = _state(killed)["step"]
+    assert 4 <= mid < steps
+    main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, killed, resume=True)
+    a, b = _state(full), _state(killed)
+    assert a["step"] == b["step"] == steps
+    for key in a["model"]:
+        assert np.array_equal(a["model"][key].numpy(), b["model"][key].numpy()), key
