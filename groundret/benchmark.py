@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from .bow_sweep import int_list
 from .cache import file_digest, make_key
 from .dataset import load_dataset, parse_name_list
 from .errors import InputError
@@ -364,13 +365,6 @@ def write_report(out: Path, data: Path, k: int, k_wide: int, factor: int, sweep_
 
 
 # ----------------------------------------------------------------------------- CLI
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout) with training and evaluation sequences")
     parser.add_argument("--out", type=Path, required=True, help="output folder (report.md; rerun to resume)")
@@ -381,7 +375,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_demo.pt)")
     parser.add_argument("--bow-tuned", type=Path, default=None, help="sweep.json with BoW settings (default: run a sweep)")
     parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the sweep tries")
-    parser.add_argument("--sweep-keypoints", type=_int_list, default=list(DEFAULT_SWEEP_KEYPOINTS), help="keypoint counts the sweep tries")
+    parser.add_argument("--sweep-keypoints", type=int_list, default=list(DEFAULT_SWEEP_KEYPOINTS), help="keypoint counts the sweep tries")
     parser.add_argument("--sweep-queries", type=int, default=DEFAULT_SWEEP_QUERIES, help="training queries per texture in the sweep")
     parser.add_argument("--cnn-backbone", default="resnet18", help="plain-CNN baseline backbone (default resnet18)")
     parser.add_argument("--cnn-weights", type=Path, default=None, help="local ImageNet weights for the CNN baseline (default: untrained)")

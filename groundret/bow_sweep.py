@@ -204,7 +204,8 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     return out_dir / "sweep.json"
 
 
-def _int_list(text: str) -> list[int]:
+def int_list(text: str) -> list[int]:
+    """argparse type: ``\"100,200\"`` -> ``[100, 200]``."""
     try:
         return [int(t) for t in text.split(",") if t.strip()]
     except ValueError:
@@ -215,7 +216,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout) with training sequences and poses")
     parser.add_argument("--out", type=Path, required=True, help="output folder: sweep.json, sweep.md")
     parser.add_argument("--features", default=",".join(DEFAULT_FEATURES), help="comma-separated feature types (default: all six)")
-    parser.add_argument("--keypoints", type=_int_list, default=list(DEFAULT_KEYPOINTS),
+    parser.add_argument("--keypoints", type=int_list, default=list(DEFAULT_KEYPOINTS),
                         help="comma-separated keypoint counts n (default 100,250,500,1000)")
     parser.add_argument("--k", type=int, default=None, help="k of R_x@k (default: scaled to the map size, 100 per 2,014 references)")
     parser.add_argument("--max-queries", type=int, default=DEFAULT_MAX_QUERIES, help="training queries per texture (default 200)")

@@ -7,14 +7,7 @@ import pytest
 from groundret.index import ShardedIndex, build_index, build_sharded, merge_topk, recall_against
 
 
-def _literal(refs, queries, k):
-    out_d, out_i = [], []
-    for q in queries.astype(np.float64):
-        d = np.sqrt(((refs.astype(np.float64) - q) ** 2).sum(1))
-        order = sorted(range(len(refs)), key=lambda j: (d[j], j))[:k]
-        out_i.append(order)
-        out_d.append(d[order])
-    return np.array(out_d), np.array(out_i)
+from test_index import _literal  # noqa: E402  (the slow, literal reference search)
 
 
 def _data(n=700, dim=24, seed=0):
