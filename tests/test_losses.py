@@ -86,7 +86,7 @@ def test_allpairs_loss_matches_literal_loop():
     loss = allpairs_overlap_loss(emb, torch.tensor(o), torch.tensor(mask))
     assert float(loss.detach()) == pytest.approx(_literal_allpairs(e.tolist(), o.tolist(), mask.tolist()), rel=1e-9)
     # Unbalanced check: positives weigh as much in total as the (more numerous) rest.
-    assert float(allpairs_overlap_loss(emb, torch.tensor(o))) == pytest.approx(
+    assert float(allpairs_overlap_loss(emb, torch.tensor(o)).detach()) == pytest.approx(
         _literal_allpairs(e.tolist(), o.tolist(), np.ones((b, b), bool).tolist()), rel=1e-9)
     loss.backward()
     assert torch.isfinite(emb.grad).all()  # the diagonal (d = 0) is never differentiated into NaN
