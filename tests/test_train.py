@@ -279,7 +279,7 @@ def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data,
 
     from groundret.train import main
 
-    steps = 30
+    steps = 60
     full = tmp_path / "full.pt"
     main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, full)
 
