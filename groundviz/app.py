@@ -510,11 +510,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a taken port moves to the next free one)")
 
 
-def run(args: argparse.Namespace) -> int:
-    viewer = serve(args.data, split_paths(args.retrievals), split_paths(args.localization), args.host, args.port)
+def serve_until_interrupted(data: Path, retrievals: list[Path], localization: list[Path], host: str, port: int) -> None:
+    """Start the viewer, print its real URL and keep serving until Ctrl-C (then stop it)."""
+    viewer = serve(data, retrievals, localization, host, port)
     print(f"groundviz: viewer at {viewer.url}  (Ctrl-C stops)", flush=True)
     try:
         while True:
             time.sleep(3600)
     finally:
         viewer.stop()
+
+
+def run(args: argparse.Namespace) -> int:
+    serve_until_interrupted(args.data, split_paths(args.retrievals), split_paths(args.localization), args.host, args.port)

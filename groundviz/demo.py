@@ -203,12 +203,6 @@ def run(args: argparse.Namespace) -> int:
     if args.no_serve:
         print(made["recording"])
         return 0
-    from .app import serve
+    from .app import serve_until_interrupted
 
-    viewer = serve(made["data"], made["retrievals"], made["localization"], args.host, args.port)
-    print(f"groundviz: viewer at {viewer.url}  (Ctrl-C stops)", flush=True)
-    try:
-        while True:
-            time.sleep(3600)
-    finally:
-        viewer.stop()
+    serve_until_interrupted(made["data"], made["retrievals"], made["localization"], args.host, args.port)

@@ -108,3 +108,12 @@ def write_localization(data: Path, folder: Path) -> Path:
     (folder / "poses.tsv").write_text("\n".join(lines) + "\n")
     (folder / "localization.json").write_text(json.dumps({"mode": "retrievals", "k": 5, "textures": {}, "mean": {}}))
     return folder
+
+
+def make_sample(root: Path) -> dict[str, Path]:
+    """The viewer tests' sample: a dataset, oracle and shuffled retrievals (k = 5), a localization folder."""
+    data = make_dataset(root / "data")
+    return {"root": root, "data": data,
+            "oracle": write_oracle_retrievals(data, root / "oracle.tsv", k=5),
+            "shuffled": write_oracle_retrievals(data, root / "shuffled.tsv", k=5, method="shuffled", shuffle_seed=3),
+            "loc": write_localization(data, root / "loc")}

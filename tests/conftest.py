@@ -59,10 +59,40 @@ def run_cli():
     import sys
 
     def run(prog: str, *args, timeout: float = 300, **kwargs) -> CliResult:
-        module = {"groundret": "groundret.cli", "groundviz": "groundviz.cli"}[prog]
-        code = f"import sys; from {module} import main; sys.argv[0] = {prog!r}; main()"
-        proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+        proc = subprocess.run(cli_command(prog, *args), capture_output=True, text=True,
                               timeout=timeout, env={**os.environ, **kwargs.pop("env", {})}, **kwargs)
         return CliResult(proc)
+
+    return run
+
+
+def cli_command(prog: str, *args) -> list[str]:
+    """argv that runs ``prog ARGS`` with this interpreter (no reliance on PATH)."""
+    import sys
+
+    module = {"groundret": "groundret.cli", "groundviz": "groundviz.cli"}[prog]
+    code = f"import sys; from {module} import main; sys.argv[0] = {prog!r}; main()"
+    return [sys.executable, "-c", code, *map(str, args)]
+
+
+@pytest.fixture
+def sigkill_cli_when():
+    """Start ``groundret ARGS`` and SIGKILL it as soon as ``ready()`` holds while it still runs."""
+    import signal
+    import subprocess
+    import time
+
+    def run(args, ready, timeout: float = 300) -> None:
+        proc = subprocess.Popen(cli_command("groundret", *args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline and proc.poll() is None and not ready():
+                time.sleep(0.05)
+            assert proc.poll() is None, "the command finished before it could be killed; make the run longer"
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
 
     return run

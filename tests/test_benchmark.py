@@ -60,41 +60,18 @@ def test_benchmark_cli_errors(tiny_data, tmp_path):
 
 
 @pytest.mark.slow
-def test_benchmark_killed_with_sigkill_resumes_from_finished_stages(tiny_data, tmp_path):
-    import os
-    import signal
-    import time
-
+def test_benchmark_killed_with_sigkill_resumes_from_finished_stages(tiny_data, tmp_path, run_cli, sigkill_cli_when):
     args = ["--textures", "carpet", "--methods", "bow,random", "--k", "3", "--sweep-features", "orb",
             "--sweep-keypoints", "100", "--sweep-queries", "5", "--timing-queries", "1"]
     clean = tmp_path / "clean"
-    assert benchmark_cli(tiny_data, clean, args).returncode == 0
+    assert run_cli("groundret", "benchmark", tiny_data, "--out", clean, *args, timeout=600).code == 0
     out = tmp_path / "killed"
-    code = "import sys; from groundret.cli import main; sys.argv[0] = 'groundret'; main()"
-    proc = subprocess.Popen([sys.executable, "-c", code, "benchmark", str(tiny_data), "--out", str(out), *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and proc.poll() is None:
-            if (out / "stages").is_dir() and any((out / "stages").glob("*.json")):
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, "the benchmark finished before it could be killed"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    done_before = {p.stem for p in (out / "stages").glob("*.json")}
+    stages = out / "stages"
+    sigkill_cli_when(["benchmark", tiny_data, "--out", out, *args], lambda: stages.is_dir() and any(stages.glob("*.json")))
+    done_before = {p.stem for p in stages.glob("*.json")}
     assert done_before and not (out / "report.md").exists()
-    assert benchmark_cli(tiny_data, out, args).returncode == 0
+    assert run_cli("groundret", "benchmark", tiny_data, "--out", out, *args, timeout=600).code == 0
     resumed = json.loads((out / "benchmark.json").read_text())
     assert done_before <= set(resumed["reused"])  # finished stages were not redone
     reference = json.loads((clean / "benchmark.json").read_text())
     assert resumed["retrieval"] == reference["retrieval"]  # and the result is the uninterrupted one
-
-
-def benchmark_cli(data, out, args):
-    code = "import sys; from groundret.cli import main; sys.argv[0] = 'groundret'; main()"
-    return subprocess.run([sys.executable, "-c", code, "benchmark", str(data), "--out", str(out), *args],
-                          capture_output=True, text=True, timeout=600)

@@ -7,17 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundviz.sample import make_dataset, write_localization, write_oracle_retrievals
+from groundviz.sample import make_sample
 
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    root = tmp_path_factory.mktemp("gv")
-    data = make_dataset(root / "data")
-    oracle = write_oracle_retrievals(data, root / "oracle.tsv", k=5)
-    shuffled = write_oracle_retrievals(data, root / "shuffled.tsv", k=5, method="shuffled", shuffle_seed=3)
-    loc = write_localization(data, root / "loc")
-    return {"root": root, "data": data, "oracle": oracle, "shuffled": shuffled, "loc": loc}
+    return make_sample(tmp_path_factory.mktemp("gv"))
 
 
 def _chunks(path: Path) -> dict[str, list]:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundviz.sample import make_dataset, write_localization, write_oracle_retrievals
+from groundviz.sample import make_sample
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -23,12 +23,8 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    root = tmp_path_factory.mktemp("gvs")
-    data = make_dataset(root / "data")
-    oracle = write_oracle_retrievals(data, root / "oracle.tsv", k=5)
-    shuffled = write_oracle_retrievals(data, root / "shuffled.tsv", k=5, method="shuffled", shuffle_seed=3)
-    loc = write_localization(data, root / "loc")
-    return {"data": data, "retrievals": [oracle, shuffled], "loc": [loc]}
+    made = make_sample(tmp_path_factory.mktemp("gvs"))
+    return {"data": made["data"], "retrievals": [made["oracle"], made["shuffled"]], "loc": [made["loc"]]}
 
 
 @pytest.fixture

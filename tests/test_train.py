@@ -271,12 +271,9 @@ def test_torchrun_two_cpu_processes(world_data, tmp_path):
     assert files == ["ddp.pt"], files  # rank 0 only, no temporary leftovers
 
 
-def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data, tmp_path):
+def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data, tmp_path, sigkill_cli_when):
     """A training process killed with SIGKILL leaves its last whole checkpoint; --resume from
     it ends with exactly the weights of a run that was never interrupted."""
-    import signal
-    import time
-
     from groundret.train import main
 
     steps = 60
@@ -284,23 +281,10 @@ def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data,
     main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, full)
 
     killed = tmp_path / "killed.pt"
-    args = [str(world_data), "--out", str(killed), "--input-size", "32x24", "--batch-size", "16", "--threads", "1",
-            "--steps", str(steps), "--val-every", "1000", "--checkpoint-every", "2"]
-    code = "import sys; from groundret.cli import main; sys.argv[0] = 'groundret'; main()"
-    proc = subprocess.Popen([sys.executable, "-c", code, "train", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 120
-        # Kill once a checkpoint exists and the run is still going.
-        while time.monotonic() < deadline and proc.poll() is None:
-            if killed.exists() and _state(killed)["step"] >= 4:
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, "training finished before it could be killed; make the run longer"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    args = ["train", world_data, "--out", killed, "--input-size", "32x24", "--batch-size", "16", "--threads", "1",
+            "--steps", steps, "--val-every", "1000", "--checkpoint-every", "2"]
+    # Kill once a checkpoint exists and the run is still going.
+    sigkill_cli_when(args, lambda: killed.exists() and _state(killed)["step"] >= 4, timeout=120)
     mid = _state(killed)["step"]
     assert 4 <= mid < steps
     main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, killed, resume=True)
