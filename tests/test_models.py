@@ -26,7 +26,7 @@ def test_gem_pooling_against_literal_mean_and_small_models_fit_the_size_limit():
 
     model = build_model("smallcnn_wide_gem").eval()
     fmap = torch.rand(2, 5, 3, 4)
-    p = float(model.pool.p)
+    p = float(model.pool.p.detach())
     literal = torch.tensor([[(sum(float(fmap[b, c, i, j]) ** p for i in range(3) for j in range(4)) / 12) ** (1 / p)
                              for c in range(5)] for b in range(2)])
     assert torch.allclose(model.pool(fmap).flatten(1), literal, atol=1e-5)
