@@ -1,4 +1,5 @@
-"""Retrieval latency for k = 100: k-d tree, exact brute force, faiss flat, faiss IVF / HNSW.
+"""Retrieval latency for k = 100: k-d tree, exact brute force (float32 and bfloat16-screened),
+faiss flat, faiss IVF / HNSW.
 
 Random unit embeddings (the hardest case for approximate indexes: no structure) of dimension
 1,000 and a compact 128, at 10^3 .. 10^5 references (10^6 with ``--full``), and "structured"
@@ -77,13 +78,17 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def tune_ivf(refs: np.ndarray, queries: np.ndarray, exact: np.ndarray, target: float, nlist: int | None = None):
-    """Build an IVF index and find the smallest nprobe (doubling) reaching ``target`` recall@K."""
-    t0 = time.perf_counter()
-    index = build_index("faiss-ivf", refs, nlist=nlist)
-    build_s = time.perf_counter() - t0
+def tune_ivf(refs: np.ndarray, queries: np.ndarray, exact: np.ndarray, target: float, nlist: int | None = None,
+             index=None, build_s: float = 0.0):
+    """Build an IVF index (or take ``index``, built in ``build_s``) and find the smallest
+    nprobe (doubling from its current one) reaching ``target`` recall@K."""
+    if index is None:
+        t0 = time.perf_counter()
+        index = build_index("faiss-ivf", refs, nlist=nlist)
+        build_s = time.perf_counter() - t0
+        index.nprobe = 1
     nlist = index.index.nlist
-    probe, recall = 1, 0.0
+    probe = index.nprobe
     while True:
         index.nprobe = probe
         recall = recall_against(index.search(queries, K)[1], exact)
@@ -112,7 +117,7 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
     if quick:
         return measure([1_000, 10_000], (1000, 128), n_single=8, kd_max=10_000, hnsw=False, structured=[10_000])
     return measure([1_000, 10_000, 100_000] + ([1_000_000] if full else []), (1000, 128), n_single=30,
-                   kd_max=20_000 if full else 10_000, hnsw=True, structured=[100_000] + ([1_000_000] if full else []))
+                   kd_max=100_000, hnsw=True, structured=[100_000] + ([1_000_000] if full else []))
 
 
 def measure(sizes: list[int], dims: tuple[int, ...], n_single: int, kd_max: int, hnsw: bool,
@@ -127,12 +132,14 @@ def measure(sizes: list[int], dims: tuple[int, ...], n_single: int, kd_max: int,
             queries = unit_random(max(BATCH, n_single), dim, seed=1)
             label = f"{label0}, R={n:,}"
             brute = build_index("brute", refs)
+            t0 = time.perf_counter()
+            bf16 = build_index("brute-bf16", refs)
+            bf16_build = time.perf_counter() - t0
             fns = {"floor": lambda i: refs @ queries[i % len(queries)],
-                   "brute": lambda i: brute.search(queries[i % len(queries)][None], K)}
-            faiss_ok = n <= 100_000  # faiss keeps its own copy of the map: not at 10^6
-            if faiss_ok:
-                flat = build_index("faiss", refs)
-                fns["faiss"] = lambda i: flat.search(queries[i % len(queries)][None], K)
+                   "brute": lambda i: brute.search(queries[i % len(queries)][None], K),
+                   "brute-bf16": lambda i: bf16.search(queries[i % len(queries)][None], K)}
+            flat = build_index("faiss", refs)  # faiss keeps its own copy of the map (4 GB at 10^6 x 1,000)
+            fns["faiss"] = lambda i: flat.search(queries[i % len(queries)][None], K)
             kd = None
             if n <= kd_max:
                 t0 = time.perf_counter()
@@ -150,11 +157,14 @@ def measure(sizes: list[int], dims: tuple[int, ...], n_single: int, kd_max: int,
                 note = f"p99 {p99:.2f} ms; {p50 / floor:.2f}x the floor"
                 if name == "kdtree":
                     note += f"; build {kd_build:.2f} s"
+                if name == "brute-bf16":
+                    note += (f"; build {bf16_build:.2f} s; index {bf16.low.numel() * 2 / 2**20:,.0f} MiB bfloat16"
+                             f" + {bf16.vectors.nbytes / 2**20:,.0f} MiB float32; {bf16.fallbacks} float32 fallbacks so far")
                 rows.append(Row(SECTION, f"{label}: {name} single query p50", p50, "ms", note,
                                 {"p99_ms": p99, "floor_ms": floor, "ratio_to_floor": p50 / floor}))
             # Batched: one GEMM per 64 queries (brute), faiss's own BLAS path.
             exact = None
-            for name, index in [("brute", brute)] + ([("faiss", flat)] if faiss_ok else []):
+            for name, index in [("brute", brute), ("brute-bf16", bf16), ("faiss", flat)]:
                 t0 = time.perf_counter()
                 _, idx = index.search(queries[:BATCH], K)
                 first = time.perf_counter() - t0
@@ -162,12 +172,13 @@ def measure(sizes: list[int], dims: tuple[int, ...], n_single: int, kd_max: int,
                 index.search(queries[:BATCH], K)
                 per_q = min(first, time.perf_counter() - t0) / BATCH * 1000
                 exact = idx if exact is None else exact
+                assert np.array_equal(idx, exact), name  # every exact index, the same answer
                 growth.setdefault((dim, name + " batch"), []).append((n, per_q))
                 rows.append(Row(SECTION, f"{label}: {name} batch of {BATCH}, per query", per_q, "ms",
-                                "target < 2 ms at R=100,000, d=1000" if (n, dim, name) == (100_000, 1000, "brute") else ""))
+                                "exact: the same top-100 as brute" if name != "brute" else ""))
             if kd is not None:
                 assert np.array_equal(kd.search(queries[:4], K)[1], exact[:4])  # same exact answer
-            if dim == dims[0] and (n >= 10_000 or n == max(sizes)):
+            if (dim == dims[0] and n >= 10_000) or n == max(sizes):
                 # The approximate index on random vectors (the hardest case): smallest nprobe for 0.95.
                 ivf, build_s, recall = tune_ivf(refs, queries[:BATCH], exact, 0.95)
                 _approx_rows(rows, label + " random", "faiss-ivf", ivf, build_s, recall, queries,
@@ -182,9 +193,7 @@ def measure(sizes: list[int], dims: tuple[int, ...], n_single: int, kd_max: int,
                     rec = recall_against(graph.search(queries[:BATCH], K)[1], exact)
                     _approx_rows(rows, label + " random", "faiss-hnsw", graph, build_s, rec, queries, f"M 32, efSearch {ef}", n_single)
                 del graph
-            del refs, brute, fns, times
-            if faiss_ok:
-                del flat
+            del refs, brute, bf16, flat, fns, times
             kd = None
         # growth over sizes (log-log fit), and the k-d tree extrapolated to the sizes it skipped
         for (d, name), pts in growth.items():
@@ -214,8 +223,11 @@ def structured_rows(sizes: list[int], n_single: int) -> list[Row]:
         refs, queries = unit_structured(n, 1000, seed=5, n_queries=max(BATCH, n_single))
         _, exact = build_index("brute", refs).search(queries[:BATCH], K)
         label = f"d=1000, R={n:,} structured"
-        ivf, build_s, recall = tune_ivf(refs, queries[:BATCH], exact, 0.95)
-        _approx_rows(rows, label, "faiss-ivf", ivf, build_s, recall, queries, f"nlist {ivf.index.nlist}, nprobe {ivf.nprobe}", n_single)
+        ivf, build_s, recall = None, 0.0, 0.0
+        for target in (0.95, 0.99):  # the issue's 10^6 target, and "keep recall@100 >= 0.99"
+            ivf, build_s, recall = tune_ivf(refs, queries[:BATCH], exact, target, index=ivf, build_s=build_s)
+            _approx_rows(rows, label, "faiss-ivf", ivf, build_s, recall, queries,
+                         f"nlist {ivf.index.nlist}, nprobe {ivf.nprobe}, tuned for {target}", n_single)
         del ivf
         if n <= 100_000:
             # Compact embeddings: PCA to 128-d (fit on a sample), exact search there, recall@100
@@ -239,29 +251,43 @@ def structured_rows(sizes: list[int], n_single: int) -> list[Row]:
 
 
 def target_rows(rows: list[Row]) -> list[Row]:
-    """The issue's targets, read off the measured rows."""
+    """The issue's targets, read off the measured rows (each exact variant on its own row)."""
     by = {r.name: r for r in rows}
     out = []
-    b = by.get("d=1000, R=100,000: brute single query p50")
-    if b:
-        ratio = b.extra["ratio_to_floor"]
-        out.append(Row(SECTION, "TARGET exact single query / one-pass floor (R=10^5, d=1000)", ratio, "x",
-                       ("MET" if ratio <= 1.5 else "NOT MET") + " (target <= 1.5x)"))
-        kd = by.get("d=1000, R=100,000: kdtree single query p50") or by.get("d=1000, R=100,000: kdtree single query p50 (EXTRAPOLATED)")
-        if kd:
-            sp = kd.value / b.value
-            out.append(Row(SECTION, "TARGET k-d tree / exact brute force (R=10^5, d=1000)", sp, "x",
-                           ("MET" if sp >= 10 else "NOT MET") + " (target >= 10x)" + ("; k-d tree extrapolated" if "EXTRAP" in kd.name else "")))
-    bb = by.get("d=1000, R=100,000: brute batch of 64, per query")
-    if bb:
-        out.append(Row(SECTION, "TARGET exact batched per query (R=10^5, d=1000)", bb.value, "ms",
-                       ("MET" if bb.value < 2 else "NOT MET") + " (target < 2 ms)"))
-    for label in ("d=1000, R=1,000,000 random", "d=1000, R=1,000,000 structured"):
-        r = by.get(f"{label}: faiss-ivf batch of 64, per query")
-        s = [x for x in rows if x.name.startswith(f"{label}: faiss-ivf single")]
+    label = "d=1000, R=100,000"
+    kd = by.get(f"{label}: kdtree single query p50") or by.get(f"{label}: kdtree single query p50 (EXTRAPOLATED)")
+    for name in ("brute", "brute-bf16"):
+        b = by.get(f"{label}: {name} single query p50")
+        if b:
+            ratio = b.extra["ratio_to_floor"]
+            out.append(Row(SECTION, f"TARGET {name}: exact single query / one-pass float32 floor (R=10^5, d=1000)", ratio, "x",
+                           ("MET" if ratio <= 1.5 else "NOT MET") + " (target <= 1.5x)"))
+            if kd:
+                sp = kd.value / b.value
+                out.append(Row(SECTION, f"TARGET {name}: k-d tree / exact single query (R=10^5, d=1000)", sp, "x",
+                               ("MET" if sp >= 10 else "NOT MET") + " (target >= 10x)"
+                               + ("; k-d tree extrapolated" if "EXTRAP" in kd.name else "; both measured")))
+        bb = by.get(f"{label}: {name} batch of {BATCH}, per query")
+        if bb:
+            out.append(Row(SECTION, f"TARGET {name}: exact batched per query (R=10^5, d=1000)", bb.value, "ms",
+                           ("MET" if bb.value < 2 else "NOT MET") + " (target < 2 ms)"))
+    for dim in (1000, 128):
+        # At 10^6 random unit vectors: the fastest index (exact ones have recall 1) under 2 ms
+        # per query in batches with recall@100 >= 0.95.
+        label = f"d={dim}, R=1,000,000"
+        options = []
+        for name in ("brute", "brute-bf16", "faiss"):  # exact: recall 1
+            r = by.get(f"{label}: {name} batch of {BATCH}, per query")
+            if r:
+                options.append((r.value, 1.0, name))
+        r = by.get(f"{label} random: faiss-ivf batch of {BATCH}, per query")
+        s = [x for x in rows if x.name.startswith(f"{label} random: faiss-ivf single")]
         if r and s:
-            rec = s[0].extra["recall"]
-            ok = r.value < 2 and rec >= 0.95
-            out.append(Row(SECTION, f"TARGET approximate at 10^6 ({label.split()[-1]}): per query in batch", r.value, "ms",
-                           ("MET" if ok else "NOT MET") + f" (target < 2 ms with recall@100 >= 0.95; got {rec:.3f})"))
+            options.append((r.value, s[0].extra["recall"], "faiss-ivf"))
+        good = [o for o in options if o[1] >= 0.95]
+        if good:
+            best = min(good)
+            out.append(Row(SECTION, f"TARGET 10^6 random unit vectors, d={dim}: best index with recall@100 >= 0.95, per query in batch",
+                           best[0], "ms", ("MET" if best[0] < 2 else "NOT MET")
+                           + f" (target < 2 ms with recall@100 >= 0.95; {best[2]}, recall {best[1]:.3f})"))
     return out

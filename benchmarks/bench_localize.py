@@ -5,6 +5,9 @@ On the demo preset's concrete texture (~220 references at 320x240, SIFT 1000): t
 and once with oracle retrievals (the k references of largest true overlap, so the time is
 that of a retrieval that works), k = 10 and 50. Times are the stage's own per-query means
 from localization.json (features, matching, voting, ransac, total).
+
+With ``--full localize``: paper scale, the microgps preset's carpet (2,014 references at
+640x480) localized against all its references, with the time per query and peak memory.
 """
 from __future__ import annotations
 
@@ -17,6 +20,9 @@ import numpy as np
 from .common import Row, bench_dataset
 
 SECTION = "localize"
+# Paper scale (--full): the microgps preset's smallest texture, carpet (2,014 references at
+# 640x480, 12.75 m^2), localized against all its references.
+PAPER_SCALE_QUERIES = 20
 
 
 def oracle_retrievals(tex, sequence: str, k: int, path: Path) -> Path:
@@ -33,7 +39,36 @@ def oracle_retrievals(tex, sequence: str, k: int, path: Path) -> Path:
     return write_retrievals(path, ret)
 
 
-def run(quick: bool = False) -> list[Row]:
+def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
+    """Localization against all references of a microgps texture: time per query and peak
+    memory (this process: reference features, faiss's flat index and the matching)."""
+    import resource
+    import time
+
+    from groundret import localize
+    from groundret.dataset import load_dataset
+
+    data = bench_dataset("microgps", "carpet")
+    tex = load_dataset(data).textures["carpet"]
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        out = localize.main({"mode": "all", "textures": ["carpet"], "sequence": "test", "max_queries": n_queries},
+                            data, Path(tmp) / "all")
+        wall = time.perf_counter() - t0
+        rep = json.loads((out / "localization.json").read_text())["textures"]["carpet"]
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    times = rep["time_ms"]
+    label = f"microgps carpet, all {len(tex.database):,} references (640x480, SIFT 1,000)"
+    rows = [Row(SECTION, f"{label}: {stage}", times[stage], "ms/query",
+                f"{rep['queries']} queries, success {rep['success_rate']:.2f}" if stage == "total" else "")
+            for stage in localize.STAGES]
+    rows.append(Row(SECTION, f"{label}: whole stage (reference features from the cache or extracted once, index, queries)",
+                    wall, "s", f"{rep['queries']} queries"))
+    rows.append(Row(SECTION, f"{label}: peak RSS of the benchmark process", peak, "MiB", "target: within 24 GB"))
+    return rows
+
+
+def run(quick: bool = False, full: bool = False) -> list[Row]:
     from groundret import localize
     from groundret.dataset import load_dataset
 
@@ -62,4 +97,6 @@ def run(quick: bool = False) -> list[Row]:
                                 if stage == "total" else ""))
             if k is None and rep.get("index_build_ms") is not None:
                 rows.append(Row(SECTION, "all: descriptor index build (once per texture)", rep["index_build_ms"], "ms"))
+    if full:
+        rows.extend(paper_scale_rows())
     return rows

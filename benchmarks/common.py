@@ -82,14 +82,16 @@ def microgps_layout(n_refs: int = 4043, area_m2: float = 41.76, n_queries: int =
 
 def bench_dataset(preset: str, textures: str, seed: int = 0, **overrides) -> "Path":
     """A synthetic dataset for the benchmarks, generated once under the groundret cache
-    (keyed by everything that made it, ``done.json`` written last) and reused."""
+    (keyed by everything that made it, the generator's source included; ``done.json``
+    written last) and reused."""
     import json
     from pathlib import Path
 
     from groundret.cache import cache_root, make_key
-    from groundret.synth import generate
+    from groundret.synth import generate, generator_digest
 
-    key = make_key(kind="bench-data", preset=preset, textures=textures, seed=seed, overrides=overrides)
+    key = make_key(kind="bench-data", preset=preset, textures=textures, seed=seed, overrides=overrides,
+                   generator=generator_digest())
     out = cache_root() / "bench-data" / f"{preset}-{key[:12]}"
     done = out / "done.json"
     if not done.is_file():

@@ -23,6 +23,7 @@ SECTIONS: dict[str, str] = {
     "overlap": "benchmarks.bench_overlap",
     "index": "benchmarks.bench_index",
     "embed": "benchmarks.bench_embed",
+    "dml": "benchmarks.bench_dml",
     "bow": "benchmarks.bench_bow",
     "localize": "benchmarks.bench_localize",
     "scale": "benchmarks.bench_scale",

@@ -62,6 +62,10 @@ ANGLE_SIGN: dict[str, float] = {"sift": 1.0, "orb": 1.0, "akaze": 1.0, "brisk": 
 # shifts them by a further -0.25 (measured with Gaussian blobs at known sub-pixel positions).
 KEYPOINT_OFFSET: dict[str, float] = {"sift": 0.25, "latch": 0.25, "brief": 0.25, "orb": 0.5, "akaze": 0.5, "brisk": 0.5}
 
+# Float descriptors up to this many rows (a top-k's references) are matched by one torch
+# product + top-k; more (all references) by faiss's flat index.
+SMALL_MAP_ROWS = 60_000
+
 REASONS = ("no query features", "no candidates", "too few matches", "no vote winner", "too few inliers")
 
 
@@ -176,6 +180,21 @@ class TextureMap:
         return np.concatenate([np.arange(self.offsets[r], self.offsets[r + 1]) for r in refs])
 
 
+def exact_l2_neighbours(query: np.ndarray, data: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 L2 distances of found neighbours, each row sorted by (distance, index).
+
+    ``||q||^2 - 2 q.r + ||r||^2`` in float32 (how a BLAS search ranks) is off by ~0.1 % for
+    close SIFT pairs (norms ~512): the ratio test gets the true distances.
+    Args: query (n, D), data (N, D), idx (n, k) int64 (-1: none). Returns (dist (n, k), idx (n, k)).
+    """
+    safe = np.maximum(idx, 0)
+    diff = data[safe].astype(np.float64) - query[:, None, :].astype(np.float64)
+    dist = np.sqrt(np.einsum("nkd,nkd->nk", diff, diff))
+    dist[idx < 0] = np.inf
+    order = np.lexsort((np.where(idx < 0, np.iinfo(np.int64).max, idx), dist), axis=1)
+    return np.take_along_axis(dist, order, axis=1), np.take_along_axis(idx, order, axis=1)
+
+
 class Matcher:
     """k-nearest-neighbour search over a fixed set of descriptors (built once)."""
 
@@ -183,7 +202,17 @@ class Matcher:
         self.binary = descriptors.dtype == np.uint8
         self.n = len(descriptors)
         self.conf = conf
+        self.small = None
         if self.n == 0:
+            return
+        if conf.matcher == "bf" and not self.binary and self.n <= SMALL_MAP_ROWS:
+            # A few references' descriptors (a top-k): one BLAS product and a top-k selection
+            # in torch beat faiss's per-search set-up by ~2x at this size (benchmarks: localize).
+            import torch
+
+            self.data = np.ascontiguousarray(descriptors, dtype=np.float32)
+            self.small = torch.from_numpy(self.data)
+            self.small_norms = (self.small * self.small).sum(dim=1)
             return
         if conf.matcher == "bf":
             import faiss
@@ -192,7 +221,8 @@ class Matcher:
                 self.index = faiss.IndexBinaryFlat(descriptors.shape[1] * 8)
             else:
                 self.index = faiss.IndexFlatL2(descriptors.shape[1])
-            self.index.add(np.ascontiguousarray(descriptors))
+            self.data = np.ascontiguousarray(descriptors)
+            self.index.add(self.data)
         else:
             import cv2
 
@@ -206,12 +236,19 @@ class Matcher:
         k = min(k, self.n)
         if self.n == 0 or len(query) == 0 or k == 0:
             return np.zeros((len(query), 0)), np.zeros((len(query), 0), np.int64)
+        if self.small is not None:
+            import torch
+
+            q = torch.from_numpy(np.ascontiguousarray(query, dtype=np.float32))
+            # ||q - r||^2 = ||q||^2 - 2 q.r + ||r||^2, as faiss's flat L2 search computes it
+            d2 = torch.addmm(self.small_norms[None, :], q, self.small.T, beta=1.0, alpha=-2.0)
+            _, idx = torch.topk(d2, k, dim=1, largest=False, sorted=False)
+            return exact_l2_neighbours(query, self.data, idx.numpy().astype(np.int64))
         if self.conf.matcher == "bf":
             dist, idx = self.index.search(np.ascontiguousarray(query), k)
-            dist = dist.astype(np.float64)
             if not self.binary:
-                dist = np.sqrt(np.maximum(dist, 0.0))
-            return dist, idx.astype(np.int64)
+                return exact_l2_neighbours(query, self.data, idx.astype(np.int64))
+            return dist.astype(np.float64), idx.astype(np.int64)
         idx, dist = self.index.knnSearch(np.ascontiguousarray(query, dtype=np.uint8 if self.binary else np.float32), k,
                                          params=dict(checks=self.conf.flann_checks))
         dist = dist.astype(np.float64)
@@ -432,6 +469,10 @@ def _plan(conf: dict, data: Path, retrievals: Path | None) -> tuple[list[Job], R
         raise InputError(None, f"--k must be a positive integer, got {k}")
     textures = conf.get("textures")
     sequence = conf.get("sequence")
+    limit = conf.get("max_queries")
+    if limit is not None and int(limit) <= 0:
+        raise InputError(None, f"--max-queries must be a positive integer, got {limit}")
+    limit = None if limit is None else int(limit)
     jobs: list[Job] = []
     if mode == "all":
         dataset = load_dataset(data, textures)
@@ -440,7 +481,7 @@ def _plan(conf: dict, data: Path, retrievals: Path | None) -> tuple[list[Job], R
             if not seqs:
                 print(f"groundret: warning: texture {tex.name} has no evaluation sequence; skipped", file=sys.stderr)
             for seq in seqs:
-                jobs.append(Job(tex, seq, list(seq.paths), None))
+                jobs.append(Job(tex, seq, list(seq.paths)[:limit], None))
         return jobs, None, k
     if retrievals is None:
         raise InputError(None, "mode 'retrievals' needs a RETRIEVALS.tsv (--retrievals FILE)")
@@ -462,11 +503,13 @@ def _plan(conf: dict, data: Path, retrievals: Path | None) -> tuple[list[Job], R
         tex = dataset.textures[tname]
         index = {p: i for i, p in enumerate(tex.database.paths)}
         cands = []
-        for query, res in block.items():
+        queries = list(block)[:limit]
+        for query in queries:
+            res = block[query]
             if len(res.references) < k:
                 short.add(tname)
             cands.append([index[r] for r in res.references[:k]])
-        jobs.append(Job(tex, tex.sequences[sname], list(block), cands))
+        jobs.append(Job(tex, tex.sequences[sname], queries, cands))
     if sequence is not None and not jobs:
         raise InputError(retrievals, f"has no rows for sequence {sequence!r}")
     for tname in sorted(short):
@@ -658,6 +701,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rerank", action="store_true", help="also write DIR/reranked.tsv (candidates by inlier count)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--sequence", help="sequence name (default: the evaluation sequences)")
+    parser.add_argument("--max-queries", type=int, help="only the first N queries of each sequence (big maps)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
 
 
@@ -665,7 +709,7 @@ def run(args: argparse.Namespace) -> int:
     conf = {"mode": "all" if args.all else "retrievals", "k": args.k, "feature": args.feature,
             "keypoints": args.keypoints, "ratio": args.ratio, "matcher": args.matcher, "cell_px": args.cell_px,
             "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "rerank": args.rerank,
-            "textures": parse_name_list(args.textures), "sequence": args.sequence}
+            "textures": parse_name_list(args.textures), "sequence": args.sequence, "max_queries": args.max_queries}
     out = main(conf, args.data, args.out, args.retrievals)
     print(out / "localization.json")
     return 0

@@ -72,13 +72,53 @@ def test_unknown_index_and_bad_query_shape():
         build_index("brute", np.zeros((3, 2))).search(np.zeros((1, 3)), 1)
 
 
-def test_brute_force_is_exact_far_from_the_origin():
+@pytest.mark.parametrize("kind", ["brute", "brute-bf16"])
+def test_brute_force_is_exact_far_from_the_origin(kind):
     """Untrained embeddings share a large offset; float32 ||r||^2 - 2 q.r would cancel."""
-    from groundret.index import build_index
-
     rng = np.random.default_rng(5)
     refs = (rng.normal(size=(3000, 64)) * 0.01 + 10.0).astype(np.float32)
     queries = (rng.normal(size=(20, 64)) * 0.01 + 10.0).astype(np.float32)
     exact = np.argsort(((refs[None].astype(np.float64) - queries[:, None]) ** 2).sum(-1), axis=1, kind="stable")[:, :50]
-    _, idx = build_index("brute", refs).search(queries, 50)
+    _, idx = build_index(kind, refs).search(queries, 50)
     assert np.array_equal(np.sort(idx, axis=1), np.sort(exact, axis=1))
+
+
+def _unit(rng, n, dim):
+    x = rng.normal(size=(n, dim)).astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_bf16_screen_proves_its_candidates_on_random_unit_vectors():
+    """The bfloat16 screen is the fast path: no float32 fallback on random unit vectors, yet the
+    literal answer, for batches and for single queries."""
+    rng = np.random.default_rng(7)
+    refs, queries = _unit(rng, 6000, 96), _unit(rng, 30, 96)
+    exp_d, exp_i = _literal(refs, queries, 40)
+    index = build_index("brute-bf16", refs)
+    for batch in (queries, queries[:1]):
+        dist, idx = index.search(batch, 40)
+        assert np.array_equal(idx, exp_i[:len(batch)])
+        assert np.allclose(dist, exp_d[:len(batch)], rtol=1e-9)
+    assert index.fallbacks == 0
+    # The proof keeps few candidates beyond the k + margin needed (the bound is tight enough).
+    cand = index._candidates(queries, 48)
+    assert (cand >= 0).sum(axis=1).max() < 4 * 48
+
+
+def test_bf16_near_ties_fall_back_to_float32_and_stay_exact():
+    """References bfloat16 cannot tell apart (q.r within 1e-5 of one value for all of them):
+    the bound cannot prove the screen, so the query is searched in float32, with the literal
+    answer."""
+    rng = np.random.default_rng(8)
+    u = _unit(rng, 1, 64)[0]
+    side = _unit(rng, 2000, 64)
+    side -= np.outer(side @ u, u)  # orthogonal to u, then unit
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    a = 0.2 + rng.normal(size=(2000, 1)) * 1e-5
+    refs = (a * u + np.sqrt(1 - a**2) * side).astype(np.float32)
+    queries = np.repeat(u[None], index_batch := 20, axis=0).astype(np.float32)
+    index = build_index("brute-bf16", refs)
+    assert index_batch >= index.MIN_BATCH  # the bfloat16 screen runs (smaller batches: float32)
+    _, idx = index.search(queries, 10)
+    assert index.fallbacks == index_batch
+    assert np.array_equal(idx, _literal(refs, queries, 10)[1])

@@ -183,6 +183,25 @@ def test_vote_counts_equal_literal_neighbourhood_loop():
     assert mask[:40].all()
 
 
+@pytest.mark.parametrize("rows", [500, loc.SMALL_MAP_ROWS + 1])
+def test_bf_matcher_neighbours_equal_a_literal_search(rows):
+    """Both exact float back-ends (torch product + top-k for a few references, faiss flat for
+    many) give the literal nearest descriptors and their L2 distances."""
+    rng = np.random.default_rng(rows)
+    base = rng.uniform(0, 100, (rows, 128)).astype(np.float32)
+    queries = (base[rng.choice(rows, 40)] + rng.normal(0, 3, (40, 128))).astype(np.float32)
+    matcher = loc.Matcher(base, loc.LocalizeConf())
+    assert (matcher.small is not None) == (rows <= loc.SMALL_MAP_ROWS)
+    dist, idx = matcher.knn(queries, 8)
+    base64 = base.astype(np.float64)
+    literal = np.stack([np.sqrt(((base64 - q) ** 2).sum(1)) for q in queries.astype(np.float64)])
+    expect = np.argsort(literal, axis=1, kind="stable")[:, :8]
+    assert np.array_equal(idx, expect)
+    assert np.allclose(dist, np.take_along_axis(literal, expect, axis=1), rtol=1e-4)
+    empty_d, empty_i = matcher.knn(np.zeros((0, 128), np.float32), 8)
+    assert empty_d.shape[0] == 0 and empty_i.shape[0] == 0
+
+
 def test_ransac_recovers_transform_among_outliers():
     rng = np.random.default_rng(4)
     T = g2.rigid_matrix(math.radians(63.0), 500.0, -80.0)

@@ -258,3 +258,18 @@ def test_cli_writes_a_texture(run_cli, tmp_path):
     assert res.code == 0, res.stderr
     tex = load_dataset(tmp_path / "d").textures["concrete"]
     assert len(tex.database.paths) >= 4 and set(tex.sequences) == {"train", "test"}
+
+
+def test_generator_digest_follows_the_generator_source(tmp_path):
+    """Benchmark datasets are cached under a key holding this digest: code that draws other
+    worlds must not reuse worlds drawn by older code."""
+    import shutil
+
+    from groundret.synth import generator_digest
+
+    package = Path(generator_digest.__code__.co_filename).parent
+    copy = tmp_path / "synth"
+    shutil.copytree(package, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    assert generator_digest(copy) == generator_digest()
+    (copy / "textures.py").write_text((copy / "textures.py").read_text() + "\n# changed\n")
+    assert generator_digest(copy) != generator_digest()

@@ -25,8 +25,9 @@ def default_model() -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=None,
                         help="DML checkpoint (default: the shipped assets/models/dml_demo.pt, trained on the demo preset)")
-    parser.add_argument("--index", choices=["kdtree", "brute", "faiss", "faiss-hnsw"], default=DEFAULT_INDEX,
-                        help="nearest-neighbour index (exact: kdtree = brute = faiss; faiss-hnsw approximate; default brute)")
+    parser.add_argument("--index", choices=["kdtree", "brute", "brute-bf16", "faiss", "faiss-hnsw"], default=DEFAULT_INDEX,
+                        help="nearest-neighbour index (exact: kdtree = brute = brute-bf16 = faiss; faiss-hnsw "
+                             "approximate; default brute; brute-bf16 is fastest for big maps on CPUs with bfloat16 units)")
     parser.add_argument("--batch-size", type=int, default=256, help="images per forward pass when embedding (default 256)")
 
 

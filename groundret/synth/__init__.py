@@ -248,6 +248,18 @@ def _finish_texture(root: Path, plan: TexturePlan, preset: Preset) -> None:
     write_pose_file(root / "database.txt", plan.database_paths, plan.database_poses)  # last
 
 
+def generator_digest(folder: Path | None = None) -> str:
+    """A digest of the generator's own source files (``folder``: this package): the same
+    preset and seed drawn by other code is another world, so caches of generated data key
+    on this too."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for path in sorted(Path(folder or Path(__file__).parent).glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def generate(out: Path | str, preset: str = "tiny", textures=None, seed: int = 0, **overrides) -> Path:
     """Generate a synthetic dataset under ``out`` and return ``out``.
 

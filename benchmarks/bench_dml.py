@@ -1,0 +1,72 @@
+"""Why the shipped DML model is weak: recall on images it was trained on against held-out ones.
+
+If a model retrieved well on its training images and badly on new ones, it would have
+over-fitted (more data, more augmentation). If it retrieves as badly on its training images
+as on held-out ones, it under-fits: the training did not find location-specific features at
+all (more capacity, more steps, pretrained weights). The shipped model is compared with the
+same architecture untrained (random weights) and with random retrieval, on the demo
+preset's concrete texture: R_0@11 of the training sequence ``train_a``, of the held-out
+``test`` sequence, and of every reference against the other references.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from .common import Row, bench_dataset
+
+SECTION = "dml"
+K = 11
+
+
+def _recall(overlap, idx: np.ndarray) -> float:
+    from groundret.metrics import score_texture
+
+    return float(score_texture(overlap, idx, K)["recall"]["0"])
+
+
+def run(quick: bool = False) -> list[Row]:
+    import torch
+
+    from groundret.dataset import load_dataset
+    from groundret.embed import LoadedModel, embed_texture, load_model
+    from groundret.index import build_index
+    from groundret.methods.dml import default_model
+    from groundret.models import build_model
+    from groundret.overlap import overlap_matrix
+
+    data = bench_dataset("demo", "concrete")
+    tex = load_dataset(data).textures["concrete"]
+    shipped = load_model(default_model())
+    torch.manual_seed(0)
+    untrained = build_model(shipped.config["backbone"], shipped.config["embedding_dim"]).eval()
+    # The embedding cache is keyed by the weights themselves.
+    weights = hashlib.sha256(b"".join(t.numpy().tobytes() for t in untrained.state_dict().values())).hexdigest()
+    models = {"shipped model": shipped,
+              "same network, untrained": LoadedModel(untrained, dict(shipped.config), shipped.path, weights)}
+    refs_overlap = overlap_matrix(tex.database.poses, tex.database.poses, tex.image_size).tolil()
+    refs_overlap.setdiag(0)
+    refs_overlap = refs_overlap.tocsr()
+    refs_overlap.eliminate_zeros()
+    sets = {name: (tex.sequences[name], overlap_matrix(tex.sequences[name].poses, tex.database.poses, tex.image_size))
+            for name in ("train_a", "test")}
+    rows: list[Row] = []
+    rng = np.random.default_rng(0)
+    n = len(tex.database)
+    for name, (seq, ov) in sets.items():
+        idx = np.stack([rng.choice(n, K, replace=False) for _ in range(len(seq))])
+        rows.append(Row(SECTION, f"random retrieval: R_0@{K} of {name}", _recall(ov, idx), "",
+                        f"{len(seq)} queries, {n} references"))
+    for label, model in models.items():
+        refs = embed_texture(tex, tex.database.paths, model)
+        index = build_index("brute", refs)
+        for name, (seq, ov) in sets.items():
+            _, idx = index.search(embed_texture(tex, seq.paths, model), K)
+            seen = "seen in training" if name.startswith("train") else "held out"
+            rows.append(Row(SECTION, f"{label}: R_0@{K} of {name} ({seen})", _recall(ov, idx), "",
+                            f"{len(seq)} queries"))
+        _, idx = index.search(refs, K + 1)
+        rows.append(Row(SECTION, f"{label}: R_0@{K} of each reference among the others", _recall(refs_overlap, idx[:, 1:]), "",
+                        "the references are training images too; the nearest (itself) left out"))
+    return rows
