@@ -19,7 +19,7 @@ def _data(n=700, dim=24, seed=0):
     return base, queries
 
 
-@pytest.mark.parametrize("kind", ["brute", "faiss", "kdtree"])
+@pytest.mark.parametrize("kind", ["brute", "brute-bf16", "faiss", "kdtree"])
 @pytest.mark.parametrize("shards", [1, 3, 7])
 def test_sharded_top_k_equals_global_exact_top_k(kind, shards):
     refs, queries = _data()
