@@ -37,6 +37,7 @@ from .cache import file_digest, make_key
 from .dataset import load_dataset, parse_name_list
 from .errors import InputError
 from .io import atomic_write_json, atomic_write_text
+from .markdown import MISSING, percent, table
 
 METHODS = ("dml", "bow", "cnn", "random")
 DEFAULT_RERANK_FACTOR = 3
@@ -268,12 +269,8 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
 
 
 # ----------------------------------------------------------------------------- report
-def _pct(v: float | None) -> str:
-    return "–" if v is None else f"{100 * v:.1f}"
-
-
 def _num(v: float | None, digits: int = 2) -> str:
-    return "–" if v is None else f"{v:.{digits}f}"
+    return MISSING if v is None else f"{v:.{digits}f}"
 
 
 LOC_LABELS = {"all": "all references", "bow": "BoW top-k", "dml": "DML top-k", "random": "random top-k",
@@ -283,7 +280,7 @@ LOC_LABELS = {"all": "all references", "bow": "BoW top-k", "dml": "DML top-k", "
 def localization_table(runs: dict[str, dict], k: int, k_wide: int) -> str:
     head = ["mode", "candidates", "success rate (%)", "median translation (mm)", "median rotation (deg)",
             "matching (ms)", "total (ms)", "queries"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     for name, rep in runs.items():
         texs = rep["textures"].values()
         n = sum(t["queries"] for t in texs)
@@ -294,20 +291,17 @@ def localization_table(runs: dict[str, dict], k: int, k_wide: int) -> str:
             return sum(vals) / len(vals) if vals else None
 
         cand = "all" if name == "all" else (str(k_wide) if name == "dml-rerank" else str(k))
-        lines.append("| " + " | ".join([LOC_LABELS.get(name, name).format(wide=k_wide), cand,
-                                        _pct(rep["mean"].get("success_rate")),
-                                        _num(mean_of("median_translation_mm")), _num(mean_of("median_rotation_deg")),
-                                        _num(mean_of("", "matching"), 1), _num(mean_of("", "total"), 1), str(n)]) + " |")
-    return "\n".join(lines)
+        rows.append([LOC_LABELS.get(name, name).format(wide=k_wide), cand, percent(rep["mean"].get("success_rate")),
+                     _num(mean_of("median_translation_mm")), _num(mean_of("median_rotation_deg")),
+                     _num(mean_of("", "matching"), 1), _num(mean_of("", "total"), 1), str(n)])
+    return table(head, rows)
 
 
 def localization_per_texture(runs: dict[str, dict], k_wide: int) -> str:
     textures = list(dict.fromkeys(t for r in runs.values() for t in r["textures"]))
     head = ["texture"] + [LOC_LABELS.get(n, n).format(wide=k_wide) for n in runs]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for t in textures:
-        lines.append("| " + " | ".join([t] + [_pct(r["textures"].get(t, {}).get("success_rate")) for r in runs.values()]) + " |")
-    return "\n".join(lines)
+    return table(head, ([t] + [percent(r["textures"].get(t, {}).get("success_rate")) for r in runs.values()]
+                        for t in textures))
 
 
 def write_report(out: Path, data: Path, k: int, k_wide: int, factor: int, sweep_json: Path, given_tuned: bool,

@@ -23,6 +23,7 @@ import numpy as np
 from .dataset import Texture, load_dataset, parse_name_list
 from .errors import InputError
 from .io import atomic_write_json, atomic_write_text
+from .markdown import MISSING, percent, table
 from .metrics import THRESHOLDS, score_texture
 
 DEFAULT_FEATURES = ("sift", "akaze", "orb", "brisk", "latch", "brief")
@@ -113,34 +114,33 @@ def markdown(report: dict) -> str:
              f"Score = mean of R_x@{k} over x = {', '.join(map(str, THRESHOLDS))} (%); ties: fewer failures, then fewer keypoints.", ""]
     if report.get("unavailable"):
         lines += ["Unavailable here: " + "; ".join(f"{f} ({m})" for f, m in report["unavailable"].items()), ""]
-    lines += ["## Best setting per texture", "",
-              "| texture | feature | n | " + " | ".join(f"R_{x}@{k}" for x in THRESHOLDS) + " | failures | queries |",
-              "|" + "---|" * (5 + len(THRESHOLDS))]
+    best_rows = []
     for tex, b in report["best"].items():
         if b is None:
-            lines.append(f"| {tex} | – | – | " + " | ".join("–" for _ in THRESHOLDS) + " | – | 0 |")
+            best_rows.append([tex, MISSING, MISSING] + [MISSING for _ in THRESHOLDS] + [MISSING, "0"])
             continue
-        lines.append(f"| {tex} | {b['feature']} | {b['keypoints']} | " + " | ".join(
-            "–" if b["recall"][str(x)] is None else f"{100 * b['recall'][str(x)]:.1f}" for x in THRESHOLDS)
-            + f" | {b['failures']} | {report['textures'][tex]['queries']} |")
-    lines += ["", "## Feature types (as the paper's Table 1): best score over n, per texture", "",
-              "| texture | " + " | ".join(feats) + " |", "|" + "---|" * (1 + len(feats))]
+        best_rows.append([tex, b["feature"], str(b["keypoints"])] + [percent(b["recall"][str(x)]) for x in THRESHOLDS]
+                         + [str(b["failures"]), str(report["textures"][tex]["queries"])])
+    lines += ["## Best setting per texture", "",
+              table(["texture", "feature", "n"] + [f"R_{x}@{k}" for x in THRESHOLDS] + ["failures", "queries"], best_rows)]
+    feature_rows = []
     for tex, t in report["textures"].items():
         cells = []
         for f in feats:
-            rs = [r for r in t["results"] if r["feature"] == f]
-            b = best_setting(rs)
-            cells.append("–" if b is None else f"{100 * b['score']:.1f} (n={b['keypoints']})")
-        lines.append(f"| {tex} | " + " | ".join(cells) + " |")
-    lines += ["", "## Keypoint counts (as the paper's Table 2): score of each n at the texture's best feature type", "",
-              "| texture | feature | " + " | ".join(f"n={n}" for n in ns) + " |", "|" + "---|" * (2 + len(ns))]
+            b = best_setting([r for r in t["results"] if r["feature"] == f])
+            cells.append(MISSING if b is None else f"{100 * b['score']:.1f} (n={b['keypoints']})")
+        feature_rows.append([tex] + cells)
+    lines += ["", "## Feature types (as the paper's Table 1): best score over n, per texture", "",
+              table(["texture"] + list(feats), feature_rows)]
+    count_rows = []
     for tex, t in report["textures"].items():
         b = report["best"].get(tex)
         if b is None:
             continue
         by_n = {r["keypoints"]: r for r in t["results"] if r["feature"] == b["feature"]}
-        lines.append(f"| {tex} | {b['feature']} | " + " | ".join(
-            f"{100 * by_n[n]['score']:.1f}" if n in by_n else "–" for n in ns) + " |")
+        count_rows.append([tex, b["feature"]] + [f"{100 * by_n[n]['score']:.1f}" if n in by_n else MISSING for n in ns])
+    lines += ["", "## Keypoint counts (as the paper's Table 2): score of each n at the texture's best feature type", "",
+              table(["texture", "feature"] + [f"n={n}" for n in ns], count_rows)]
     return "\n".join(lines) + "\n"
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from .dataset import Dataset, Texture, load_dataset
 from .errors import InputError
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from .markdown import percent, table
 from .metrics import THRESHOLDS, mean_scores, recall_curve, score_texture
 from .retrievals import Retrievals, check_against_dataset, read_retrievals
 
@@ -163,27 +164,19 @@ def score_files(data: Dataset, files: list[Path], k: int | None = None, curves: 
 
 
 # ----------------------------------------------------------------------------- markdown
-def _pct(v: float | None) -> str:
-    return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{100 * v:.1f}"
-
-
 def texture_table(report: dict) -> str:
     """Per-texture table of one report (recall in %)."""
-    k = report["k"]
-    head = ["texture", "queries"] + [f"R_{x}@{k}" for x in report["thresholds"]] + [
+    k, thresholds = report["k"], report["thresholds"]
+    head = ["texture", "queries"] + [f"R_{x}@{k}" for x in thresholds] + [
         "failures", "correct/available < 40 %", "correct/available >= 40 %"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, t in report["textures"].items():
-        cells = [name, str(t["queries"])] + [_pct(t["recall"][str(x)]) for x in report["thresholds"]] + [
-            str(t["failures"]), f"{t['correct_below_40']} / {t['available_below_40']}",
-            f"{t['correct_at_least_40']} / {t['available_at_least_40']}"]
-        lines.append("| " + " | ".join(cells) + " |")
+    rows = [[name, str(t["queries"])] + [percent(t["recall"][str(x)]) for x in thresholds] + [
+        str(t["failures"]), f"{t['correct_below_40']} / {t['available_below_40']}",
+        f"{t['correct_at_least_40']} / {t['available_at_least_40']}"] for name, t in report["textures"].items()]
     m = report["mean"]
     queries = sum(t["queries"] for t in report["textures"].values())
-    cells = ["**mean**", str(queries)] + [_pct(m["recall"][str(x)]) for x in report["thresholds"]] + [
-        f"{m['failures']} (total)", "", ""]
-    lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    rows.append(["**mean**", str(queries)] + [percent(m["recall"][str(x)]) for x in thresholds] + [
+        f"{m['failures']} (total)", "", ""])
+    return table(head, rows)
 
 
 def comparison_table(reports: list[MethodReport]) -> str:
@@ -194,11 +187,8 @@ def comparison_table(reports: list[MethodReport]) -> str:
     thresholds = reports[0].report["thresholds"]
     queries = sum(t["queries"] for t in reports[0].report["textures"].values())
     head = ["method"] + [f"R_{x}@{k}" for x in thresholds] + [f"failures (of {queries})"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for mr in reports:
-        m = mr.report["mean"]
-        lines.append("| " + " | ".join([mr.label] + [_pct(m["recall"][str(x)]) for x in thresholds] + [str(m["failures"])]) + " |")
-    return "\n".join(lines)
+    return table(head, ([mr.label] + [percent(mr.report["mean"]["recall"][str(x)]) for x in thresholds]
+                        + [str(mr.report["mean"]["failures"])] for mr in reports))
 
 
 def per_texture_comparison(reports: list[MethodReport]) -> str:
@@ -208,15 +198,10 @@ def per_texture_comparison(reports: list[MethodReport]) -> str:
     k = reports[0].report["k"]
     thresholds = reports[0].report["thresholds"]
     head = ["texture", "method"] + [f"R_{x}@{k}" for x in thresholds] + ["failures"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     textures = list(dict.fromkeys(t for mr in reports for t in mr.report["textures"]))
-    for tname in textures:
-        for mr in reports:
-            t = mr.report["textures"].get(tname)
-            if t is None:
-                continue
-            lines.append("| " + " | ".join([tname, mr.label] + [_pct(t["recall"][str(x)]) for x in thresholds] + [str(t["failures"])]) + " |")
-    return "\n".join(lines)
+    rows = ([tname, mr.label] + [percent(t["recall"][str(x)]) for x in thresholds] + [str(t["failures"])]
+            for tname in textures for mr in reports if (t := mr.report["textures"].get(tname)) is not None)
+    return table(head, rows)
 
 
 DEFINITIONS = (
