@@ -127,15 +127,18 @@ class BruteIndex(Index):
         self.norms = norms
 
     def _candidates(self, queries: np.ndarray, m: int) -> np.ndarray:
+        """(Q, >= m) candidates by query blocks, -1 padded where a block keeps fewer than the
+        widest (``brute`` keeps m per block; ``brute-bf16`` a varying number)."""
         n = len(self)
         if m >= n:
             return np.broadcast_to(np.arange(n), (len(queries), n)).copy()
         if self.offset is not None:
             queries = queries - self.offset
-        out = np.empty((len(queries), m), np.int64)
-        for start in range(0, len(queries), QUERY_BLOCK):
-            out[start:start + QUERY_BLOCK] = self._block_candidates(queries[start:start + QUERY_BLOCK], m)
-        return out
+        blocks = [self._block_candidates(queries[a:a + QUERY_BLOCK], m) for a in range(0, len(queries), QUERY_BLOCK)]
+        if len(blocks) == 1:
+            return blocks[0]
+        widest = max(b.shape[1] for b in blocks)
+        return np.concatenate([np.pad(b, ((0, 0), (0, widest - b.shape[1])), constant_values=-1) for b in blocks])
 
     def _block_candidates(self, q: np.ndarray, m: int) -> np.ndarray:
         """(Q, m) candidates of a query block: blocks of references so that the (Q, block)
@@ -259,16 +262,6 @@ class BruteBF16Index(BruteIndex):
                 + self.fixed_err)
         return v.double().numpy(), i.numpy().astype(np.int64), alpha, gamma, rest
 
-    def _candidates(self, queries: np.ndarray, m: int) -> np.ndarray:
-        """(Q, >= m) candidates, -1 padded: the screen keeps a varying number per query."""
-        if m >= len(self):
-            return super()._candidates(queries, m)
-        if self.offset is not None:
-            queries = queries - self.offset
-        blocks = [self._block_candidates(queries[a:a + QUERY_BLOCK], m) for a in range(0, len(queries), QUERY_BLOCK)]
-        widest = max(b.shape[1] for b in blocks)
-        return np.concatenate([np.pad(b, ((0, 0), (0, widest - b.shape[1])), constant_values=-1) for b in blocks])
-
     def _block_candidates(self, q: np.ndarray, m: int) -> np.ndarray:
         n = len(self)
         width = min(n, self.SCREEN_FACTOR * m)
@@ -290,11 +283,9 @@ class BruteBF16Index(BruteIndex):
         sure = outside < t_low
         keep = (upper >= t_low[:, None]) & sure[:, None]
         widest = max(m, int(keep.sum(axis=1).max(initial=0)))
-        out = np.full((len(q), widest), -1, np.int64)
-        # Stable order: kept candidates first, by screen value (any order would do for rerank).
+        # The kept candidates first, -1 after them (their order does not matter to rerank).
         order = np.argsort(~keep, axis=1, kind="stable")[:, :widest]
-        picked = np.take_along_axis(idx, order, axis=1)
-        out[:] = np.where(np.take_along_axis(keep, order, axis=1), picked, -1)
+        out = np.where(np.take_along_axis(keep, order, axis=1), np.take_along_axis(idx, order, axis=1), -1)
         if not sure.all():
             self.fallbacks += int((~sure).sum())
             out[~sure, :m] = super()._block_candidates(q[~sure], m)
