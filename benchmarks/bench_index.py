@@ -10,14 +10,13 @@ so ratios hold even on a busy machine.
 """
 from __future__ import annotations
 
-import resource
 import time
 
 import numpy as np
 
 from groundret.index import build_index, recall_against
 
-from .common import Row, growth_exponent
+from .common import Row, growth_exponent, peak_rss_mib
 
 K = 100
 BATCH = 64
@@ -72,10 +71,6 @@ def _interleaved(fns: dict, n: int) -> dict[str, np.ndarray]:
 
 def _ms(t: np.ndarray, q: float) -> float:
     return float(np.percentile(t, q) * 1000)
-
-
-def _rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def tune_ivf(refs: np.ndarray, queries: np.ndarray, exact: np.ndarray, target: float, nlist: int | None = None,
@@ -211,7 +206,7 @@ def measure(sizes: list[int], dims: tuple[int, ...], n_single: int, kd_max: int,
                                         float(np.exp(a + b * np.log(n))), "ms",
                                         f"not measured: extrapolated by the fit over R <= {max(ns):,}"))
     rows.extend(structured_rows(structured, n_single))
-    rows.append(Row(SECTION, "peak RSS of the index section", _rss_mb(), "MiB"))
+    rows.append(Row(SECTION, "peak RSS of the index section", peak_rss_mib(), "MiB"))
     rows.extend(target_rows(rows))
     return rows
 

@@ -6,7 +6,7 @@ and once with oracle retrievals (the k references of largest true overlap, so th
 that of a retrieval that works), k = 10 and 50. Times are the stage's own per-query means
 from localization.json (features, matching, voting, ransac, total).
 
-With ``--full localize``: paper scale, the microgps preset's carpet (2,014 references at
+With ``--full localize``: paper scale, the microgps preset's carpet (2,025 references at
 640x480) localized against all its references, with the time per query and peak memory.
 """
 from __future__ import annotations
@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import Row, bench_dataset
+from .common import Row, bench_dataset, peak_rss_mib
 
 SECTION = "localize"
-# Paper scale (--full): the microgps preset's smallest texture, carpet (2,014 references at
+# Paper scale (--full): the microgps preset's smallest texture, carpet (2,025 references at
 # 640x480, 12.75 m^2), localized against all its references.
 PAPER_SCALE_QUERIES = 20
 
@@ -42,7 +42,6 @@ def oracle_retrievals(tex, sequence: str, k: int, path: Path) -> Path:
 def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
     """Localization against all references of a microgps texture: time per query and peak
     memory (this process: reference features, faiss's flat index and the matching)."""
-    import resource
     import time
 
     from groundret import localize
@@ -56,7 +55,7 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
                             data, Path(tmp) / "all")
         wall = time.perf_counter() - t0
         rep = json.loads((out / "localization.json").read_text())["textures"]["carpet"]
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = peak_rss_mib()
     times = rep["time_ms"]
     label = f"microgps carpet, all {len(tex.database):,} references (640x480, SIFT 1,000)"
     rows = [Row(SECTION, f"{label}: {stage}", times[stage], "ms/query",

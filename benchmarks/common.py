@@ -1,6 +1,7 @@
 """Shared helpers of the benchmark sections: timing, peak memory, power-law fits."""
 from __future__ import annotations
 
+import resource
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -18,6 +19,11 @@ class Row:
     unit: str
     note: str = ""
     extra: dict = field(default_factory=dict)
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far, MiB (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def best_time(fn: Callable[[], object], repeat: int = 5, warmup: int = 1) -> float:
