@@ -1,12 +1,14 @@
-"""Why the shipped DML model is weak: recall on images it was trained on against held-out ones.
+"""What training does for each shipped DML model: recall on images it was trained on against held-out ones.
 
 If a model retrieved well on its training images and badly on new ones, it would have
 over-fitted (more data, more augmentation). If it retrieves as badly on its training images
 as on held-out ones, it under-fits: the training did not find location-specific features at
-all (more capacity, more steps, pretrained weights). The shipped model is compared with the
-same architecture untrained (random weights) and with random retrieval, on the demo
-preset's concrete texture: R_0@11 of the training sequence ``train_a``, of the held-out
-``test`` sequence, and of every reference against the other references.
+all (more capacity, more steps, pretrained weights). Each shipped model is compared with
+its untrained start, and both with random retrieval, on the demo preset's concrete texture:
+R_0@11 of the training sequence ``train_a``, of the held-out ``test`` sequence, and of every
+reference against the other references. The CNN (``dml_smallcnn_demo.pt``) starts from
+random weights; the NetVLAD model (``dml_netvlad_demo.pt``, the default) from k-means
+centroids of the references with the least-squares scale (``netvlad.initial_head``).
 """
 from __future__ import annotations
 
@@ -30,21 +32,29 @@ def run(quick: bool = False) -> list[Row]:
     import torch
 
     from groundret.dataset import load_dataset
+    from groundret import netvlad
     from groundret.embed import LoadedModel, embed_texture, load_model
     from groundret.index import build_index
     from groundret.methods.dml import default_model
     from groundret.models import build_model
     from groundret.overlap import overlap_matrix
 
+    def weights_digest(state: dict) -> str:
+        # The embedding cache is keyed by the weights themselves.
+        return hashlib.sha256(b"".join(t.detach().numpy().tobytes() for t in state.values())).hexdigest()
+
     data = bench_dataset("demo", "concrete")
     tex = load_dataset(data).textures["concrete"]
-    shipped = load_model(default_model())
+    cnn = load_model(default_model().parent / "dml_smallcnn_demo.pt")
     torch.manual_seed(0)
-    untrained = build_model(shipped.config["backbone"], shipped.config["embedding_dim"]).eval()
-    # The embedding cache is keyed by the weights themselves.
-    weights = hashlib.sha256(b"".join(t.numpy().tobytes() for t in untrained.state_dict().values())).hexdigest()
-    models = {"shipped model": shipped,
-              "same network, untrained": LoadedModel(untrained, dict(shipped.config), shipped.path, weights)}
+    untrained = build_model(cnn.config["backbone"], cnn.config["embedding_dim"]).eval()
+    nv = load_model(default_model())
+    start = netvlad.NetVladModel({"concrete": netvlad.initial_head(netvlad.training_data(tex, nv.model.conf), nv.model.conf)},
+                                 nv.model.conf)
+    models = {"smallcnn model": cnn,
+              "smallcnn, untrained": LoadedModel(untrained, dict(cnn.config), cnn.path, weights_digest(untrained.state_dict())),
+              "netvlad model": nv,
+              "netvlad, untrained (k-means start)": LoadedModel(start, dict(nv.config), nv.path, weights_digest(start.state_dict()))}
     refs_overlap = overlap_matrix(tex.database.poses, tex.database.poses, tex.image_size).tolil()
     refs_overlap.setdiag(0)
     refs_overlap = refs_overlap.tocsr()

@@ -366,7 +366,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--methods", default=",".join(METHODS),
                         help="retrieval methods to run (default: all four; bow and random always run, the others may be left out)")
-    parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_demo.pt)")
+    parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_netvlad_demo.pt)")
     parser.add_argument("--bow-tuned", type=Path, default=None, help="sweep.json with BoW settings (default: run a sweep)")
     parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the sweep tries")
     parser.add_argument("--sweep-keypoints", type=int_list, default=list(DEFAULT_SWEEP_KEYPOINTS), help="keypoint counts the sweep tries")

@@ -93,6 +93,13 @@ class LoadedModel:
     digest: str
 
     @property
+    def on_local_features(self) -> bool:
+        """A NetVLAD model (``groundret.netvlad``): it reads SIFT descriptors, not pixels."""
+        from .netvlad import LOCAL_MODELS
+
+        return self.config.get("backbone") in LOCAL_MODELS
+
+    @property
     def input_size(self) -> tuple[int, int]:
         w, h = self.config["input_size"]
         return int(w), int(h)
@@ -121,8 +128,11 @@ def read_checkpoint(path: str | Path) -> dict:
 
 def model_from_checkpoint(raw: dict, path: Path) -> Any:
     from .models import build_model
+    from .netvlad import LOCAL_MODELS, NetVladModel
 
     conf = raw["config"]
+    if conf.get("backbone") in LOCAL_MODELS:
+        return NetVladModel.from_state(conf, raw.get("model", {}), path)
     try:
         model = build_model(conf["backbone"], conf["embedding_dim"])
         model.load_state_dict(raw["model"])
@@ -136,7 +146,8 @@ def load_model(path: str | Path) -> LoadedModel:
     path = Path(path)
     raw = read_checkpoint(path)
     model = model_from_checkpoint(raw, path)
-    model.eval()
+    if hasattr(model, "eval"):
+        model.eval()
     return LoadedModel(model, raw["config"], path, file_digest(path))
 
 
@@ -159,23 +170,38 @@ def embed_pixels(model: Any, pixels: np.ndarray, batch_size: int = DEFAULT_BATCH
 
 
 def embed_texture(texture: Texture, paths: Sequence[str], checkpoint: str | Path | LoadedModel,
-                  batch_size: int = DEFAULT_BATCH) -> np.ndarray:
+                  batch_size: int = DEFAULT_BATCH, blur_sigma: float = 0.0) -> np.ndarray:
     """Embeddings (N, D) float32 of ``paths`` (images of ``texture``), cached.
 
     The cache key covers the checkpoint file digest, the texture fingerprint, the paths and
-    the preprocessing.
+    the preprocessing. ``blur_sigma`` > 0 (NetVLAD models only): of the images blurred first
+    (the reference variants of ``groundret.netvlad``).
     """
     loaded = checkpoint if isinstance(checkpoint, LoadedModel) else load_model(checkpoint)
+    if blur_sigma > 0 and not loaded.on_local_features:
+        raise ValueError("blurred variants are embedded by NetVLAD models only")
     paths = list(paths)
     if not paths:
         return np.zeros((0, int(loaded.config["embedding_dim"])), np.float32)
 
-    def compute() -> dict[str, np.ndarray]:
-        store = texture_images(texture, loaded.input_size)
-        return {"embeddings": embed_pixels(loaded.model, store.pixels[store.rows(paths)], batch_size)}
+    if loaded.on_local_features:
+        from .netvlad import embed_paths
 
+        loaded.model.head(texture.name, loaded.path)  # a texture without a head fails before any extraction
+
+        def compute() -> dict[str, np.ndarray]:
+            return {"embeddings": embed_paths(texture, paths, loaded.model, loaded.path, blur_sigma=blur_sigma)}
+
+        prep = {"features": loaded.model.conf.feature().key(), "descriptors": loaded.model.conf.descriptors,
+                "blur_sigma": float(blur_sigma)}
+    else:
+        def compute() -> dict[str, np.ndarray]:
+            store = texture_images(texture, loaded.input_size)
+            return {"embeddings": embed_pixels(loaded.model, store.pixels[store.rows(paths)], batch_size)}
+
+        prep = preprocessing(loaded.input_size)
     key = make_key(kind="dml-embeddings", checkpoint=loaded.digest, texture=texture.fingerprint(),
-                   paths=_digest_paths(paths), prep=preprocessing(loaded.input_size))
+                   paths=_digest_paths(paths), prep=prep)
     return cached_arrays("embeddings", key, compute)["embeddings"]
 
 

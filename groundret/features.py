@@ -193,16 +193,26 @@ def extract_images(load: Callable[[str], np.ndarray], paths: list[str] | tuple[s
     )
 
 
-def texture_features(texture, paths: list[str] | tuple[str, ...] | None = None, conf: FeatureConf = FeatureConf()) -> FeatureSet:
-    """Cached features of ``paths`` of a texture (default: its reference images)."""
+def texture_features(texture, paths: list[str] | tuple[str, ...] | None = None, conf: FeatureConf = FeatureConf(),
+                     blur_sigma: float = 0.0) -> FeatureSet:
+    """Cached features of ``paths`` of a texture (default: its reference images).
+
+    ``blur_sigma`` > 0: of the images after a Gaussian blur of that standard deviation (pixels),
+    for the blurred reference variants of ``groundret.netvlad``.
+    """
     import cv2
 
     paths = tuple(texture.database.paths if paths is None else paths)
+    blur = {"blur_sigma": float(blur_sigma)} if blur_sigma > 0 else {}
     key = make_key(kind="features", version=EXTRACTION_VERSION, texture=texture.fingerprint(), paths=paths,
-                   conf=conf.key(), opencv=cv2.__version__)
+                   conf=conf.key(), opencv=cv2.__version__, **blur)
+
+    def load(rel: str) -> np.ndarray:
+        image = texture.load_image(rel)
+        return cv2.GaussianBlur(image, (0, 0), float(blur_sigma)) if blur_sigma > 0 else image
 
     def compute() -> dict[str, np.ndarray]:
-        fs = extract_images(texture.load_image, paths, conf, desc=f"{conf.name} {texture.name}")
+        fs = extract_images(load, paths, conf, desc=f"{conf.name} {texture.name}")
         return {"keypoints": fs.keypoints, "descriptors": fs.descriptors, "offsets": fs.offsets}
 
     arrays = cached_arrays("features", key, compute)

@@ -97,3 +97,33 @@ def allpairs_overlap_loss(emb: "torch.Tensor", overlap: "torch.Tensor", mask: "t
     w = allpairs_weights(overlap, mask.to(emb.device), positive_min)
     per_pair = (all_pair_distances(emb) - (1.0 - overlap)) ** 2
     return (w * per_pair).sum()
+
+
+def cross_overlap_loss(emb_q: "torch.Tensor", emb_r: "torch.Tensor", overlap: "torch.Tensor",
+                       positive_weight: float = 1.0) -> "torch.Tensor":
+    """Overlap loss over every (query, reference) pair of two sets.
+
+    ``L = sum_qr w_qr (d_qr - (1 - o_qr))^2 / sum_qr w_qr`` with ``w = positive_weight`` where
+    ``o > 0`` and 1 elsewhere (the few overlapping pairs among many disjoint ones get more say).
+
+    Args:
+        emb_q: (Q, D) query embeddings.
+        emb_r: (R, D) reference embeddings.
+        overlap: (Q, R) true overlaps in [0, 1].
+        positive_weight: weight of a pair with o > 0 relative to a disjoint one.
+    Returns:
+        Scalar loss; 0 for empty input.
+    """
+    import torch
+
+    q, r = emb_q.shape[0], emb_r.shape[0]
+    if emb_q.ndim != 2 or emb_r.ndim != 2 or emb_q.shape[1] != emb_r.shape[1] or overlap.shape != (q, r):
+        raise ValueError(f"shapes {tuple(emb_q.shape)}, {tuple(emb_r.shape)}, {tuple(overlap.shape)}: expected (Q,D), (R,D), (Q,R)")
+    if q == 0 or r == 0:
+        return emb_q.sum() * 0.0 + emb_r.sum() * 0.0
+    overlap = overlap.to(emb_q.dtype)
+    # |q|^2 + |r|^2 - 2 q.r: no (Q, R, D) temporary for wide embeddings
+    sq = (emb_q * emb_q).sum(1)[:, None] + (emb_r * emb_r).sum(1)[None, :] - 2.0 * emb_q @ emb_r.T
+    dist = torch.sqrt(sq.clamp_min(0.0) + DISTANCE_EPS)
+    w = torch.where(overlap > 0, torch.as_tensor(float(positive_weight), dtype=emb_q.dtype), torch.ones((), dtype=emb_q.dtype))
+    return (w * (dist - (1.0 - overlap)) ** 2).sum() / w.sum()

@@ -744,10 +744,13 @@ def write_card(path: Path, ckpt: Path, conf: dict, history: dict, seconds: float
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from .models import BACKBONES
+    from .netvlad import LOCAL_MODELS
 
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout)")
     parser.add_argument("--out", type=Path, required=True, help="checkpoint file to write (and to continue with --resume)")
-    parser.add_argument("--backbone", choices=list(BACKBONES), help=f"network (default {DEFAULTS['backbone']})")
+    parser.add_argument("--backbone", choices=list(BACKBONES) + list(LOCAL_MODELS),
+                        help=f"network (default {DEFAULTS['backbone']}); sift_netvlad: a NetVLAD head per texture over "
+                             "SIFT descriptors (groundret.netvlad)")
     parser.add_argument("--embedding-dim", type=int, help="embedding size (default: 1000 for torchvision backbones, 128 for smallcnn)")
     parser.add_argument("--input-size", help="WxH the images are downscaled to (default: backbone width, images' aspect)")
     parser.add_argument("--weights", type=Path, help="local ImageNet weights (state dict) for a torchvision backbone; never downloaded")
@@ -770,10 +773,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
     parser.add_argument("--card", type=Path, help="write a model card JSON (command, time, data, recall)")
+    parser.add_argument("--clusters", type=int, help="sift_netvlad: NetVLAD clusters K (default 256)")
+    parser.add_argument("--descriptors", type=int, help="sift_netvlad: strongest SIFT descriptors aggregated per image (default 500)")
+    parser.add_argument("--reference-blur", help="sift_netvlad: comma-separated Gaussian sigmas (px) of the blurred "
+                                                 "reference variants, or 'none' (default 1.5)")
+
+# CNN-only options: refused with --backbone sift_netvlad rather than silently ignored
+CNN_ONLY = ("embedding_dim", "input_size", "weights", "resume", "loss", "group_size", "weight_decay", "no_augment",
+            "rotate_deg", "val_every", "val_k", "checkpoint_every", "curve")
+
+
+def run_netvlad(args: argparse.Namespace) -> int:
+    from . import netvlad
+
+    for name in CNN_ONLY:
+        if getattr(args, name) not in (None, False):
+            raise InputError(None, f"--{name.replace('_', '-')} does not apply to --backbone {args.backbone}")
+    blur = None
+    if args.reference_blur is not None:
+        text = args.reference_blur.strip().lower()
+        try:
+            blur = () if text in ("", "none") else tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise InputError(None, f"--reference-blur must be comma-separated numbers or 'none', got {args.reference_blur!r}") from None
+    conf = netvlad.conf_with(reference_blur=blur, clusters=args.clusters, descriptors=args.descriptors, steps=args.steps,
+                             batch_size=args.batch_size, lr=args.lr, seed=args.seed, val_fraction=args.val_fraction)
+    command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
+    netvlad.main(conf, args.data, args.out, parse_name_list(args.textures), args.minutes, args.threads, args.card, command)
+    print(args.out)
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
     from .models import parse_size
+    from .netvlad import LOCAL_MODELS
+
+    for name in ("steps", "batch_size", "clusters", "descriptors", "threads"):
+        value = getattr(args, name)
+        if value is not None and value <= 0:
+            raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
+    if args.minutes is not None and not args.minutes > 0:
+        raise InputError(None, f"--minutes must be positive, got {args.minutes}")
+    if args.backbone in LOCAL_MODELS:
+        return run_netvlad(args)
+    for name in ("clusters", "descriptors", "reference_blur"):
+        if getattr(args, name) is not None:
+            raise InputError(None, f"--{name.replace('_', '-')} applies only to --backbone {', '.join(LOCAL_MODELS)}")
 
     conf = {"backbone": args.backbone, "embedding_dim": args.embedding_dim,
             "input_size": list(parse_size(args.input_size)) if args.input_size else None,

@@ -105,3 +105,38 @@ def test_allpairs_loss_one_group_and_empty():
     assert float(allpairs_overlap_loss(e, o, torch.zeros(3, 3, dtype=torch.bool))) == 0.0
     with pytest.raises(ValueError):
         allpairs_overlap_loss(e, torch.zeros(2, 2))
+
+
+def test_cross_overlap_loss_matches_literal_loop():
+    import torch
+
+    from groundret.losses import cross_overlap_loss
+
+    rng = np.random.default_rng(3)
+    eq = rng.normal(size=(4, 6))
+    er = rng.normal(size=(5, 6))
+    o = np.where(rng.random((4, 5)) < 0.4, rng.random((4, 5)), 0.0)
+    num = den = 0.0
+    for i in range(4):
+        for j in range(5):
+            w = 3.0 if o[i, j] > 0 else 1.0
+            d = math.sqrt(sum((eq[i, t] - er[j, t]) ** 2 for t in range(6)))
+            num += w * (d - (1 - o[i, j])) ** 2
+            den += w
+    got = cross_overlap_loss(torch.tensor(eq), torch.tensor(er), torch.tensor(o), positive_weight=3.0)
+    assert float(got) == pytest.approx(num / den, rel=1e-9)
+    eq_t = torch.tensor(eq, requires_grad=True)
+    cross_overlap_loss(eq_t, torch.tensor(eq), torch.ones(4, 4)).backward()  # d = 0 on the diagonal
+    assert torch.isfinite(eq_t.grad).all()
+
+
+def test_cross_overlap_loss_shapes_and_empty():
+    import torch
+
+    from groundret.losses import cross_overlap_loss
+
+    assert float(cross_overlap_loss(torch.zeros(0, 3), torch.zeros(2, 3), torch.zeros(0, 2))) == 0.0
+    with pytest.raises(ValueError):
+        cross_overlap_loss(torch.zeros(2, 3), torch.zeros(2, 4), torch.zeros(2, 2))
+    with pytest.raises(ValueError):
+        cross_overlap_loss(torch.zeros(2, 3), torch.zeros(3, 3), torch.zeros(3, 2))

@@ -1,0 +1,205 @@
+"""The NetVLAD DML model over SIFT: the head against a literal loop, training, checkpoints, the dml method."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def literal_netvlad(x, mask, centroids, projection, alpha, scale):
+    """One image at a time, one descriptor and one cluster at a time (the definition)."""
+    k, d = centroids.shape
+    out = []
+    for b in range(len(x)):
+        v = np.zeros((k, d))
+        for n in range(x.shape[1]):
+            if not mask[b, n]:
+                continue
+            y = x[b, n] @ projection
+            y = y / max(np.linalg.norm(y), 1e-12)
+            logits = [-alpha * sum((y[t] - centroids[j, t]) ** 2 for t in range(d)) for j in range(k)]
+            top = max(logits)
+            weights = [math.exp(lg - top) for lg in logits]
+            total = sum(weights)
+            for j in range(k):
+                v[j] += weights[j] / total * (y - centroids[j])
+        for j in range(k):
+            norm = np.linalg.norm(v[j])
+            if norm > 1e-12:
+                v[j] /= norm
+        flat = v.ravel()
+        flat = np.sign(flat) * np.sqrt(np.abs(flat))
+        norm = np.linalg.norm(flat)
+        out.append(scale * flat / norm if norm > 0 else flat)
+    return np.array(out)
+
+
+def test_head_matches_literal_loop_and_ignores_padding():
+    import torch
+
+    from groundret.netvlad import DESCRIPTOR_DIM, NetVladHead
+
+    rng = np.random.default_rng(0)
+    head = NetVladHead(3, alpha=5.0).double()
+    with torch.no_grad():
+        head.centroids.copy_(torch.from_numpy(rng.normal(size=(3, DESCRIPTOR_DIM)) * 0.1))
+        head.projection.copy_(torch.eye(DESCRIPTOR_DIM) + torch.from_numpy(rng.normal(size=(DESCRIPTOR_DIM,) * 2) * 0.05))
+        head.log_scale.fill_(math.log(0.7))
+    x = np.abs(rng.normal(size=(2, 6, DESCRIPTOR_DIM)))
+    mask = np.array([[1, 1, 1, 1, 0, 0], [1, 1, 1, 1, 1, 1]], bool)
+    got = head(torch.from_numpy(x), torch.from_numpy(mask)).detach().numpy()
+    want = literal_netvlad(x, mask, head.centroids.detach().numpy(), head.projection.detach().numpy(), 5.0, 0.7)
+    np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-9)
+    assert np.linalg.norm(got, axis=1) == pytest.approx([0.7, 0.7])
+    # padding rows (whatever they hold) change nothing
+    x2 = x.copy()
+    x2[0, 4:] = 123.0
+    np.testing.assert_allclose(head(torch.from_numpy(x2), torch.from_numpy(mask)).detach().numpy(), got, rtol=1e-12)
+    # an image without keypoints embeds to the zero vector, not NaN
+    empty = head(torch.zeros(1, 4, DESCRIPTOR_DIM, dtype=torch.float64), torch.zeros(1, 4, dtype=torch.bool))
+    assert torch.all(empty == 0)
+
+
+def test_root_sift_and_padded_descriptors():
+    from groundret.features import FeatureSet
+    from groundret.netvlad import padded_descriptors, root_sift
+
+    rng = np.random.default_rng(1)
+    d = rng.integers(0, 200, (7, 128)).astype(np.float32)
+    r = root_sift(d)
+    assert np.linalg.norm(r, axis=1) == pytest.approx(np.ones(7), rel=1e-5)
+    assert np.all(root_sift(np.zeros((1, 128))) == 0)
+    fs = FeatureSet(np.zeros((7, 4), np.float32), d, np.array([0, 5, 5, 7]))
+    x, mask = padded_descriptors(fs, 3)
+    assert x.shape == (3, 3, 128) and mask.tolist() == [[1, 1, 1], [0, 0, 0], [1, 1, 0]]
+    np.testing.assert_allclose(x[2, :2], r[5:7])
+    assert np.all(x[1] == 0) and np.all(x[2, 2] == 0)
+
+
+@pytest.fixture(scope="module")
+def netvlad_ckpt(tiny_data, tmp_path_factory) -> tuple[Path, dict]:
+    from groundret import netvlad
+
+    out = tmp_path_factory.mktemp("netvlad") / "nv.pt"
+    card = out.with_suffix(".json")
+    conf = netvlad.conf_with(clusters=8, steps=25, batch_size=8, references=8, keypoints=300, descriptors=200)
+    netvlad.main(conf, tiny_data, out, ["concrete", "wood"], threads=1, card=card)
+    import json
+
+    return out, json.loads(card.read_text())
+
+
+def test_training_lowers_the_overlap_loss_and_is_reproducible(tiny_data, netvlad_ckpt, tmp_path):
+    import torch
+
+    from groundret import netvlad
+    from groundret.dataset import load_dataset
+    from groundret.embed import load_model, read_checkpoint
+
+    path, card = netvlad_ckpt
+    assert set(card["validation"]) == {"concrete", "wood"} and card["config"]["backbone"] == "sift_netvlad"
+    hist = read_checkpoint(path)["history"]
+    for name in ("concrete", "wood"):
+        losses = hist[name]["loss"]
+        assert len(losses) == 25
+        assert np.mean(losses[-5:]) < np.mean(losses[:5]), (name, losses)
+    # same seed, same data: the same weights
+    again = tmp_path / "again.pt"
+    conf = netvlad.conf_with(clusters=8, steps=25, batch_size=8, references=8, keypoints=300, descriptors=200)
+    netvlad.main(conf, tiny_data, again, ["concrete", "wood"], threads=1)
+    a, b = read_checkpoint(path)["model"], read_checkpoint(again)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    loaded = load_model(path)
+    assert loaded.on_local_features and loaded.model.embedding_dim == 8 * 128
+    tex = load_dataset(tiny_data, ["concrete"]).textures["concrete"]
+    emb = netvlad.embed_paths(tex, tex.database.paths[:3], loaded.model)
+    assert emb.shape == (3, 1024) and np.isfinite(emb).all()
+    assert netvlad.embed_paths(tex, [], loaded.model).shape == (0, 1024)
+
+
+def test_dml_method_with_a_netvlad_model_retrieves_overlapping_references(tiny_data, netvlad_ckpt, tmp_path, run_cli):
+    from groundret.evaluate import main as evaluate
+
+    path, _ = netvlad_ckpt
+    out = tmp_path / "nv.tsv"
+    res = run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", path, "--textures", "concrete,wood",
+                  "--k", "4", "--out", out)
+    assert res.code == 0, res.stderr
+    import json
+
+    report = evaluate({"plots": False}, tiny_data, [out], tmp_path / "ev") / "report.json"
+    mean = json.loads(report.read_text())["mean"]["recall"]["0"]
+    assert mean > 0.6, mean  # random retrieval gets about 4 of 16 references: ~0.3
+    # a texture the model has no head for: one line, exit 2, no output
+    bad = tmp_path / "bad.tsv"
+    res = run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", path, "--textures", "tiles",
+                  "--k", "4", "--out", bad)
+    res.assert_input_error("no head for texture 'tiles'", "concrete, wood")
+    assert not bad.exists()
+
+
+def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_cli):
+    out = tmp_path / "x.pt"
+    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--resume").assert_input_error(
+        "--resume", "sift_netvlad")
+    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--input-size", "32x24").assert_input_error(
+        "--input-size")
+    run_cli("groundret", "train", tiny_data, "--out", out, "--clusters", "8").assert_input_error("--clusters")
+    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--reference-blur", "x").assert_input_error(
+        "--reference-blur")
+    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--reference-blur", "-1").assert_input_error(
+        "blur sigmas must be positive")
+    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--clusters", "0").assert_input_error(
+        "--clusters", "positive")
+    assert not out.exists()
+
+
+def test_augmented_search_equals_the_literal_min_over_variants():
+    from groundret.index import build_index
+    from groundret.netvlad import augmented_references, first_distinct, query_vectors, rank_with_penalties, squared_distances
+
+    rng = np.random.default_rng(4)
+    variants = [rng.normal(size=(9, 5)).astype(np.float32) for _ in range(3)]
+    penalty = np.array([0.0, 0.7, 0.2], np.float32)
+    queries = rng.normal(size=(6, 5)).astype(np.float32)
+    refs, owner = augmented_references(variants, penalty)
+    assert refs.shape == (27, 6) and owner.tolist() == list(range(9)) * 3
+    dist, idx = build_index("brute", refs).search(query_vectors(queries), 12)
+    got_i, got_d = first_distinct(owner, idx, dist, 4)
+    for q in range(6):
+        best = [min(float(np.sum((queries[q] - variants[v][r]) ** 2)) + float(penalty[v]) for v in range(3)) for r in range(9)]
+        order = sorted(range(9), key=lambda r: best[r])[:4]
+        assert got_i[q].tolist() == order
+        np.testing.assert_allclose(got_d[q], np.sqrt([best[r] for r in order]), rtol=1e-5)
+    sq = [squared_distances(queries, v) for v in variants]
+    assert rank_with_penalties(sq, penalty, 4).tolist() == got_i.tolist()
+    empty_refs, empty_owner = augmented_references([np.zeros((0, 5), np.float32)] * 2, np.zeros(2))
+    assert empty_refs.shape == (0, 6) and empty_owner.shape == (0,)
+    with pytest.raises(ValueError):
+        first_distinct(owner, idx[:, :3], dist[:, :3], 4)
+
+
+def test_variant_penalties_are_fitted_and_used_by_the_dml_method(tiny_data, netvlad_ckpt):
+    import argparse
+
+    from groundret.dataset import load_dataset
+    from groundret.embed import embed_texture, load_model
+    from groundret.methods import dml
+    from groundret.netvlad import rank_with_penalties, squared_distances
+
+    path, card = netvlad_ckpt
+    fit = card["validation"]["concrete"]["variant_fit"]
+    assert len(fit["penalties"]) == 2 and min(fit["penalties"]) == 0.0
+    # the fitted penalties are never worse on the training images than the sharp references alone
+    assert (-fit["with_variants"]["failures"], fit["with_variants"]["R0"]) >= (-fit["sharp_only"]["failures"], fit["sharp_only"]["R0"])
+    loaded = load_model(path)
+    tex = load_dataset(tiny_data, ["concrete"]).textures["concrete"]
+    seq = tex.sequences["test"]
+    found = dml.retrieve_texture(tex, [seq], 4, argparse.Namespace(model=path, index="brute", batch_size=8))
+    penalty = loaded.model.head("concrete").variant_penalty.numpy()
+    queries = embed_texture(tex, seq.paths, loaded)
+    sq = [squared_distances(queries, embed_texture(tex, tex.database.paths, loaded)),
+          squared_distances(queries, embed_texture(tex, tex.database.paths, loaded, blur_sigma=loaded.model.conf.reference_blur[0]))]
+    assert found["test"][0].tolist() == rank_with_penalties(sq, penalty, 4).tolist()
