@@ -146,8 +146,7 @@ def load_model(path: str | Path) -> LoadedModel:
     path = Path(path)
     raw = read_checkpoint(path)
     model = model_from_checkpoint(raw, path)
-    if hasattr(model, "eval"):
-        model.eval()
+    model.eval()
     return LoadedModel(model, raw["config"], path, file_digest(path))
 
 
@@ -186,8 +185,6 @@ def embed_texture(texture: Texture, paths: Sequence[str], checkpoint: str | Path
 
     if loaded.on_local_features:
         from .netvlad import embed_paths
-
-        loaded.model.head(texture.name, loaded.path)  # a texture without a head fails before any extraction
 
         def compute() -> dict[str, np.ndarray]:
             return {"embeddings": embed_paths(texture, paths, loaded.model, loaded.path, blur_sigma=blur_sigma)}

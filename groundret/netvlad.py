@@ -173,6 +173,12 @@ class NetVladModel:
                                    f"{', '.join(sorted(self.heads))}); train one with groundret train --backbone sift_netvlad")
         return self.heads[texture]
 
+    def eval(self) -> "NetVladModel":
+        """Every head in inference mode (as ``torch.nn.Module.eval``)."""
+        for head in self.heads.values():
+            head.eval()
+        return self
+
     def state_dict(self) -> dict:
         return {f"{name}/{key}": value for name, head in self.heads.items() for key, value in head.state_dict().items()}
 
@@ -185,11 +191,10 @@ class NetVladModel:
             for name in names:
                 head = NetVladHead(conf.clusters, conf.alpha, conf.variants)
                 head.load_state_dict({k.split("/", 1)[1]: v for k, v in state.items() if k.split("/", 1)[0] == name})
-                head.eval()
                 heads[name] = head
         except (KeyError, TypeError, RuntimeError, IndexError) as exc:
             raise InputError(path, f"NetVLAD checkpoint does not fit its configuration ({type(exc).__name__})") from None
-        return cls(heads, conf)
+        return cls(heads, conf).eval()
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -305,12 +310,11 @@ def kmeans_centroids(x: np.ndarray, mask: np.ndarray, k: int, iters: int, seed: 
     return np.ascontiguousarray(km.centroids, np.float32)
 
 
-def _recall0(head: Any, xq: np.ndarray, mq: np.ndarray, xr: np.ndarray, mr: np.ndarray, overlap: Any, k: int) -> dict:
+def _recall0(queries: np.ndarray, refs: np.ndarray, overlap: Any, k: int) -> dict:
+    """R_0@k, R_20@k and failures of (Q, D) query against (R, D) reference embeddings (exact search)."""
     from .index import build_index
     from .train import recall_at_k
 
-    refs = embed_descriptors(head, xr, mr)
-    queries = embed_descriptors(head, xq, mq)
     _, idx = build_index("brute", refs).search(queries, min(k, len(refs)))
     rec, fail = recall_at_k(idx, overlap)
     return {"R0": rec[0], "R20": rec[20], "failures": fail, "queries": int(len(queries)), "k": int(idx.shape[1])}
@@ -411,37 +415,33 @@ def _score(idx: np.ndarray, overlap: Any) -> tuple[int, float]:
     return fail, float(np.nan_to_num(rec[0]))
 
 
-def reference_variants(head: Any, texture: Texture, conf: NetVladConf, sharp: np.ndarray | None = None) -> list[np.ndarray]:
-    """Embeddings (R, D) of the references: sharp (``sharp`` if given), then one per blur sigma."""
-    out = [sharp if sharp is not None else embed_descriptors(head, *image_descriptors(texture, texture.database.paths, conf))]
+def reference_variants(head: Any, texture: Texture, conf: NetVladConf, sharp: np.ndarray) -> list[np.ndarray]:
+    """Embeddings (R, D) of the references: ``sharp`` (already embedded), then one per blur sigma."""
+    out = [sharp]
     for sigma in conf.reference_blur:
         out.append(embed_descriptors(head, *image_descriptors(texture, texture.database.paths, conf, sigma)))
     return out
 
 
-def fit_variant_penalties(head: Any, td: TrainingData, texture: Texture, conf: NetVladConf, k: int) -> tuple[np.ndarray, dict]:
-    """Penalties (V,) of the reference variants, fitted on the training images.
+def fit_variant_penalties(variants: list[np.ndarray], queries: np.ndarray, overlap: Any, k: int) -> tuple[np.ndarray, dict]:
+    """Penalties (V,) of the reference variants (R, D) each, fitted on (Q, D) training queries
+    with their overlaps (Q, R) CSR.
 
     The blur variants are added one at a time (those not yet added are left out), each by a
     grid search of its penalty relative to the sharp one in ``[-0.5, 0.5] x`` the median
     squared distance (41 steps); the best has the fewest retrieval failures at k, then the
     highest R_0@k, then the smallest |penalty|. Shifted so that the smallest is 0. Without
-    blur variants or training images: zeros.
+    blur variants or training queries: zeros.
     """
-    from scipy import sparse
-
-    penalty = np.zeros(conf.variants)
-    n = td.training_images
-    if conf.variants == 1 or n == 0:
+    penalty = np.zeros(len(variants))
+    if len(variants) == 1 or len(queries) == 0:
         return penalty.astype(np.float32), {"penalties": penalty.tolist()}
-    queries = embed_descriptors(head, td.xq[:n], td.mq[:n])
-    sq = [squared_distances(queries, v) for v in reference_variants(head, texture, conf, embed_descriptors(head, td.xr, td.mr))]
-    overlap = sparse.csr_matrix(td.overlap[:n])
-    k = min(k, len(td.xr))
+    sq = [squared_distances(queries, v) for v in variants]
+    k = min(k, len(variants[0]))
     penalty[1:] = np.inf  # variants not added yet
     start = _score(rank_with_penalties(sq, penalty, k), overlap)
     grid = np.linspace(-0.5, 0.5, 41) * float(np.median(sq[0]))
-    for v in range(1, conf.variants):
+    for v in range(1, len(variants)):
         best = None
         for c in grid:
             trial = penalty.copy()
@@ -453,7 +453,7 @@ def fit_variant_penalties(head: Any, td: TrainingData, texture: Texture, conf: N
         penalty[v] = best[1]
     penalty -= penalty.min()
     fail, r0 = _score(rank_with_penalties(sq, penalty, k), overlap)
-    return penalty.astype(np.float32), {"penalties": penalty.tolist(), "training_images": int(n), "k": int(k),
+    return penalty.astype(np.float32), {"penalties": penalty.tolist(), "training_images": int(len(queries)), "k": int(k),
                                         "sharp_only": {"failures": start[0], "R0": start[1]},
                                         "with_variants": {"failures": fail, "R0": r0}}
 
@@ -461,6 +461,7 @@ def fit_variant_penalties(head: Any, td: TrainingData, texture: Texture, conf: N
 def train_texture(texture: Texture, conf: NetVladConf, deadline: float | None = None, log=print) -> tuple[Any, dict]:
     """Initialise (``initial_head``) and train one texture's head. Returns (head, history)."""
     import torch
+    from scipy import sparse
 
     from .losses import cross_overlap_loss
     from .train import val_k
@@ -470,7 +471,8 @@ def train_texture(texture: Texture, conf: NetVladConf, deadline: float | None = 
     history: dict = {"texture": texture.name, "training_images": td.training_images, "references": len(td.xr), "loss": []}
     k = val_k(None, len(td.xr))
     if len(td.xv):
-        history["val_start"] = _recall0(head, td.xv, td.mv, td.xr, td.mr, td.val_overlap, k)
+        history["val_start"] = _recall0(embed_descriptors(head, td.xv, td.mv), embed_descriptors(head, td.xr, td.mr),
+                                        td.val_overlap, k)
     opt = torch.optim.Adam([{"params": [head.centroids, head.projection], "lr": conf.lr},
                             {"params": [head.log_alpha, head.log_scale], "lr": 10 * conf.lr}])
     rng = np.random.default_rng([conf.seed, 17])
@@ -491,13 +493,17 @@ def train_texture(texture: Texture, conf: NetVladConf, deadline: float | None = 
             break
     history["steps"] = step
     head.eval()
-    penalty, history["variant_fit"] = fit_variant_penalties(head, td, texture, conf, k)
+    # every reference variant embedded once, for the fit and the validation
+    variants = reference_variants(head, texture, conf, embed_descriptors(head, td.xr, td.mr))
+    n = td.training_images
+    penalty, history["variant_fit"] = fit_variant_penalties(
+        variants, embed_descriptors(head, td.xq[:n], td.mq[:n]), sparse.csr_matrix(td.overlap[:n]), k)
     with torch.no_grad():
         head.variant_penalty.copy_(torch.from_numpy(penalty))
     if len(td.xv):
-        history["val_end"] = _recall0(head, td.xv, td.mv, td.xr, td.mr, td.val_overlap, k)
         queries = embed_descriptors(head, td.xv, td.mv)
-        sq = [squared_distances(queries, v) for v in reference_variants(head, texture, conf)]
+        history["val_end"] = _recall0(queries, variants[0], td.val_overlap, k)
+        sq = [squared_distances(queries, v) for v in variants]
         fail, r0 = _score(rank_with_penalties(sq, penalty, min(k, len(td.xr))), td.val_overlap)
         history["val_variants"] = {"R0": r0, "failures": fail, "queries": int(len(queries))}
         s, e, f = history["val_start"], history["val_end"], history["val_variants"]

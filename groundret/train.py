@@ -808,7 +808,8 @@ def run(args: argparse.Namespace) -> int:
     from .models import parse_size
     from .netvlad import LOCAL_MODELS
 
-    for name in ("steps", "batch_size", "clusters", "descriptors", "threads"):
+    for name in ("steps", "batch_size", "group_size", "val_every", "checkpoint_every", "threads", "val_k", "clusters",
+                 "descriptors"):
         value = getattr(args, name)
         if value is not None and value <= 0:
             raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
@@ -831,12 +832,6 @@ def run(args: argparse.Namespace) -> int:
             "curve": args.curve, "card": args.card}
     if args.weights is not None and not args.weights.is_file():
         raise InputError(args.weights, "weights file not found (weights are only read from a local file; nothing is downloaded)")
-    for name in ("steps", "batch_size", "group_size", "val_every", "checkpoint_every", "threads", "val_k"):
-        value = getattr(args, name)
-        if value is not None and value <= 0:
-            raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
-    if args.minutes is not None and not args.minutes > 0:
-        raise InputError(None, f"--minutes must be positive, got {args.minutes}")
     main(conf, args.data, args.out, resume=args.resume)
     print(args.out)
     return 0
