@@ -1,0 +1,126 @@
+"""The golden pipeline: every stage on ``tiny`` through the command line, outputs normalised.
+
+``run_pipeline(work)`` runs synth, retrieve with every method (and each shipped DML
+model), evaluate, localize (all references and top-k) and ``groundviz log``, then returns
+``{relative path: content}`` for every output: text files as they are, JSON with its timing
+fields dropped, TSV with its timing columns dropped, images as SHA-256 digests, and the
+.rrd file as its sorted entity-path list.
+
+The expectation lives in ``tests/golden/tiny.json``. When a change means to change outputs,
+regenerate it with::
+
+    .venv/bin/python tests/golden.py --update
+
+and review the diff of ``tests/golden/tiny.json`` in that commit.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+EXPECTED = Path(__file__).parent / "golden" / "tiny.json"
+ROOT = Path(__file__).resolve().parents[1]
+K = 5
+# Keys and TSV columns that hold wall-clock measurements (never reproducible).
+TIMING = re.compile(r"(^|_)(time|times|seconds|ms|elapsed|duration)(_|$)|time_ms|_ms_|^ms_|seconds|wall")
+IMAGE_SUFFIXES = {".png", ".pgm", ".jpg", ".jpeg", ".tif", ".tiff"}
+
+# (name, method, extra arguments) of every retrieval the golden run makes.
+RETRIEVALS = (
+    ("dml", "dml", []),
+    ("dml_smallcnn", "dml", ["--model", str(ROOT / "assets" / "models" / "dml_smallcnn_demo.pt")]),
+    ("bow", "bow", []),
+    ("cnn", "cnn", ["--cnn-backbone", "smallcnn"]),
+    ("random", "random", ["--seed", "3"]),
+)
+
+
+def _cli(prog: str, *args: str, env: dict[str, str]) -> None:
+    module = {"groundret": "groundret.cli", "groundviz": "groundviz.cli"}[prog]
+    code = f"import sys; from {module} import main; sys.argv[0] = {prog!r}; main()"
+    proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=env, timeout=900)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{prog} {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
+
+
+def _drop_timing(value):
+    if isinstance(value, dict):
+        return {k: _drop_timing(v) for k, v in value.items() if not TIMING.search(str(k))}
+    if isinstance(value, list):
+        return [_drop_timing(v) for v in value]
+    return value
+
+
+def _normalise(path: Path, work: Path):
+    rel = path.relative_to(work).as_posix()
+    suffix = path.suffix.lower()
+    if suffix in IMAGE_SUFFIXES:
+        return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+    if suffix == ".rrd":
+        from rerun.chunk import RrdReader
+
+        return sorted({str(chunk.entity_path) for chunk in RrdReader(path).stream()})
+    text = path.read_text(encoding="utf-8")
+    text = text.replace(str(work), "<work>").replace(str(ROOT), "<root>")
+    if suffix == ".json":
+        return _drop_timing(json.loads(text))
+    if suffix == ".tsv":
+        rows = [line.split("\t") for line in text.splitlines()]
+        keep = [i for i, name in enumerate(rows[0]) if not TIMING.search(name)] if rows else []
+        return ["\t".join(row[i] for i in keep if i < len(row)) for row in rows]
+    del rel
+    return text.splitlines()
+
+
+def run_pipeline(work: Path) -> dict:
+    """Run every stage on ``tiny`` under ``work``; return the normalised outputs."""
+    work = Path(work)
+    env = {**os.environ, "GROUNDRET_CACHE": str(work / "cache"), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "2")}
+    data, out = work / "data", work / "out"
+    _cli("groundret", "synth", str(data), "--preset", "tiny", "--seed", "0", env=env)
+    for name, method, extra in RETRIEVALS:
+        tsv = out / "retrievals" / f"{name}.tsv"
+        _cli("groundret", "retrieve", str(data), "--method", method, "--k", str(K), *extra, "--out", str(tsv), env=env)
+        _cli("groundret", "evaluate", str(data), str(tsv), "--no-plots", "--out", str(out / "evaluation" / name), env=env)
+    _cli("groundret", "localize", str(data), "--all", "--out", str(out / "localization" / "all"), env=env)
+    for name in ("dml", "bow"):
+        _cli("groundret", "localize", str(data), "--retrievals", str(out / "retrievals" / f"{name}.tsv"), "--k", str(K),
+             "--out", str(out / "localization" / name), env=env)
+    _cli("groundviz", "log", str(data), "--retrievals", str(out / "retrievals" / "dml.tsv"),
+         "--retrievals", str(out / "retrievals" / "bow.tsv"), "--localization", str(out / "localization" / "dml"),
+         "--localization", str(out / "localization" / "bow"), "--out", str(out / "recording.rrd"), env=env)
+    files = sorted(p for root in (data, out) for p in root.rglob("*") if p.is_file())
+    return {p.relative_to(work).as_posix(): _normalise(p, work) for p in files}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--update", action="store_true", help=f"rewrite {EXPECTED.relative_to(ROOT)}")
+    parser.add_argument("--work", type=Path, default=None, help="work folder (default: a temporary one)")
+    args = parser.parse_args(argv)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        got = run_pipeline(args.work or Path(tmp))
+    text = json.dumps(got, indent=1, sort_keys=True) + "\n"
+    if args.update:
+        EXPECTED.parent.mkdir(exist_ok=True)
+        tmp_path = EXPECTED.with_suffix(".json.tmp")
+        tmp_path.write_text(text, encoding="utf-8")
+        os.replace(tmp_path, EXPECTED)
+        print(f"wrote {EXPECTED} ({len(got)} files)")
+        return 0
+    expected = json.loads(EXPECTED.read_text(encoding="utf-8"))
+    differ = sorted(k for k in set(got) | set(expected) if got.get(k) != expected.get(k))
+    print("\n".join(differ) if differ else "golden outputs match")
+    return 1 if differ else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
