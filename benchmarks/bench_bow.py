@@ -32,7 +32,7 @@ def _interleaved(fns: dict, items: list) -> dict[str, np.ndarray]:
 
 def random_bow_index(n_refs: int, words: int = 10_000, per_image: int = 300, seed: int = 0):
     """A BowIndex over random L2-normalised sparse histograms (no vocabulary: scoring only)."""
-    from groundret.bow import BowConf, BowIndex
+    from groundret.retrieval.bow import BowConf, BowIndex
 
     rng = np.random.default_rng(seed)
 
@@ -49,9 +49,9 @@ def random_bow_index(n_refs: int, words: int = 10_000, per_image: int = 300, see
 
 
 def run(quick: bool = False, full: bool = False) -> list[Row]:
-    from groundret import bow
-    from groundret.dataset import load_dataset
-    from groundret.features import Extractor
+    from groundret.retrieval import bow
+    from groundret.data.dataset import load_dataset
+    from groundret.models.local_features import Extractor
 
     rows: list[Row] = []
     data = bench_dataset("demo", "concrete")

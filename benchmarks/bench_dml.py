@@ -23,7 +23,7 @@ K = 11
 
 
 def _recall(overlap, idx: np.ndarray) -> float:
-    from groundret.metrics import score_texture
+    from groundret.evaluation.metrics import score_texture
 
     return float(score_texture(overlap, idx, K)["recall"]["0"])
 
@@ -31,13 +31,13 @@ def _recall(overlap, idx: np.ndarray) -> float:
 def run(quick: bool = False) -> list[Row]:
     import torch
 
-    from groundret.dataset import load_dataset
-    from groundret import netvlad
-    from groundret.embed import LoadedModel, embed_texture, load_model
-    from groundret.index import build_index
-    from groundret.methods.dml import default_model
-    from groundret.models import build_model
-    from groundret.overlap import overlap_matrix
+    from groundret.data.dataset import load_dataset
+    from groundret.models import netvlad
+    from groundret.retrieval.embed import LoadedModel, embed_texture, load_model
+    from groundret.retrieval.index import build_index
+    from groundret.retrieval.methods.dml import default_model
+    from groundret.models.backbones import build_model
+    from groundret.geometry.overlap import overlap_matrix
 
     def weights_digest(state: dict) -> str:
         # The embedding cache is keyed by the weights themselves.

@@ -1,13 +1,13 @@
 """Embedding throughput against the bare model forward; training pairs/s against bare forward + backward.
 
-Uses ``groundret.embed.throughput_report`` (the DML engineer's hook): the same batch, the
+Uses ``groundret.retrieval.embed.throughput_report`` (the DML engineer's hook): the same batch, the
 same model, measured side by side (best of N). "Bare" runs the model on a ready float
 tensor; the pipeline starts from the uint8 image store (conversion, and for training the
 pair gathering, augmentation and overlap recomputation, included).
 """
 from __future__ import annotations
 
-from groundret.embed import throughput_report
+from groundret.retrieval.embed import throughput_report
 
 from .common import Row
 

@@ -1,7 +1,7 @@
 """Localization time per stage: matching against all references vs against the top-k retrieved.
 
 On the demo preset's concrete texture (~220 references at 320x240, SIFT 1000): the
-``localize`` stage run as users run it (``groundret.localize.main``), once with ``--all``
+``localize`` stage run as users run it (``groundret.localization.localize.main``), once with ``--all``
 and once with oracle retrievals (the k references of largest true overlap, so the time is
 that of a retrieval that works), k = 10 and 50. Times are the stage's own per-query means
 from localization.json (features, matching, voting, ransac, total).
@@ -27,8 +27,8 @@ PAPER_SCALE_QUERIES = 20
 
 def oracle_retrievals(tex, sequence: str, k: int, path: Path) -> Path:
     """RETRIEVALS.tsv with each query's k references of largest overlap (ties by index)."""
-    from groundret.overlap import overlap_matrix
-    from groundret.retrievals import Retrievals, write_retrievals
+    from groundret.geometry.overlap import overlap_matrix
+    from groundret.formats import Retrievals, write_retrievals
 
     seq = tex.sequences[sequence]
     m = overlap_matrix(seq.poses, tex.database.poses, tex.image_size).toarray()
@@ -44,8 +44,8 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
     memory (this process: reference features, faiss's flat index and the matching)."""
     import time
 
-    from groundret import localize
-    from groundret.dataset import load_dataset
+    from groundret.localization import localize
+    from groundret.data.dataset import load_dataset
 
     data = bench_dataset("microgps", "carpet")
     tex = load_dataset(data).textures["carpet"]
@@ -68,8 +68,8 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
 
 
 def run(quick: bool = False, full: bool = False) -> list[Row]:
-    from groundret import localize
-    from groundret.dataset import load_dataset
+    from groundret.localization import localize
+    from groundret.data.dataset import load_dataset
 
     data = bench_dataset("demo", "concrete")
     tex = load_dataset(data).textures["concrete"]

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from groundret.overlap import footprints, overlap_matrix, pair_overlap
+from groundret.geometry.overlap import footprints, overlap_matrix, pair_overlap
 
 from .common import Row, best_time, microgps_layout
 

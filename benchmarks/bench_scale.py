@@ -29,7 +29,7 @@ FULL_AREA_M2 = 1000.0
 
 
 def step_generate(data: Path, area: float) -> dict:
-    from groundret.synth import generate
+    from groundret.data.synth import generate
 
     generate(data, preset="warehouse", area_m2=area, progress=False)
     return {}
@@ -40,9 +40,9 @@ def step_embed(data: Path) -> dict:
     import cv2
     import torch
 
-    from groundret.dataset import load_dataset
-    from groundret.embed import embed_pixels
-    from groundret.models import build_model, get_spec
+    from groundret.data.dataset import load_dataset
+    from groundret.retrieval.embed import embed_pixels
+    from groundret.models.backbones import build_model, get_spec
 
     torch.manual_seed(0)
     model = build_model("smallcnn").eval()
@@ -64,7 +64,7 @@ def step_embed(data: Path) -> dict:
 
 def step_index(data: Path) -> dict:
     """A sharded exact index over the memory-mapped embeddings; top-100 of every test query."""
-    from groundret.index import build_index, build_sharded, recall_against
+    from groundret.retrieval.index import build_index, build_sharded, recall_against
 
     refs = np.load(data.parent / "refs.npy", mmap_mode="r")
     queries = np.load(data.parent / "queries.npy")

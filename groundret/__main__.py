@@ -1,3 +1,3 @@
-from .cli import main
+from groundret.cli import main
 
 main()

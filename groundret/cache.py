@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .io import atomic_save_npz
+from groundret.io import atomic_save_npz
 
 
 def cache_root() -> Path:

@@ -10,18 +10,18 @@ import importlib
 import sys
 from typing import Callable, Sequence
 
-from .errors import InputError
+from groundret.errors import InputError
 
 # verb -> (module, one-line help)
 VERBS: dict[str, tuple[str, str]] = {
-    "synth": ("groundret.synth.cli", "generate a procedural ground-texture dataset (SPEC layout)"),
-    "pairs": ("groundret.pairs", "count and write the balanced training pairs of a dataset"),
-    "train": ("groundret.train", "train the deep metric learning model (overlap loss)"),
-    "retrieve": ("groundret.retrieve", "retrieve the top-k references of each query -> RETRIEVALS.tsv"),
-    "evaluate": ("groundret.evaluate", "score RETRIEVALS.tsv files: R_x@k, failures, plots"),
-    "sweep-bow": ("groundret.bow_sweep", "sweep Bag-of-Words feature type and keypoint count per texture"),
-    "localize": ("groundret.localize", "initial localization by feature matching against candidates"),
-    "benchmark": ("groundret.benchmark", "every method, retrieval and localization, one report"),
+    "synth": ("groundret.data.synth.cli", "generate a procedural ground-texture dataset (SPEC layout)"),
+    "pairs": ("groundret.data.pairs", "count and write the balanced training pairs of a dataset"),
+    "train": ("groundret.training.train", "train the deep metric learning model (overlap loss)"),
+    "retrieve": ("groundret.retrieval.retrieve", "retrieve the top-k references of each query -> RETRIEVALS.tsv"),
+    "evaluate": ("groundret.evaluation.evaluate", "score RETRIEVALS.tsv files: R_x@k, failures, plots"),
+    "sweep-bow": ("groundret.retrieval.bow_sweep", "sweep Bag-of-Words feature type and keypoint count per texture"),
+    "localize": ("groundret.localization.localize", "initial localization by feature matching against candidates"),
+    "benchmark": ("groundret.evaluation.benchmark", "every method, retrieval and localization, one report"),
 }
 
 
@@ -42,7 +42,7 @@ def run_verbs(prog: str, verbs: dict[str, tuple[str, str]], description: str, ar
         top.print_help()
         return 0 if argv else 2
     if argv[0] == "--version":
-        from . import __version__
+        from groundret import __version__
 
         print(f"{prog} {__version__}")
         return 0

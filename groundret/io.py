@@ -10,7 +10,7 @@ from typing import IO, Any, Iterator
 
 import numpy as np
 
-from .errors import InputError
+from groundret.errors import InputError
 
 
 def _prepare_parent(path: Path) -> None:

@@ -1,3 +1,3 @@
-from .cli import main
+from groundviz.cli import main
 
 main()

@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from groundret.errors import InputError
-from groundret.overlap import footprints, pair_overlap
+from groundret.geometry.overlap import footprints, pair_overlap
 
-from .data import ViewData, load_view_data, order_queries, region_in_image, split_paths
-from .mosaic import MosaicConf, build_coverage, build_mosaic
+from groundviz.data import ViewData, load_view_data, order_queries, region_in_image, split_paths
+from groundviz.mosaic import MosaicConf, build_coverage, build_mosaic
 
 MODES = ("retrieval", "overlap debug", "coverage")
 SORTS = {"file order": "file", "recall (worst first)": "recall", "localization error (worst first)": "error"}
@@ -99,7 +99,7 @@ def display_levels(gray: np.ndarray) -> np.ndarray:
 
 
 def overlap_rgb(o: float) -> tuple[int, int, int]:
-    from .recording import overlap_colors
+    from groundviz.recording import overlap_colors
 
     return tuple(int(v) for v in overlap_colors(np.array([o]))[0])
 
@@ -373,7 +373,7 @@ class Viewer:
         self.last_update_ms = 1000 * (time.perf_counter() - t0)
 
     def _render_inner(self) -> None:
-        from .recording import ESTIMATE_COLOR, MISSED_COLOR, QUERY_COLOR, overlap_colors
+        from groundviz.recording import ESTIMATE_COLOR, MISSED_COLOR, QUERY_COLOR, overlap_colors
 
         tv = self.view.texture(self.texture)
         scene, size = self.server.scene, tv.texture.image_size
@@ -450,7 +450,7 @@ class Viewer:
         if qv.true_pose is None:
             self.h_debug_info.content = f"reference {ref}: {tv.texture.database.paths[ref]} (the query has no true pose)"
             return
-        from groundret.overlap import intersection_polygon
+        from groundret.geometry.overlap import intersection_polygon
 
         poly = intersection_polygon(qv.true_pose, rpose, size)
         o = float(pair_overlap(footprints(qv.true_pose, size), footprints(rpose, size))[0])

@@ -106,8 +106,8 @@ def screenshots(viewer, out: Path, texture_map: str, texture_failure: str, settl
 
 
 def main(argv=None) -> int:
-    from .app import serve
-    from .data import split_paths
+    from groundviz.app import serve
+    from groundviz.data import split_paths
 
     parser = argparse.ArgumentParser(prog="python -m groundviz.browser", description=__doc__.splitlines()[0])
     parser.add_argument("data", type=Path)

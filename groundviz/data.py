@@ -1,7 +1,7 @@
 """Loading what the core wrote: the dataset, RETRIEVALS.tsv files and localization folders.
 
 groundviz computes nothing the core computes; the one exception is the overlap truth
-(``groundret.overlap``), needed to shade candidates and to mark the missed references.
+(``groundret.geometry.overlap``), needed to shade candidates and to mark the missed references.
 Per-query display figures (a query's own recall, whether it is a failure) follow the
 SPEC section 2 definitions applied to one query.
 """
@@ -15,10 +15,10 @@ from typing import Iterable, Sequence as Seq
 
 import numpy as np
 
-from groundret.dataset import Dataset, Texture, load_dataset
+from groundret.data.dataset import Dataset, Texture, load_dataset
 from groundret.errors import InputError
-from groundret.overlap import centres, footprints, overlap_matrix
-from groundret.retrievals import Retrievals, check_against_dataset, read_retrievals
+from groundret.geometry.overlap import centres, footprints, overlap_matrix
+from groundret.formats import Retrievals, check_against_dataset, read_retrievals
 
 POSES_HEADER = ("texture", "sequence", "query", "success", "x_px", "y_px", "theta_deg",
                 "translation_error_mm", "rotation_error_deg")
@@ -332,7 +332,7 @@ def load_view_data(data: str | Path, retrievals: Seq[str | Path], localization: 
 def region_in_image(image_pose: np.ndarray, other_pose: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(V, 2) pixel coordinates, in the image of ``image_pose``, of the region it shares with
     ``other_pose`` (the map-frame intersection polygon mapped back by the inverse pose)."""
-    from groundret.overlap import intersection_polygon
+    from groundret.geometry.overlap import intersection_polygon
 
     poly = intersection_polygon(image_pose, other_pose, size)
     if len(poly) == 0:

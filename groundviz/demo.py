@@ -2,10 +2,10 @@
 
 Stages, each reused when its inputs are unchanged (keys recorded in ``DIR/stages.json``):
 
-1. ``data``: the synthetic demo dataset, ``groundret.synth.generate(DIR/data, preset='demo')``;
+1. ``data``: the synthetic demo dataset, ``groundret.data.synth.generate(DIR/data, preset='demo')``;
 2. ``retrieve-M`` for M in the methods (default DML with the shipped model, and BoW):
-   ``DIR/retrievals/M.tsv`` via ``groundret.retrieve.main``;
-3. ``localize-M``: ``DIR/localization/M/`` via ``groundret.localize.main`` (DML by default);
+   ``DIR/retrievals/M.tsv`` via ``groundret.retrieval.retrieve.main``;
+3. ``localize-M``: ``DIR/localization/M/`` via ``groundret.localization.localize.main`` (DML by default);
 4. ``record``: ``DIR/demo.rrd`` via ``groundviz.recording.main``;
 5. unless ``--no-serve``: the web viewer on 127.0.0.1 with the URL printed.
 
@@ -72,7 +72,7 @@ class Stages:
 
 def _method_args(method: str, data: Path, out: Path, extra: list[str]) -> argparse.Namespace:
     """The method's options at their defaults, exactly as ``groundret retrieve`` would parse them."""
-    from groundret import retrieve
+    from groundret.retrieval import retrieve
 
     parser = argparse.ArgumentParser()
     retrieve.add_arguments(parser)
@@ -84,7 +84,7 @@ def available_methods(methods: list[str]) -> list[str]:
     out = []
     for m in methods:
         if m == "dml":
-            from groundret.methods.dml import default_model
+            from groundret.retrieval.methods.dml import default_model
 
             if not default_model().is_file():
                 _say(f"warning: the shipped DML model {default_model()} is missing; DML skipped")
@@ -99,7 +99,7 @@ def main(conf: dict, out: Path) -> dict:
     conf keys: see DEFAULTS.
     """
     from groundret import __version__
-    from groundret.dataset import load_dataset
+    from groundret.data.dataset import load_dataset
 
     conf = {**DEFAULTS, **{k: v for k, v in conf.items() if v is not None}}
     if conf["textures"] == "all":
@@ -114,7 +114,7 @@ def main(conf: dict, out: Path) -> dict:
         raise InputError(data, "exists and was not made by groundviz demo; choose another --out")
 
     def make_data() -> None:
-        from groundret.synth import generate
+        from groundret.data.synth import generate
 
         if data.exists():
             shutil.rmtree(data)  # ours (stages.json says so) and out of date
@@ -133,13 +133,13 @@ def main(conf: dict, out: Path) -> dict:
         args = _method_args(m, data, path, [])
         model = None
         if m == "dml":
-            from groundret.methods.dml import default_model
+            from groundret.retrieval.methods.dml import default_model
 
             model = file_digest(default_model())
         key = make_key(stage="retrieve", method=m, k=conf["k"], data=prints, model=model)
 
         def make(m=m, path=path, args=args) -> None:
-            from groundret import retrieve
+            from groundret.retrieval import retrieve
 
             retrieve.main({"method": m, "k": conf["k"], "textures": None, "sequence": None, "args": args}, data, path)
 
@@ -156,7 +156,7 @@ def main(conf: dict, out: Path) -> dict:
         key = make_key(stage="localize", retrievals=file_digest(retrievals[m]), k=conf["localize_k"], data=prints)
 
         def make(m=m, folder=folder) -> None:
-            from groundret import localize
+            from groundret.localization import localize
 
             localize.main({"mode": "retrievals", "k": conf["localize_k"]}, data, folder, retrievals[m])
 
@@ -168,7 +168,7 @@ def main(conf: dict, out: Path) -> dict:
     files = [retrievals[m] for m in order]
     locs = [localizations[m] for m in order if m in localizations]
     rrd = out / "demo.rrd"
-    from . import recording
+    from groundviz import recording
 
     rec_key = make_key(stage="record", files=[file_digest(p) for p in files], locs=[file_digest(p / "poses.tsv") for p in locs],
                        data=prints, conf=recording.DEFAULTS)
@@ -191,7 +191,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from groundret.dataset import parse_name_list
+    from groundret.data.dataset import parse_name_list
 
     textures = parse_name_list(args.textures)
     conf = {"textures": "all" if textures == ["all"] else textures, "methods": parse_name_list(args.methods),
@@ -203,6 +203,6 @@ def run(args: argparse.Namespace) -> int:
     if args.no_serve:
         print(made["recording"])
         return 0
-    from .app import serve_until_interrupted
+    from groundviz.app import serve_until_interrupted
 
     serve_until_interrupted(made["data"], made["retrievals"], made["localization"], args.host, args.port)

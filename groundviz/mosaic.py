@@ -15,8 +15,8 @@ from typing import Iterator
 import numpy as np
 
 from groundret.cache import cached_arrays, make_key
-from groundret.dataset import Texture
-from groundret.overlap import footprints
+from groundret.data.dataset import Texture
+from groundret.geometry.overlap import footprints
 
 VERSION = 1  # bump when the drawing changes: part of the cache key
 

@@ -30,8 +30,8 @@ import numpy as np
 
 from groundret.errors import InputError
 
-from .data import QueryView, TextureView, ViewData, load_view_data, region_in_image, split_paths
-from .mosaic import Coverage, Mosaic, MosaicConf, build_coverage, build_mosaic
+from groundviz.data import QueryView, TextureView, ViewData, load_view_data, region_in_image, split_paths
+from groundviz.mosaic import Coverage, Mosaic, MosaicConf, build_coverage, build_mosaic
 
 DEFAULTS = {
     "candidate_images": 4,   # candidate thumbnails logged per query and method
@@ -140,7 +140,7 @@ def log_query(rec, tv: TextureView, index: int, conf: dict) -> None:
     pose = tv.query_pose(index)
     seq, rel = tv.queries[index]
     if pose is not None:
-        from groundret.overlap import footprints
+        from groundret.geometry.overlap import footprints
 
         rec.log(f"{tex}/map/query", rr.LineStrips2D(closed(footprints(pose, tv.texture.image_size)), colors=QUERY_COLOR,
                                                     radii=rr.Radius.ui_points(2.5), labels=[f"query {rel}"], draw_order=5.0))
@@ -165,7 +165,7 @@ def log_candidates(rec, tv: TextureView, method: str, qv: QueryView, conf: dict)
                                                       labels=[f"missed o={o:.2f}" for o in qv.missed_overlaps], draw_order=2.0),
             rr.AnyValues(overlap=qv.missed_overlaps))
     if qv.estimated_pose is not None:
-        from groundret.overlap import footprints
+        from groundret.geometry.overlap import footprints
 
         origin, vec = _arrow(qv.estimated_pose, size)
         rec.log(f"{tex}/map/{m}/estimate", rr.LineStrips2D(closed(footprints(qv.estimated_pose, size)), colors=ESTIMATE_COLOR,
@@ -279,7 +279,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from groundret.dataset import parse_name_list
+    from groundret.data.dataset import parse_name_list
 
     if args.candidate_images < 0:
         raise InputError(None, "--candidate-images must be >= 0")

@@ -30,7 +30,7 @@ def make_dataset(out: Path, textures=("concrete", "wood"), refs_side=(6, 4), que
     periodic floor (wrapped), for large maps."""
     import cv2
 
-    from groundret.dataset import write_image_list, write_pose_file
+    from groundret.data.dataset import write_image_list, write_pose_file
 
     rng = np.random.default_rng(seed)
     for name in textures:
@@ -70,9 +70,9 @@ def make_dataset(out: Path, textures=("concrete", "wood"), refs_side=(6, 4), que
 
 def write_oracle_retrievals(data: Path, out: Path, k: int = 5, method: str = "oracle", shuffle_seed: int | None = None) -> Path:
     """Top-k by true overlap (or a seeded shuffle of the map with ``shuffle_seed``)."""
-    from groundret.dataset import load_dataset
-    from groundret.overlap import overlap_matrix
-    from groundret.retrievals import Retrievals, write_retrievals
+    from groundret.data.dataset import load_dataset
+    from groundret.geometry.overlap import overlap_matrix
+    from groundret.formats import Retrievals, write_retrievals
 
     ds = load_dataset(data)
     res = Retrievals(method=method, meta={"k": k})
@@ -89,8 +89,8 @@ def write_oracle_retrievals(data: Path, out: Path, k: int = 5, method: str = "or
 
 def write_localization(data: Path, folder: Path) -> Path:
     """A localization folder (SPEC section 4): the true pose shifted a little; every 3rd query unlocalized."""
-    from groundret.dataset import load_dataset
-    from groundret.overlap import centres
+    from groundret.data.dataset import load_dataset
+    from groundret.geometry.overlap import centres
 
     ds = load_dataset(data)
     folder.mkdir(parents=True, exist_ok=True)

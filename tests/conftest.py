@@ -18,7 +18,7 @@ def _isolated_cache(tmp_path_factory, monkeypatch):
 @pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory) -> Path:
     """A `tiny` preset dataset with all six textures (read-only by convention: copy to modify)."""
-    from groundret.synth import generate
+    from groundret.data.synth import generate
 
     out = tmp_path_factory.mktemp("tiny") / "data"
     generate(out, preset="tiny", seed=0)

@@ -101,7 +101,7 @@ def test_k_larger_than_the_map_is_clipped_with_a_warning(run_cli, tiny_data, tmp
     out = tmp_path / "r.tsv"
     result = _retrieve(run_cli, tiny_data, out, "--k", "100000")
     assert result.code == 0 and "larger than the map" in result.stderr
-    from groundret.retrievals import read_retrievals
+    from groundret.formats import read_retrievals
 
     n_refs = len((tiny_data / TEX / "database.txt").read_text().split()) // 10
     assert all(len(r.references) <= n_refs for b in read_retrievals(out).blocks.values() for r in b.values())

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from groundret.benchmark import main as benchmark_main
+from groundret.evaluation.benchmark import main as benchmark_main
 
 
 def _conf(**kw):

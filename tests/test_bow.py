@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from groundret import bow
-from groundret.bow import BowConf, Vocabulary, tfidf, train_vocabulary
-from groundret.features import Extractor, FeatureConf, available_features
+from groundret.retrieval import bow
+from groundret.retrieval.bow import BowConf, Vocabulary, tfidf, train_vocabulary
+from groundret.models.local_features import Extractor, FeatureConf, available_features
 
 
 def _literal_descent(vocab: Vocabulary, x: np.ndarray) -> int:
@@ -89,7 +89,7 @@ def test_orb_cap_does_not_cut_before_response_selection():
 
 def test_all_six_features_or_a_clear_message():
     from groundret.errors import InputError
-    from groundret.features import check_feature
+    from groundret.models.local_features import check_feature
 
     for name in ("sift", "akaze", "orb", "brisk", "latch", "brief"):
         if name in available_features():
@@ -100,10 +100,10 @@ def test_all_six_features_or_a_clear_message():
 
 
 def _score(data, method_args, method):
-    from groundret.dataset import load_dataset
-    from groundret.metrics import score_texture
-    from groundret.methods import load_method
-    from groundret.overlap import overlap_matrix
+    from groundret.data.dataset import load_dataset
+    from groundret.evaluation.metrics import score_texture
+    from groundret.retrieval.methods import load_method
+    from groundret.geometry.overlap import overlap_matrix
 
     ds = load_dataset(data)
     m = load_method(method)
@@ -130,7 +130,7 @@ def test_bow_beats_random_on_tiny(tiny_data):
 
 def test_vocabulary_is_cached_by_everything_that_made_it(tiny_data):
     from groundret.cache import cache_root
-    from groundret.dataset import load_dataset
+    from groundret.data.dataset import load_dataset
 
     tex = load_dataset(tiny_data, ["wood"]).textures["wood"]
     folder = cache_root() / "bow-vocabulary"
@@ -149,7 +149,7 @@ def test_vocabulary_is_cached_by_everything_that_made_it(tiny_data):
 
 def test_tuned_file_errors(tmp_path):
     from groundret.errors import InputError
-    from groundret.methods.bow import read_tuned
+    from groundret.retrieval.methods.bow import read_tuned
 
     bad = tmp_path / "sweep.json"
     bad.write_text("{not json")

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from groundret.dataset import (
+from groundret.data.dataset import (
     load_dataset,
     load_texture,
     read_pose_file,
@@ -222,7 +222,7 @@ def test_images_load_lazily(tmp_path, monkeypatch):
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from groundret.dataset import parse_pose_numbers  # noqa: E402
+from groundret.data.dataset import parse_pose_numbers  # noqa: E402
 
 _numbers = st.floats(allow_nan=False, allow_infinity=False, width=64)
 

@@ -13,7 +13,7 @@ from groundret.errors import InputError
 @pytest.fixture(scope="module")
 def tiny_ckpts(tiny_data, tmp_path_factory) -> tuple[Path, Path]:
     """Two checkpoints of the tiny preset: after 2 and after 4 steps."""
-    from groundret.train import main
+    from groundret.training.train import main
 
     root = tmp_path_factory.mktemp("ckpt")
     conf = {"input_size": [32, 24], "batch_size": 8, "val_every": 100, "threads": 1, "textures": ["concrete", "wood"]}
@@ -26,8 +26,8 @@ def tiny_ckpts(tiny_data, tmp_path_factory) -> tuple[Path, Path]:
 
 def test_embed_texture_is_cached_and_never_stale(tiny_data, tiny_ckpts, tmp_path):
     from groundret.cache import cache_root
-    from groundret.dataset import load_dataset
-    from groundret.embed import embed_pixels, embed_texture, load_model, texture_images
+    from groundret.data.dataset import load_dataset
+    from groundret.retrieval.embed import embed_pixels, embed_texture, load_model, texture_images
 
     tex = load_dataset(tiny_data, ["concrete"])["concrete"]
     a, b = tiny_ckpts
@@ -57,7 +57,7 @@ def test_embed_texture_is_cached_and_never_stale(tiny_data, tiny_ckpts, tmp_path
 def test_bad_checkpoints_are_one_line_input_errors(tmp_path, tiny_ckpts):
     import torch
 
-    from groundret.embed import load_model
+    from groundret.retrieval.embed import load_model
 
     with pytest.raises(InputError, match="not found"):
         load_model(tmp_path / "nope.pt")
@@ -92,10 +92,10 @@ def test_retrieve_method_dml_writes_retrievals_and_indexes_agree(tiny_data, tiny
 
 
 def test_default_model_location_and_missing_default(monkeypatch, tiny_data, tmp_path, capsys):
-    import groundret.methods.dml as dml
+    import groundret.retrieval.methods.dml as dml
     from groundret.cli import VERBS, run_verbs
 
-    assert dml.default_model() == Path(dml.__file__).resolve().parents[2] / "assets" / "models" / "dml_netvlad_demo.pt"
+    assert dml.default_model() == Path(dml.__file__).resolve().parents[3] / "assets" / "models" / "dml_netvlad_demo.pt"
     monkeypatch.setattr(dml, "default_model", lambda: tmp_path / "absent.pt")
     out = tmp_path / "r.tsv"
     assert run_verbs("groundret", VERBS, "", ["retrieve", str(tiny_data), "--method", "dml", "--out", str(out)]) == 2
@@ -104,7 +104,7 @@ def test_default_model_location_and_missing_default(monkeypatch, tiny_data, tmp_
 
 
 def test_throughput_report_measures_both_paths():
-    from groundret.embed import throughput_report
+    from groundret.retrieval.embed import throughput_report
 
     rep = throughput_report(batch_size=8, input_size=(32, 24), repeats=1, threads=1)
     for key in ("forward_s", "embed_s", "forward_backward_s", "train_step_s"):

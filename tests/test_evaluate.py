@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundret.dataset import load_dataset
-from groundret.overlap import overlap_shapely
-from groundret.retrievals import Retrievals, write_retrievals
+from groundret.data.dataset import load_dataset
+from groundret.geometry.overlap import overlap_shapely
+from groundret.formats import Retrievals, write_retrievals
 
 SPEC_TEXTURE_KEYS = {"queries", "recall", "failures", "correct_below_40", "available_below_40",
                      "correct_at_least_40", "available_at_least_40"}
@@ -72,7 +72,7 @@ def _rows(tsv: Path) -> dict:
 def test_report_json_is_the_spec_shape_and_values(tiny_data, tmp_path):
     import argparse
 
-    from groundret import retrieve
+    from groundret.retrieval import retrieve
 
     tsv = tmp_path / "random.tsv"
     retrieve.main({"method": "random", "k": 4, "textures": None, "sequence": None,

@@ -38,7 +38,7 @@ def _column(batches: list, name: str) -> list:
 
 # ----------------------------------------------------------------------------- data
 def test_query_view_matches_literal_definitions(sample):
-    from groundret.overlap import overlap_shapely
+    from groundret.geometry.overlap import overlap_shapely
     from groundviz.data import load_view_data
 
     view = load_view_data(sample["data"], [sample["oracle"], sample["shuffled"]], [sample["loc"]])
@@ -59,7 +59,7 @@ def test_query_view_matches_literal_definitions(sample):
 
 
 def test_estimated_pose_from_poses_tsv(sample):
-    from groundret.overlap import centres
+    from groundret.geometry.overlap import centres
     from groundviz.data import load_view_data
 
     view = load_view_data(sample["data"], [sample["oracle"]], [sample["loc"]])
@@ -90,8 +90,8 @@ def test_order_queries_failures_and_worst_first():
 def test_region_in_image_is_the_shared_region(sample):
     from shapely.geometry import Polygon
 
-    from groundret.dataset import load_dataset
-    from groundret.overlap import footprints, pair_overlap
+    from groundret.data.dataset import load_dataset
+    from groundret.geometry.overlap import footprints, pair_overlap
     from groundviz.data import region_in_image
 
     tex = load_dataset(sample["data"])["concrete"]
@@ -115,8 +115,8 @@ def test_bad_poses_tsv_names_file_and_line(sample, tmp_path):
 
 # ----------------------------------------------------------------------------- mosaic
 def test_mosaic_places_images_at_their_poses_and_tiles(sample):
-    from groundret.dataset import load_dataset
-    from groundret.overlap import centres
+    from groundret.data.dataset import load_dataset
+    from groundret.geometry.overlap import centres
     from groundviz.mosaic import MosaicConf, build_mosaic
 
     tex = load_dataset(sample["data"])["wood"]
@@ -144,7 +144,7 @@ def test_mosaic_is_cached_by_content(sample, tmp_path):
     import shutil
 
     from groundret.cache import cache_root
-    from groundret.dataset import load_dataset
+    from groundret.data.dataset import load_dataset
     from groundviz.mosaic import MosaicConf, build_mosaic
 
     data = tmp_path / "data"
@@ -169,8 +169,8 @@ def test_coverage_counts_footprints_and_finds_gaps(sample, tmp_path):
 
     from shapely.geometry import Point, Polygon
 
-    from groundret.dataset import load_dataset, write_pose_file
-    from groundret.overlap import footprints
+    from groundret.data.dataset import load_dataset, write_pose_file
+    from groundret.geometry.overlap import footprints
     from groundviz.mosaic import MosaicConf, build_coverage
 
     tex = load_dataset(sample["data"])["concrete"]
@@ -200,8 +200,8 @@ def test_coverage_counts_footprints_and_finds_gaps(sample, tmp_path):
 
 # ----------------------------------------------------------------------------- recording
 def test_log_cli_writes_recording_read_back(sample):
-    from groundret.dataset import load_dataset
-    from groundret.overlap import overlap_shapely
+    from groundret.data.dataset import load_dataset
+    from groundret.geometry.overlap import overlap_shapely
     from groundviz.cli import VERBS
     from groundret.cli import run_verbs
 
@@ -230,7 +230,7 @@ def test_log_cli_writes_recording_read_back(sample):
     cand = _column(chunks["/wood/map/shuffled/candidates"], "LineStrips2D:strips")
     overlaps = _column(chunks["/wood/map/shuffled/candidates"], "overlap")
     assert len(cand) == len(seq) and all(len(c) == 5 for c in cand)
-    from groundret.retrievals import read_retrievals
+    from groundret.formats import read_retrievals
 
     ret = read_retrievals(sample["shuffled"])
     for i, q in enumerate(seq.paths):

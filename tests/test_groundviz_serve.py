@@ -104,7 +104,7 @@ def test_failures_filter_and_sorting(viewer):
 def test_click_selects_reference_and_overlap_debug(viewer):
     from types import SimpleNamespace
 
-    from groundret.overlap import footprints, pair_overlap
+    from groundret.geometry.overlap import footprints, pair_overlap
 
     tv = viewer.view.texture("concrete")
     target = 14

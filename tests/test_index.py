@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from groundret.index import EXACT_INDEXES, INDEXES, build_index, recall_against
+from groundret.retrieval.index import EXACT_INDEXES, INDEXES, build_index, recall_against
 
 
 def _literal(refs, queries, k):

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundret import geometry2d as g2
-from groundret import localize as loc
+from groundret.geometry import rigid as g2
+from groundret.localization import localize as loc
 from groundret.cli import main as cli_main
-from groundret.dataset import load_dataset, write_image_list, write_pose_file
+from groundret.data.dataset import load_dataset, write_image_list, write_pose_file
 from groundret.io import write_image
-from groundret.overlap import overlap_shapely
-from groundret.retrievals import Retrievals, read_retrievals, write_retrievals
+from groundret.geometry.overlap import overlap_shapely
+from groundret.formats import Retrievals, read_retrievals, write_retrievals
 
 W, H = 320, 240
 MM_PER_PX = 0.2
@@ -222,7 +222,7 @@ def test_keypoint_angle_convention_with_rotated_image(feature):
     image: keypoint angles change by -ANGLE_SIGN * theta."""
     import cv2
 
-    from groundret.features import Extractor, FeatureConf
+    from groundret.models.local_features import Extractor, FeatureConf
 
     world = ground(600, 600, seed=5)
     ext = Extractor(FeatureConf(name=feature, max_keypoints=500))

@@ -10,7 +10,7 @@ import pytest
 def test_overlap_loss_hand_computed():
     import torch
 
-    from groundret.losses import overlap_loss
+    from groundret.training.losses import overlap_loss
 
     eq = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
     er = torch.tensor([[3.0, 4.0], [1.0, 1.0], [0.6, 0.8]])
@@ -25,7 +25,7 @@ def test_overlap_loss_hand_computed():
 def test_overlap_loss_matches_literal_loop_and_gradients_are_finite():
     import torch
 
-    from groundret.losses import overlap_loss
+    from groundret.training.losses import overlap_loss
 
     rng = np.random.default_rng(0)
     eq = torch.tensor(rng.normal(size=(17, 5)), dtype=torch.float64, requires_grad=True)
@@ -47,7 +47,7 @@ def test_overlap_loss_matches_literal_loop_and_gradients_are_finite():
 def test_overlap_loss_shapes_and_empty_batch():
     import torch
 
-    from groundret.losses import overlap_loss
+    from groundret.training.losses import overlap_loss
 
     assert float(overlap_loss(torch.zeros(0, 4), torch.zeros(0, 4), torch.zeros(0))) == 0.0
     with pytest.raises(ValueError):
@@ -73,7 +73,7 @@ def _literal_allpairs(e, o, mask, positive_min=0.2):
 def test_allpairs_loss_matches_literal_loop():
     import torch
 
-    from groundret.losses import allpairs_overlap_loss
+    from groundret.training.losses import allpairs_overlap_loss
 
     rng = np.random.default_rng(3)
     b = 9
@@ -95,7 +95,7 @@ def test_allpairs_loss_matches_literal_loop():
 def test_allpairs_loss_one_group_and_empty():
     import torch
 
-    from groundret.losses import allpairs_overlap_loss
+    from groundret.training.losses import allpairs_overlap_loss
 
     e = torch.tensor([[0.0, 0.0], [3.0, 4.0], [0.0, 1.0]])
     o = torch.zeros(3, 3)
@@ -110,7 +110,7 @@ def test_allpairs_loss_one_group_and_empty():
 def test_cross_overlap_loss_matches_literal_loop():
     import torch
 
-    from groundret.losses import cross_overlap_loss
+    from groundret.training.losses import cross_overlap_loss
 
     rng = np.random.default_rng(3)
     eq = rng.normal(size=(4, 6))
@@ -133,7 +133,7 @@ def test_cross_overlap_loss_matches_literal_loop():
 def test_cross_overlap_loss_shapes_and_empty():
     import torch
 
-    from groundret.losses import cross_overlap_loss
+    from groundret.training.losses import cross_overlap_loss
 
     assert float(cross_overlap_loss(torch.zeros(0, 3), torch.zeros(2, 3), torch.zeros(0, 2))) == 0.0
     with pytest.raises(ValueError):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from groundret.metrics import THRESHOLDS, mean_scores, recall_curve, retrieved_overlaps, score_texture
+from groundret.evaluation.metrics import THRESHOLDS, mean_scores, recall_curve, retrieved_overlaps, score_texture
 
 
 def literal_scores(dense: np.ndarray, retrieved: list[list[int]], k: int) -> dict:

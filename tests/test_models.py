@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from groundret.errors import InputError
-from groundret.models import BACKBONES, build_model, default_input_size, parse_size
+from groundret.models.backbones import BACKBONES, build_model, default_input_size, parse_size
 
 
 @pytest.mark.parametrize("name", ["smallcnn", "smallcnn_wide", "smallcnn_wide_gem", "resnet18"])

@@ -39,7 +39,7 @@ def literal_netvlad(x, mask, centroids, projection, alpha, scale):
 def test_head_matches_literal_loop_and_ignores_padding():
     import torch
 
-    from groundret.netvlad import DESCRIPTOR_DIM, NetVladHead
+    from groundret.models.netvlad import DESCRIPTOR_DIM, NetVladHead
 
     rng = np.random.default_rng(0)
     head = NetVladHead(3, alpha=5.0).double()
@@ -63,8 +63,8 @@ def test_head_matches_literal_loop_and_ignores_padding():
 
 
 def test_root_sift_and_padded_descriptors():
-    from groundret.features import FeatureSet
-    from groundret.netvlad import padded_descriptors, root_sift
+    from groundret.models.local_features import FeatureSet
+    from groundret.models.netvlad import padded_descriptors, root_sift
 
     rng = np.random.default_rng(1)
     d = rng.integers(0, 200, (7, 128)).astype(np.float32)
@@ -80,7 +80,7 @@ def test_root_sift_and_padded_descriptors():
 
 @pytest.fixture(scope="module")
 def netvlad_ckpt(tiny_data, tmp_path_factory) -> tuple[Path, dict]:
-    from groundret import netvlad
+    from groundret.models import netvlad
 
     out = tmp_path_factory.mktemp("netvlad") / "nv.pt"
     card = out.with_suffix(".json")
@@ -94,9 +94,9 @@ def netvlad_ckpt(tiny_data, tmp_path_factory) -> tuple[Path, dict]:
 def test_training_lowers_the_overlap_loss_and_is_reproducible(tiny_data, netvlad_ckpt, tmp_path):
     import torch
 
-    from groundret import netvlad
-    from groundret.dataset import load_dataset
-    from groundret.embed import load_model, read_checkpoint
+    from groundret.models import netvlad
+    from groundret.data.dataset import load_dataset
+    from groundret.retrieval.embed import load_model, read_checkpoint
 
     path, card = netvlad_ckpt
     assert set(card["validation"]) == {"concrete", "wood"} and card["config"]["backbone"] == "sift_netvlad"
@@ -120,7 +120,7 @@ def test_training_lowers_the_overlap_loss_and_is_reproducible(tiny_data, netvlad
 
 
 def test_dml_method_with_a_netvlad_model_retrieves_overlapping_references(tiny_data, netvlad_ckpt, tmp_path, run_cli):
-    from groundret.evaluate import main as evaluate
+    from groundret.evaluation.evaluate import main as evaluate
 
     path, _ = netvlad_ckpt
     out = tmp_path / "nv.tsv"
@@ -157,8 +157,8 @@ def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_
 
 
 def test_augmented_search_equals_the_literal_min_over_variants():
-    from groundret.index import build_index
-    from groundret.netvlad import augmented_references, first_distinct, query_vectors, rank_with_penalties, squared_distances
+    from groundret.retrieval.index import build_index
+    from groundret.models.netvlad import augmented_references, first_distinct, query_vectors, rank_with_penalties, squared_distances
 
     rng = np.random.default_rng(4)
     variants = [rng.normal(size=(9, 5)).astype(np.float32) for _ in range(3)]
@@ -184,10 +184,10 @@ def test_augmented_search_equals_the_literal_min_over_variants():
 def test_variant_penalties_are_fitted_and_used_by_the_dml_method(tiny_data, netvlad_ckpt):
     import argparse
 
-    from groundret.dataset import load_dataset
-    from groundret.embed import embed_texture, load_model
-    from groundret.methods import dml
-    from groundret.netvlad import rank_with_penalties, squared_distances
+    from groundret.data.dataset import load_dataset
+    from groundret.retrieval.embed import embed_texture, load_model
+    from groundret.retrieval.methods import dml
+    from groundret.models.netvlad import rank_with_penalties, squared_distances
 
     path, card = netvlad_ckpt
     fit = card["validation"]["concrete"]["variant_fit"]

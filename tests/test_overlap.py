@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from groundret.overlap import (
+from groundret.geometry.overlap import (
     candidate_pairs,
     clip_convex,
     footprints,

@@ -5,9 +5,9 @@ from pathlib import Path
 
 import numpy as np
 
-from groundret.dataset import PoseList, Sequence, Texture
-from groundret.overlap import overlap_matrix
-from groundret.pairs import POSITIVE_MIN_OVERLAP, texture_pairs
+from groundret.data.dataset import PoseList, ImageSequence, Texture
+from groundret.geometry.overlap import overlap_matrix
+from groundret.data.pairs import POSITIVE_MIN_OVERLAP, texture_pairs
 
 SIZE = (100, 75)
 
@@ -21,8 +21,8 @@ def grid_texture(name: str = "t", n_train: int = 60, seed: int = 0) -> Texture:
         t = rng.uniform(-np.pi, np.pi)
         c, s = np.cos(t), np.sin(t)
         poses.append(np.array([[c, -s, rng.uniform(0, 800)], [s, c, rng.uniform(0, 600)], [0, 0, 1.0]]))
-    train = Sequence("train_a", tuple(f"train_a/{i}.png" for i in range(n_train)), np.stack(poses), is_test=False)
-    test = Sequence("test", ("test/0.png",), np.eye(3)[None], is_test=True)
+    train = ImageSequence("train_a", tuple(f"train_a/{i}.png" for i in range(n_train)), np.stack(poses), is_test=False)
+    test = ImageSequence("test", ("test/0.png",), np.eye(3)[None], is_test=True)
     db = PoseList(tuple(f"database/{i}.png" for i in range(len(refs))), refs)
     return Texture(name, Path("/nonexistent"), db, {"train_a": train, "test": test}, 1.0, SIZE)
 

@@ -10,11 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from groundret.dataset import load_dataset
-from groundret.synth import FAMILIES, PRESETS, generate, plan_texture
-from groundret.synth.presets import resolve
-from groundret.synth.textures import render_patch, texture_salt
-from groundret.synth.world import Camera, capture, make_grid, pose_matrix
+from groundret.data.dataset import load_dataset
+from groundret.data.synth import FAMILIES, PRESETS, generate, plan_texture
+from groundret.data.synth.presets import resolve
+from groundret.data.synth.textures import render_patch, texture_salt
+from groundret.data.synth.world import Camera, capture, make_grid, pose_matrix
 
 TINY = PRESETS["tiny"]
 
@@ -265,7 +265,7 @@ def test_generator_digest_follows_the_generator_source(tmp_path):
     worlds must not reuse worlds drawn by older code."""
     import shutil
 
-    from groundret.synth import generator_digest
+    from groundret.data.synth import generator_digest
 
     package = Path(generator_digest.__code__.co_filename).parent
     copy = tmp_path / "synth"

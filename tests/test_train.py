@@ -25,7 +25,7 @@ SMALL = {"input_size": [32, 24], "batch_size": 16, "val_every": 3, "threads": 1}
 def test_warped_image_shows_what_the_augmented_pose_sees():
     import torch
 
-    from groundret.train import augmented_pose, warp_images
+    from groundret.training.train import augmented_pose, warp_images
 
     world = make_world(3)
     T = pose(200.0, 150.0, 0.4)
@@ -54,7 +54,7 @@ def test_warped_image_shows_what_the_augmented_pose_sees():
 def _raster_overlap(q_pose, r_pose, wh, flip, aq, ar, n=200):
     """Literal check: sample the augmented query image's pixels, keep those that show real ground,
     and count those whose ground point is seen (as real ground) by the augmented reference."""
-    from groundret.train import augmented_pose
+    from groundret.training.train import augmented_pose
 
     qf, qa = augmented_pose(q_pose[None], wh[None], np.array([flip]), np.array([aq]))
     rf, ra = augmented_pose(r_pose[None], wh[None], np.array([flip]), np.array([ar]))
@@ -72,7 +72,7 @@ def _raster_overlap(q_pose, r_pose, wh, flip, aq, ar, n=200):
 
 
 def test_augmented_overlap_against_raster_count():
-    from groundret.train import AugmentParams, augmented_overlap
+    from groundret.training.train import AugmentParams, augmented_overlap
 
     rng = np.random.default_rng(1)
     wh = np.array([48.0, 36.0])
@@ -86,8 +86,8 @@ def test_augmented_overlap_against_raster_count():
 
 
 def test_unrotated_overlap_equals_spec_overlap_and_negatives_stay_zero():
-    from groundret.overlap import overlap_matrix
-    from groundret.train import AugmentParams, augmented_overlap
+    from groundret.geometry.overlap import overlap_matrix
+    from groundret.training.train import AugmentParams, augmented_overlap
 
     wh = np.array([[48.0, 36.0]])
     q, r = pose(100, 100, 0.3), pose(120, 110, -0.5)
@@ -101,8 +101,8 @@ def test_unrotated_overlap_equals_spec_overlap_and_negatives_stay_zero():
 
 
 def test_allpairs_batch_overlaps_are_the_directed_overlaps_of_each_pair(world_data):
-    from groundret.overlap import overlap_matrix
-    from groundret.train import Augment, AugmentParams, AllPairsSampler, augmented_overlap, build_data, resolve_conf
+    from groundret.geometry.overlap import overlap_matrix
+    from groundret.training.train import Augment, AugmentParams, AllPairsSampler, augmented_overlap, build_data, resolve_conf
 
     conf = resolve_conf({"input_size": [32, 24]}, world_data)
     _, _, table, _ = build_data(conf, world_data)
@@ -143,7 +143,7 @@ def test_allpairs_batch_overlaps_are_the_directed_overlaps_of_each_pair(world_da
 
 # ----------------------------------------------------------------------------- data order
 def test_batch_ids_visit_every_pair_once_per_epoch_and_repeat():
-    from groundret.train import batch_ids
+    from groundret.training.train import batch_ids
 
     n, b = 23, 5
     stream = np.concatenate([batch_ids(n, 4, p, b) for p in range(0, 10 * b, b)])
@@ -157,7 +157,7 @@ def test_batch_ids_visit_every_pair_once_per_epoch_and_repeat():
 def test_recall_at_k_against_literal_definition():
     from scipy import sparse
 
-    from groundret.train import recall_at_k
+    from groundret.training.train import recall_at_k
 
     rng = np.random.default_rng(0)
     dense = np.where(rng.random((30, 50)) < 0.1, rng.random((30, 50)), 0.0)
@@ -176,14 +176,14 @@ def test_recall_at_k_against_literal_definition():
 
 # ----------------------------------------------------------------------------- runs
 def _state(path):
-    from groundret.embed import read_checkpoint
+    from groundret.retrieval.embed import read_checkpoint
 
     return read_checkpoint(path)
 
 
 @pytest.mark.parametrize("loss", ["allpairs", "pairs"])
 def test_resume_reproduces_the_uninterrupted_run(world_data, tmp_path, loss):
-    from groundret.train import main
+    from groundret.training.train import main
 
     full, half = tmp_path / "full.pt", tmp_path / "half.pt"
     main({**SMALL, "steps": 6, "loss": loss}, world_data, full)
@@ -207,7 +207,7 @@ def test_resume_reproduces_the_uninterrupted_run(world_data, tmp_path, loss):
 
 def test_resume_refuses_a_different_configuration_or_dataset(world_data, tmp_path):
     from groundret.errors import InputError
-    from groundret.train import main
+    from groundret.training.train import main
 
     out = tmp_path / "c.pt"
     main({**SMALL, "steps": 2}, world_data, out)
@@ -219,7 +219,7 @@ def test_resume_refuses_a_different_configuration_or_dataset(world_data, tmp_pat
 
 def test_cli_train_with_time_budget_then_resume(world_data, tmp_path, capsys):
     from groundret.cli import run_verbs, VERBS
-    from groundret.embed import load_model
+    from groundret.retrieval.embed import load_model
 
     out = tmp_path / "m.pt"
     args = [str(world_data), "--out", str(out), "--input-size", "32x24", "--batch-size", "8", "--threads", "1"]
@@ -245,7 +245,7 @@ def test_cli_bad_options_are_one_line_errors(world_data, tmp_path, capsys):
 
 
 def test_curve_png_is_written(world_data, tmp_path):
-    from groundret.train import main
+    from groundret.training.train import main
 
     png = tmp_path / "curve.png"
     main({**SMALL, "steps": 20, "val_every": 10, "curve": str(png)}, world_data, tmp_path / "c.pt")
@@ -274,7 +274,7 @@ def test_torchrun_two_cpu_processes(world_data, tmp_path):
 def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data, tmp_path, sigkill_cli_when):
     """A training process killed with SIGKILL leaves its last whole checkpoint; --resume from
     it ends with exactly the weights of a run that was never interrupted."""
-    from groundret.train import main
+    from groundret.training.train import main
 
     steps = 60
     full = tmp_path / "full.pt"

@@ -1,0 +1,448 @@
+"""Reader (and pose writer) for the Micro-GPS ground image database layout (SPEC section 1).
+
+A dataset is a folder of texture folders::
+
+    DATA/<texture>/database.txt, database/, <seq>.test, <seq>/, <seq>.txt, calibration.json, splits.json
+
+Everything is read eagerly except pixels: images are only opened (header) to check that
+they exist, are 8-bit and share one size, and decoded on demand by ``Texture.load_image``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from groundret.errors import InputError
+from groundret.io import atomic_write
+
+IMAGE_SUFFIXES = (".png", ".pgm", ".jpg", ".jpeg", ".tif", ".tiff")
+DEFAULT_MM_PER_PX = 1.0
+
+
+# ----------------------------------------------------------------------------- pose files
+def _read_text_lines(path: Path) -> list[str]:
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, expected a file") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read ({exc.strerror or exc})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise InputError(path, "not UTF-8 text", line=line) from None
+    return text.splitlines()
+
+
+def parse_pose_numbers(text: str, path: Path | str, line: int) -> np.ndarray:
+    """One pose line -> 3x3 float64 matrix (9 numbers row-major, or 6 numbers HD-Ground style)."""
+    parts = text.replace(",", " ").split()
+    if len(parts) not in (6, 9):
+        raise InputError(path, f"pose line has {len(parts)} numbers, expected 9 (3x3 matrix) or 6 (a b c d e f)", line)
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        bad = next(p for p in parts if not _is_float(p))
+        raise InputError(path, f"pose line has a non-number {bad!r}", line) from None
+    if not all(math.isfinite(v) for v in values):
+        raise InputError(path, "pose line has a non-finite number", line)
+    if len(values) == 6:
+        values = values + [0.0, 0.0, 1.0]
+    matrix = np.asarray(values, dtype=np.float64).reshape(3, 3)
+    with np.errstate(all="ignore"):
+        det = np.linalg.det(matrix[:2, :2])
+    if not np.isfinite(det) or abs(det) < 1e-12:
+        raise InputError(path, "pose matrix is degenerate (its 2x2 part has zero determinant)", line)
+    return matrix
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def check_relative_path(rel: str, path: Path | str, line: int) -> str:
+    """Image paths in lists must stay inside the texture folder."""
+    if not rel:
+        raise InputError(path, "empty image path", line)
+    if rel.startswith(("/", "\\")) or (len(rel) > 1 and rel[1] == ":"):
+        raise InputError(path, f"image path {rel!r} is absolute; paths must be relative to the texture folder", line)
+    parts = rel.replace("\\", "/").split("/")
+    if ".." in parts:
+        raise InputError(path, f"image path {rel!r} leaves the texture folder", line)
+    return rel
+
+
+@dataclass(frozen=True)
+class PoseList:
+    """Image paths (as written in the file) and their poses.
+
+    Attributes:
+        paths: N relative image paths.
+        poses: (N, 3, 3) float64 matrices mapping image pixels (u, v, 1) to map pixels.
+    """
+
+    paths: tuple[str, ...]
+    poses: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+
+def read_pose_file(path: str | Path) -> PoseList:
+    """Parse a ``database.txt`` style file: image path line, pose line, alternating.
+
+    Blank lines are ignored; line numbers in errors are those of the file.
+    """
+    path = Path(path)
+    numbered = [(i + 1, ln.strip()) for i, ln in enumerate(_read_text_lines(path)) if ln.strip()]
+    if not numbered:
+        raise InputError(path, "is empty: no images listed")
+    if len(numbered) % 2:
+        raise InputError(path, f"odd number of non-empty lines ({len(numbered)}): each image needs a path line and a pose line", numbered[-1][0])
+    paths: list[str] = []
+    poses = np.empty((len(numbered) // 2, 3, 3), dtype=np.float64)
+    seen: dict[str, int] = {}
+    for j in range(0, len(numbered), 2):
+        (pline, ptext), (mline, mtext) = numbered[j], numbered[j + 1]
+        if _looks_like_numbers(ptext):
+            raise InputError(path, "expected an image path, found numbers (are path and pose lines swapped or missing?)", pline)
+        rel = check_relative_path(ptext, path, pline)
+        if rel in seen:
+            raise InputError(path, f"image {rel!r} is listed twice (first on line {seen[rel]})", pline)
+        seen[rel] = pline
+        paths.append(rel)
+        poses[j // 2] = parse_pose_numbers(mtext, path, mline)
+    return PoseList(tuple(paths), poses)
+
+
+def _looks_like_numbers(text: str) -> bool:
+    parts = text.replace(",", " ").split()
+    return len(parts) > 1 and all(_is_float(p) for p in parts)
+
+
+def read_image_list(path: str | Path) -> tuple[str, ...]:
+    """Parse a ``<sequence>.test`` file: one relative image path a line."""
+    path = Path(path)
+    numbered = [(i + 1, ln.strip()) for i, ln in enumerate(_read_text_lines(path)) if ln.strip()]
+    if not numbered:
+        raise InputError(path, "is empty: no images listed")
+    out: list[str] = []
+    seen: dict[str, int] = {}
+    for line, text in numbered:
+        rel = check_relative_path(text, path, line)
+        if rel in seen:
+            raise InputError(path, f"image {rel!r} is listed twice (first on line {seen[rel]})", line)
+        seen[rel] = line
+        out.append(rel)
+    return tuple(out)
+
+
+def format_pose(matrix: np.ndarray) -> str:
+    return " ".join(repr(float(v)) for v in np.asarray(matrix, dtype=np.float64).reshape(9))
+
+
+def write_pose_file(path: str | Path, image_paths: Sequence[str], poses: np.ndarray) -> Path:
+    """Write a SPEC pose file (path line, 9-number pose line) atomically. Exact round trip."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3, 3)
+    if len(image_paths) != len(poses):
+        raise ValueError(f"{len(image_paths)} paths but {len(poses)} poses")
+    with atomic_write(path) as handle:
+        for rel, pose in zip(image_paths, poses):
+            handle.write(f"{rel}\n{format_pose(pose)}\n")
+    return Path(path)
+
+
+def write_image_list(path: str | Path, image_paths: Iterable[str]) -> Path:
+    with atomic_write(path) as handle:
+        for rel in image_paths:
+            handle.write(f"{rel}\n")
+    return Path(path)
+
+
+# ----------------------------------------------------------------------------- images
+def image_header(path: Path) -> tuple[int, int, str]:
+    """(width, height, mode) from the file header, without decoding the pixels."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        if path.stat().st_size == 0:
+            raise InputError(path, "image file is empty (0 bytes)")
+        with Image.open(path) as im:
+            return im.size[0], im.size[1], im.mode
+    except FileNotFoundError:
+        raise InputError(path, "listed image is missing") from None
+    except IsADirectoryError:
+        raise InputError(path, "listed image is a folder") from None
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise InputError(path, f"image is unreadable ({type(exc).__name__})") from None
+
+
+_EIGHT_BIT_MODES = {"L", "P", "RGB", "RGBA", "LA", "CMYK", "YCbCr", "1"}
+
+
+def load_gray(path: str | Path) -> np.ndarray:
+    """Decode an image file to an (H, W) uint8 gray array (color is converted)."""
+    import cv2
+
+    path = Path(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise InputError(path, "listed image is missing") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read image ({exc.strerror or exc})") from None
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise InputError(path, "image is unreadable or truncated")
+    if image.dtype != np.uint8:
+        raise InputError(path, f"image is {image.dtype.itemsize * 8}-bit; expected 8-bit gray or color")
+    if image.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        image = cv2.cvtColor(image, code)
+    return np.ascontiguousarray(image)
+
+
+# ----------------------------------------------------------------------------- dataset model
+@dataclass(frozen=True)
+class ImageSequence:
+    """A query sequence: its image paths and, where a ``<name>.txt`` exists, their poses (N,3,3)."""
+
+    name: str
+    paths: tuple[str, ...]
+    poses: np.ndarray | None
+    is_test: bool
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    @property
+    def has_poses(self) -> bool:
+        return self.poses is not None
+
+
+@dataclass(frozen=True)
+class Texture:
+    """One texture folder: its reference map, query sequences and calibration."""
+
+    name: str
+    root: Path
+    database: PoseList
+    sequences: dict[str, ImageSequence]
+    mm_per_px: float
+    image_size: tuple[int, int]  # (W, H) of every image of the texture
+    calibrated: bool = True
+
+    def image_path(self, rel: str) -> Path:
+        return self.root / rel
+
+    def load_image(self, rel: str) -> np.ndarray:
+        """Decode one image of this texture to (H, W) uint8 gray, checking its size."""
+        image = load_gray(self.root / rel)
+        if (image.shape[1], image.shape[0]) != self.image_size:
+            raise InputError(self.root / rel, f"image is {image.shape[1]}x{image.shape[0]}, the texture's images are {self.image_size[0]}x{self.image_size[1]}")
+        return image
+
+    @property
+    def test_sequences(self) -> list[str]:
+        return [n for n, s in self.sequences.items() if s.is_test]
+
+    @property
+    def train_sequences(self) -> list[str]:
+        return [n for n, s in self.sequences.items() if not s.is_test]
+
+    def fingerprint(self) -> str:
+        """A key that changes when the map, the sequences or any listed image file changes."""
+        digest = hashlib.sha256()
+        digest.update(self.name.encode())
+        digest.update(repr(self.image_size).encode())
+        digest.update(self.database.poses.tobytes())
+        files = list(self.database.paths)
+        for name in sorted(self.sequences):
+            seq = self.sequences[name]
+            digest.update(name.encode())
+            if seq.poses is not None:
+                digest.update(seq.poses.tobytes())
+            files.extend(seq.paths)
+        for rel in files:
+            stat = (self.root / rel).stat()
+            digest.update(f"{rel}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+        return digest.hexdigest()[:24]
+
+
+@dataclass(frozen=True)
+class Dataset:
+    root: Path
+    textures: dict[str, Texture] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> Texture:
+        return self.textures[name]
+
+    def select(self, names: Iterable[str] | None) -> list[Texture]:
+        if names is None:
+            return list(self.textures.values())
+        out = []
+        for name in names:
+            if name not in self.textures:
+                known = ", ".join(sorted(self.textures)) or "none"
+                raise InputError(self.root, f"no texture named {name!r} (textures here: {known})")
+            out.append(self.textures[name])
+        return out
+
+
+def _read_json_object(path: Path) -> dict:
+    lines = _read_text_lines(path)
+    try:
+        obj = json.loads("\n".join(lines))
+    except json.JSONDecodeError as exc:
+        raise InputError(path, f"invalid JSON ({exc.msg})", line=exc.lineno) from None
+    if not isinstance(obj, dict):
+        raise InputError(path, "expected a JSON object")
+    return obj
+
+
+def read_calibration(path: Path) -> float:
+    obj = _read_json_object(path)
+    value = obj.get("mm_per_px")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise InputError(path, "\"mm_per_px\" must be a positive finite number")
+    return float(value)
+
+
+def read_splits(path: Path, sequence_names: Iterable[str]) -> dict[str, bool]:
+    """splits.json -> {sequence: is_test}."""
+    obj = _read_json_object(path)
+    names = set(sequence_names)
+    out: dict[str, bool] = {}
+    for key, is_test in (("train", False), ("test", True)):
+        value = obj.get(key, [])
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise InputError(path, f"\"{key}\" must be a list of sequence names")
+        for seq in value:
+            if seq not in names:
+                raise InputError(path, f"\"{key}\" names sequence {seq!r}, which has no {seq}.test file")
+            if seq in out:
+                raise InputError(path, f"sequence {seq!r} is in both train and test")
+            out[seq] = is_test
+    return out
+
+
+def _warn(message: str) -> None:
+    print(f"groundret: warning: {message}", file=sys.stderr)
+
+
+def load_texture(root: str | Path, check_images: bool = True) -> Texture:
+    """Read one texture folder. With ``check_images`` every listed image's header is read."""
+    root = Path(root)
+    database = read_pose_file(root / "database.txt")
+    sequence_files = sorted(p for p in root.glob("*.test") if p.is_file())
+    names = [p.stem for p in sequence_files]
+    split_file = root / "splits.json"
+    splits = read_splits(split_file, names) if split_file.exists() else {}
+    sequences: dict[str, ImageSequence] = {}
+    for test_file in sequence_files:
+        name = test_file.stem
+        paths = read_image_list(test_file)
+        pose_file = root / f"{name}.txt"
+        poses = None
+        if pose_file.exists():
+            listed = read_pose_file(pose_file)
+            lookup = dict(zip(listed.paths, listed.poses))
+            missing = [p for p in paths if p not in lookup]
+            if missing:
+                raise InputError(pose_file, f"has no pose for {missing[0]!r} listed in {test_file.name} ({len(missing)} missing)")
+            poses = np.stack([lookup[p] for p in paths])
+        is_test = splits.get(name, name.startswith("test")) if split_file.exists() else name.startswith("test")
+        sequences[name] = ImageSequence(name, paths, poses, is_test)
+    calib = root / "calibration.json"
+    if calib.exists():
+        mm_per_px, calibrated = read_calibration(calib), True
+    else:
+        mm_per_px, calibrated = DEFAULT_MM_PER_PX, False
+        _warn(f"{calib} not found; using mm_per_px = {DEFAULT_MM_PER_PX}")
+    size = _check_sizes(root, database, sequences) if check_images else _first_size(root, database)
+    return Texture(root.name, root, database, sequences, mm_per_px, size, calibrated)
+
+
+def _first_size(root: Path, database: PoseList) -> tuple[int, int]:
+    w, h, _ = image_header(root / database.paths[0])
+    return (w, h)
+
+
+def _check_sizes(root: Path, database: PoseList, sequences: dict[str, ImageSequence]) -> tuple[int, int]:
+    size: tuple[int, int] | None = None
+    first = ""
+    rels = list(database.paths) + [p for s in sequences.values() for p in s.paths]
+    for rel in rels:
+        path = root / rel
+        if path.suffix.lower() not in IMAGE_SUFFIXES:
+            raise InputError(path, f"unsupported image type {path.suffix!r} (use {', '.join(IMAGE_SUFFIXES)})")
+        w, h, mode = image_header(path)
+        if mode not in _EIGHT_BIT_MODES:
+            raise InputError(path, f"image mode {mode} is not 8-bit gray or color")
+        if size is None:
+            size, first = (w, h), rel
+        elif (w, h) != size:
+            raise InputError(path, f"image is {w}x{h} but {first} is {size[0]}x{size[1]}; all images of a texture must share one size")
+    assert size is not None
+    return size
+
+
+def is_texture_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "database.txt").is_file()
+
+
+def load_dataset(root: str | Path, textures: Iterable[str] | None = None, check_images: bool = True) -> Dataset:
+    """Read a dataset folder (or a single texture folder) into a ``Dataset``.
+
+    Args:
+        root: the DATA folder holding texture folders; a texture folder itself also works.
+        textures: names to load (default: every folder with a database.txt).
+    """
+    root = Path(root)
+    if not root.exists():
+        raise InputError(root, "dataset folder not found")
+    if not root.is_dir():
+        raise InputError(root, "is not a folder")
+    if is_texture_folder(root):
+        folders = {root.name: root}
+    else:
+        folders = {p.name: p for p in sorted(root.iterdir()) if is_texture_folder(p)}
+    if not folders:
+        raise InputError(root, "no texture folders here (a texture folder holds a database.txt)")
+    wanted = list(folders) if textures is None else list(textures)
+    for name in wanted:
+        if name not in folders:
+            raise InputError(root, f"no texture named {name!r} (textures here: {', '.join(folders)})")
+    return Dataset(root, {name: load_texture(folders[name], check_images) for name in wanted})
+
+
+def parse_name_list(text: str | None) -> list[str] | None:
+    """``"a,b"`` -> ``["a", "b"]``; None stays None."""
+    if text is None:
+        return None
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    return names or None
+
+
+def resolve_sequences(texture: Texture, sequence: str | None) -> list[ImageSequence]:
+    """The sequences a command works on: the named one, or the evaluation sequences."""
+    if sequence is not None:
+        if sequence not in texture.sequences:
+            known = ", ".join(texture.sequences) or "none"
+            raise InputError(texture.root, f"no sequence named {sequence!r} (sequences here: {known})")
+        return [texture.sequences[sequence]]
+    return [texture.sequences[n] for n in texture.test_sequences]

@@ -1,0 +1,394 @@
+"""Stage: every method, retrieval and localization on one dataset, one report (``benchmark``).
+
+Stages, in order (each writes files under ``OUT``):
+
+1. ``sweep-bow``: tune BoW feature type and n per texture on the training sequences
+   (skipped with ``--bow-tuned FILE``) -> ``sweep/sweep.json``;
+2. ``retrieve-*``: dml (the default model or ``--model``), bow (tuned), cnn, random on the
+   evaluation sequences, and dml with ``rerank_factor x k`` candidates for re-ranking
+   -> ``retrievals/<method>.tsv``;
+3. ``bow-timing``: BoW extraction and query time per image, uncached -> ``bow_timing.json``;
+4. ``localize-*``: localization against all references, BoW / DML / random top-k, and DML
+   top-(factor x k) with ``rerank`` -> ``localization/<mode>/localization.json``;
+5. ``evaluate``: R_x@k of every retrieval file, the re-ranked one included -> ``evaluation/``;
+6. ``OUT/report.md`` and ``OUT/benchmark.json``: the comparison tables, plots and timings.
+
+Resumable: each stage records in ``OUT/stages/<stage>.json`` a key over everything that made
+its output (dataset fingerprint, parameters, digests of the files it read). A stage whose
+outputs exist and whose record holds the same key is skipped, so a killed benchmark resumes
+where it stopped, and a changed input re-runs exactly the stages it affects.
+
+k defaults to the paper's k/R = 100/2,014 applied to the median map size (at most 100).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from groundret.retrieval.bow_sweep import int_list
+from groundret.cache import file_digest, make_key
+from groundret.data.dataset import load_dataset, parse_name_list
+from groundret.errors import InputError
+from groundret.io import atomic_write_json, atomic_write_text
+from groundret.markdown import MISSING, percent, table
+
+METHODS = ("dml", "bow", "cnn", "random")
+DEFAULT_RERANK_FACTOR = 3
+DEFAULT_SWEEP_FEATURES = ("sift", "orb")  # the full six-feature sweep is `groundret sweep-bow` (minutes per texture)
+DEFAULT_SWEEP_KEYPOINTS = (250, 500, 1000)
+DEFAULT_SWEEP_QUERIES = 60
+DEFAULT_TIMING_QUERIES = 10
+
+
+@dataclass
+class Stage:
+    name: str
+    outputs: list[Path]
+    key: dict
+    action: Callable[[], object]
+    skip_reason: str | None = None
+
+
+@dataclass
+class Runner:
+    """Runs stages in order, skipping those whose record matches."""
+
+    out: Path
+    times: dict[str, float] = field(default_factory=dict)
+    reused: list[str] = field(default_factory=list)
+
+    def record_path(self, name: str) -> Path:
+        return self.out / "stages" / f"{name}.json"
+
+    def is_done(self, stage: Stage, key: str) -> bool:
+        rec = self.record_path(stage.name)
+        if not rec.exists() or not all(p.exists() for p in stage.outputs):
+            return False
+        try:
+            return json.loads(rec.read_text(encoding="utf-8")).get("key") == key
+        except (ValueError, OSError):
+            return False
+
+    def run(self, stage: Stage, position: str) -> None:
+        key = make_key(stage=stage.name, **stage.key)
+        if self.is_done(stage, key):
+            prev = json.loads(self.record_path(stage.name).read_text(encoding="utf-8"))
+            self.times[stage.name] = float(prev.get("seconds", 0.0))
+            self.reused.append(stage.name)
+            _say(f"{position} {stage.name}: up to date, reused")
+            return
+        _say(f"{position} {stage.name} ...")
+        t0 = time.perf_counter()
+        stage.action()
+        seconds = time.perf_counter() - t0
+        self.times[stage.name] = seconds
+        atomic_write_json(self.record_path(stage.name), {"stage": stage.name, "key": key, "seconds": seconds,
+                                                          "inputs": stage.key})
+        _say(f"{position} {stage.name}: {seconds:.1f} s")
+
+
+def _say(message: str) -> None:
+    print(f"benchmark: {message}", file=sys.stderr, flush=True)
+
+
+def _digest(path: Path) -> str | None:
+    return file_digest(path) if Path(path).is_file() else None
+
+
+def _retrieve_args(data: Path, method: str, k: int, out: Path, extra: list[str]) -> argparse.Namespace:
+    """The namespace ``groundret retrieve`` would build (every method's defaults included)."""
+    from groundret.retrieval import retrieve
+
+    parser = argparse.ArgumentParser(prog="groundret retrieve")
+    retrieve.add_arguments(parser)
+    return parser.parse_args([str(data), "--method", method, "--k", str(k), "--out", str(out), *extra])
+
+
+def main(conf: dict, data: Path, out_dir: Path) -> Path:
+    """Run the benchmark; returns ``out_dir``/report.md.
+
+    conf keys: ``k`` (None: scaled), ``textures``, ``model`` (DML checkpoint or None: the
+    shipped default; a missing default skips dml), ``bow_tuned`` (sweep.json or None: run
+    the sweep), ``sweep_features``, ``sweep_keypoints``, ``sweep_queries``, ``cnn_weights``,
+    ``cnn_backbone``, ``seed``, ``localization`` (bool), ``loc_sequence`` (None: the
+    evaluation sequences), ``rerank_factor``, ``timing_queries``.
+    """
+    from groundret.retrieval import bow_sweep
+    from groundret.evaluation import evaluate
+    from groundret.localization import localize
+    from groundret.retrieval import retrieve
+    from groundret.retrieval.methods import dml as dml_method
+
+    data = Path(data)
+    out = Path(out_dir)
+    textures = conf.get("textures")
+    dataset = load_dataset(data, textures)
+    tex_list = list(dataset.textures.values())
+    k = int(conf.get("k") or bow_sweep.dataset_k(tex_list))
+    if k <= 0:
+        raise InputError(None, f"--k must be a positive integer, got {k}")
+    factor = int(conf.get("rerank_factor") or DEFAULT_RERANK_FACTOR)
+    if factor < 1:
+        raise InputError(None, f"--rerank-factor must be at least 1, got {factor}")
+    k_wide = min(max(len(t.database) for t in tex_list), factor * k)
+    seed = int(conf.get("seed") or 0)
+    fingerprint = make_key(**{t.name: t.fingerprint() for t in tex_list})
+    tex_arg = ["--textures", ",".join(dataset.textures)] if textures else []
+    common = {"data": fingerprint, "textures": list(dataset.textures)}
+
+    model = conf.get("model")
+    model_path = Path(model) if model else dml_method.default_model()
+    if model and not model_path.is_file():
+        raise InputError(model_path, "DML checkpoint not found")
+    bow_tuned = conf.get("bow_tuned")
+    if bow_tuned is not None:
+        from groundret.retrieval.methods.bow import read_tuned
+
+        read_tuned(Path(bow_tuned))  # a missing or malformed file fails before any work
+    cnn_weights = conf.get("cnn_weights")
+    if cnn_weights is not None and not Path(cnn_weights).is_file():
+        raise InputError(cnn_weights, "weights file not found")
+    methods = list(conf.get("methods") or METHODS)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise InputError(None, f"--methods: unknown method {unknown[0]!r} (known: {', '.join(METHODS)})")
+    have_dml = "dml" in methods and model_path.is_file()
+    if "dml" in methods and not have_dml:
+        _say(f"warning: no DML model ({model_path} missing; pass --model CKPT): dml stages skipped")
+
+    rdir, ldir, edir = out / "retrievals", out / "localization", out / "evaluation"
+    sweep_json = Path(bow_tuned) if bow_tuned is not None else out / "sweep" / "sweep.json"
+    stages: list[Stage] = []
+
+    sweep_conf = {"features": list(conf.get("sweep_features") or DEFAULT_SWEEP_FEATURES),
+                  "keypoints": list(conf.get("sweep_keypoints") or DEFAULT_SWEEP_KEYPOINTS),
+                  "max_queries": int(conf.get("sweep_queries") or DEFAULT_SWEEP_QUERIES),
+                  "k": k, "textures": textures, "seed": seed}
+    if bow_tuned is None:
+        stages.append(Stage("sweep-bow", [sweep_json], {**common, **sweep_conf},
+                            lambda: bow_sweep.main(sweep_conf, data, sweep_json.parent)))
+
+    def retrieval_stage(name: str, method: str, kk: int, extra: list[str], key: dict) -> Path:
+        path = rdir / f"{name}.tsv"
+
+        def action() -> None:
+            args = _retrieve_args(data, method, kk, path, [*tex_arg, "--seed", str(seed), *extra])
+            retrieve.main({"method": method, "k": kk, "textures": textures, "sequence": None, "args": args}, data, path)
+
+        stages.append(Stage(f"retrieve-{name}", [path], {**common, "method": method, "k": kk, "extra": extra,
+                                                          "seed": seed, **key}, action))
+        return path
+
+    files: dict[str, Path] = {}
+    if have_dml:
+        dml_key = {"model": _digest(model_path)}
+        files["dml"] = retrieval_stage("dml", "dml", k, ["--model", str(model_path)], dml_key)
+        files["dml-wide"] = retrieval_stage("dml-wide", "dml", k_wide, ["--model", str(model_path)], dml_key)
+    files["bow"] = retrieval_stage("bow", "bow", k, ["--bow-tuned", str(sweep_json)],
+                                   {"tuned": (lambda: _digest(sweep_json))})
+    if "cnn" in methods:
+        cnn_extra = ["--cnn-backbone", conf.get("cnn_backbone") or "resnet18"]
+        if cnn_weights:
+            cnn_extra += ["--cnn-weights", str(cnn_weights)]
+        files["cnn"] = retrieval_stage("cnn", "cnn", k, cnn_extra, {"weights": _digest(cnn_weights) if cnn_weights else None})
+    files["random"] = retrieval_stage("random", "random", k, [], {})
+
+    timing_path = out / "bow_timing.json"
+    timing_queries = int(conf.get("timing_queries") or DEFAULT_TIMING_QUERIES)
+
+    def bow_timing() -> None:
+        from groundret.retrieval import bow
+        from groundret.retrieval.methods.bow import read_tuned
+
+        tuned = read_tuned(sweep_json)
+        base = bow.BowConf(seed=seed)
+        result = {}
+        for t in tex_list:
+            setting = tuned.get(t.name, {"feature": base.feature, "keypoints": base.keypoints})
+            c = bow.BowConf(feature=setting["feature"], keypoints=setting["keypoints"], seed=seed).check()
+            queries = [p for n in t.test_sequences for p in t.sequences[n].paths]
+            step = max(1, len(queries) // max(timing_queries, 1))
+            result[t.name] = {**setting, **bow.time_queries(t, queries[::step][:timing_queries], k, c)}
+        atomic_write_json(timing_path, {"k": k, "textures": result, "cpu_count": os.cpu_count(),
+                                        "torch_threads_env": os.environ.get("OMP_NUM_THREADS")})
+
+    stages.append(Stage("bow-timing", [timing_path], {**common, "k": k, "n": timing_queries, "seed": seed,
+                                                        "tuned": (lambda: _digest(sweep_json))}, bow_timing))
+
+    loc_runs: dict[str, Path] = {}
+    if conf.get("localization", True):
+        loc_seq = conf.get("loc_sequence")
+
+        def loc_stage(name: str, retrievals: Path | None, kk: int, rerank: bool = False) -> None:
+            target = ldir / name
+
+            def action() -> None:
+                lconf = {"mode": "all" if retrievals is None else "retrievals", "k": kk, "rerank": rerank,
+                         "textures": textures, "sequence": loc_seq}
+                localize.main(lconf, data, target, retrievals)
+
+            outputs = [target / "localization.json"] + ([target / "reranked.tsv"] if rerank else [])
+            stages.append(Stage(f"localize-{name}", outputs, {**common, "k": kk, "rerank": rerank, "sequence": loc_seq,
+                                                               "retrievals": (lambda: _digest(retrievals)) if retrievals else None},
+                                action))
+            loc_runs[name] = target
+
+        loc_stage("all", None, k)
+        loc_stage("bow", files["bow"], k)
+        if have_dml:
+            loc_stage("dml", files["dml"], k)
+        loc_stage("random", files["random"], k)
+        if have_dml:
+            loc_stage("dml-rerank", files["dml-wide"], k_wide, rerank=True)
+
+    eval_files = [files[n] for n in ("dml", "bow", "cnn", "random") if n in files]
+    if "dml-rerank" in loc_runs:
+        eval_files.append(loc_runs["dml-rerank"] / "reranked.tsv")
+    stages.append(Stage("evaluate", [edir / "comparison.json"],
+                        {**common, "k": k, "files": (lambda: [(str(p), _digest(p)) for p in eval_files])},
+                        lambda: evaluate.main({"k": k, "plots": True}, data, eval_files, edir)))
+
+    runner = Runner(out)
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(stages), desc="benchmark", unit="stage", disable=not sys.stderr.isatty())
+    try:
+        for i, stage in enumerate(stages, start=1):
+            # Keys may hold callables: digests of files an earlier stage has just written.
+            stage.key = {n: (v() if callable(v) else v) for n, v in stage.key.items()}
+            bar.set_postfix_str(stage.name)
+            runner.run(stage, f"[{i}/{len(stages)}]")
+            bar.update(1)
+    finally:
+        bar.close()
+    return write_report(out, data, k, k_wide, factor, sweep_json, bow_tuned is not None, timing_path, loc_runs, edir, runner, conf)
+
+
+# ----------------------------------------------------------------------------- report
+def _num(v: float | None, digits: int = 2) -> str:
+    return MISSING if v is None else f"{v:.{digits}f}"
+
+
+LOC_LABELS = {"all": "all references", "bow": "BoW top-k", "dml": "DML top-k", "random": "random top-k",
+              "dml-rerank": "DML top-{wide}, re-ranked by inliers"}
+
+
+def localization_table(runs: dict[str, dict], k: int, k_wide: int) -> str:
+    head = ["mode", "candidates", "success rate (%)", "median translation (mm)", "median rotation (deg)",
+            "matching (ms)", "total (ms)", "queries"]
+    rows = []
+    for name, rep in runs.items():
+        texs = rep["textures"].values()
+        n = sum(t["queries"] for t in texs)
+
+        def mean_of(key: str, sub: str | None = None) -> float | None:
+            vals = [(t["time_ms"][sub] if sub else t[key]) for t in texs]
+            vals = [v for v in vals if v is not None]
+            return sum(vals) / len(vals) if vals else None
+
+        cand = "all" if name == "all" else (str(k_wide) if name == "dml-rerank" else str(k))
+        rows.append([LOC_LABELS.get(name, name).format(wide=k_wide), cand, percent(rep["mean"].get("success_rate")),
+                     _num(mean_of("median_translation_mm")), _num(mean_of("median_rotation_deg")),
+                     _num(mean_of("", "matching"), 1), _num(mean_of("", "total"), 1), str(n)])
+    return table(head, rows)
+
+
+def localization_per_texture(runs: dict[str, dict], k_wide: int) -> str:
+    textures = list(dict.fromkeys(t for r in runs.values() for t in r["textures"]))
+    head = ["texture"] + [LOC_LABELS.get(n, n).format(wide=k_wide) for n in runs]
+    return table(head, ([t] + [percent(r["textures"].get(t, {}).get("success_rate")) for r in runs.values()]
+                        for t in textures))
+
+
+def write_report(out: Path, data: Path, k: int, k_wide: int, factor: int, sweep_json: Path, given_tuned: bool,
+                 timing_path: Path, loc_runs: dict[str, Path], edir: Path, runner: Runner, conf: dict) -> Path:
+    from groundret.retrieval import bow_sweep
+    from groundret.evaluation import evaluate
+    from groundret.evaluation.evaluate import MethodReport
+
+    comp = json.loads((edir / "comparison.json").read_text(encoding="utf-8"))
+    reports = [MethodReport(label, comp["reports"][label], source=Path(comp["files"][label])) for label in comp["methods"]]
+    sweep = json.loads(sweep_json.read_text(encoding="utf-8"))
+    timing = json.loads(timing_path.read_text(encoding="utf-8"))
+    locs = {n: json.loads((p / "localization.json").read_text(encoding="utf-8")) for n, p in loc_runs.items()}
+    n_refs = [len(t.database) for t in load_dataset(data, conf.get("textures"), check_images=False).textures.values()]
+    queries = sum(t["queries"] for t in reports[0].report["textures"].values()) if reports else 0
+    parts = ["# groundret benchmark", "",
+             f"Dataset `{data}`: {len(n_refs)} textures, {min(n_refs)}–{max(n_refs)} references each, "
+             f"{queries} evaluation queries. k = {k} (the paper's k/R = 100/2,014 at the median map size, "
+             f"{int(sorted(n_refs)[len(n_refs) // 2])} references)" if not conf.get("k") else
+             f"Dataset `{data}`: {len(n_refs)} textures, {min(n_refs)}–{max(n_refs)} references each, {queries} evaluation queries. k = {k} (given).",
+             "", f"Machine: {os.cpu_count()} CPU cores, {platform.machine()}, Python {platform.python_version()}. "
+             f"Stage time, summed as each stage was computed: {sum(runner.times.values()) / 60:.1f} min"
+             + (f" (reused stages: {', '.join(runner.reused)})" if runner.reused else "") + ".", "",
+             "## Retrieval (evaluation sequences)", "", evaluate.comparison_table(reports), "",
+             "`dml+rerank`: DML top-" + str(k_wide) + f" ({factor} x k) verified by feature matching and re-ranked by inlier count, "
+             "then cut to k." if any(r.label.endswith("rerank") for r in reports) else "", "",
+             evaluate.DEFINITIONS, "",
+             "![R_0@k over k](evaluation/recall_at_k.png)", "", "![correct vs available below / at least 40 % overlap](evaluation/below_above_40.png)", "",
+             "Other thresholds: " + ", ".join(f"[R_{x}@k](evaluation/recall_at_k_{x}.png)" for x in (20, 40, 60, 80)), "",
+             "### Per texture", "", evaluate.per_texture_comparison(reports), ""]
+    parts += ["## Bag-of-Words: tuned setting per texture and timing", "",
+              ("Settings from `" + str(sweep_json) + "`." if given_tuned else
+               f"Tuned by this benchmark on the training sequences (features {', '.join(sweep['features'])}; n in "
+               f"{', '.join(map(str, sweep['keypoints']))}; up to {sweep['max_queries']} training queries per texture): "
+               "[sweep/sweep.md](sweep/sweep.md)."), "",
+              "| texture | feature | n | vocabulary words | extraction (ms/image) | BoW query (ms, features given) |",
+              "|---|---|---|---|---|---|"]
+    for t, v in timing["textures"].items():
+        parts.append(f"| {t} | {v['feature']} | {v['keypoints']} | {v['vocabulary_words']} | {v['extraction_ms']:.1f} | {v['query_ms']:.2f} |")
+    parts += ["", f"Timed on {next(iter(timing['textures'].values()))['images'] if timing['textures'] else 0} evaluation images per texture, "
+              "uncached; the query time covers quantization, TF-IDF, inverted-index scoring and the top-k.", ""]
+    if locs:
+        parts += ["## Localization", "", localization_table(locs, k, k_wide), "",
+                  "Success: translation error < 4.8 mm and orientation error < 1.5 degrees (SPEC section 2). "
+                  "Errors and times: the mean over textures of the per-texture medians / means.", "",
+                  "### Success rate per texture (%)", "", localization_per_texture(locs, k_wide), ""]
+    parts += ["## Stages", "", "| stage | seconds |", "|---|---|"]
+    parts += [f"| {n} | {s:.1f} |" for n, s in runner.times.items()]
+    atomic_write_text(out / "report.md", "\n".join(parts) + "\n")
+    atomic_write_json(out / "benchmark.json", {
+        "data": str(data), "k": k, "k_rerank": k_wide,
+        "retrieval": {r.label: r.report["mean"] for r in reports},
+        "localization": {n: {"success_rate": r["mean"].get("success_rate")} for n, r in locs.items()},
+        "bow": timing["textures"], "stage_seconds": runner.times, "reused": runner.reused})
+    return out / "report.md"
+
+
+# ----------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data", type=Path, help="dataset folder (SPEC layout) with training and evaluation sequences")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (report.md; rerun to resume)")
+    parser.add_argument("--k", type=int, default=None, help="references per query (default: scaled to the map size, 100 per 2,014)")
+    parser.add_argument("--textures", help="comma-separated texture names (default: all)")
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help="retrieval methods to run (default: all four; bow and random always run, the others may be left out)")
+    parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_netvlad_demo.pt)")
+    parser.add_argument("--bow-tuned", type=Path, default=None, help="sweep.json with BoW settings (default: run a sweep)")
+    parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the sweep tries")
+    parser.add_argument("--sweep-keypoints", type=int_list, default=list(DEFAULT_SWEEP_KEYPOINTS), help="keypoint counts the sweep tries")
+    parser.add_argument("--sweep-queries", type=int, default=DEFAULT_SWEEP_QUERIES, help="training queries per texture in the sweep")
+    parser.add_argument("--cnn-backbone", default="resnet18", help="plain-CNN baseline backbone (default resnet18)")
+    parser.add_argument("--cnn-weights", type=Path, default=None, help="local ImageNet weights for the CNN baseline (default: untrained)")
+    parser.add_argument("--no-localization", action="store_true", help="skip the localization stages")
+    parser.add_argument("--loc-sequence", default=None, help="localize only this sequence (default: the evaluation sequences)")
+    parser.add_argument("--rerank-factor", type=int, default=DEFAULT_RERANK_FACTOR, help="re-rank DML top (factor x k) by inliers (default 3)")
+    parser.add_argument("--timing-queries", type=int, default=DEFAULT_TIMING_QUERIES, help="images per texture for the BoW timing")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline, the CNN init and k-means")
+
+
+def run(args: argparse.Namespace) -> int:
+    conf = {"k": args.k, "textures": parse_name_list(args.textures), "methods": parse_name_list(args.methods), "model": args.model, "bow_tuned": args.bow_tuned,
+            "sweep_features": parse_name_list(args.sweep_features), "sweep_keypoints": args.sweep_keypoints,
+            "sweep_queries": args.sweep_queries, "cnn_backbone": args.cnn_backbone, "cnn_weights": args.cnn_weights,
+            "localization": not args.no_localization, "loc_sequence": args.loc_sequence,
+            "rerank_factor": args.rerank_factor, "timing_queries": args.timing_queries, "seed": args.seed}
+    print(main(conf, args.data, args.out))
+    return 0

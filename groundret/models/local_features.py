@@ -1,0 +1,223 @@
+"""Local features from OpenCV, by name: a small registry checked at load time.
+
+``Extractor(conf)(image)`` returns the ``n`` strongest keypoints by detector response and their
+descriptors. ``texture_features`` extracts every image of a list once and caches the result
+keyed by the texture fingerprint and the feature configuration.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import asdict, dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from groundret.cache import cached_arrays, make_key
+from groundret.errors import InputError
+
+# name -> (detector factories, descriptor factories, descriptor kind). A factory is a dotted
+# name resolved in cv2 only when the feature is used; the first one found wins, since
+# OpenCV 5 moved AKAZE and BRISK into the contrib module (cv2.xfeatures2d).
+FEATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...], str]] = {
+    "sift": (("SIFT_create",), ("SIFT_create",), "float"),
+    "akaze": (("AKAZE_create", "xfeatures2d.AKAZE_create"), ("AKAZE_create", "xfeatures2d.AKAZE_create"), "binary"),
+    "orb": (("ORB_create",), ("ORB_create",), "binary"),
+    "brisk": (("BRISK_create", "xfeatures2d.BRISK_create"), ("BRISK_create", "xfeatures2d.BRISK_create"), "binary"),
+    # Descriptor-only extractors (opencv-contrib): detected with SIFT's detector.
+    "latch": (("SIFT_create",), ("xfeatures2d.LATCH_create",), "binary"),
+    "brief": (("SIFT_create",), ("xfeatures2d.BriefDescriptorExtractor_create",), "binary"),
+}
+
+# Detector arguments that lift the detectors' own caps: ORB keeps only ``nfeatures`` points
+# (500 by default, split over pyramid levels, not the strongest overall), which would cut
+# keypoints before our strongest-by-response selection.
+EXTRACTION_VERSION = 2  # bump when extraction changes: part of every feature cache key
+
+DETECTOR_KWARGS: dict[str, dict] = {
+    "orb": {"nfeatures": 100_000},
+}
+
+
+@dataclass(frozen=True)
+class FeatureConf:
+    """What to extract: feature type and the number of strongest keypoints kept."""
+
+    name: str = "sift"
+    max_keypoints: int = 1000
+    downscale: float = 1.0  # extract on an image resized by this factor; keypoints in full-res pixels
+
+    def key(self) -> dict:
+        return asdict(self)
+
+
+def _resolve(path: str):
+    import cv2
+
+    obj = cv2
+    for part in path.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            return None
+    return obj
+
+
+def _factory(paths: tuple[str, ...] | str) -> Callable:
+    """The first of ``paths`` this OpenCV has; an InputError naming the fix where none is."""
+    import cv2
+
+    paths = (paths,) if isinstance(paths, str) else paths
+    for path in paths:
+        obj = _resolve(path)
+        if obj is not None:
+            return obj
+    raise InputError(None, f"this OpenCV ({cv2.__version__}) has no {' or '.join('cv2.' + p for p in paths)}; "
+                     "install opencv-contrib-python-headless (the same version, in place of opencv-python-headless) for it")
+
+
+def check_feature(name: str) -> str:
+    """Validate a feature name against the registry and the installed OpenCV."""
+    if name not in FEATURES:
+        raise InputError(None, f"unknown feature type {name!r} (known: {', '.join(FEATURES)})")
+    det, desc, _ = FEATURES[name]
+    _factory(det)
+    _factory(desc)
+    return name
+
+
+def available_features() -> list[str]:
+    out = []
+    for name in FEATURES:
+        try:
+            check_feature(name)
+        except InputError:
+            continue
+        out.append(name)
+    return out
+
+
+def is_binary(name: str) -> bool:
+    return FEATURES[name][2] == "binary"
+
+
+class Extractor:
+    """A configured OpenCV detector + descriptor. Not thread-safe; make one per worker."""
+
+    def __init__(self, conf: FeatureConf) -> None:
+        check_feature(conf.name)
+        det, desc, _ = FEATURES[conf.name]
+        self.conf = conf
+        # Detect generously, then keep the strongest: detectors' own caps are not by response.
+        self.detector = _factory(det)(**DETECTOR_KWARGS.get(conf.name, {}))
+        self.descriptor = self.detector if desc == det else _factory(desc)()
+        # (D, dtype) of the descriptors, so that empty results concatenate with full ones.
+        self.descriptor_dim = int(self.descriptor.descriptorSize())
+        self.descriptor_dtype = np.float32 if not is_binary(conf.name) else np.uint8
+
+    def empty(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros((0, 4), np.float32), np.zeros((0, self.descriptor_dim), self.descriptor_dtype)
+
+    def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints and descriptors of one (H, W) uint8 image.
+
+        Returns:
+            keypoints (n, 4) float32: x, y (full-resolution pixels), response, angle (degrees);
+            descriptors (n, D): float32 (SIFT) or uint8 (binary). n <= conf.max_keypoints.
+            Rows are sorted by response, strongest first.
+        """
+        import cv2
+
+        scale = self.conf.downscale
+        work = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        n = self.conf.max_keypoints
+        kps = self.detector.detect(work, None)
+        # A separate descriptor drops keypoints near the border: describe a margin more, then cut.
+        want = n if self.descriptor is self.detector else 2 * n
+        if len(kps) > want:
+            order = np.argsort([-k.response for k in kps], kind="stable")[:want]
+            kps = [kps[i] for i in order]
+        if not kps:
+            return self.empty()
+        kps, desc = self.descriptor.compute(work, kps)
+        if desc is None or not kps:
+            return self.empty()
+        # Strongest first, always: the first m rows of an image are then its m strongest.
+        order = np.argsort([-k.response for k in kps], kind="stable")[:n]
+        kps, desc = [kps[i] for i in order], desc[order]
+        pts = np.array([(k.pt[0] / scale, k.pt[1] / scale, k.response, k.angle) for k in kps], dtype=np.float32)
+        return pts, desc
+
+
+def _empty(name: str) -> tuple[np.ndarray, np.ndarray]:
+    return Extractor(FeatureConf(name)).empty()
+
+
+@dataclass(frozen=True)
+class FeatureSet:
+    """Features of many images, concatenated.
+
+    Attributes:
+        keypoints: (N, 4) float32 x, y, response, angle for all images.
+        descriptors: (N, D).
+        offsets: (M + 1,) int64: image i owns rows offsets[i]:offsets[i+1].
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    offsets: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def image(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = self.offsets[i], self.offsets[i + 1]
+        return self.keypoints[a:b], self.descriptors[a:b]
+
+
+def extract_images(load: Callable[[str], np.ndarray], paths: list[str] | tuple[str, ...], conf: FeatureConf,
+                   desc: str = "features") -> FeatureSet:
+    """Extract features of every image in ``paths`` (loaded by ``load``), in order."""
+    from tqdm import tqdm
+
+    extractor = Extractor(conf)
+    kps, descs, counts = [], [], [0]
+    for rel in tqdm(paths, desc=desc, unit="img", disable=not sys.stderr.isatty(), leave=False):
+        k, d = extractor(load(rel))
+        kps.append(k)
+        descs.append(d)
+        counts.append(len(k))
+    empty_k, empty_d = extractor.empty()
+    return FeatureSet(
+        np.concatenate(kps) if kps else empty_k,
+        np.concatenate(descs) if descs else empty_d,
+        np.cumsum(counts).astype(np.int64),
+    )
+
+
+def texture_features(texture, paths: list[str] | tuple[str, ...] | None = None, conf: FeatureConf = FeatureConf(),
+                     blur_sigma: float = 0.0) -> FeatureSet:
+    """Cached features of ``paths`` of a texture (default: its reference images).
+
+    ``blur_sigma`` > 0: of the images after a Gaussian blur of that standard deviation (pixels),
+    for the blurred reference variants of ``groundret.models.netvlad``.
+    """
+    import cv2
+
+    paths = tuple(texture.database.paths if paths is None else paths)
+    blur = {"blur_sigma": float(blur_sigma)} if blur_sigma > 0 else {}
+    key = make_key(kind="features", version=EXTRACTION_VERSION, texture=texture.fingerprint(), paths=paths,
+                   conf=conf.key(), opencv=cv2.__version__, **blur)
+
+    def load(rel: str) -> np.ndarray:
+        image = texture.load_image(rel)
+        return cv2.GaussianBlur(image, (0, 0), float(blur_sigma)) if blur_sigma > 0 else image
+
+    def compute() -> dict[str, np.ndarray]:
+        fs = extract_images(load, paths, conf, desc=f"{conf.name} {texture.name}")
+        return {"keypoints": fs.keypoints, "descriptors": fs.descriptors, "offsets": fs.offsets}
+
+    arrays = cached_arrays("features", key, compute)
+    return FeatureSet(arrays["keypoints"], arrays["descriptors"], arrays["offsets"])
+
+
+def with_keypoints(conf: FeatureConf, n: int) -> FeatureConf:
+    return replace(conf, max_keypoints=int(n))

@@ -1,0 +1,33 @@
+"""Retrieval methods, one module each, registered by name in ``REGISTRY``.
+
+A method module defines:
+
+* ``add_arguments(parser)``: its own options (prefixed by the method name where they could clash);
+* ``retrieve_texture(texture, sequences, k, args) -> dict[str, tuple[np.ndarray, np.ndarray]]``:
+  for each sequence name, ``(indices (Q, k) int64 into texture.database, distances (Q, k) float64)``,
+  best first, smaller distance closer. Q is the length of the sequence, in file order.
+* ``describe(args) -> dict``: what made the retrievals (model file, parameters) for the sidecar.
+
+Modules are imported lazily so that one method's heavy dependencies never slow another.
+"""
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+REGISTRY: dict[str, str] = {
+    "dml": "groundret.retrieval.methods.dml",
+    "bow": "groundret.retrieval.methods.bow",
+    "cnn": "groundret.retrieval.methods.cnn",
+    "random": "groundret.retrieval.methods.random",
+}
+
+
+def load_method(name: str) -> ModuleType:
+    if name not in REGISTRY:
+        raise KeyError(f"unknown method {name!r} (known: {', '.join(REGISTRY)})")
+    module = importlib.import_module(REGISTRY[name])
+    for attr in ("add_arguments", "retrieve_texture", "describe"):
+        if not hasattr(module, attr):
+            raise TypeError(f"method module {module.__name__} lacks {attr}()")
+    return module

@@ -1,0 +1,94 @@
+"""The Bag-of-Words baseline (``retrieve --method bow``): see ``groundret.retrieval.bow``.
+
+``--bow-tuned FILE`` takes each texture's best feature type and n from a ``sweep-bow``
+result (tuned on the training sequences); textures the file does not cover use the flags.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from groundret.data.dataset import ImageSequence, Texture
+from groundret.errors import InputError
+
+DEFAULTS = {"feature": "sift", "keypoints": 1000, "vocab_size": 10_000, "branching": 10}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bow-feature", default=DEFAULTS["feature"],
+                        help="local feature type: sift, akaze, orb, brisk, latch, brief (default sift)")
+    parser.add_argument("--bow-keypoints", type=int, default=DEFAULTS["keypoints"], metavar="N",
+                        help="the N strongest keypoints per image (default 1000)")
+    parser.add_argument("--bow-vocab-size", type=int, default=DEFAULTS["vocab_size"], metavar="W",
+                        help="vocabulary words (hierarchical k-means leaves; default 10000)")
+    parser.add_argument("--bow-branching", type=int, default=DEFAULTS["branching"], metavar="B",
+                        help="vocabulary tree branching factor (default 10)")
+    parser.add_argument("--bow-tuned", type=Path, default=None, metavar="FILE",
+                        help="sweep-bow result (sweep.json): use each texture's best feature and N")
+
+
+def base_conf(args: argparse.Namespace):
+    from groundret.retrieval.bow import BowConf
+
+    return BowConf(feature=getattr(args, "bow_feature", DEFAULTS["feature"]),
+                   keypoints=int(getattr(args, "bow_keypoints", DEFAULTS["keypoints"])),
+                   vocab_size=int(getattr(args, "bow_vocab_size", DEFAULTS["vocab_size"])),
+                   branching=int(getattr(args, "bow_branching", DEFAULTS["branching"])),
+                   seed=int(getattr(args, "seed", 0) or 0)).check()
+
+
+def read_tuned(path: Path) -> dict[str, dict]:
+    """{texture: {"feature": str, "keypoints": int}} from a sweep-bow JSON file."""
+    try:
+        obj = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(path, "tuned BoW settings file not found (make one with groundret sweep-bow)") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"cannot read ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, f"invalid JSON ({exc.msg})", line=exc.lineno) from None
+    best = obj.get("best") if isinstance(obj, dict) else None
+    if not isinstance(best, dict):
+        raise InputError(path, "not a sweep-bow result: no \"best\" object")
+    out = {}
+    for tex, setting in best.items():
+        if not (isinstance(setting, dict) and isinstance(setting.get("feature"), str)
+                and isinstance(setting.get("keypoints"), int) and setting["keypoints"] > 0):
+            raise InputError(path, f"\"best\".{tex} must hold a feature name and a positive keypoints count")
+        out[tex] = {"feature": setting["feature"], "keypoints": setting["keypoints"]}
+    return out
+
+
+def texture_conf(texture: Texture, args: argparse.Namespace):
+    conf = base_conf(args)
+    tuned_file = getattr(args, "bow_tuned", None)
+    if tuned_file is not None:
+        tuned = read_tuned(tuned_file)
+        if texture.name in tuned:
+            conf = replace(conf, **tuned[texture.name]).check()
+        else:
+            print(f"groundret: warning: {tuned_file} has no setting for texture {texture.name}; using "
+                  f"{conf.feature} n={conf.keypoints}", file=sys.stderr)
+    return conf
+
+
+def describe(args: argparse.Namespace) -> dict:
+    conf = base_conf(args)
+    out = {"bow": asdict(conf)}
+    if getattr(args, "bow_tuned", None) is not None:
+        out["bow_tuned"] = str(args.bow_tuned)
+        out["bow_tuned_settings"] = read_tuned(args.bow_tuned)
+    return out
+
+
+def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, args: argparse.Namespace) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    from groundret.retrieval import bow
+
+    conf = texture_conf(texture, args)
+    index = bow.build_index(texture, conf)
+    return {seq.name: bow.retrieve(texture, seq.paths, k, conf, index) for seq in sequences}

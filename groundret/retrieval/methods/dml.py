@@ -1,0 +1,92 @@
+"""Deep metric learning retrieval: embed references and queries, k nearest by L2 distance.
+
+The default model is the shipped one, ``assets/models/dml_netvlad_demo.pt``, found at
+``Path(__file__).resolve().parents[3] / "assets/models/dml_netvlad_demo.pt"``: the repository root
+of a source checkout or an editable install (``pip install -e .``). A wheel install does
+not carry ``assets/``; pass ``--model`` there.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from groundret.data.dataset import ImageSequence, Texture
+from groundret.errors import InputError
+
+DEFAULT_INDEX = "brute"
+
+
+def default_model() -> Path:
+    return Path(__file__).resolve().parents[3] / "assets" / "models" / "dml_netvlad_demo.pt"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", type=Path, default=None,
+                        help="DML checkpoint (default: the shipped assets/models/dml_netvlad_demo.pt, trained on the demo preset)")
+    parser.add_argument("--index", choices=["kdtree", "brute", "brute-bf16", "faiss", "faiss-hnsw"], default=DEFAULT_INDEX,
+                        help="nearest-neighbour index (exact: kdtree = brute = brute-bf16 = faiss; faiss-hnsw "
+                             "approximate; default brute; brute-bf16 is fastest for big maps on CPUs with bfloat16 units)")
+    parser.add_argument("--batch-size", type=int, default=256, help="images per forward pass when embedding (default 256)")
+
+
+def _model_path(args: argparse.Namespace) -> Path:
+    path = getattr(args, "model", None)
+    if path is None:
+        path = default_model()
+        if not path.is_file():
+            raise InputError(path, "the shipped default model is missing (source checkout or editable install needed); pass --model CKPT")
+    return Path(path)
+
+
+def describe(args: argparse.Namespace) -> dict:
+    from groundret.cache import file_digest
+
+    path = _model_path(args)
+    return {"model": str(path), "model_sha256": file_digest(path) if path.is_file() else None,
+            "index": getattr(args, "index", DEFAULT_INDEX)}
+
+
+def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, args: argparse.Namespace) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    from groundret.retrieval.embed import embed_texture, load_model
+    from groundret.retrieval.index import build_index
+
+    batch = int(getattr(args, "batch_size", 256) or 256)
+    if batch <= 0:
+        raise InputError(None, f"--batch-size must be positive, got {batch}")
+    loaded = load_model(_model_path(args))
+    index_name = getattr(args, "index", DEFAULT_INDEX)
+    if loaded.on_local_features:
+        return _retrieve_netvlad(texture, sequences, k, loaded, index_name, batch)
+    refs = embed_texture(texture, texture.database.paths, loaded, batch)
+    index = build_index(index_name, refs)
+    out = {}
+    for seq in sequences:
+        queries = embed_texture(texture, seq.paths, loaded, batch)
+        dist, idx = index.search(queries, k)
+        out[seq.name] = (idx.astype(np.int64), dist.astype(np.float64))
+    return out
+
+
+def _retrieve_netvlad(texture: Texture, sequences: list[ImageSequence], k: int, loaded, index_name: str,
+                      batch: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """NetVLAD: every reference as V vectors (sharp + blurred variants, with their penalties);
+    the first k distinct references of the V k nearest vectors (``groundret.models.netvlad``)."""
+    from groundret.retrieval.embed import embed_texture
+    from groundret.retrieval.index import build_index
+    from groundret.models.netvlad import augmented_references, first_distinct, query_vectors
+
+    head = loaded.model.head(texture.name, loaded.path)
+    conf = loaded.model.conf
+    variants = [embed_texture(texture, texture.database.paths, loaded, batch)]
+    variants += [embed_texture(texture, texture.database.paths, loaded, batch, blur_sigma=s) for s in conf.reference_blur]
+    refs, owner = augmented_references(variants, head.variant_penalty.numpy())
+    index = build_index(index_name, refs)
+    wide = min(len(refs), conf.variants * k)
+    out = {}
+    for seq in sequences:
+        queries = query_vectors(embed_texture(texture, seq.paths, loaded, batch))
+        dist, idx = index.search(queries, wide)
+        out[seq.name] = first_distinct(owner, idx, dist, k)
+    return out
