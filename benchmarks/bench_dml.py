@@ -8,7 +8,7 @@ its untrained start, and both with random retrieval, on the demo preset's concre
 R_0@11 of the training sequence ``train_a``, of the held-out ``test`` sequence, and of every
 reference against the other references. The CNN (``dml_smallcnn_demo.pt``) starts from
 random weights; the NetVLAD model (``dml_netvlad_demo.pt``, the default) from k-means
-centroids of the references with the least-squares scale (``netvlad.initial_head``).
+centroids of the references with the least-squares scale (``groundret.training.netvlad.initial_head``).
 """
 from __future__ import annotations
 
@@ -32,8 +32,10 @@ def run(quick: bool = False) -> list[Row]:
     import torch
 
     from groundret.data.dataset import load_dataset
-    from groundret.models import netvlad
-    from groundret.retrieval.embed import LoadedModel, embed_texture, load_model
+    from groundret.models.checkpoint import LoadedModel, load_model
+    from groundret.models.netvlad import NetVladModel
+    from groundret.retrieval.embed import embed_texture
+    from groundret.training.netvlad import initial_head, training_data
     from groundret.retrieval.index import build_index
     from groundret.retrieval.methods.dml import default_model
     from groundret.models.backbones import build_model
@@ -49,7 +51,7 @@ def run(quick: bool = False) -> list[Row]:
     torch.manual_seed(0)
     untrained = build_model(cnn.config["backbone"], cnn.config["embedding_dim"]).eval()
     nv = load_model(default_model())
-    start = netvlad.NetVladModel({"concrete": netvlad.initial_head(netvlad.training_data(tex, nv.model.conf), nv.model.conf)},
+    start = NetVladModel({"concrete": initial_head(training_data(tex, nv.model.conf), nv.model.conf)},
                                  nv.model.conf)
     models = {"smallcnn model": cnn,
               "smallcnn, untrained": LoadedModel(untrained, dict(cnn.config), cnn.path, weights_digest(untrained.state_dict())),

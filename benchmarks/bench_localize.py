@@ -11,7 +11,6 @@ With ``--full localize``: paper scale, the microgps preset's carpet (2,025 refer
 """
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 
@@ -44,8 +43,9 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
     memory (this process: reference features, faiss's flat index and the matching)."""
     import time
 
-    from groundret.localization import localize
     from groundret.data.dataset import load_dataset
+    from groundret.formats import LOCALIZE_STEPS, read_localization_summary
+    from groundret.localization import localize
 
     data = bench_dataset("microgps", "carpet")
     tex = load_dataset(data).textures["carpet"]
@@ -54,13 +54,13 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
         out = localize.main({"mode": "all", "textures": ["carpet"], "sequence": "test", "max_queries": n_queries},
                             data, Path(tmp) / "all")
         wall = time.perf_counter() - t0
-        rep = json.loads((out / "localization.json").read_text())["textures"]["carpet"]
+        rep = read_localization_summary(out / "localization.json")["textures"]["carpet"]
     peak = peak_rss_mib()
     times = rep["time_ms"]
     label = f"microgps carpet, all {len(tex.database):,} references (640x480, SIFT 1,000)"
     rows = [Row(SECTION, f"{label}: {stage}", times[stage], "ms/query",
                 f"{rep['queries']} queries, success {rep['success_rate']:.2f}" if stage == "total" else "")
-            for stage in localize.STAGES]
+            for stage in LOCALIZE_STEPS]
     rows.append(Row(SECTION, f"{label}: whole stage (reference features from the cache or extracted once, index, queries)",
                     wall, "s", f"{rep['queries']} queries"))
     rows.append(Row(SECTION, f"{label}: peak RSS of the benchmark process", peak, "MiB", "target: within 24 GB"))
@@ -68,8 +68,9 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
 
 
 def run(quick: bool = False, full: bool = False) -> list[Row]:
-    from groundret.localization import localize
     from groundret.data.dataset import load_dataset
+    from groundret.formats import LOCALIZE_STEPS, read_localization_summary
+    from groundret.localization import localize
 
     data = bench_dataset("demo", "concrete")
     tex = load_dataset(data).textures["concrete"]
@@ -87,10 +88,10 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
             else:
                 tsv = oracle_retrievals(tex, "test", k, tmp / f"{label}.tsv")
                 out = localize.main({**base, "k": k}, data, tmp / label, retrievals=tsv)
-            rep = json.loads((out / "localization.json").read_text())["textures"]["concrete"]
+            rep = read_localization_summary(out / "localization.json")["textures"]["concrete"]
             times = rep["time_ms"]
             cands = rep.get("candidates_mean")
-            for stage in localize.STAGES:
+            for stage in LOCALIZE_STEPS:
                 rows.append(Row(SECTION, f"{label}: {stage}", times[stage], "ms/query",
                                 f"{rep['queries']} queries, {cands:.0f} candidate refs, success {rep['success_rate']:.2f}"
                                 if stage == "total" else ""))

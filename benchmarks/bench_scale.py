@@ -64,7 +64,8 @@ def step_embed(data: Path) -> dict:
 
 def step_index(data: Path) -> dict:
     """A sharded exact index over the memory-mapped embeddings; top-100 of every test query."""
-    from groundret.retrieval.index import build_index, build_sharded, recall_against
+    from groundret.retrieval.index import build_index, recall_against
+    from groundret.retrieval.index_shards import build_sharded
 
     refs = np.load(data.parent / "refs.npy", mmap_mode="r")
     queries = np.load(data.parent / "queries.npy")

@@ -15,6 +15,7 @@ from groundret.errors import InputError
 # verb -> (module, one-line help)
 VERBS: dict[str, tuple[str, str]] = {
     "synth": ("groundret.data.synth.cli", "generate a procedural ground-texture dataset (SPEC layout)"),
+    "photos": ("groundret.data.photos", "build the real-photo check set (maps cut from real photographs)"),
     "pairs": ("groundret.data.pairs", "count and write the balanced training pairs of a dataset"),
     "train": ("groundret.training.train", "train the deep metric learning model (overlap loss)"),
     "retrieve": ("groundret.retrieval.retrieve", "retrieve the top-k references of each query -> RETRIEVALS.tsv"),

@@ -89,3 +89,22 @@ def write_image(path: str | Path, image: np.ndarray, params: list[int] | None = 
     if not ok:
         raise InputError(path, "could not encode image")
     return atomic_write_bytes(path, buf.tobytes())
+
+
+def read_text_lines(path: str | Path) -> list[str]:
+    """The lines of a UTF-8 text file (BOM dropped), or an ``InputError`` naming the file."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, expected a file") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read ({exc.strerror or exc})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise InputError(path, "not UTF-8 text", line=line) from None
+    return text.splitlines()

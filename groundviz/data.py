@@ -7,7 +7,6 @@ SPEC section 2 definitions applied to one query.
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,29 +17,11 @@ import numpy as np
 from groundret.data.dataset import Dataset, Texture, load_dataset
 from groundret.errors import InputError
 from groundret.geometry.overlap import centres, footprints, overlap_matrix
-from groundret.formats import Retrievals, check_against_dataset, read_retrievals
-
-POSES_HEADER = ("texture", "sequence", "query", "success", "x_px", "y_px", "theta_deg",
-                "translation_error_mm", "rotation_error_deg")
+from groundret.formats import (PoseRow, Retrievals, check_against_dataset, read_localization_summary, read_poses,
+                               read_retrievals)
 
 
 # ----------------------------------------------------------------------------- localization
-@dataclass(frozen=True)
-class PoseRow:
-    """One row of poses.tsv; NaN where a column is empty."""
-
-    success: bool
-    x_px: float
-    y_px: float
-    theta_deg: float
-    translation_error_mm: float
-    rotation_error_deg: float
-
-    @property
-    def has_pose(self) -> bool:
-        return math.isfinite(self.x_px) and math.isfinite(self.y_px) and math.isfinite(self.theta_deg)
-
-
 @dataclass
 class Localization:
     """A localization folder: ``summary`` (localization.json) and ``poses[(texture, sequence, query)]``."""
@@ -50,51 +31,14 @@ class Localization:
     poses: dict[tuple[str, str, str], PoseRow] = field(default_factory=dict)
 
 
-def _float_or_nan(text: str, path: Path, line: int, column: str) -> float:
-    text = text.strip()
-    if not text:
-        return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        raise InputError(path, f"column {column} is not a number: {text!r}", line) from None
-
-
 def read_localization(folder: str | Path) -> Localization:
-    """Read ``DIR/localization.json`` and ``DIR/poses.tsv`` (SPEC section 4)."""
+    """Read ``DIR/localization.json`` (optional) and ``DIR/poses.tsv`` (SPEC section 4)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(folder, "localization folder not found")
-    summary_path, poses_path = folder / "localization.json", folder / "poses.tsv"
-    summary: dict = {}
-    if summary_path.exists():
-        try:
-            summary = json.loads(summary_path.read_text(encoding="utf-8"))
-        except (ValueError, UnicodeDecodeError):
-            raise InputError(summary_path, "invalid JSON") from None
-        if not isinstance(summary, dict):
-            raise InputError(summary_path, "expected a JSON object")
-    if not poses_path.exists():
-        raise InputError(poses_path, "file not found (a localization folder holds poses.tsv)")
-    try:
-        lines = poses_path.read_text(encoding="utf-8").splitlines()
-    except UnicodeDecodeError:
-        raise InputError(poses_path, "not UTF-8 text") from None
-    out = Localization(folder, summary)
-    start = 1 if lines and lines[0].split("\t")[0].strip() == "texture" else 0
-    if start and tuple(c.strip() for c in lines[0].split("\t")) != POSES_HEADER:
-        raise InputError(poses_path, "bad header; expected " + " ".join(POSES_HEADER) + " separated by tabs", 1)
-    for lineno, line in enumerate(lines[start:], start=start + 1):
-        if not line.strip():
-            continue
-        cols = line.split("\t")
-        if len(cols) != len(POSES_HEADER):
-            raise InputError(poses_path, f"expected {len(POSES_HEADER)} tab-separated columns, found {len(cols)}", lineno)
-        if cols[3].strip() not in ("0", "1"):
-            raise InputError(poses_path, f"success must be 0 or 1, found {cols[3]!r}", lineno)
-        nums = [_float_or_nan(c, poses_path, lineno, POSES_HEADER[4 + i]) for i, c in enumerate(cols[4:])]
-        out.poses[(cols[0], cols[1], cols[2])] = PoseRow(cols[3].strip() == "1", *nums)
-    return out
+    summary_path = folder / "localization.json"
+    summary = read_localization_summary(summary_path) if summary_path.exists() else {}
+    return Localization(folder, summary, read_poses(folder / "poses.tsv"))
 
 
 def pose_from_row(row: PoseRow, size: tuple[int, int], scale: float) -> np.ndarray | None:

@@ -1,6 +1,7 @@
 """``groundviz demo``: the whole job on the embedded default, for a new user after ``make demo``.
 
-Stages, each reused when its inputs are unchanged (keys recorded in ``DIR/stages.json``):
+Stages, each reused when its inputs are unchanged (``groundret.stages``: keys recorded in
+``DIR/stages/<stage>.json``; a ``DIR/stages.json`` from earlier versions is still honoured):
 
 1. ``data``: the synthetic demo dataset, ``groundret.data.synth.generate(DIR/data, preset='demo')``;
 2. ``retrieve-M`` for M in the methods (default DML with the shipped model, and BoW):
@@ -14,16 +15,14 @@ Nothing comes from the network.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Callable
 
-from groundret.cache import file_digest, make_key
+from groundret.cache import file_digest
 from groundret.errors import InputError
-from groundret.io import atomic_write_json
+from groundret.stages import Messages, Runner, Stage
 
 DEFAULTS = {
     "preset": "demo",
@@ -42,41 +41,8 @@ def _say(message: str) -> None:
     print(f"groundviz demo: {message}", file=sys.stderr, flush=True)
 
 
-class Stages:
-    """``DIR/stages.json``: stage name -> key of the inputs that made its outputs."""
-
-    def __init__(self, root: Path) -> None:
-        self.path = root / "stages.json"
-        self.done: dict[str, str] = {}
-        if self.path.exists():
-            try:
-                self.done = dict(json.loads(self.path.read_text(encoding="utf-8")))
-            except (ValueError, TypeError):
-                self.done = {}  # an unreadable record trusts nothing: every stage reruns
-
-    def run(self, name: str, key: str, outputs: list[Path], make: Callable[[], object]) -> bool:
-        """Run ``make`` unless ``name`` was finished with ``key`` and its outputs exist; True if it ran."""
-        if self.done.get(name) == key and all(p.exists() for p in outputs):
-            _say(f"{name}: reusing {', '.join(str(p) for p in outputs)}")
-            return False
-        self.done.pop(name, None)
-        atomic_write_json(self.path, self.done)
-        t0 = time.perf_counter()
-        _say(f"{name} ...")
-        make()
-        self.done[name] = key
-        atomic_write_json(self.path, self.done)
-        _say(f"{name}: done in {time.perf_counter() - t0:.1f} s")
-        return True
-
-
-def _method_args(method: str, data: Path, out: Path, extra: list[str]) -> argparse.Namespace:
-    """The method's options at their defaults, exactly as ``groundret retrieve`` would parse them."""
-    from groundret.retrieval import retrieve
-
-    parser = argparse.ArgumentParser()
-    retrieve.add_arguments(parser)
-    return parser.parse_args([str(data), "--method", method, "--out", str(out), *extra])
+# The demo's own progress lines (a stage is one line each way, no position).
+MESSAGES = Messages(start="{name} ...", reused="{name}: reusing {outputs}", done="{name}: done in {seconds:.1f} s")
 
 
 def available_methods(methods: list[str]) -> list[str]:
@@ -106,21 +72,21 @@ def main(conf: dict, out: Path) -> dict:
         conf["textures"] = None  # the preset's own list
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    stages = Stages(out)
+    stages = Runner(out, _say, MESSAGES, legacy=out / "stages.json")
     data = out / "data"
 
-    data_key = make_key(stage="data", version=__version__, preset=conf["preset"], textures=conf["textures"], seed=conf["seed"])
-    if data.exists() and "data" not in stages.done and any(data.iterdir()):
+    if data.exists() and not stages.has_record("data") and any(data.iterdir()):
         raise InputError(data, "exists and was not made by groundviz demo; choose another --out")
 
     def make_data() -> None:
         from groundret.data.synth import generate
 
         if data.exists():
-            shutil.rmtree(data)  # ours (stages.json says so) and out of date
+            shutil.rmtree(data)  # ours (its stage record says so) and out of date
         generate(data, preset=conf["preset"], textures=conf["textures"], seed=conf["seed"])
 
-    stages.run("data", data_key, [data], make_data)
+    stages.run(Stage("data", [data], {"version": __version__, "preset": conf["preset"], "textures": conf["textures"],
+                                      "seed": conf["seed"]}, make_data))
     dataset = load_dataset(data, check_images=False)
     prints = {name: tex.fingerprint() for name, tex in dataset.textures.items()}
 
@@ -130,20 +96,20 @@ def main(conf: dict, out: Path) -> dict:
     retrievals: dict[str, Path] = {}
     for m in methods:
         path = out / "retrievals" / f"{m}.tsv"
-        args = _method_args(m, data, path, [])
         model = None
         if m == "dml":
             from groundret.retrieval.methods.dml import default_model
 
             model = file_digest(default_model())
-        key = make_key(stage="retrieve", method=m, k=conf["k"], data=prints, model=model)
 
-        def make(m=m, path=path, args=args) -> None:
+        def make(m=m, path=path) -> None:
             from groundret.retrieval import retrieve
 
-            retrieve.main({"method": m, "k": conf["k"], "textures": None, "sequence": None, "args": args}, data, path)
+            # Every option at the default of `groundret retrieve`.
+            retrieve.main({"method": m, "k": conf["k"], "textures": None, "sequence": None}, data, path)
 
-        stages.run(f"retrieve-{m}", key, [path], make)
+        stages.run(Stage(f"retrieve-{m}", [path], {"method": m, "k": conf["k"], "data": prints, "model": model}, make,
+                         key_name="retrieve"))
         retrievals[m] = path
 
     localizations: dict[str, Path] = {}
@@ -153,14 +119,15 @@ def main(conf: dict, out: Path) -> dict:
         _say(f"localizing the {methods[0]} retrievals instead of {', '.join(conf['localize'])}")
     for m in wanted:
         folder = out / "localization" / m
-        key = make_key(stage="localize", retrievals=file_digest(retrievals[m]), k=conf["localize_k"], data=prints)
 
         def make(m=m, folder=folder) -> None:
             from groundret.localization import localize
 
             localize.main({"mode": "retrievals", "k": conf["localize_k"]}, data, folder, retrievals[m])
 
-        stages.run(f"localize-{m}", key, [folder / "poses.tsv"], make)
+        stages.run(Stage(f"localize-{m}", [folder / "poses.tsv"], {"retrievals": file_digest(retrievals[m]),
+                                                                   "k": conf["localize_k"], "data": prints},
+                         make, key_name="localize"))
         localizations[m] = folder
 
     # Methods with a localization first: --localization pairs with --retrievals in order.
@@ -170,9 +137,9 @@ def main(conf: dict, out: Path) -> dict:
     rrd = out / "demo.rrd"
     from groundviz import recording
 
-    rec_key = make_key(stage="record", files=[file_digest(p) for p in files], locs=[file_digest(p / "poses.tsv") for p in locs],
-                       data=prints, conf=recording.DEFAULTS)
-    stages.run("record", rec_key, [rrd], lambda: recording.main({}, data, files, rrd, locs))
+    rec_inputs = {"files": [file_digest(p) for p in files], "locs": [file_digest(p / "poses.tsv") for p in locs],
+                  "data": prints, "conf": recording.DEFAULTS}
+    stages.run(Stage("record", [rrd], rec_inputs, lambda: recording.main({}, data, files, rrd, locs)))
     return {"data": data, "retrievals": files, "localization": locs, "recording": rrd}
 
 

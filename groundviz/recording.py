@@ -32,6 +32,8 @@ from groundret.errors import InputError
 
 from groundviz.data import QueryView, TextureView, ViewData, load_view_data, region_in_image, split_paths
 from groundviz.mosaic import Coverage, Mosaic, MosaicConf, build_coverage, build_mosaic
+from groundviz.palette import (ESTIMATE_COLOR, MISSED_COLOR, QUERY_COLOR, REFERENCE_COLOR, REGION_COLOR, TRUTH_COLOR,
+                               overlap_colors)
 
 DEFAULTS = {
     "candidate_images": 4,   # candidate thumbnails logged per query and method
@@ -41,25 +43,8 @@ DEFAULTS = {
     "textures": None,
 }
 
-QUERY_COLOR = (0, 200, 255)
-TRUTH_COLOR = (255, 255, 255)
-ESTIMATE_COLOR = (255, 140, 0)
-MISSED_COLOR = (230, 0, 230)
-REFERENCE_COLOR = (90, 130, 170, 110)
-REGION_COLOR = (0, 230, 0)
-
 
 # ----------------------------------------------------------------------------- helpers
-def overlap_colors(overlaps: np.ndarray) -> np.ndarray:
-    """(k,) overlaps in [0, 1] (NaN unknown) -> (k, 3) uint8: red at 0 through yellow to green at 1."""
-    o = np.nan_to_num(np.asarray(overlaps, dtype=np.float64), nan=0.0).clip(0, 1)
-    red = np.where(o < 0.5, 1.0, 2.0 * (1.0 - o))
-    green = np.where(o < 0.5, 0.25 + 1.5 * o, 1.0)
-    out = np.stack([red, green, 0.15 * np.ones_like(o)], axis=1) * 255
-    out[np.asarray(overlaps) != np.asarray(overlaps)] = (150, 150, 150)
-    return out.astype(np.uint8)
-
-
 def closed(quads: np.ndarray) -> np.ndarray:
     """(N, 4, 2) -> (N, 5, 2): each footprint as a closed strip."""
     quads = np.asarray(quads, dtype=np.float32).reshape(-1, 4, 2)

@@ -30,7 +30,7 @@ def make_dataset(out: Path, textures=("concrete", "wood"), refs_side=(6, 4), que
     periodic floor (wrapped), for large maps."""
     import cv2
 
-    from groundret.data.dataset import write_image_list, write_pose_file
+    from groundret.data.pose_files import write_image_list, write_pose_file
 
     rng = np.random.default_rng(seed)
     for name in textures:
@@ -90,23 +90,27 @@ def write_oracle_retrievals(data: Path, out: Path, k: int = 5, method: str = "or
 def write_localization(data: Path, folder: Path) -> Path:
     """A localization folder (SPEC section 4): the true pose shifted a little; every 3rd query unlocalized."""
     from groundret.data.dataset import load_dataset
+    from groundret.formats import PoseRow, write_localization_summary, write_poses
     from groundret.geometry.overlap import centres
 
     ds = load_dataset(data)
     folder.mkdir(parents=True, exist_ok=True)
-    lines = ["texture\tsequence\tquery\tsuccess\tx_px\ty_px\ttheta_deg\ttranslation_error_mm\trotation_error_deg"]
+    rows = []
     for tex in ds.textures.values():
         seq = tex.sequences["test"]
         c = centres(seq.poses, tex.image_size)
         for qi, q in enumerate(seq.paths):
             theta = math.degrees(math.atan2(seq.poses[qi][1, 0], seq.poses[qi][0, 0]))
             if qi % 3 == 2:
-                lines.append(f"{tex.name}\ttest\t{q}\t0\t\t\t\t\t")
+                row = PoseRow(False)
             else:
                 dx = 2.0 * qi
-                lines.append(f"{tex.name}\ttest\t{q}\t{int(dx * 0.5 < 4.8)}\t{c[qi, 0] + dx:.3f}\t{c[qi, 1]:.3f}\t{theta + 0.5:.3f}\t{dx * 0.5:.3f}\t0.5")
-    (folder / "poses.tsv").write_text("\n".join(lines) + "\n")
-    (folder / "localization.json").write_text(json.dumps({"mode": "retrievals", "k": 5, "textures": {}, "mean": {}}))
+                # Rounded to 3 decimals: the values the viewer reads do not depend on the writer's precision.
+                row = PoseRow(dx * 0.5 < 4.8, round(float(c[qi, 0]) + dx, 3), round(float(c[qi, 1]), 3),
+                              round(theta + 0.5, 3), round(dx * 0.5, 3), 0.5)
+            rows.append(((tex.name, "test", q), row))
+    write_poses(folder / "poses.tsv", rows)
+    write_localization_summary(folder / "localization.json", {"mode": "retrievals", "k": 5, "textures": {}, "mean": {}})
     return folder
 
 

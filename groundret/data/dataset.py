@@ -1,4 +1,4 @@
-"""Reader (and pose writer) for the Micro-GPS ground image database layout (SPEC section 1).
+"""Reader for the Micro-GPS ground image database layout (SPEC section 1).
 
 A dataset is a folder of texture folders::
 
@@ -15,162 +15,16 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import numpy as np
 
+from groundret.data.pose_files import PoseList, read_image_list, read_pose_file
+from groundret.io import read_text_lines
 from groundret.errors import InputError
-from groundret.io import atomic_write
 
 IMAGE_SUFFIXES = (".png", ".pgm", ".jpg", ".jpeg", ".tif", ".tiff")
 DEFAULT_MM_PER_PX = 1.0
-
-
-# ----------------------------------------------------------------------------- pose files
-def _read_text_lines(path: Path) -> list[str]:
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a folder, expected a file") from None
-    except OSError as exc:
-        raise InputError(path, f"cannot read ({exc.strerror or exc})") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = raw[: exc.start].count(b"\n") + 1
-        raise InputError(path, "not UTF-8 text", line=line) from None
-    return text.splitlines()
-
-
-def parse_pose_numbers(text: str, path: Path | str, line: int) -> np.ndarray:
-    """One pose line -> 3x3 float64 matrix (9 numbers row-major, or 6 numbers HD-Ground style)."""
-    parts = text.replace(",", " ").split()
-    if len(parts) not in (6, 9):
-        raise InputError(path, f"pose line has {len(parts)} numbers, expected 9 (3x3 matrix) or 6 (a b c d e f)", line)
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        bad = next(p for p in parts if not _is_float(p))
-        raise InputError(path, f"pose line has a non-number {bad!r}", line) from None
-    if not all(math.isfinite(v) for v in values):
-        raise InputError(path, "pose line has a non-finite number", line)
-    if len(values) == 6:
-        values = values + [0.0, 0.0, 1.0]
-    matrix = np.asarray(values, dtype=np.float64).reshape(3, 3)
-    with np.errstate(all="ignore"):
-        det = np.linalg.det(matrix[:2, :2])
-    if not np.isfinite(det) or abs(det) < 1e-12:
-        raise InputError(path, "pose matrix is degenerate (its 2x2 part has zero determinant)", line)
-    return matrix
-
-
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
-def check_relative_path(rel: str, path: Path | str, line: int) -> str:
-    """Image paths in lists must stay inside the texture folder."""
-    if not rel:
-        raise InputError(path, "empty image path", line)
-    if rel.startswith(("/", "\\")) or (len(rel) > 1 and rel[1] == ":"):
-        raise InputError(path, f"image path {rel!r} is absolute; paths must be relative to the texture folder", line)
-    parts = rel.replace("\\", "/").split("/")
-    if ".." in parts:
-        raise InputError(path, f"image path {rel!r} leaves the texture folder", line)
-    return rel
-
-
-@dataclass(frozen=True)
-class PoseList:
-    """Image paths (as written in the file) and their poses.
-
-    Attributes:
-        paths: N relative image paths.
-        poses: (N, 3, 3) float64 matrices mapping image pixels (u, v, 1) to map pixels.
-    """
-
-    paths: tuple[str, ...]
-    poses: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.paths)
-
-
-def read_pose_file(path: str | Path) -> PoseList:
-    """Parse a ``database.txt`` style file: image path line, pose line, alternating.
-
-    Blank lines are ignored; line numbers in errors are those of the file.
-    """
-    path = Path(path)
-    numbered = [(i + 1, ln.strip()) for i, ln in enumerate(_read_text_lines(path)) if ln.strip()]
-    if not numbered:
-        raise InputError(path, "is empty: no images listed")
-    if len(numbered) % 2:
-        raise InputError(path, f"odd number of non-empty lines ({len(numbered)}): each image needs a path line and a pose line", numbered[-1][0])
-    paths: list[str] = []
-    poses = np.empty((len(numbered) // 2, 3, 3), dtype=np.float64)
-    seen: dict[str, int] = {}
-    for j in range(0, len(numbered), 2):
-        (pline, ptext), (mline, mtext) = numbered[j], numbered[j + 1]
-        if _looks_like_numbers(ptext):
-            raise InputError(path, "expected an image path, found numbers (are path and pose lines swapped or missing?)", pline)
-        rel = check_relative_path(ptext, path, pline)
-        if rel in seen:
-            raise InputError(path, f"image {rel!r} is listed twice (first on line {seen[rel]})", pline)
-        seen[rel] = pline
-        paths.append(rel)
-        poses[j // 2] = parse_pose_numbers(mtext, path, mline)
-    return PoseList(tuple(paths), poses)
-
-
-def _looks_like_numbers(text: str) -> bool:
-    parts = text.replace(",", " ").split()
-    return len(parts) > 1 and all(_is_float(p) for p in parts)
-
-
-def read_image_list(path: str | Path) -> tuple[str, ...]:
-    """Parse a ``<sequence>.test`` file: one relative image path a line."""
-    path = Path(path)
-    numbered = [(i + 1, ln.strip()) for i, ln in enumerate(_read_text_lines(path)) if ln.strip()]
-    if not numbered:
-        raise InputError(path, "is empty: no images listed")
-    out: list[str] = []
-    seen: dict[str, int] = {}
-    for line, text in numbered:
-        rel = check_relative_path(text, path, line)
-        if rel in seen:
-            raise InputError(path, f"image {rel!r} is listed twice (first on line {seen[rel]})", line)
-        seen[rel] = line
-        out.append(rel)
-    return tuple(out)
-
-
-def format_pose(matrix: np.ndarray) -> str:
-    return " ".join(repr(float(v)) for v in np.asarray(matrix, dtype=np.float64).reshape(9))
-
-
-def write_pose_file(path: str | Path, image_paths: Sequence[str], poses: np.ndarray) -> Path:
-    """Write a SPEC pose file (path line, 9-number pose line) atomically. Exact round trip."""
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3, 3)
-    if len(image_paths) != len(poses):
-        raise ValueError(f"{len(image_paths)} paths but {len(poses)} poses")
-    with atomic_write(path) as handle:
-        for rel, pose in zip(image_paths, poses):
-            handle.write(f"{rel}\n{format_pose(pose)}\n")
-    return Path(path)
-
-
-def write_image_list(path: str | Path, image_paths: Iterable[str]) -> Path:
-    with atomic_write(path) as handle:
-        for rel in image_paths:
-            handle.write(f"{rel}\n")
-    return Path(path)
 
 
 # ----------------------------------------------------------------------------- images
@@ -304,7 +158,7 @@ class Dataset:
 
 
 def _read_json_object(path: Path) -> dict:
-    lines = _read_text_lines(path)
+    lines = read_text_lines(path)
     try:
         obj = json.loads("\n".join(lines))
     except json.JSONDecodeError as exc:

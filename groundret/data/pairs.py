@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 
 from groundret.data.dataset import Dataset, Texture, load_dataset, parse_name_list
-from groundret.errors import InputError
 from groundret.io import atomic_write
 from groundret.geometry.overlap import overlap_matrix
 

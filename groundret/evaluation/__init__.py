@@ -1,0 +1,1 @@
+"""Evaluation: the R_x@k metrics, the ``evaluate`` stage and the ``benchmark`` of every method."""

@@ -13,10 +13,10 @@ Stages, in order (each writes files under ``OUT``):
 5. ``evaluate``: R_x@k of every retrieval file, the re-ranked one included -> ``evaluation/``;
 6. ``OUT/report.md`` and ``OUT/benchmark.json``: the comparison tables, plots and timings.
 
-Resumable: each stage records in ``OUT/stages/<stage>.json`` a key over everything that made
-its output (dataset fingerprint, parameters, digests of the files it read). A stage whose
-outputs exist and whose record holds the same key is skipped, so a killed benchmark resumes
-where it stopped, and a changed input re-runs exactly the stages it affects.
+Resumable (``groundret.stages``): each stage records in ``OUT/stages/<stage>.json`` a key over
+everything that made its output (dataset fingerprint, parameters, digests of the files it read).
+A stage whose outputs exist and whose record holds the same key is skipped, so a killed
+benchmark resumes where it stopped, and a changed input re-runs exactly the stages it affects.
 
 k defaults to the paper's k/R = 100/2,014 applied to the median map size (at most 100).
 """
@@ -27,10 +27,7 @@ import json
 import os
 import platform
 import sys
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from groundret.retrieval.bow_sweep import int_list
 from groundret.cache import file_digest, make_key
@@ -38,6 +35,7 @@ from groundret.data.dataset import load_dataset, parse_name_list
 from groundret.errors import InputError
 from groundret.io import atomic_write_json, atomic_write_text
 from groundret.markdown import MISSING, percent, table
+from groundret.stages import Runner, Stage
 
 METHODS = ("dml", "bow", "cnn", "random")
 DEFAULT_RERANK_FACTOR = 3
@@ -47,68 +45,12 @@ DEFAULT_SWEEP_QUERIES = 60
 DEFAULT_TIMING_QUERIES = 10
 
 
-@dataclass
-class Stage:
-    name: str
-    outputs: list[Path]
-    key: dict
-    action: Callable[[], object]
-    skip_reason: str | None = None
-
-
-@dataclass
-class Runner:
-    """Runs stages in order, skipping those whose record matches."""
-
-    out: Path
-    times: dict[str, float] = field(default_factory=dict)
-    reused: list[str] = field(default_factory=list)
-
-    def record_path(self, name: str) -> Path:
-        return self.out / "stages" / f"{name}.json"
-
-    def is_done(self, stage: Stage, key: str) -> bool:
-        rec = self.record_path(stage.name)
-        if not rec.exists() or not all(p.exists() for p in stage.outputs):
-            return False
-        try:
-            return json.loads(rec.read_text(encoding="utf-8")).get("key") == key
-        except (ValueError, OSError):
-            return False
-
-    def run(self, stage: Stage, position: str) -> None:
-        key = make_key(stage=stage.name, **stage.key)
-        if self.is_done(stage, key):
-            prev = json.loads(self.record_path(stage.name).read_text(encoding="utf-8"))
-            self.times[stage.name] = float(prev.get("seconds", 0.0))
-            self.reused.append(stage.name)
-            _say(f"{position} {stage.name}: up to date, reused")
-            return
-        _say(f"{position} {stage.name} ...")
-        t0 = time.perf_counter()
-        stage.action()
-        seconds = time.perf_counter() - t0
-        self.times[stage.name] = seconds
-        atomic_write_json(self.record_path(stage.name), {"stage": stage.name, "key": key, "seconds": seconds,
-                                                          "inputs": stage.key})
-        _say(f"{position} {stage.name}: {seconds:.1f} s")
-
-
 def _say(message: str) -> None:
     print(f"benchmark: {message}", file=sys.stderr, flush=True)
 
 
 def _digest(path: Path) -> str | None:
     return file_digest(path) if Path(path).is_file() else None
-
-
-def _retrieve_args(data: Path, method: str, k: int, out: Path, extra: list[str]) -> argparse.Namespace:
-    """The namespace ``groundret retrieve`` would build (every method's defaults included)."""
-    from groundret.retrieval import retrieve
-
-    parser = argparse.ArgumentParser(prog="groundret retrieve")
-    retrieve.add_arguments(parser)
-    return parser.parse_args([str(data), "--method", method, "--k", str(k), "--out", str(out), *extra])
 
 
 def main(conf: dict, data: Path, out_dir: Path) -> Path:
@@ -140,7 +82,6 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     k_wide = min(max(len(t.database) for t in tex_list), factor * k)
     seed = int(conf.get("seed") or 0)
     fingerprint = make_key(**{t.name: t.fingerprint() for t in tex_list})
-    tex_arg = ["--textures", ",".join(dataset.textures)] if textures else []
     common = {"data": fingerprint, "textures": list(dataset.textures)}
 
     model = conf.get("model")
@@ -175,30 +116,31 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         stages.append(Stage("sweep-bow", [sweep_json], {**common, **sweep_conf},
                             lambda: bow_sweep.main(sweep_conf, data, sweep_json.parent)))
 
-    def retrieval_stage(name: str, method: str, kk: int, extra: list[str], key: dict) -> Path:
+    def retrieval_stage(name: str, method: str, kk: int, options: dict, flags: list[str], key: dict) -> Path:
+        """``flags``: the options as ``groundret retrieve`` flags, the form earlier stage
+        records hashed them in (so benchmark folders made before still resume)."""
         path = rdir / f"{name}.tsv"
-
-        def action() -> None:
-            args = _retrieve_args(data, method, kk, path, [*tex_arg, "--seed", str(seed), *extra])
-            retrieve.main({"method": method, "k": kk, "textures": textures, "sequence": None, "args": args}, data, path)
-
-        stages.append(Stage(f"retrieve-{name}", [path], {**common, "method": method, "k": kk, "extra": extra,
-                                                          "seed": seed, **key}, action))
+        rconf = {"method": method, "k": kk, "textures": textures, "sequence": None, "options": options}
+        stages.append(Stage(f"retrieve-{name}", [path], {**common, "method": method, "k": kk, "extra": flags,
+                                                          "seed": seed, **key},
+                            lambda: retrieve.main(rconf, data, path)))
         return path
 
     files: dict[str, Path] = {}
     if have_dml:
         dml_key = {"model": _digest(model_path)}
-        files["dml"] = retrieval_stage("dml", "dml", k, ["--model", str(model_path)], dml_key)
-        files["dml-wide"] = retrieval_stage("dml-wide", "dml", k_wide, ["--model", str(model_path)], dml_key)
-    files["bow"] = retrieval_stage("bow", "bow", k, ["--bow-tuned", str(sweep_json)],
+        dml_options = {"model": model_path}
+        files["dml"] = retrieval_stage("dml", "dml", k, dml_options, ["--model", str(model_path)], dml_key)
+        files["dml-wide"] = retrieval_stage("dml-wide", "dml", k_wide, dml_options, ["--model", str(model_path)], dml_key)
+    files["bow"] = retrieval_stage("bow", "bow", k, {"tuned": sweep_json, "seed": seed}, ["--bow-tuned", str(sweep_json)],
                                    {"tuned": (lambda: _digest(sweep_json))})
     if "cnn" in methods:
-        cnn_extra = ["--cnn-backbone", conf.get("cnn_backbone") or "resnet18"]
-        if cnn_weights:
-            cnn_extra += ["--cnn-weights", str(cnn_weights)]
-        files["cnn"] = retrieval_stage("cnn", "cnn", k, cnn_extra, {"weights": _digest(cnn_weights) if cnn_weights else None})
-    files["random"] = retrieval_stage("random", "random", k, [], {})
+        backbone = conf.get("cnn_backbone") or "resnet18"
+        cnn_options = {"backbone": backbone, "weights": Path(cnn_weights) if cnn_weights else None, "seed": seed}
+        cnn_flags = ["--cnn-backbone", backbone] + (["--cnn-weights", str(cnn_weights)] if cnn_weights else [])
+        files["cnn"] = retrieval_stage("cnn", "cnn", k, cnn_options, cnn_flags,
+                                       {"weights": _digest(cnn_weights) if cnn_weights else None})
+    files["random"] = retrieval_stage("random", "random", k, {"seed": seed}, [], {})
 
     timing_path = out / "bow_timing.json"
     timing_queries = int(conf.get("timing_queries") or DEFAULT_TIMING_QUERIES)
@@ -253,16 +195,14 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         eval_files.append(loc_runs["dml-rerank"] / "reranked.tsv")
     stages.append(Stage("evaluate", [edir / "comparison.json"],
                         {**common, "k": k, "files": (lambda: [(str(p), _digest(p)) for p in eval_files])},
-                        lambda: evaluate.main({"k": k, "plots": True}, data, eval_files, edir)))
+                        lambda: evaluate.main({"k": k, "plots": True}, data, edir, eval_files)))
 
-    runner = Runner(out)
+    runner = Runner(out, _say)
     from tqdm import tqdm
 
     bar = tqdm(total=len(stages), desc="benchmark", unit="stage", disable=not sys.stderr.isatty())
     try:
         for i, stage in enumerate(stages, start=1):
-            # Keys may hold callables: digests of files an earlier stage has just written.
-            stage.key = {n: (v() if callable(v) else v) for n, v in stage.key.items()}
             bar.set_postfix_str(stage.name)
             runner.run(stage, f"[{i}/{len(stages)}]")
             bar.update(1)
@@ -309,7 +249,6 @@ def localization_per_texture(runs: dict[str, dict], k_wide: int) -> str:
 
 def write_report(out: Path, data: Path, k: int, k_wide: int, factor: int, sweep_json: Path, given_tuned: bool,
                  timing_path: Path, loc_runs: dict[str, Path], edir: Path, runner: Runner, conf: dict) -> Path:
-    from groundret.retrieval import bow_sweep
     from groundret.evaluation import evaluate
     from groundret.evaluation.evaluate import MethodReport
 

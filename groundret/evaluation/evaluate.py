@@ -18,6 +18,7 @@ import io
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,6 +28,9 @@ from groundret.io import atomic_write_bytes, atomic_write_json, atomic_write_tex
 from groundret.markdown import percent, table
 from groundret.evaluation.metrics import THRESHOLDS, mean_scores, recall_curve, score_texture
 from groundret.formats import Retrievals, check_against_dataset, read_retrievals
+
+if TYPE_CHECKING:
+    from scipy.sparse import csr_matrix
 
 
 @dataclass
@@ -55,7 +59,7 @@ class OverlapCache:
     def __init__(self) -> None:
         self._store: dict[tuple[str, str], object] = {}
 
-    def get(self, texture: Texture, sequence: str):
+    def get(self, texture: Texture, sequence: str) -> csr_matrix:
         from groundret.geometry.overlap import overlap_matrix
 
         key = (texture.name, sequence)
@@ -325,7 +329,7 @@ def write_plots(reports: list[MethodReport], out_dir: Path) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- stage
-def main(conf: dict, data: Path, retrievals: list[Path], out_dir: Path) -> Path:
+def main(conf: dict, data: Path, out_dir: Path, retrievals: list[Path]) -> Path:
     """Evaluate ``retrievals`` against ``data`` and write the reports into ``out_dir``.
 
     conf keys: ``k`` (int or None: the files' k, the smallest where several), ``plots`` (bool).
@@ -374,6 +378,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    out = main({"k": args.k, "plots": not args.no_plots}, args.data, args.retrievals, args.out)
+    out = main({"k": args.k, "plots": not args.no_plots}, args.data, args.out, args.retrievals)
     print(out / "report.md")
     return 0

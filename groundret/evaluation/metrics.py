@@ -145,3 +145,15 @@ def mean_scores(per_texture: dict[str, dict], thresholds: tuple[int, ...] = THRE
         vals = [t["recall"][str(x)] for t in per_texture.values() if t["recall"].get(str(x)) is not None]
         recall[str(x)] = float(np.mean(vals)) if vals else None
     return {"recall": recall, "failures": int(sum(t["failures"] for t in per_texture.values()))}
+
+
+def recall_at_k(overlap: sparse.csr_matrix, indices: np.ndarray,
+                thresholds: tuple[int, ...] = (0, 20)) -> tuple[dict[int, float], int]:
+    """R_x@k (k = indices.shape[1]) and the retrieval failures of one texture, as ``score_texture``.
+
+    The form training validation uses: ``({x: recall}, failures)``, NaN for a threshold
+    that no query has a relevant reference for.
+    """
+    scores = score_texture(overlap, indices, thresholds=thresholds)
+    recall = {x: (float("nan") if scores["recall"][str(x)] is None else scores["recall"][str(x)]) for x in thresholds}
+    return recall, scores["failures"]

@@ -1,0 +1,1 @@
+"""Localization: the map of reference keypoints, matching, voting and RANSAC, and the ``localize`` stage."""

@@ -38,16 +38,34 @@ DETECTOR_KWARGS: dict[str, dict] = {
 }
 
 
+NORMALIZATIONS = ("none", "stretch")
+
+
 @dataclass(frozen=True)
 class FeatureConf:
-    """What to extract: feature type and the number of strongest keypoints kept."""
+    """What to extract: feature type and the number of strongest keypoints kept.
+
+    ``normalize``: ``stretch`` maps the image's 0.5th to 99.5th intensity percentiles onto
+    0-255 before detection, so that a dim or flat image (night, a 4x gain drop, a worn floor)
+    gives its detector the same contrast as a bright one; ``none`` detects on the image as it
+    is. ``contrast_threshold``: SIFT's (and the SIFT detector's of latch/brief) contrast
+    threshold, None for OpenCV's default (0.04); a lower one finds the weaker keypoints of
+    blurred or low-contrast images, and ``max_keypoints`` still keeps only the strongest.
+    """
 
     name: str = "sift"
     max_keypoints: int = 1000
     downscale: float = 1.0  # extract on an image resized by this factor; keypoints in full-res pixels
+    normalize: str = "none"
+    contrast_threshold: float | None = None
 
     def key(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        # Fields at their defaults stay out of the key: caches made before they existed stay valid.
+        for name, default in (("normalize", "none"), ("contrast_threshold", None)):
+            if d[name] == default:
+                del d[name]
+        return d
 
 
 def _resolve(path: str):
@@ -106,8 +124,15 @@ class Extractor:
         check_feature(conf.name)
         det, desc, _ = FEATURES[conf.name]
         self.conf = conf
+        if conf.normalize not in NORMALIZATIONS:
+            raise InputError(None, f"unknown normalization {conf.normalize!r} (known: {', '.join(NORMALIZATIONS)})")
+        kwargs = dict(DETECTOR_KWARGS.get(conf.name, {}))
+        if conf.contrast_threshold is not None:
+            if det != ("SIFT_create",):
+                raise InputError(None, f"a contrast threshold applies to SIFT detection, not to {conf.name}")
+            kwargs["contrastThreshold"] = float(conf.contrast_threshold)
         # Detect generously, then keep the strongest: detectors' own caps are not by response.
-        self.detector = _factory(det)(**DETECTOR_KWARGS.get(conf.name, {}))
+        self.detector = _factory(det)(**kwargs)
         self.descriptor = self.detector if desc == det else _factory(desc)()
         # (D, dtype) of the descriptors, so that empty results concatenate with full ones.
         self.descriptor_dim = int(self.descriptor.descriptorSize())
@@ -128,6 +153,8 @@ class Extractor:
 
         scale = self.conf.downscale
         work = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        if self.conf.normalize == "stretch":
+            work = stretch_contrast(work)
         n = self.conf.max_keypoints
         kps = self.detector.detect(work, None)
         # A separate descriptor drops keypoints near the border: describe a margin more, then cut.
@@ -145,6 +172,15 @@ class Extractor:
         kps, desc = [kps[i] for i in order], desc[order]
         pts = np.array([(k.pt[0] / scale, k.pt[1] / scale, k.response, k.angle) for k in kps], dtype=np.float32)
         return pts, desc
+
+
+def stretch_contrast(image: np.ndarray, low: float = 0.5, high: float = 99.5) -> np.ndarray:
+    """(H, W) uint8 with its ``low``-th to ``high``-th intensity percentiles mapped onto 0-255."""
+    lo, hi = np.percentile(image, (low, high))
+    if hi <= lo:
+        return image
+    scaled = (image.astype(np.float32) - float(lo)) * (255.0 / float(hi - lo))
+    return np.clip(scaled + 0.5, 0, 255).astype(np.uint8)
 
 
 def _empty(name: str) -> tuple[np.ndarray, np.ndarray]:

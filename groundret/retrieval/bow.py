@@ -25,6 +25,7 @@ import numpy as np
 from scipy import sparse
 
 from groundret.cache import cached_arrays, make_key
+from groundret.data.dataset import Texture
 from groundret.errors import InputError
 from groundret.models.local_features import FeatureConf, FeatureSet, check_feature, is_binary, texture_features
 
@@ -249,7 +250,7 @@ def vocabulary_images(n_refs: int, limit: int) -> np.ndarray:
     return np.unique(np.linspace(0, n_refs - 1, limit).round().astype(np.int64))
 
 
-def texture_vocabulary(texture, conf: BowConf, ref_features: FeatureSet | None = None) -> Vocabulary:
+def texture_vocabulary(texture: Texture, conf: BowConf, ref_features: FeatureSet | None = None) -> Vocabulary:
     """The cached vocabulary of a texture's reference images."""
     import cv2
 
@@ -310,13 +311,13 @@ class BowIndex:
         """Top-k references by cosine similarity, ties by smaller index.
 
         Returns:
-            idx (Q, k) int64, dist (Q, k) float64 = 1 - similarity, ascending.
+            dist (Q, k) float64 = 1 - similarity, ascending; idx (Q, k) int64 (as ``Index.search``).
         """
         n_ref = self.refs.shape[0]
         k = min(int(k), n_ref)
         q = queries.shape[0]
         if q == 0 or k <= 0:
-            return np.zeros((q, max(k, 0)), np.int64), np.zeros((q, max(k, 0)))
+            return np.zeros((q, max(k, 0))), np.zeros((q, max(k, 0)), np.int64)
         idx = np.empty((q, k), np.int64)
         dist = np.empty((q, k))
         block = max(1, (1 << 22) // max(n_ref, 1))  # bounds the dense (block, R) score array
@@ -335,10 +336,10 @@ class BowIndex:
                 for i in range(len(scores)):
                     idx[start + i] = np.lexsort((np.arange(n_ref), -scores[i]))[:k]
             dist[start:start + len(scores)] = 1.0 - np.take_along_axis(scores, idx[start:start + len(scores)], axis=1)
-        return idx, np.maximum(dist, 0.0)
+        return np.maximum(dist, 0.0), idx
 
 
-def build_index(texture, conf: BowConf) -> BowIndex:
+def build_index(texture: Texture, conf: BowConf) -> BowIndex:
     """Vocabulary + reference histograms of a texture (both cached)."""
     import cv2
 
@@ -360,15 +361,16 @@ def build_index(texture, conf: BowConf) -> BowIndex:
     return BowIndex(vocab, a["idf"], refs, refs.T.tocsr(), conf)
 
 
-def retrieve(texture, query_paths: Seq[str], k: int, conf: BowConf, index: BowIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Top-k references of the images ``query_paths`` of ``texture`` (query features cached)."""
+def retrieve(texture: Texture, query_paths: Seq[str], k: int, conf: BowConf, index: BowIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Top-k references of the images ``query_paths`` of ``texture`` (query features cached):
+    (dist (Q, k), idx (Q, k)) as ``BowIndex.search``."""
     index = index or build_index(texture, conf)
     # Same extraction as the references (strongest first): one cache serves every n.
     fs = texture_features(texture, list(query_paths), conf.extraction())
     return index.search(index.vectors(fs), k)
 
 
-def time_queries(texture, query_paths: Seq[str], k: int, conf: BowConf, index: BowIndex | None = None) -> dict:
+def time_queries(texture: Texture, query_paths: Seq[str], k: int, conf: BowConf, index: BowIndex | None = None) -> dict:
     """Per-image timings in ms, uncached: feature extraction, and the BoW query given the
     features (quantization, TF-IDF, inverted-index scoring and top-k)."""
     from groundret.models.local_features import Extractor

@@ -17,6 +17,7 @@ import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from groundret.errors import InputError
 from groundret.io import atomic_write_json, atomic_write_text
 from groundret.markdown import MISSING, percent, table
 from groundret.evaluation.metrics import THRESHOLDS, score_texture
+
+if TYPE_CHECKING:
+    from groundret.retrieval.bow import BowConf
 
 DEFAULT_FEATURES = ("sift", "akaze", "orb", "brisk", "latch", "brief")
 DEFAULT_KEYPOINTS = (100, 250, 500, 1000)
@@ -66,7 +70,7 @@ def score_of(recall: dict) -> float:
 
 
 def sweep_texture(texture: Texture, features: list[str], keypoints: list[int], k: int, max_queries: int,
-                  base, progress=None) -> dict:
+                  base: BowConf, progress: Any = None) -> dict:
     """Every setting on one texture's training queries: {"sequences", "queries", "results": [...]}."""
     from scipy import sparse
 
@@ -88,7 +92,7 @@ def sweep_texture(texture: Texture, features: list[str], keypoints: list[int], k
         for n in keypoints:
             conf = replace(conf0, keypoints=n)
             index = bow.build_index(texture, conf)
-            idx, _ = index.search(index.vectors(qfs), k)
+            _, idx = index.search(index.vectors(qfs), k)
             s = score_texture(truth, idx, k)
             results.append({"feature": feature, "keypoints": n, "recall": s["recall"], "failures": s["failures"],
                             "score": score_of(s["recall"]), "vocabulary_words": index.vocab.size})

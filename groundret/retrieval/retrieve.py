@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import fields
 from pathlib import Path
-
-import numpy as np
+from types import ModuleType
+from typing import Any
 
 from groundret.data.dataset import load_dataset, parse_name_list, resolve_sequences
 from groundret.errors import InputError
@@ -21,17 +22,30 @@ def check_k(k: int, where: str = "--k") -> int:
     return k
 
 
+def method_options(method: ModuleType, given: Any = None) -> Any:
+    """The method's ``Options``: ``given`` itself, or built from a mapping of its fields
+    (those left out at their defaults), or every default for None."""
+    if isinstance(given, method.Options):
+        return given
+    names = {f.name for f in fields(method.Options)}
+    unknown = sorted(set(given or {}) - names)
+    if unknown:
+        raise ValueError(f"{method.__name__}: unknown option {unknown[0]!r} (known: {', '.join(sorted(names))})")
+    return method.Options(**dict(given or {}))
+
+
 def main(conf: dict, data: Path, out: Path) -> Path:
     """Run one method over the selected textures and sequences and write ``out``.
 
     conf keys: ``method`` (name in REGISTRY), ``k``, ``textures`` (list or None),
-    ``sequence`` (name or None), ``args`` (the method's argparse namespace).
+    ``sequence`` (name or None), ``options`` (the method's ``Options``, or a dict of some of
+    its fields; missing: the defaults of ``groundret retrieve``).
     """
     method = load_method(conf["method"])
-    args = conf["args"]
+    options = method_options(method, conf.get("options"))
     k = check_k(int(conf.get("k", DEFAULT_K)))
     dataset = load_dataset(data, conf.get("textures"))
-    result = Retrievals(method=conf["method"], meta={"k": k, "data": str(data), **method.describe(args)})
+    result = Retrievals(method=conf["method"], meta={"k": k, "data": str(data), **method.describe(options)})
     for texture in dataset.textures.values():
         sequences = resolve_sequences(texture, conf.get("sequence"))
         if not sequences:
@@ -40,10 +54,10 @@ def main(conf: dict, data: Path, out: Path) -> Path:
         k_tex = min(k, len(texture.database))
         if k_tex < k:
             print(f"groundret: warning: {texture.name}: k = {k} is larger than the map ({len(texture.database)} references); using k = {k_tex}", file=sys.stderr)
-        found = method.retrieve_texture(texture, sequences, k_tex, args)
+        found = method.retrieve_texture(texture, sequences, k_tex, options)
         refs = texture.database.paths
         for seq in sequences:
-            idx, dist = found[seq.name]
+            dist, idx = found[seq.name]
             assert idx.shape == (len(seq), k_tex), (idx.shape, len(seq), k_tex)
             for qi, query in enumerate(seq.paths):
                 result.add(texture.name, seq.name, query, [refs[j] for j in idx[qi]], dist[qi])
@@ -63,9 +77,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         load_method(name).add_arguments(group)
 
 
+def options_from_args(name: str, args: argparse.Namespace) -> Any:
+    """The ``Options`` of method ``name`` from parsed ``groundret retrieve`` arguments."""
+    cls = load_method(name).Options
+    return cls(**{f.name: getattr(args, f.metadata.get("arg", f.name)) for f in fields(cls)})
+
+
 def run(args: argparse.Namespace) -> int:
     conf = {"method": args.method, "k": args.k, "textures": parse_name_list(args.textures),
-            "sequence": args.sequence, "args": args}
+            "sequence": args.sequence, "options": options_from_args(args.method, args)}
     path = main(conf, args.data, args.out)
     print(path)
     return 0

@@ -27,9 +27,10 @@ import numpy as np
 
 from groundret.errors import InputError
 from groundret.data.synth.presets import PRESET_NAMES, PRESETS, Preset, SequenceSpec, resolve
-from groundret.data.synth.textures import FAMILIES, stable_seed, texture_salt
-from groundret.data.synth.world import (Camera, Grid, make_grid, mixed_conditions, overlap_for_count, query_poses,
-                    reference_poses)
+from groundret.data.synth.capture import mixed_conditions
+from groundret.data.synth.primitives import stable_seed
+from groundret.data.synth.textures import FAMILIES, texture_salt
+from groundret.data.synth.world import Camera, Grid, make_grid, overlap_for_count, query_poses, reference_poses
 
 __all__ = ["generate", "plan_texture", "FAMILIES", "PRESETS", "PRESET_NAMES", "TexturePlan"]
 
@@ -172,7 +173,7 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
 
 
 def _render_chunk(texture: str, salt: int, width: int, height: int, chunk: Sequence[tuple]) -> int:
-    from groundret.data.synth.world import capture
+    from groundret.data.synth.capture import capture
 
     for path, pose, condition, seed, travel in chunk:
         write_png(path, capture(texture, salt, pose, width, height, condition, seed, travel))
@@ -224,7 +225,7 @@ def _clear_stale(root: Path, plan: TexturePlan) -> None:
 
 
 def _finish_texture(root: Path, plan: TexturePlan, preset: Preset) -> None:
-    from groundret.data.dataset import write_image_list, write_pose_file
+    from groundret.data.pose_files import write_image_list, write_pose_file
     from groundret.io import atomic_write_json
 
     for seq in plan.sequences:

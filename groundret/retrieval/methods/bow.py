@@ -8,38 +8,49 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from groundret.data.dataset import ImageSequence, Texture
 from groundret.errors import InputError
 
-DEFAULTS = {"feature": "sift", "keypoints": 1000, "vocab_size": 10_000, "branching": 10}
+if TYPE_CHECKING:
+    from groundret.retrieval.bow import BowConf
+
+
+@dataclass(frozen=True)
+class Options:
+    """The ``--bow-*`` options (``arg``: the option's argparse name) and the shared ``--seed``."""
+
+    feature: str = field(default="sift", metadata={"arg": "bow_feature"})
+    keypoints: int = field(default=1000, metadata={"arg": "bow_keypoints"})
+    vocab_size: int = field(default=10_000, metadata={"arg": "bow_vocab_size"})
+    branching: int = field(default=10, metadata={"arg": "bow_branching"})
+    tuned: Path | None = field(default=None, metadata={"arg": "bow_tuned"})  # a sweep.json
+    seed: int = 0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--bow-feature", default=DEFAULTS["feature"],
+    parser.add_argument("--bow-feature", default=Options.feature,
                         help="local feature type: sift, akaze, orb, brisk, latch, brief (default sift)")
-    parser.add_argument("--bow-keypoints", type=int, default=DEFAULTS["keypoints"], metavar="N",
+    parser.add_argument("--bow-keypoints", type=int, default=Options.keypoints, metavar="N",
                         help="the N strongest keypoints per image (default 1000)")
-    parser.add_argument("--bow-vocab-size", type=int, default=DEFAULTS["vocab_size"], metavar="W",
+    parser.add_argument("--bow-vocab-size", type=int, default=Options.vocab_size, metavar="W",
                         help="vocabulary words (hierarchical k-means leaves; default 10000)")
-    parser.add_argument("--bow-branching", type=int, default=DEFAULTS["branching"], metavar="B",
+    parser.add_argument("--bow-branching", type=int, default=Options.branching, metavar="B",
                         help="vocabulary tree branching factor (default 10)")
     parser.add_argument("--bow-tuned", type=Path, default=None, metavar="FILE",
                         help="sweep-bow result (sweep.json): use each texture's best feature and N")
 
 
-def base_conf(args: argparse.Namespace):
+def base_conf(options: Options) -> BowConf:
     from groundret.retrieval.bow import BowConf
 
-    return BowConf(feature=getattr(args, "bow_feature", DEFAULTS["feature"]),
-                   keypoints=int(getattr(args, "bow_keypoints", DEFAULTS["keypoints"])),
-                   vocab_size=int(getattr(args, "bow_vocab_size", DEFAULTS["vocab_size"])),
-                   branching=int(getattr(args, "bow_branching", DEFAULTS["branching"])),
-                   seed=int(getattr(args, "seed", 0) or 0)).check()
+    return BowConf(feature=options.feature, keypoints=int(options.keypoints), vocab_size=int(options.vocab_size),
+                   branching=int(options.branching), seed=int(options.seed or 0)).check()
 
 
 def read_tuned(path: Path) -> dict[str, dict]:
@@ -64,9 +75,9 @@ def read_tuned(path: Path) -> dict[str, dict]:
     return out
 
 
-def texture_conf(texture: Texture, args: argparse.Namespace):
-    conf = base_conf(args)
-    tuned_file = getattr(args, "bow_tuned", None)
+def texture_conf(texture: Texture, options: Options) -> BowConf:
+    conf = base_conf(options)
+    tuned_file = options.tuned
     if tuned_file is not None:
         tuned = read_tuned(tuned_file)
         if texture.name in tuned:
@@ -77,18 +88,18 @@ def texture_conf(texture: Texture, args: argparse.Namespace):
     return conf
 
 
-def describe(args: argparse.Namespace) -> dict:
-    conf = base_conf(args)
+def describe(options: Options) -> dict:
+    conf = base_conf(options)
     out = {"bow": asdict(conf)}
-    if getattr(args, "bow_tuned", None) is not None:
-        out["bow_tuned"] = str(args.bow_tuned)
-        out["bow_tuned_settings"] = read_tuned(args.bow_tuned)
+    if options.tuned is not None:
+        out["bow_tuned"] = str(options.tuned)
+        out["bow_tuned_settings"] = read_tuned(options.tuned)
     return out
 
 
-def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, args: argparse.Namespace) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, options: Options) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     from groundret.retrieval import bow
 
-    conf = texture_conf(texture, args)
+    conf = texture_conf(texture, options)
     index = bow.build_index(texture, conf)
     return {seq.name: bow.retrieve(texture, seq.paths, k, conf, index) for seq in sequences}

@@ -10,6 +10,7 @@ are labelled "untrained" everywhere they are reported. Nothing is ever downloade
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,16 @@ DEFAULT_BACKBONE = "resnet18"
 CNN_VERSION = 1  # part of the feature cache key
 
 
+@dataclass(frozen=True)
+class Options:
+    """The ``--cnn-*`` options (``arg``: the option's argparse name) and the shared ``--seed``."""
+
+    backbone: str = field(default=DEFAULT_BACKBONE, metadata={"arg": "cnn_backbone"})
+    weights: Path | None = field(default=None, metadata={"arg": "cnn_weights"})  # None: untrained
+    input_width: int | None = field(default=None, metadata={"arg": "cnn_input_width"})
+    seed: int = 0
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cnn-backbone", default=DEFAULT_BACKBONE,
                         help="backbone of groundret.models.backbones.BACKBONES (default resnet18)")
@@ -30,19 +41,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="input width in pixels, height by the images' aspect ratio (default: the backbone's)")
 
 
-def _settings(args: argparse.Namespace) -> dict:
+def _settings(options: Options) -> dict:
     from groundret.models.backbones import get_spec
 
-    backbone = getattr(args, "cnn_backbone", DEFAULT_BACKBONE)
+    backbone = options.backbone
     get_spec(backbone)  # unknown name -> InputError
-    weights = getattr(args, "cnn_weights", None)
+    weights = options.weights
     if weights is not None and not Path(weights).is_file():
         raise InputError(weights, "weights file not found (weights are only read from a local file; nothing is downloaded)")
-    width = getattr(args, "cnn_input_width", None)
+    width = options.input_width
     if width is not None and width < 16:
         raise InputError(None, f"--cnn-input-width must be at least 16, got {width}")
     return {"backbone": backbone, "weights": None if weights is None else str(weights),
-            "input_width": width, "seed": int(getattr(args, "seed", 0) or 0)}
+            "input_width": width, "seed": int(options.seed or 0)}
 
 
 def label(settings: dict) -> str:
@@ -51,10 +62,10 @@ def label(settings: dict) -> str:
     return f"cnn ({settings['backbone']}, {Path(settings['weights']).name})"
 
 
-def describe(args: argparse.Namespace) -> dict:
+def describe(options: Options) -> dict:
     from groundret.cache import file_digest
 
-    s = _settings(args)
+    s = _settings(options)
     return {"label": label(s), "cnn": {**s, "pretrained": s["weights"] is not None,
             "weights_sha256": file_digest(s["weights"]) if s["weights"] else None}}
 
@@ -72,7 +83,7 @@ def _input_size(settings: dict, image_size: tuple[int, int]) -> tuple[int, int]:
 def texture_descriptors(texture: Texture, settings: dict, paths: list[str], batch: int = 32) -> np.ndarray:
     """Pooled, L2-normalised activations (N, F) float32 of the images ``paths`` (cached)."""
     from groundret.cache import cached_arrays, file_digest, make_key
-    from groundret.retrieval.embed import preprocessing
+    from groundret.data.images import preprocessing
 
     size = _input_size(settings, texture.image_size)
     digest = file_digest(settings["weights"]) if settings["weights"] else None
@@ -103,10 +114,10 @@ def texture_descriptors(texture: Texture, settings: dict, paths: list[str], batc
     return cached_arrays("cnn-features", key, compute)["features"]
 
 
-def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, args: argparse.Namespace) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, options: Options) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     from groundret.retrieval.index import build_index
 
-    settings = _settings(args)
+    settings = _settings(options)
     # One pass (one model build) over the references and every requested query.
     paths = list(dict.fromkeys(list(texture.database.paths) + [p for seq in sequences for p in seq.paths]))
     feats = texture_descriptors(texture, settings, paths)
@@ -117,5 +128,5 @@ def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, a
     for seq in sequences:
         queries = feats[[row[p] for p in seq.paths]] if len(seq) else np.zeros((0, refs.shape[1]), np.float32)
         dist, idx = index.search(queries, k)
-        out[seq.name] = (idx.astype(np.int64), dist.astype(np.float64))
+        out[seq.name] = (dist.astype(np.float64), idx.astype(np.int64))
     return out

@@ -8,6 +8,7 @@ not carry ``assets/``; pass ``--model`` there.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,13 @@ from groundret.data.dataset import ImageSequence, Texture
 from groundret.errors import InputError
 
 DEFAULT_INDEX = "brute"
+
+
+@dataclass(frozen=True)
+class Options:
+    model: Path | None = None  # None: the shipped default_model()
+    index: str = DEFAULT_INDEX
+    batch_size: int = 256
 
 
 def default_model() -> Path:
@@ -28,11 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--index", choices=["kdtree", "brute", "brute-bf16", "faiss", "faiss-hnsw"], default=DEFAULT_INDEX,
                         help="nearest-neighbour index (exact: kdtree = brute = brute-bf16 = faiss; faiss-hnsw "
                              "approximate; default brute; brute-bf16 is fastest for big maps on CPUs with bfloat16 units)")
-    parser.add_argument("--batch-size", type=int, default=256, help="images per forward pass when embedding (default 256)")
+    parser.add_argument("--batch-size", type=int, default=Options.batch_size, help="images per forward pass when embedding (default 256)")
 
 
-def _model_path(args: argparse.Namespace) -> Path:
-    path = getattr(args, "model", None)
+def _model_path(options: Options) -> Path:
+    path = options.model
     if path is None:
         path = default_model()
         if not path.is_file():
@@ -40,23 +48,24 @@ def _model_path(args: argparse.Namespace) -> Path:
     return Path(path)
 
 
-def describe(args: argparse.Namespace) -> dict:
+def describe(options: Options) -> dict:
     from groundret.cache import file_digest
 
-    path = _model_path(args)
+    path = _model_path(options)
     return {"model": str(path), "model_sha256": file_digest(path) if path.is_file() else None,
-            "index": getattr(args, "index", DEFAULT_INDEX)}
+            "index": options.index}
 
 
-def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, args: argparse.Namespace) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    from groundret.retrieval.embed import embed_texture, load_model
+def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, options: Options) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    from groundret.models.checkpoint import load_model
+    from groundret.retrieval.embed import embed_texture
     from groundret.retrieval.index import build_index
 
-    batch = int(getattr(args, "batch_size", 256) or 256)
+    batch = int(options.batch_size or 256)
     if batch <= 0:
         raise InputError(None, f"--batch-size must be positive, got {batch}")
-    loaded = load_model(_model_path(args))
-    index_name = getattr(args, "index", DEFAULT_INDEX)
+    loaded = load_model(_model_path(options))
+    index_name = options.index
     if loaded.on_local_features:
         return _retrieve_netvlad(texture, sequences, k, loaded, index_name, batch)
     refs = embed_texture(texture, texture.database.paths, loaded, batch)
@@ -65,7 +74,7 @@ def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, a
     for seq in sequences:
         queries = embed_texture(texture, seq.paths, loaded, batch)
         dist, idx = index.search(queries, k)
-        out[seq.name] = (idx.astype(np.int64), dist.astype(np.float64))
+        out[seq.name] = (dist.astype(np.float64), idx.astype(np.int64))
     return out
 
 
@@ -88,5 +97,6 @@ def _retrieve_netvlad(texture: Texture, sequences: list[ImageSequence], k: int, 
     for seq in sequences:
         queries = query_vectors(embed_texture(texture, seq.paths, loaded, batch))
         dist, idx = index.search(queries, wide)
-        out[seq.name] = first_distinct(owner, idx, dist, k)
+        refs_i, refs_d = first_distinct(owner, idx, dist, k)
+        out[seq.name] = (refs_d, refs_i)
     return out

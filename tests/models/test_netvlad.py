@@ -81,11 +81,12 @@ def test_root_sift_and_padded_descriptors():
 @pytest.fixture(scope="module")
 def netvlad_ckpt(tiny_data, tmp_path_factory) -> tuple[Path, dict]:
     from groundret.models import netvlad
+    from groundret.training import netvlad as netvlad_training
 
     out = tmp_path_factory.mktemp("netvlad") / "nv.pt"
     card = out.with_suffix(".json")
     conf = netvlad.conf_with(clusters=8, steps=25, batch_size=8, references=8, keypoints=300, descriptors=200)
-    netvlad.main(conf, tiny_data, out, ["concrete", "wood"], threads=1, card=card)
+    netvlad_training.main(conf, tiny_data, out, ["concrete", "wood"], threads=1, card=card)
     import json
 
     return out, json.loads(card.read_text())
@@ -95,8 +96,9 @@ def test_training_lowers_the_overlap_loss_and_is_reproducible(tiny_data, netvlad
     import torch
 
     from groundret.models import netvlad
+    from groundret.training import netvlad as netvlad_training
     from groundret.data.dataset import load_dataset
-    from groundret.retrieval.embed import load_model, read_checkpoint
+    from groundret.models.checkpoint import load_model, read_checkpoint
 
     path, card = netvlad_ckpt
     assert set(card["validation"]) == {"concrete", "wood"} and card["config"]["backbone"] == "sift_netvlad"
@@ -108,7 +110,7 @@ def test_training_lowers_the_overlap_loss_and_is_reproducible(tiny_data, netvlad
     # same seed, same data: the same weights
     again = tmp_path / "again.pt"
     conf = netvlad.conf_with(clusters=8, steps=25, batch_size=8, references=8, keypoints=300, descriptors=200)
-    netvlad.main(conf, tiny_data, again, ["concrete", "wood"], threads=1)
+    netvlad_training.main(conf, tiny_data, again, ["concrete", "wood"], threads=1)
     a, b = read_checkpoint(path)["model"], read_checkpoint(again)["model"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     loaded = load_model(path)
@@ -129,7 +131,7 @@ def test_dml_method_with_a_netvlad_model_retrieves_overlapping_references(tiny_d
     assert res.code == 0, res.stderr
     import json
 
-    report = evaluate({"plots": False}, tiny_data, [out], tmp_path / "ev") / "report.json"
+    report = evaluate({"plots": False}, tiny_data, tmp_path / "ev", [out]) / "report.json"
     mean = json.loads(report.read_text())["mean"]["recall"]["0"]
     assert mean > 0.6, mean  # random retrieval gets about 4 of 16 references: ~0.3
     # a texture the model has no head for: one line, exit 2, no output
@@ -146,7 +148,7 @@ def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_
         "--resume", "sift_netvlad")
     run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--input-size", "32x24").assert_input_error(
         "--input-size")
-    run_cli("groundret", "train", tiny_data, "--out", out, "--clusters", "8").assert_input_error("--clusters")
+    run_cli("groundret", "train", tiny_data, "--backbone", "smallcnn", "--out", out, "--clusters", "8").assert_input_error("--clusters")
     run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--reference-blur", "x").assert_input_error(
         "--reference-blur")
     run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--reference-blur", "-1").assert_input_error(
@@ -185,7 +187,8 @@ def test_variant_penalties_are_fitted_and_used_by_the_dml_method(tiny_data, netv
     import argparse
 
     from groundret.data.dataset import load_dataset
-    from groundret.retrieval.embed import embed_texture, load_model
+    from groundret.models.checkpoint import load_model
+    from groundret.retrieval.embed import embed_texture
     from groundret.retrieval.methods import dml
     from groundret.models.netvlad import rank_with_penalties, squared_distances
 
@@ -197,9 +200,9 @@ def test_variant_penalties_are_fitted_and_used_by_the_dml_method(tiny_data, netv
     loaded = load_model(path)
     tex = load_dataset(tiny_data, ["concrete"]).textures["concrete"]
     seq = tex.sequences["test"]
-    found = dml.retrieve_texture(tex, [seq], 4, argparse.Namespace(model=path, index="brute", batch_size=8))
+    found = dml.retrieve_texture(tex, [seq], 4, dml.Options(model=path, index="brute", batch_size=8))
     penalty = loaded.model.head("concrete").variant_penalty.numpy()
     queries = embed_texture(tex, seq.paths, loaded)
     sq = [squared_distances(queries, embed_texture(tex, tex.database.paths, loaded)),
           squared_distances(queries, embed_texture(tex, tex.database.paths, loaded, blur_sigma=loaded.model.conf.reference_blur[0]))]
-    assert found["test"][0].tolist() == rank_with_penalties(sq, penalty, 4).tolist()
+    assert found["test"][1].tolist() == rank_with_penalties(sq, penalty, 4).tolist()

@@ -70,13 +70,10 @@ def _rows(tsv: Path) -> dict:
 
 
 def test_report_json_is_the_spec_shape_and_values(tiny_data, tmp_path):
-    import argparse
-
     from groundret.retrieval import retrieve
 
     tsv = tmp_path / "random.tsv"
-    retrieve.main({"method": "random", "k": 4, "textures": None, "sequence": None,
-                   "args": argparse.Namespace(seed=3)}, tiny_data, tsv)
+    retrieve.main({"method": "random", "k": 4, "textures": None, "sequence": None, "options": {"seed": 3}}, tiny_data, tsv)
     res = _cli("evaluate", tiny_data, tsv, "--out", tmp_path / "ev")
     assert res.returncode == 0, res.stderr
     report = json.loads((tmp_path / "ev" / "report.json").read_text())

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from groundret.data.dataset import PoseList, ImageSequence, Texture
+from groundret.data.dataset import ImageSequence, Texture
+from groundret.data.pose_files import PoseList
 from groundret.geometry.overlap import overlap_matrix
 from groundret.data.pairs import POSITIVE_MIN_OVERLAP, texture_pairs
 

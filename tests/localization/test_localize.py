@@ -12,14 +12,19 @@ import pytest
 from groundret.geometry import rigid as g2
 from groundret.localization import localize as loc
 from groundret.cli import main as cli_main
-from groundret.data.dataset import load_dataset, write_image_list, write_pose_file
+from groundret.data.dataset import load_dataset
+from groundret.data.pose_files import write_image_list, write_pose_file
 from groundret.io import write_image
 from groundret.geometry.overlap import overlap_shapely
-from groundret.formats import Retrievals, read_retrievals, write_retrievals
+from groundret.formats import (LOCALIZE_STEPS, POSES_HEADER, DetailRow, PoseRow, Retrievals, read_details, read_poses,
+                               read_retrievals, write_details, write_poses, write_retrievals)
+from groundret.errors import InputError
+from groundret.localization.conf import LocalizeConf
+from groundret.localization.pose_estimation import REASONS, ransac_rigid, refine, vote
+from groundret.localization.texture_map import ANGLE_SIGN, SMALL_MAP_ROWS, Matcher
 
 W, H = 320, 240
 MM_PER_PX = 0.2
-POSES_HEADER = "texture\tsequence\tquery\tsuccess\tx_px\ty_px\ttheta_deg\ttranslation_error_mm\trotation_error_deg"
 
 
 # ----------------------------------------------------------------------------- hand-made data
@@ -100,9 +105,7 @@ def read_tsv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
 
 
 def estimated_poses(out: Path) -> dict[tuple[str, str], np.ndarray | None]:
-    _, rows = read_tsv(out / "details.tsv")
-    return {(r["sequence"], r["query"]): (np.array([float(v) for v in r["pose"].split()]).reshape(3, 3) if r["pose"] else None)
-            for r in rows}
+    return {(sequence, query): row.pose for (_, sequence, query), row in read_details(out / "details.tsv").items()}
 
 
 def overlapping(data: Path, query: str, min_overlap: float = 0.05) -> list[str]:
@@ -160,13 +163,13 @@ def test_pose_errors_at_image_centre():
 
 # ----------------------------------------------------------------------------- voting
 def test_vote_counts_equal_literal_neighbourhood_loop():
-    conf = loc.LocalizeConf(cell_px=10.0, angle_bin_deg=30.0)
+    conf = LocalizeConf(cell_px=10.0, angle_bin_deg=30.0)
     rng = np.random.default_rng(3)
     c = rng.uniform(0, 60, (300, 2))
     theta = rng.uniform(-math.pi, math.pi, 300)
     c[:40] = rng.normal(33, 3, (40, 2))
     theta[:40] = rng.normal(math.radians(175), 0.05, 40)  # straddles the +-180 wrap
-    mask, votes = loc.vote(theta, c, conf)
+    mask, votes = vote(theta, c, conf)
     nb = 12
     cells = [(int(math.floor(x / 10)), int(math.floor(y / 10)), int(math.floor((math.degrees(a) % 360) / 30)) % nb)
              for (x, y), a in zip(c, theta)]
@@ -183,15 +186,15 @@ def test_vote_counts_equal_literal_neighbourhood_loop():
     assert mask[:40].all()
 
 
-@pytest.mark.parametrize("rows", [500, loc.SMALL_MAP_ROWS + 1])
+@pytest.mark.parametrize("rows", [500, SMALL_MAP_ROWS + 1])
 def test_bf_matcher_neighbours_equal_a_literal_search(rows):
     """Both exact float back-ends (torch product + top-k for a few references, faiss flat for
     many) give the literal nearest descriptors and their L2 distances."""
     rng = np.random.default_rng(rows)
     base = rng.uniform(0, 100, (rows, 128)).astype(np.float32)
     queries = (base[rng.choice(rows, 40)] + rng.normal(0, 3, (40, 128))).astype(np.float32)
-    matcher = loc.Matcher(base, loc.LocalizeConf())
-    assert (matcher.small is not None) == (rows <= loc.SMALL_MAP_ROWS)
+    matcher = Matcher(base, LocalizeConf())
+    assert (matcher.small is not None) == (rows <= SMALL_MAP_ROWS)
     dist, idx = matcher.knn(queries, 8)
     base64 = base.astype(np.float64)
     literal = np.stack([np.sqrt(((base64 - q) ** 2).sum(1)) for q in queries.astype(np.float64)])
@@ -208,9 +211,9 @@ def test_ransac_recovers_transform_among_outliers():
     src = rng.uniform(0, 320, (200, 2))
     dst = g2.apply(T, src) + rng.normal(0, 0.3, src.shape)
     dst[:120] = rng.uniform(-200, 900, (120, 2))  # 60 % outliers
-    conf = loc.LocalizeConf()
-    est, inl = loc.ransac_rigid(src, dst, conf, np.random.default_rng(0))
-    est, inl = loc.refine(src, dst, est, conf)
+    conf = LocalizeConf()
+    est, inl = ransac_rigid(src, dst, conf, np.random.default_rng(0))
+    est, inl = refine(src, dst, est, conf)
     assert inl[120:].all() and inl[:120].sum() <= 2
     assert abs(g2.wrap_deg(g2.angle_deg(est) - 63.0)) < 0.05
     assert np.abs(g2.apply(est, [[160, 120]]) - g2.apply(T, [[160, 120]])).max() < 0.2
@@ -238,7 +241,7 @@ def test_keypoint_angle_convention_with_rotated_image(feature):
         if np.linalg.norm(p - kb[m.trainIdx, :2]) < 1.5:
             diffs.append(g2.wrap_deg(kb[m.trainIdx, 3] - ka[m.queryIdx, 3]))
     assert len(diffs) > 30
-    assert abs(np.median(diffs) + loc.ANGLE_SIGN[feature] * 50.0) < 2.0
+    assert abs(np.median(diffs) + ANGLE_SIGN[feature] * 50.0) < 2.0
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -260,9 +263,8 @@ def test_known_poses_localized_against_all_references(hand_data, tmp_path):
     # slip between the keypoint and SPEC pixel conventions costs ~0.3 px here.
     assert np.median(errors) < 0.1
     assert poses[("test", FAR)] is None
-    _, rows = read_tsv(out / "details.tsv")
-    far = next(r for r in rows if r["query"] == FAR and r["sequence"] == "test")
-    assert far["status"] == "failed" and far["reason"] in loc.REASONS
+    far = read_details(out / "details.tsv")[("ground", "test", FAR)]
+    assert far.status == "failed" and far.reason in REASONS
     report = json.loads((out / "localization.json").read_text())
     t = report["textures"]["ground"]
     assert report["mode"] == "all" and report["k"] is None
@@ -286,7 +288,7 @@ def test_known_pose_with_retrieved_candidates_and_far_query(hand_data, tmp_path)
     assert abs(g2.wrap_deg(g2.angle_deg(est) - th)) < 0.1
     assert poses[("test", FAR)] is None
     header, rows = read_tsv(out / "poses.tsv")
-    assert "\t".join(header) == POSES_HEADER
+    assert tuple(header) == POSES_HEADER
     far = next(r for r in rows if r["query"] == FAR)
     assert far["success"] == "0" and far["x_px"] == far["y_px"] == far["theta_deg"] == ""
     assert far["translation_error_mm"] == far["rotation_error_deg"] == ""  # no pose: no error either
@@ -305,7 +307,7 @@ def test_known_pose_with_retrieved_candidates_and_far_query(hand_data, tmp_path)
 def test_output_formats_and_empty_cells_without_ground_truth(hand_data, tmp_path):
     out = loc.main({"mode": "all", "sequence": "test_free"}, hand_data, tmp_path / "free")
     header, rows = read_tsv(out / "poses.tsv")
-    assert "\t".join(header) == POSES_HEADER
+    assert tuple(header) == POSES_HEADER
     assert [r["query"] for r in rows] == ["test/q0.png", FAR]
     q0, far = rows
     assert q0["success"] == "1" and q0["translation_error_mm"] == "" and q0["rotation_error_deg"] == ""
@@ -323,6 +325,26 @@ def test_output_formats_and_empty_cells_without_ground_truth(hand_data, tmp_path
     assert t["scored"] == 0 and t["success_rate"] == 0.5  # without ground truth: found a pose
     assert t["median_translation_mm"] is None
     assert report["mean"]["success_rate"] == 0.5
+
+
+def test_details_and_poses_read_back_what_was_written(tmp_path):
+    pose = g2.rigid_matrix(0.3, 12.5, -4.0)
+    times = dict.fromkeys(LOCALIZE_STEPS, 1.25)
+    a, b = ("t", "s", "a.png"), ("t", "s", "b.png")
+    back = read_details(write_details(tmp_path / "details.tsv", [(a, DetailRow("", 5, 900, 40, 30, 25, times, pose)),
+                                                                  (b, DetailRow("too few matches", 5, 0, 0, 0, 0, times, None))]))
+    assert list(back) == [a, b]
+    assert back[a].status == "ok" and np.allclose(back[a].pose, pose, rtol=1e-9) and back[a].times_ms == times
+    assert (back[a].candidates, back[a].query_keypoints, back[a].matches, back[a].votes, back[a].inliers) == (5, 900, 40, 30, 25)
+    assert back[b].status == "failed" and back[b].pose is None and back[b].reason == "too few matches"
+    got = read_poses(write_poses(tmp_path / "poses.tsv", [(a, PoseRow(True, 1.5, 2.25, -30.0)), (b, PoseRow(False))]))
+    assert got[a].success and got[a].has_pose and (got[a].x_px, got[a].y_px, got[a].theta_deg) == (1.5, 2.25, -30.0)
+    assert math.isnan(got[a].translation_error_mm) and math.isnan(got[a].rotation_error_deg)
+    assert not got[b].success and not got[b].has_pose
+    bad = tmp_path / "bad.tsv"
+    bad.write_text((tmp_path / "details.tsv").read_text().replace("\tok\t", "\tfailed\t"))
+    with pytest.raises(InputError, match=r"bad.tsv:2: status"):
+        read_details(bad)
 
 
 @pytest.mark.parametrize("feature,matcher", [("orb", "bf"), ("sift", "flann")])

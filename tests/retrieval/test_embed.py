@@ -13,7 +13,7 @@ from groundret.errors import InputError
 @pytest.fixture(scope="module")
 def tiny_ckpts(tiny_data, tmp_path_factory) -> tuple[Path, Path]:
     """Two checkpoints of the tiny preset: after 2 and after 4 steps."""
-    from groundret.training.train import main
+    from groundret.training.cnn import main
 
     root = tmp_path_factory.mktemp("ckpt")
     conf = {"input_size": [32, 24], "batch_size": 8, "val_every": 100, "threads": 1, "textures": ["concrete", "wood"]}
@@ -27,7 +27,9 @@ def tiny_ckpts(tiny_data, tmp_path_factory) -> tuple[Path, Path]:
 def test_embed_texture_is_cached_and_never_stale(tiny_data, tiny_ckpts, tmp_path):
     from groundret.cache import cache_root
     from groundret.data.dataset import load_dataset
-    from groundret.retrieval.embed import embed_pixels, embed_texture, load_model, texture_images
+    from groundret.data.images import texture_images
+    from groundret.models.checkpoint import load_model
+    from groundret.retrieval.embed import embed_pixels, embed_texture
 
     tex = load_dataset(tiny_data, ["concrete"])["concrete"]
     a, b = tiny_ckpts
@@ -57,7 +59,7 @@ def test_embed_texture_is_cached_and_never_stale(tiny_data, tiny_ckpts, tmp_path
 def test_bad_checkpoints_are_one_line_input_errors(tmp_path, tiny_ckpts):
     import torch
 
-    from groundret.retrieval.embed import load_model
+    from groundret.models.checkpoint import load_model
 
     with pytest.raises(InputError, match="not found"):
         load_model(tmp_path / "nope.pt")
@@ -104,7 +106,7 @@ def test_default_model_location_and_missing_default(monkeypatch, tiny_data, tmp_
 
 
 def test_throughput_report_measures_both_paths():
-    from groundret.retrieval.embed import throughput_report
+    from benchmarks.bench_embed import throughput_report
 
     rep = throughput_report(batch_size=8, input_size=(32, 24), repeats=1, threads=1)
     for key in ("forward_s", "embed_s", "forward_backward_s", "train_step_s"):

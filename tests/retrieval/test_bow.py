@@ -1,8 +1,6 @@
 """Bag-of-Words: vocabulary tree, TF-IDF + inverted index against literal loops, real SIFT on tiny data."""
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
 from scipy import sparse
@@ -66,7 +64,7 @@ def test_tfidf_scores_equal_literal_cosine():
     refs = tfidf(counts, idf)
     index = bow.BowIndex(None, idf, refs, refs.T.tocsr(), BowConf())
     q = tfidf(sparse.csr_matrix(rng.poisson(0.3, (3, 20)).astype(float)), idf)
-    idx, dist = index.search(q, 4)
+    dist, idx = index.search(q, 4)
     scores = q.toarray() @ v.T
     for i in range(3):
         want = sorted(range(7), key=lambda r: (-scores[i, r], r))[:4]
@@ -99,7 +97,7 @@ def test_all_six_features_or_a_clear_message():
                 check_feature(name)
 
 
-def _score(data, method_args, method):
+def _score(data, options, method):
     from groundret.data.dataset import load_dataset
     from groundret.evaluation.metrics import score_texture
     from groundret.retrieval.methods import load_method
@@ -110,18 +108,18 @@ def _score(data, method_args, method):
     out = {}
     for tex in ds.textures.values():
         seqs = [tex.sequences[n] for n in tex.test_sequences]
-        found = m.retrieve_texture(tex, seqs, 3, method_args)
+        found = m.retrieve_texture(tex, seqs, 3, m.Options(**options))
         s = seqs[0]
         truth = overlap_matrix(s.poses, tex.database.poses, tex.image_size)
-        out[tex.name] = score_texture(truth, found[s.name][0], 3)
+        dist, idx = found[s.name]
+        assert np.all(np.diff(dist, axis=1) >= 0)  # (distances, indices), best first
+        out[tex.name] = score_texture(truth, idx, 3)
     return out
 
 
 def test_bow_beats_random_on_tiny(tiny_data):
-    args = argparse.Namespace(bow_feature="sift", bow_keypoints=300, bow_vocab_size=1000, bow_branching=10,
-                              bow_tuned=None, seed=0)
-    b = _score(tiny_data, args, "bow")
-    r = _score(tiny_data, args, "random")
+    b = _score(tiny_data, {"feature": "sift", "keypoints": 300, "vocab_size": 1000, "branching": 10, "tuned": None, "seed": 0}, "bow")
+    r = _score(tiny_data, {"seed": 0}, "random")
     mean = lambda s, x: np.mean([t["recall"][x] for t in s.values() if t["recall"][x] is not None])  # noqa: E731
     for x in ("0", "20", "40"):
         assert mean(b, x) > mean(r, x) + 0.15, (x, mean(b, x), mean(r, x))

@@ -12,9 +12,10 @@ import pytest
 
 from groundret.data.dataset import load_dataset
 from groundret.data.synth import FAMILIES, PRESETS, generate, plan_texture
+from groundret.data.synth.capture import capture
 from groundret.data.synth.presets import resolve
 from groundret.data.synth.textures import render_patch, texture_salt
-from groundret.data.synth.world import Camera, capture, make_grid, pose_matrix
+from groundret.data.synth.world import Camera, make_grid, pose_matrix
 
 TINY = PRESETS["tiny"]
 

@@ -12,7 +12,7 @@ import pytest
 
 from groundviz.sample import make_sample
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _free_port() -> int:
@@ -70,15 +70,15 @@ def test_binds_loopback_by_default_and_host_when_asked(sample):
 def test_query_control_changes_what_is_shown(viewer):
     first = dict(viewer.shown)
     assert first["texture"] == "concrete" and first["method"] == "oracle" and first["query"] == "test/00000.png"
-    viewer.h_query.value = 3  # as a browser would: fires on_update in-process
+    viewer.panel.query.value = 3  # as a browser would: fires on_update in-process
     assert viewer.shown["query"] == "test/00003.png" and viewer.shown["candidates"] != first["candidates"]
     tv = viewer.view.texture("concrete")
     qv = viewer.view.query_view("oracle", "concrete", 3)
     assert viewer.shown["candidates"] == [tv.texture.database.paths[int(r)] for r in qv.ranked]
-    assert "test/00003.png" in viewer.h_info.content
-    viewer.h_method.value = "shuffled"
+    assert "test/00003.png" in viewer.panel.info.content
+    viewer.panel.method.value = "shuffled"
     assert viewer.shown["method"] == "shuffled" and viewer.shown["position"] == 0
-    viewer.h_texture.value = "wood"
+    viewer.panel.texture.value = "wood"
     assert viewer.shown["texture"] == "wood"
 
 
@@ -87,14 +87,14 @@ def test_failures_filter_and_sorting(viewer):
 
     viewer.set_method("shuffled")
     table = viewer.view.query_table("shuffled", "concrete")
-    viewer.h_failures.value = True
+    viewer.panel.failures.value = True
     assert viewer.order == [r["index"] for r in table if r["failure"]]
-    viewer.h_failures.value = False
-    viewer.h_sort.value = "recall (worst first)"
+    viewer.panel.failures.value = False
+    viewer.panel.sort.value = "recall (worst first)"
     recalls = [next(r["recall"] for r in table if r["index"] == i) for i in viewer.order]
     assert recalls == sorted(recalls) and viewer.order == order_queries(table, "recall")
     viewer.set_method("oracle")
-    viewer.h_sort.value = "localization error (worst first)"
+    viewer.panel.sort.value = "localization error (worst first)"
     errors = [next(r["translation_error_mm"] for r in viewer.table() if r["index"] == i) for i in viewer.order]
     assert np.isnan(errors[0])  # unlocalized first, then the largest error
     finite = [e for e in errors if not np.isnan(e)]
@@ -112,24 +112,24 @@ def test_click_selects_reference_and_overlap_debug(viewer):
     # A click ray from above, through the reference's centre, as the browser sends it.
     w = viewer.world(centre)
     event = SimpleNamespace(ray_origin=(w[0] + 0.1, w[1] - 0.2, 5.0), ray_direction=(-0.1 / 5, 0.2 / 5, -1.0))
-    viewer._on_map_click(event)
+    viewer.on_map_click(event)
     assert viewer.reference == target and viewer.shown["reference"] == target
-    assert int(viewer.h_reference.value) == target
-    viewer.h_mode.value = "overlap debug"
+    assert int(viewer.panel.reference.value) == target
+    viewer.panel.mode.value = "overlap debug"
     size = tv.texture.image_size
     qpose = tv.query_pose(viewer.current_query())
     o = pair_overlap(footprints(qpose, size), footprints(tv.texture.database.poses[target], size))[0]
     assert viewer.shown["debug_overlap"] == pytest.approx(o)
-    assert f"{o:.4f}" in viewer.h_debug_info.content
-    viewer.h_reference.value = 0  # the number box picks any reference
+    assert f"{o:.4f}" in viewer.panel.debug_info.content
+    viewer.panel.reference.value = 0  # the number box picks any reference
     o0 = pair_overlap(footprints(qpose, size), footprints(tv.texture.database.poses[0], size))[0]
     assert viewer.reference == 0 and viewer.shown["debug_overlap"] == pytest.approx(o0)
     # A click outside every footprint selects nothing.
     far = viewer.world(tv.ref_footprints.reshape(-1, 2).min(0) - 500)
-    viewer._on_map_click(SimpleNamespace(ray_origin=(far[0], far[1], 5.0), ray_direction=(0.0, 0.0, -1.0)))
+    viewer.on_map_click(SimpleNamespace(ray_origin=(far[0], far[1], 5.0), ray_direction=(0.0, 0.0, -1.0)))
     assert viewer.reference == 0
-    viewer.h_mode.value = "coverage"
-    assert viewer.h_coverage.visible and viewer.h_coverage_info.visible
+    viewer.panel.mode.value = "coverage"
+    assert viewer.coverage_layer.visible and viewer.panel.coverage_info.visible
 
 
 def test_benchmark_query_change_runs(viewer):

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +24,7 @@ SMALL = {"input_size": [32, 24], "batch_size": 16, "val_every": 3, "threads": 1}
 def test_warped_image_shows_what_the_augmented_pose_sees():
     import torch
 
-    from groundret.training.train import augmented_pose, warp_images
+    from groundret.training.augment import augmented_pose, warp_images
 
     world = make_world(3)
     T = pose(200.0, 150.0, 0.4)
@@ -54,7 +53,7 @@ def test_warped_image_shows_what_the_augmented_pose_sees():
 def _raster_overlap(q_pose, r_pose, wh, flip, aq, ar, n=200):
     """Literal check: sample the augmented query image's pixels, keep those that show real ground,
     and count those whose ground point is seen (as real ground) by the augmented reference."""
-    from groundret.training.train import augmented_pose
+    from groundret.training.augment import augmented_pose
 
     qf, qa = augmented_pose(q_pose[None], wh[None], np.array([flip]), np.array([aq]))
     rf, ra = augmented_pose(r_pose[None], wh[None], np.array([flip]), np.array([ar]))
@@ -72,7 +71,7 @@ def _raster_overlap(q_pose, r_pose, wh, flip, aq, ar, n=200):
 
 
 def test_augmented_overlap_against_raster_count():
-    from groundret.training.train import AugmentParams, augmented_overlap
+    from groundret.training.augment import AugmentParams, augmented_overlap
 
     rng = np.random.default_rng(1)
     wh = np.array([48.0, 36.0])
@@ -87,7 +86,7 @@ def test_augmented_overlap_against_raster_count():
 
 def test_unrotated_overlap_equals_spec_overlap_and_negatives_stay_zero():
     from groundret.geometry.overlap import overlap_matrix
-    from groundret.training.train import AugmentParams, augmented_overlap
+    from groundret.training.augment import AugmentParams, augmented_overlap
 
     wh = np.array([[48.0, 36.0]])
     q, r = pose(100, 100, 0.3), pose(120, 110, -0.5)
@@ -102,7 +101,10 @@ def test_unrotated_overlap_equals_spec_overlap_and_negatives_stay_zero():
 
 def test_allpairs_batch_overlaps_are_the_directed_overlaps_of_each_pair(world_data):
     from groundret.geometry.overlap import overlap_matrix
-    from groundret.training.train import Augment, AugmentParams, AllPairsSampler, augmented_overlap, build_data, resolve_conf
+    from groundret.training.augment import Augment, AugmentParams, augmented_overlap
+    from groundret.training.cnn import resolve_conf
+    from groundret.training.pair_table import build_data
+    from groundret.training.samplers import AllPairsSampler
 
     conf = resolve_conf({"input_size": [32, 24]}, world_data)
     _, _, table, _ = build_data(conf, world_data)
@@ -143,7 +145,7 @@ def test_allpairs_batch_overlaps_are_the_directed_overlaps_of_each_pair(world_da
 
 # ----------------------------------------------------------------------------- data order
 def test_batch_ids_visit_every_pair_once_per_epoch_and_repeat():
-    from groundret.training.train import batch_ids
+    from groundret.training.pair_table import batch_ids
 
     n, b = 23, 5
     stream = np.concatenate([batch_ids(n, 4, p, b) for p in range(0, 10 * b, b)])
@@ -157,13 +159,13 @@ def test_batch_ids_visit_every_pair_once_per_epoch_and_repeat():
 def test_recall_at_k_against_literal_definition():
     from scipy import sparse
 
-    from groundret.training.train import recall_at_k
+    from groundret.evaluation.metrics import recall_at_k
 
     rng = np.random.default_rng(0)
     dense = np.where(rng.random((30, 50)) < 0.1, rng.random((30, 50)), 0.0)
     dense[3] = 0  # a query with nothing relevant
     topk = np.stack([rng.permutation(50)[:7] for _ in range(30)])
-    rec, fail = recall_at_k(topk, sparse.csr_matrix(dense), (0, 20, 60))
+    rec, fail = recall_at_k(sparse.csr_matrix(dense), topk, (0, 20, 60))
     for x in (0, 20, 60):
         num = den = 0
         for q in range(30):
@@ -176,14 +178,14 @@ def test_recall_at_k_against_literal_definition():
 
 # ----------------------------------------------------------------------------- runs
 def _state(path):
-    from groundret.retrieval.embed import read_checkpoint
+    from groundret.models.checkpoint import read_checkpoint
 
     return read_checkpoint(path)
 
 
 @pytest.mark.parametrize("loss", ["allpairs", "pairs"])
 def test_resume_reproduces_the_uninterrupted_run(world_data, tmp_path, loss):
-    from groundret.training.train import main
+    from groundret.training.cnn import main
 
     full, half = tmp_path / "full.pt", tmp_path / "half.pt"
     main({**SMALL, "steps": 6, "loss": loss}, world_data, full)
@@ -207,7 +209,7 @@ def test_resume_reproduces_the_uninterrupted_run(world_data, tmp_path, loss):
 
 def test_resume_refuses_a_different_configuration_or_dataset(world_data, tmp_path):
     from groundret.errors import InputError
-    from groundret.training.train import main
+    from groundret.training.cnn import main
 
     out = tmp_path / "c.pt"
     main({**SMALL, "steps": 2}, world_data, out)
@@ -219,14 +221,14 @@ def test_resume_refuses_a_different_configuration_or_dataset(world_data, tmp_pat
 
 def test_cli_train_with_time_budget_then_resume(world_data, tmp_path, capsys):
     from groundret.cli import run_verbs, VERBS
-    from groundret.retrieval.embed import load_model
+    from groundret.models.checkpoint import load_model
 
     out = tmp_path / "m.pt"
     args = [str(world_data), "--out", str(out), "--input-size", "32x24", "--batch-size", "8", "--threads", "1"]
-    assert run_verbs("groundret", VERBS, "", ["train", *args, "--minutes", "0.02"]) == 0
+    assert run_verbs("groundret", VERBS, "", ["train", "--backbone", "smallcnn", *args, "--minutes", "0.02"]) == 0
     first = _state(out)["step"]
     assert first >= 1 and out.exists()
-    assert run_verbs("groundret", VERBS, "", ["train", *args, "--resume", "--steps", str(first + 2)]) == 0
+    assert run_verbs("groundret", VERBS, "", ["train", "--backbone", "smallcnn", *args, "--resume", "--steps", str(first + 2)]) == 0
     assert _state(out)["step"] == first + 2
     loaded = load_model(out)
     assert loaded.input_size == (32, 24)
@@ -240,12 +242,12 @@ def test_cli_bad_options_are_one_line_errors(world_data, tmp_path, capsys):
     assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--out", str(out), "--weights", str(tmp_path / "none.pth"), "--backbone", "resnet18"]) == 2
     err = capsys.readouterr().err
     assert "none.pth" in err and len(err.strip().splitlines()) == 1
-    assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--out", str(out), "--input-size", "3x"]) == 2
+    assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--backbone", "smallcnn", "--out", str(out), "--input-size", "3x"]) == 2
     assert not out.exists()
 
 
 def test_curve_png_is_written(world_data, tmp_path):
-    from groundret.training.train import main
+    from groundret.training.cnn import main
 
     png = tmp_path / "curve.png"
     main({**SMALL, "steps": 20, "val_every": 10, "curve": str(png)}, world_data, tmp_path / "c.pt")
@@ -262,7 +264,7 @@ def test_torchrun_two_cpu_processes(world_data, tmp_path):
         pytest.skip("torchrun not installed beside the interpreter")
     out = tmp_path / "ddp.pt"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "groundret", "train", str(world_data),
+    cmd = [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "groundret", "train", str(world_data), "--backbone", "smallcnn",
            "--out", str(out), "--steps", "4", "--input-size", "32x24", "--batch-size", "8", "--val-every", "2", "--threads", "1"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -274,14 +276,14 @@ def test_torchrun_two_cpu_processes(world_data, tmp_path):
 def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data, tmp_path, sigkill_cli_when):
     """A training process killed with SIGKILL leaves its last whole checkpoint; --resume from
     it ends with exactly the weights of a run that was never interrupted."""
-    from groundret.training.train import main
+    from groundret.training.cnn import main
 
     steps = 60
     full = tmp_path / "full.pt"
     main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, full)
 
     killed = tmp_path / "killed.pt"
-    args = ["train", world_data, "--out", killed, "--input-size", "32x24", "--batch-size", "16", "--threads", "1",
+    args = ["train", world_data, "--backbone", "smallcnn", "--out", killed, "--input-size", "32x24", "--batch-size", "16", "--threads", "1",
             "--steps", steps, "--val-every", "1000", "--checkpoint-every", "2"]
     # Kill once a checkpoint exists and the run is still going.
     sigkill_cli_when(args, lambda: killed.exists() and _state(killed)["step"] >= 4, timeout=120)

@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from groundret.retrieval.index import ShardedIndex, build_index, build_sharded, merge_topk, recall_against
+from groundret.retrieval.index import build_index, recall_against
+from groundret.retrieval.index_shards import ShardedIndex, build_sharded, merge_topk
 
 
 from test_index import _literal  # noqa: E402  (the slow, literal reference search)

@@ -169,7 +169,8 @@ def test_coverage_counts_footprints_and_finds_gaps(sample, tmp_path):
 
     from shapely.geometry import Point, Polygon
 
-    from groundret.data.dataset import load_dataset, write_pose_file
+    from groundret.data.dataset import load_dataset
+    from groundret.data.pose_files import write_pose_file
     from groundret.geometry.overlap import footprints
     from groundviz.mosaic import MosaicConf, build_coverage
 

@@ -8,12 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from groundret.data.dataset import (
-    load_dataset,
-    load_texture,
-    read_pose_file,
-    write_pose_file,
-)
+from groundret.data.dataset import load_dataset, load_texture
+from groundret.data.pose_files import read_pose_file, write_pose_file
 from groundret.errors import InputError
 
 W, H = 64, 48
@@ -222,7 +218,7 @@ def test_images_load_lazily(tmp_path, monkeypatch):
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from groundret.data.dataset import parse_pose_numbers  # noqa: E402
+from groundret.data.pose_files import parse_pose_numbers  # noqa: E402
 
 _numbers = st.floats(allow_nan=False, allow_infinity=False, width=64)
 

@@ -1,0 +1,156 @@
+"""The map one query is matched against: a texture's reference keypoints placed in map
+pixels through the reference poses, and the nearest-neighbour search over their descriptors."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from groundret.data.dataset import Texture
+from groundret.localization.conf import LocalizeConf
+from groundret.models.local_features import FeatureConf
+
+# Sign of a feature's keypoint angle in the y-down image frame: +1 when the angle a means
+# the direction (cos a, sin a) in (u, v) pixels (OpenCV SIFT and ORB: measured with rotated
+# images, see tests). Descriptor-only types take their angle from the SIFT detector.
+ANGLE_SIGN: dict[str, float] = {"sift": 1.0, "orb": 1.0, "akaze": 1.0, "brisk": 1.0, "latch": 1.0, "brief": 1.0}
+
+# Where a feature's keypoint (x, y) = (0, 0) lies in SPEC pixels (origin at the top-left
+# *corner*): OpenCV reports pixel-centre coordinates, and SIFT's 2x upsampled base octave
+# shifts them by a further -0.25 (measured with Gaussian blobs at known sub-pixel positions).
+KEYPOINT_OFFSET: dict[str, float] = {"sift": 0.25, "latch": 0.25, "brief": 0.25, "orb": 0.5, "akaze": 0.5, "brisk": 0.5}
+
+# Float descriptors up to this many rows (a top-k's references) are matched by one torch
+# product + top-k; more (all references) by faiss's flat index.
+SMALL_MAP_ROWS = 60_000
+
+
+def to_spec_pixels(keypoints: np.ndarray, feature: FeatureConf) -> np.ndarray:
+    """Keypoints (n, 4) from ``features.Extractor`` with x, y moved to SPEC pixel coordinates."""
+    out = np.array(keypoints, dtype=np.float32, copy=True)
+    out[:, :2] += KEYPOINT_OFFSET.get(feature.name, 0.5) / feature.downscale
+    return out
+
+
+@dataclass
+class TextureMap:
+    """Reference features of one texture placed in map pixels.
+
+    Attributes:
+        xy: (N, 2) float64 map positions of all reference keypoints.
+        angle: (N,) float64 keypoint orientation in the map frame, radians.
+        descriptors: (N, D) float32 or uint8.
+        offsets: (R + 1,) reference r owns rows offsets[r]:offsets[r+1].
+        ref_of: (N,) int64 reference index of each row.
+    """
+
+    xy: np.ndarray
+    angle: np.ndarray
+    descriptors: np.ndarray
+    offsets: np.ndarray
+    ref_of: np.ndarray
+
+    @classmethod
+    def build(cls, texture: Texture, conf: LocalizeConf) -> "TextureMap":
+        from groundret.models.local_features import texture_features
+
+        fs = texture_features(texture, conf=conf.feature)
+        return cls.from_features(to_spec_pixels(fs.keypoints, conf.feature), fs.descriptors, fs.offsets, texture.database.poses, conf.feature.name)
+
+    @classmethod
+    def from_features(cls, keypoints: np.ndarray, descriptors: np.ndarray, offsets: np.ndarray,
+                      poses: np.ndarray, feature: str = "sift") -> "TextureMap":
+        """keypoints (N, 4) x, y (SPEC pixels, see ``to_spec_pixels``), response, angle-deg; poses (R, 3, 3)."""
+        counts = np.diff(offsets)
+        ref_of = np.repeat(np.arange(len(counts), dtype=np.int64), counts)
+        T = poses[ref_of] if len(ref_of) else np.zeros((0, 3, 3))
+        uv = keypoints[:, :2].astype(np.float64)
+        xy = np.einsum("nij,nj->ni", T[:, :2, :2], uv) + T[:, :2, 2]
+        a = np.radians(keypoints[:, 3].astype(np.float64))
+        d = np.stack([np.cos(a), ANGLE_SIGN[feature] * np.sin(a)], -1)
+        dm = np.einsum("nij,nj->ni", T[:, :2, :2], d)
+        angle = np.arctan2(dm[:, 1], dm[:, 0])
+        return cls(xy, angle, np.ascontiguousarray(descriptors), np.asarray(offsets, np.int64), ref_of)
+
+    def rows(self, refs: np.ndarray) -> np.ndarray:
+        """Row indices of the features of references ``refs`` (R',) int."""
+        if len(refs) == 0:
+            return np.zeros(0, np.int64)
+        return np.concatenate([np.arange(self.offsets[r], self.offsets[r + 1]) for r in refs])
+
+
+def exact_l2_neighbours(query: np.ndarray, data: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 L2 distances of found neighbours, each row sorted by (distance, index).
+
+    ``||q||^2 - 2 q.r + ||r||^2`` in float32 (how a BLAS search ranks) is off by ~0.1 % for
+    close SIFT pairs (norms ~512): the ratio test gets the true distances.
+    Args: query (n, D), data (N, D), idx (n, k) int64 (-1: none). Returns (dist (n, k), idx (n, k)).
+    """
+    safe = np.maximum(idx, 0)
+    diff = data[safe].astype(np.float64) - query[:, None, :].astype(np.float64)
+    dist = np.sqrt(np.einsum("nkd,nkd->nk", diff, diff))
+    dist[idx < 0] = np.inf
+    order = np.lexsort((np.where(idx < 0, np.iinfo(np.int64).max, idx), dist), axis=1)
+    return np.take_along_axis(dist, order, axis=1), np.take_along_axis(idx, order, axis=1)
+
+
+class Matcher:
+    """k-nearest-neighbour search over a fixed set of descriptors (built once)."""
+
+    def __init__(self, descriptors: np.ndarray, conf: LocalizeConf) -> None:
+        self.binary = descriptors.dtype == np.uint8
+        self.n = len(descriptors)
+        self.conf = conf
+        self.small = None
+        if self.n == 0:
+            return
+        if conf.matcher == "bf" and not self.binary and self.n <= SMALL_MAP_ROWS:
+            # A few references' descriptors (a top-k): one BLAS product and a top-k selection
+            # in torch beat faiss's per-search set-up by ~2x at this size (benchmarks: localize).
+            import torch
+
+            self.data = np.ascontiguousarray(descriptors, dtype=np.float32)
+            self.small = torch.from_numpy(self.data)
+            self.small_norms = (self.small * self.small).sum(dim=1)
+            return
+        if conf.matcher == "bf":
+            import faiss
+
+            if self.binary:
+                self.index = faiss.IndexBinaryFlat(descriptors.shape[1] * 8)
+            else:
+                self.index = faiss.IndexFlatL2(descriptors.shape[1])
+            self.data = np.ascontiguousarray(descriptors)
+            self.index.add(self.data)
+        else:
+            import cv2
+
+            params = (dict(algorithm=6, table_number=6, key_size=12, multi_probe_level=1) if self.binary
+                      else dict(algorithm=1, trees=conf.flann_trees))
+            self.data = np.ascontiguousarray(descriptors, dtype=np.uint8 if self.binary else np.float32)  # no copy if already so
+            self.index = cv2.flann_Index(self.data, params)
+
+    def knn(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(distances (n, k) float64 — L2 or Hamming, not squared —, indices (n, k) int64, -1 = none)."""
+        k = min(k, self.n)
+        if self.n == 0 or len(query) == 0 or k == 0:
+            return np.zeros((len(query), 0)), np.zeros((len(query), 0), np.int64)
+        if self.small is not None:
+            import torch
+
+            q = torch.from_numpy(np.ascontiguousarray(query, dtype=np.float32))
+            # ||q - r||^2 = ||q||^2 - 2 q.r + ||r||^2, as faiss's flat L2 search computes it
+            d2 = torch.addmm(self.small_norms[None, :], q, self.small.T, beta=1.0, alpha=-2.0)
+            _, idx = torch.topk(d2, k, dim=1, largest=False, sorted=False)
+            return exact_l2_neighbours(query, self.data, idx.numpy().astype(np.int64))
+        if self.conf.matcher == "bf":
+            dist, idx = self.index.search(np.ascontiguousarray(query), k)
+            if not self.binary:
+                return exact_l2_neighbours(query, self.data, idx.astype(np.int64))
+            return dist.astype(np.float64), idx.astype(np.int64)
+        idx, dist = self.index.knnSearch(np.ascontiguousarray(query, dtype=np.uint8 if self.binary else np.float32), k,
+                                         params=dict(checks=self.conf.flann_checks))
+        dist = dist.astype(np.float64)
+        if not self.binary:
+            dist = np.sqrt(np.maximum(dist, 0.0))  # cv2 FLANN L2 returns squared distances
+        return dist, idx.astype(np.int64)

@@ -1,0 +1,108 @@
+"""The checkpoint format of every DML family, written durably and read with ``weights_only``.
+
+A checkpoint is a ``torch.save`` dict of tensors and plain types: ``format``
+(``CHECKPOINT_FORMAT``), ``config`` (a JSON string: the family in ``backbone`` and its
+configuration), ``model`` (the state dict), ``history`` (a JSON string) and, for a CNN run
+that can be resumed, the optimiser and RNG state, the step, the stream position and the
+pair-table digest. It is read with ``torch.load(weights_only=True)``: no pickled objects.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from groundret.cache import file_digest
+from groundret.errors import InputError
+from groundret.io import atomic_path
+
+CHECKPOINT_FORMAT = "groundret-dml-1"
+
+
+def write_state(path: Path, state: dict) -> Path:
+    """``torch.save`` ``state`` to ``path`` atomically (a temporary file, then rename)."""
+    import torch
+
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    return path
+
+
+def save_checkpoint(path: Path, model: Any, optimizer: Any, conf: dict, step: int, position: int,
+                    digest: str, elapsed: float, history: dict) -> None:
+    """A resumable CNN-family checkpoint: model, Adam and RNG state, step, stream position, pair digest."""
+    import torch
+
+    state = {"format": CHECKPOINT_FORMAT, "config": json.dumps(conf), "model": model.state_dict(),
+             "optimizer": optimizer.state_dict(), "rng_torch": torch.get_rng_state(), "step": int(step),
+             "position": int(position), "pairs_digest": digest, "elapsed_s": float(elapsed),
+             "history": json.dumps(history)}
+    write_state(path, state)
+
+
+@dataclass
+class LoadedModel:
+    """A model ready for inference, with what made it."""
+
+    model: Any  # groundret.models.backbones.EmbeddingNet, in eval mode
+    config: dict
+    path: Path
+    digest: str
+
+    @property
+    def on_local_features(self) -> bool:
+        """A NetVLAD model (``groundret.models.netvlad``): it reads SIFT descriptors, not pixels."""
+        from groundret.models.netvlad import LOCAL_MODELS
+
+        return self.config.get("backbone") in LOCAL_MODELS
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        w, h = self.config["input_size"]
+        return int(w), int(h)
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The raw checkpoint dict; a missing, corrupt or foreign file is an InputError."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "checkpoint not found" if not path.exists() else "checkpoint is not a file")
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, pickle of foreign objects, not a torch file at all
+        raise InputError(path, f"not a readable groundret checkpoint ({type(exc).__name__})") from None
+    if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, f"not a groundret DML checkpoint (no format {CHECKPOINT_FORMAT!r})")
+    try:
+        raw["config"] = json.loads(raw["config"])
+        raw["history"] = json.loads(raw.get("history", "{}"))
+    except (KeyError, TypeError, json.JSONDecodeError):
+        raise InputError(path, "checkpoint has no valid configuration") from None
+    return raw
+
+
+def model_from_checkpoint(raw: dict, path: Path) -> Any:
+    from groundret.models.backbones import build_model
+    from groundret.models.netvlad import LOCAL_MODELS, NetVladModel
+
+    conf = raw["config"]
+    if conf.get("backbone") in LOCAL_MODELS:
+        return NetVladModel.from_state(conf, raw.get("model", {}), path)
+    try:
+        model = build_model(conf["backbone"], conf["embedding_dim"])
+        model.load_state_dict(raw["model"])
+    except (KeyError, RuntimeError, TypeError) as exc:
+        raise InputError(path, f"checkpoint weights do not fit its configuration ({type(exc).__name__})") from None
+    return model
+
+
+def load_model(path: str | Path) -> LoadedModel:
+    """Load a checkpoint for inference (eval mode, CPU)."""
+    path = Path(path)
+    raw = read_checkpoint(path)
+    model = model_from_checkpoint(raw, path)
+    model.eval()
+    return LoadedModel(model, raw["config"], path, file_digest(path))

@@ -1,0 +1,135 @@
+"""Augmentation of training images that keeps the overlap target true (flips and rotations).
+
+See ``groundret.training.cnn`` for why the overlap stays exact: a flip is shared by both
+images of a pair (a mirrored world), a rotation re-derives the overlap from the ground each
+rotated image actually shows.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from groundret.training.pair_table import PairTable
+
+
+@dataclass(frozen=True)
+class Augment:
+    enabled: bool = True
+    flip_p: float = 0.5
+    rotate_p: float = 0.5
+    rotate_deg: float = 45.0
+
+
+@dataclass
+class AugmentParams:
+    """Per pair: flip (both images), rotation angles in radians of query and reference."""
+
+    flip: np.ndarray
+    angle_q: np.ndarray
+    angle_r: np.ndarray
+
+    def take(self, ids: np.ndarray) -> "AugmentParams":
+        return AugmentParams(self.flip[ids], self.angle_q[ids], self.angle_r[ids])
+
+
+def draw_augment(aug: Augment, rng: np.random.Generator, n: int) -> AugmentParams:
+    flip = rng.random(n) < aug.flip_p
+    lim = math.radians(aug.rotate_deg)
+    angles = rng.uniform(-lim, lim, (2, n)) * (rng.random((2, n)) < aug.rotate_p)
+    if not aug.enabled:
+        return AugmentParams(np.zeros(n, bool), np.zeros(n), np.zeros(n))
+    return AugmentParams(flip, angles[0], angles[1])
+
+
+def augmented_pose(pose: np.ndarray, wh: np.ndarray, flip: np.ndarray, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (n, 3, 3) after flip-then-rotate: returns (flipped pose, flipped-and-rotated pose)."""
+    n = len(pose)
+    w, h = wh[:, 0], wh[:, 1]
+    f = np.repeat(np.eye(3)[None], n, axis=0)
+    f[flip, 0, 0] = -1.0
+    f[flip, 0, 2] = w[flip]
+    m = np.repeat(np.eye(3)[None], n, axis=0)
+    m[flip, 0, 0] = -1.0
+    tf = m @ pose @ f
+    c, s = np.cos(angle), np.sin(angle)
+    cx, cy = w / 2.0, h / 2.0
+    # A^-1 = Tr(c) R(-a) Tr(-c)
+    a_inv = np.zeros((n, 3, 3))
+    a_inv[:, 0, 0], a_inv[:, 0, 1] = c, s
+    a_inv[:, 1, 0], a_inv[:, 1, 1] = -s, c
+    a_inv[:, 0, 2] = cx - (c * cx + s * cy)
+    a_inv[:, 1, 2] = cy - (-s * cx + c * cy)
+    a_inv[:, 2, 2] = 1.0
+    return tf, tf @ a_inv
+
+
+def _quads(poses: np.ndarray, wh: np.ndarray) -> np.ndarray:
+    n = len(poses)
+    corners = np.zeros((n, 4, 3))
+    corners[:, :, 2] = 1.0
+    corners[:, 1, 0] = corners[:, 2, 0] = wh[:, 0]
+    corners[:, 2, 1] = corners[:, 3, 1] = wh[:, 1]
+    mapped = np.einsum("nij,nkj->nki", poses, corners)
+    return mapped[..., :2] / mapped[..., 2:3]
+
+
+def augmented_overlap(q_pose: np.ndarray, r_pose: np.ndarray, wh: np.ndarray, p: AugmentParams) -> np.ndarray:
+    """Overlap of the ground actually shown by the augmented images: (n,) in [0, 1]."""
+    import shapely
+
+    qf, qa = augmented_pose(q_pose, wh, p.flip, p.angle_q)
+    rf, ra = augmented_pose(r_pose, wh, p.flip, p.angle_r)
+    vq = shapely.intersection(shapely.polygons(_quads(qa, wh)), shapely.polygons(_quads(qf, wh)))
+    vr = shapely.intersection(shapely.polygons(_quads(ra, wh)), shapely.polygons(_quads(rf, wh)))
+    shared = shapely.area(shapely.intersection(vq, vr))
+    return np.clip(shared / np.maximum(shapely.area(vq), 1e-12), 0.0, 1.0)
+
+
+def warp_images(x: "Any", flip: np.ndarray, angle: np.ndarray, wh: np.ndarray) -> "Any":
+    """Flip then rotate (B, 1, h, w) images about their centres; the unseen corners get the image mean.
+
+    The rotation is by ``angle`` in full-resolution pixel coordinates (W, H = ``wh``), so it
+    matches ``augmented_pose`` whatever the downscale.
+    """
+    import torch
+    import torch.nn.functional as tf
+
+    if flip.any():
+        fl = torch.from_numpy(flip)
+        x = torch.where(fl.view(-1, 1, 1, 1), x.flip(-1), x)
+    rot = np.flatnonzero(angle != 0)
+    if len(rot) == 0:
+        return x
+    c, s = np.cos(angle[rot]), np.sin(angle[rot])
+    ratio = wh[rot, 1] / wh[rot, 0]  # H / W
+    theta = np.zeros((len(rot), 2, 3), np.float32)
+    # Output normalised coords -> input normalised coords: diag(2/W, 2/H) R(-a) diag(W/2, H/2).
+    theta[:, 0, 0], theta[:, 0, 1] = c, s * ratio
+    theta[:, 1, 0], theta[:, 1, 1] = -s / ratio, c
+    sub = x[rot]
+    mean = sub.mean(dim=(1, 2, 3), keepdim=True)
+    grid = tf.affine_grid(torch.from_numpy(theta), list(sub.shape), align_corners=False)
+    warped = tf.grid_sample(sub - mean, grid, mode="bilinear", padding_mode="zeros", align_corners=False) + mean
+    x = x.clone()
+    x[torch.from_numpy(rot)] = warped
+    return x
+
+
+def make_batch(store: "Any", table: PairTable, ids: np.ndarray, params: AugmentParams) -> tuple["Any", "Any"]:
+    """Images (2b, 1, h, w) float [0, 1] (queries then references) and overlaps (b,) float32."""
+    import torch
+
+    rows = torch.from_numpy(np.concatenate([table.q_rows[ids], table.r_rows[ids]]))
+    x = store.index_select(0, rows).unsqueeze(1).float().mul_(1.0 / 255.0)
+    overlap = table.overlap[ids].copy()
+    wh = np.concatenate([table.image_wh[ids], table.image_wh[ids]])
+    x = warp_images(x, np.concatenate([params.flip, params.flip]), np.concatenate([params.angle_q, params.angle_r]), wh)
+    rotated = (params.angle_q != 0) | (params.angle_r != 0)
+    if rotated.any():
+        sel = np.flatnonzero(rotated)
+        overlap[sel] = augmented_overlap(table.q_pose[ids][sel], table.r_pose[ids][sel], table.image_wh[ids][sel], params.take(sel))
+    return x, torch.from_numpy(overlap.astype(np.float32))
+

@@ -1,0 +1,270 @@
+"""Training of the NetVLAD family: one head per texture, from k-means to the overlap loss.
+
+See ``groundret.models.netvlad`` for the model. Per texture: the head starts from k-means
+centroids of the reference descriptors with a least-squares scale (``initial_head``), is
+trained with the overlap loss over (training image, reference) pairs, and the penalties of
+the blurred reference variants are fitted on the training images afterwards
+(``fit_variant_penalties``). Validation recall on held-out images is recorded before and
+after training.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundret.data.dataset import Texture, load_dataset
+from groundret.errors import InputError
+from groundret.evaluation.metrics import recall_at_k
+from groundret.models.checkpoint import CHECKPOINT_FORMAT, write_state
+from groundret.models.netvlad import (DESCRIPTOR_DIM, NetVladConf, NetVladHead, NetVladModel, embed_descriptors,
+                                      image_descriptors, rank_with_penalties, squared_distances)
+from groundret.training.validation import split_validation, val_k
+
+def kmeans_centroids(x: np.ndarray, mask: np.ndarray, k: int, iters: int, seed: int) -> np.ndarray:
+    """k-means (faiss) of the valid descriptors -> (k, 128) float32; fewer points than k repeat some."""
+    import faiss
+
+    pts = np.ascontiguousarray(x[mask])
+    if len(pts) == 0:
+        raise InputError(None, "no SIFT keypoints in the reference images: NetVLAD cannot be initialised")
+    if len(pts) < k:
+        pts = pts[np.random.default_rng(seed).integers(0, len(pts), k)]
+    km = faiss.Kmeans(DESCRIPTOR_DIM, k, niter=iters, seed=seed, verbose=False)
+    km.train(pts)
+    return np.ascontiguousarray(km.centroids, np.float32)
+
+
+def _recall0(queries: np.ndarray, refs: np.ndarray, overlap: Any, k: int) -> dict:
+    """R_0@k, R_20@k and failures of (Q, D) query against (R, D) reference embeddings (exact search)."""
+    from groundret.retrieval.index import build_index
+
+    _, idx = build_index("brute", refs).search(queries, min(k, len(refs)))
+    rec, fail = recall_at_k(overlap, idx)
+    return {"R0": rec[0], "R20": rec[20], "failures": fail, "queries": int(len(queries)), "k": int(idx.shape[1])}
+
+
+def _pick_references(overlap: np.ndarray, rows: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """References of a step: those overlapping any of ``rows`` (at most n), then random others."""
+    n_refs = overlap.shape[1]
+    if n >= n_refs:
+        return np.arange(n_refs)
+    pos = np.flatnonzero((overlap[rows] > 0).any(0))
+    if len(pos) > n:
+        return np.sort(rng.choice(pos, n, replace=False))
+    rest = np.setdiff1d(np.arange(n_refs), pos)
+    return np.sort(np.concatenate([pos, rng.choice(rest, n - len(pos), replace=False)]))
+
+
+@dataclass
+class TrainingData:
+    """One texture's training inputs (descriptors padded as ``padded_descriptors``).
+
+    Attributes:
+        xr, mr: references (R, n, 128), (R, n).
+        xq, mq, overlap: loss queries, the training images then every reference, and their
+            true overlaps with the references (Q, R).
+        xv, mv, val_overlap: held-out validation images and their overlaps (CSR), or empty.
+    """
+
+    xr: np.ndarray
+    mr: np.ndarray
+    xq: np.ndarray
+    mq: np.ndarray
+    overlap: np.ndarray
+    xv: np.ndarray
+    mv: np.ndarray
+    val_overlap: Any
+    training_images: int
+
+
+def training_data(texture: Texture, conf: NetVladConf) -> TrainingData:
+    """Descriptors and overlaps of a texture's posed training sequences (minus the held-out tail)."""
+    from groundret.geometry.overlap import overlap_matrix
+
+    held = split_validation(texture, conf.val_fraction, 1000)
+    parts: dict[bool, tuple[list[str], list[np.ndarray]]] = {False: ([], []), True: ([], [])}
+    for name in texture.train_sequences:
+        seq = texture.sequences[name]
+        if seq.poses is None:
+            continue
+        for path, pose in zip(seq.paths, seq.poses):
+            parts[path in held][0].append(path)
+            parts[path in held][1].append(pose)
+    refs = texture.database
+    size = texture.image_size
+
+    def overlaps(poses: list[np.ndarray]):
+        return overlap_matrix(np.asarray(poses, np.float64).reshape(-1, 3, 3), refs.poses, size)
+
+    xr, mr = image_descriptors(texture, refs.paths, conf)
+    xt, mt = image_descriptors(texture, parts[False][0], conf)
+    xv, mv = image_descriptors(texture, parts[True][0], conf)
+    ov_train = overlaps(parts[False][1]).toarray()
+    ov_refs = overlap_matrix(refs.poses, refs.poses, size).toarray()
+    return TrainingData(xr, mr, np.concatenate([xt, xr]), np.concatenate([mt, mr]),
+                        np.concatenate([ov_train, ov_refs]).astype(np.float32), xv, mv, overlaps(parts[True][1]),
+                        len(parts[False][0]))
+
+
+def initial_head(td: TrainingData, conf: NetVladConf) -> Any:
+    """The untrained head: k-means centroids of the references, identity projection, and the
+    least-squares scale, so that the starting distances already fit ``1 - o`` on average."""
+    import torch
+
+    torch.manual_seed(conf.seed)
+    head = NetVladHead(conf.clusters, conf.alpha, conf.variants)
+    with torch.no_grad():
+        head.centroids.copy_(torch.from_numpy(kmeans_centroids(td.xr, td.mr, conf.clusters, conf.kmeans_iters, conf.seed)))
+        d0 = torch.cdist(torch.from_numpy(embed_descriptors(head, td.xq, td.mq)), torch.from_numpy(embed_descriptors(head, td.xr, td.mr)))
+        o = torch.from_numpy(td.overlap)
+        w = torch.where(o > 0, conf.positive_weight, 1.0)
+        head.log_scale.fill_(math.log(float((w * d0 * (1 - o)).sum() / (w * d0 * d0).sum().clamp_min(1e-12))))
+    head.eval()
+    return head
+
+
+def _score(idx: np.ndarray, overlap: Any) -> tuple[int, float]:
+    rec, fail = recall_at_k(overlap, idx)
+    return fail, float(np.nan_to_num(rec[0]))
+
+
+def reference_variants(head: Any, texture: Texture, conf: NetVladConf, sharp: np.ndarray) -> list[np.ndarray]:
+    """Embeddings (R, D) of the references: ``sharp`` (already embedded), then one per blur sigma."""
+    out = [sharp]
+    for sigma in conf.reference_blur:
+        out.append(embed_descriptors(head, *image_descriptors(texture, texture.database.paths, conf, sigma)))
+    return out
+
+
+def fit_variant_penalties(variants: list[np.ndarray], queries: np.ndarray, overlap: Any, k: int) -> tuple[np.ndarray, dict]:
+    """Penalties (V,) of the reference variants (R, D) each, fitted on (Q, D) training queries
+    with their overlaps (Q, R) CSR.
+
+    The blur variants are added one at a time (those not yet added are left out), each by a
+    grid search of its penalty relative to the sharp one in ``[-0.5, 0.5] x`` the median
+    squared distance (41 steps); the best has the fewest retrieval failures at k, then the
+    highest R_0@k, then the smallest |penalty|. Shifted so that the smallest is 0. Without
+    blur variants or training queries: zeros.
+    """
+    penalty = np.zeros(len(variants))
+    if len(variants) == 1 or len(queries) == 0:
+        return penalty.astype(np.float32), {"penalties": penalty.tolist()}
+    sq = [squared_distances(queries, v) for v in variants]
+    k = min(k, len(variants[0]))
+    penalty[1:] = np.inf  # variants not added yet
+    start = _score(rank_with_penalties(sq, penalty, k), overlap)
+    grid = np.linspace(-0.5, 0.5, 41) * float(np.median(sq[0]))
+    for v in range(1, len(variants)):
+        best = None
+        for c in grid:
+            trial = penalty.copy()
+            trial[v] = c
+            fail, r0 = _score(rank_with_penalties(sq, trial - trial.min(), k), overlap)
+            key = (-fail, r0, -abs(c))
+            if best is None or key > best[0]:
+                best = (key, c)
+        penalty[v] = best[1]
+    penalty -= penalty.min()
+    fail, r0 = _score(rank_with_penalties(sq, penalty, k), overlap)
+    return penalty.astype(np.float32), {"penalties": penalty.tolist(), "training_images": int(len(queries)), "k": int(k),
+                                        "sharp_only": {"failures": start[0], "R0": start[1]},
+                                        "with_variants": {"failures": fail, "R0": r0}}
+
+
+def train_texture(texture: Texture, conf: NetVladConf, deadline: float | None = None, log=print) -> tuple[Any, dict]:
+    """Initialise (``initial_head``) and train one texture's head. Returns (head, history)."""
+    import torch
+    from scipy import sparse
+
+    from groundret.training.losses import cross_overlap_loss
+
+    td = training_data(texture, conf)
+    head = initial_head(td, conf)
+    history: dict = {"texture": texture.name, "training_images": td.training_images, "references": len(td.xr), "loss": []}
+    k = val_k(None, len(td.xr))
+    if len(td.xv):
+        history["val_start"] = _recall0(embed_descriptors(head, td.xv, td.mv), embed_descriptors(head, td.xr, td.mr),
+                                        td.val_overlap, k)
+    opt = torch.optim.Adam([{"params": [head.centroids, head.projection], "lr": conf.lr},
+                            {"params": [head.log_alpha, head.log_scale], "lr": 10 * conf.lr}])
+    rng = np.random.default_rng([conf.seed, 17])
+    xq, mq, xr, mr, ov = (torch.from_numpy(a) for a in (td.xq, td.mq, td.xr, td.mr, td.overlap))
+    head.train()
+    step = 0
+    for step in range(1, conf.steps + 1):
+        rows = np.sort(rng.choice(len(xq), min(conf.batch_size, len(xq)), replace=False))
+        cols = _pick_references(td.overlap, rows, conf.references, rng)
+        rows_t, cols_t = torch.from_numpy(rows), torch.from_numpy(cols)
+        loss = cross_overlap_loss(head(xq[rows_t], mq[rows_t]), head(xr[cols_t], mr[cols_t]), ov[rows_t][:, cols_t],
+                                  conf.positive_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        history["loss"].append(loss.item())
+        if deadline is not None and time.monotonic() > deadline:
+            break
+    history["steps"] = step
+    head.eval()
+    # every reference variant embedded once, for the fit and the validation
+    variants = reference_variants(head, texture, conf, embed_descriptors(head, td.xr, td.mr))
+    n = td.training_images
+    penalty, history["variant_fit"] = fit_variant_penalties(
+        variants, embed_descriptors(head, td.xq[:n], td.mq[:n]), sparse.csr_matrix(td.overlap[:n]), k)
+    with torch.no_grad():
+        head.variant_penalty.copy_(torch.from_numpy(penalty))
+    if len(td.xv):
+        queries = embed_descriptors(head, td.xv, td.mv)
+        history["val_end"] = _recall0(queries, variants[0], td.val_overlap, k)
+        sq = [squared_distances(queries, v) for v in variants]
+        fail, r0 = _score(rank_with_penalties(sq, penalty, min(k, len(td.xr))), td.val_overlap)
+        history["val_variants"] = {"R0": r0, "failures": fail, "queries": int(len(queries))}
+        s, e, f = history["val_start"], history["val_end"], history["val_variants"]
+        log(f"train: {texture.name}: {step} steps, validation R_0@{k} {s['R0']:.3f} -> {e['R0']:.3f} "
+            f"(with blurred reference variants {f['R0']:.3f}), failures {s['failures']} -> {e['failures']} "
+            f"({f['failures']}) of {e['queries']} held-out images; penalties {np.round(penalty, 4).tolist()}")
+    return head, history
+
+
+def main(conf: NetVladConf, data: Path, out: Path, textures: list[str] | None = None, minutes: float | None = None,
+         threads: int | None = None, card: Path | None = None, command: str = "") -> Path:
+    """Train one head per texture of ``data`` and write the checkpoint ``out`` (atomically)."""
+    import sys
+
+    import torch
+
+    from groundret.io import atomic_write_json
+
+    conf = conf.check()
+    if threads:
+        torch.set_num_threads(int(threads))
+    dataset = load_dataset(data, textures)
+    if not dataset.textures:
+        raise InputError(data, "no texture folder to train on")
+    start = time.monotonic()
+    heads, histories = {}, {}
+    names = list(dataset.textures)
+    for i, name in enumerate(names):
+        deadline = None if minutes is None else start + 60.0 * minutes * (i + 1) / len(names)
+        heads[name], histories[name] = train_texture(dataset.textures[name], conf, deadline,
+                                                     log=lambda m: print(m, file=sys.stderr))
+    model = NetVladModel(heads, conf)
+    config = {"backbone": "sift_netvlad", "embedding_dim": model.embedding_dim, "netvlad": asdict(conf), "heads": names}
+    state = {"format": CHECKPOINT_FORMAT, "config": json.dumps(config), "model": model.state_dict(),
+             "history": json.dumps(histories)}
+    write_state(out, state)
+    seconds = time.monotonic() - start
+    if card is not None:
+        atomic_write_json(card, {"checkpoint": out.name, "command": command, "training_minutes": round(seconds / 60.0, 2),
+                                 "data": {"folder": str(data), "textures": names}, "config": config,
+                                 "validation": {n: {"start": h.get("val_start"), "end": h.get("val_end"),
+                                                    "end_with_variants": h.get("val_variants"), "steps": h["steps"],
+                                                    "variant_fit": h.get("variant_fit")}
+                                                for n, h in histories.items()},
+                                 "size_bytes": out.stat().st_size})
+    return out

@@ -1,0 +1,62 @@
+"""What a training run leaves beside its checkpoint: the training curve (PNG) and the model card (JSON)."""
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from groundret.io import atomic_path, atomic_write_json
+
+
+def write_curve(history: dict, png: Path, title: str = "") -> Path:
+    """Training loss and validation recall against steps -> PNG (atomic)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    loss = np.array(history.get("loss", []), dtype=float).reshape(-1, 2)
+    if len(loss):
+        ax.plot(loss[:, 0], loss[:, 1], color="0.8", lw=0.6)
+        win = max(1, min(50, len(loss) // 10))
+        smooth = np.convolve(loss[:, 1], np.ones(win) / win, mode="valid")
+        ax.plot(loss[win - 1:, 0], smooth, color="tab:gray", lw=1.2, label=f"training loss ({win}-step mean)")
+    ax.set_xlabel("step")
+    ax.set_ylabel("overlap loss")
+    ax.set_yscale("log")
+    ax2 = ax.twinx()
+    val = history.get("val", [])
+    if val:
+        steps = [v["step"] for v in val]
+        ks = sorted({v["k"] for v in val})
+        ktxt = f"k={ks[0]}" if len(ks) == 1 else "k per texture"
+        ax2.plot(steps, [v["R0"] for v in val], "o-", color="tab:blue", label=f"val R_0@{ktxt}")
+        ax2.plot(steps, [v["R20"] for v in val], "s-", color="tab:orange", label=f"val R_20@{ktxt}")
+    ax2.set_ylim(0, 1)
+    ax2.set_ylabel("validation recall")
+    lines = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    labels = ax.get_legend_handles_labels()[1] + ax2.get_legend_handles_labels()[1]
+    ax.legend(lines, labels, loc="center right", fontsize=8)
+    ax.set_title(title or "DML training", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return png
+
+
+
+def write_card(path: Path, ckpt: Path, conf: dict, history: dict, seconds: float, step: int, data: Path) -> Path:
+    """The model card: command, time, data, configuration and last validation recall."""
+    last = history["val"][-1] if history.get("val") else None
+    card = {"checkpoint": ckpt.name, "command": "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else "",
+            "training_minutes": round(seconds / 60.0, 2), "steps": step,
+            # allpairs batches are images (every same-texture pair of them supervised); pairs batches are pairs
+            ("images_seen" if conf.get("loss") == "allpairs" else "pairs_seen"): step * conf["batch_size"],
+            "data": {"folder": str(data), "textures": history.get("textures"), "training_pairs": history.get("pairs")},
+            "config": conf, "validation": last, "size_bytes": ckpt.stat().st_size if ckpt.exists() else None}
+    return atomic_write_json(path, card)
+

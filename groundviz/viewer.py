@@ -1,0 +1,337 @@
+"""The web viewer's state (Viser): pick texture, method and query; see the map, the candidates and the truth.
+
+All state lives in one ``Viewer`` object; its ``shown`` dict says what the server shows now
+(texture, method, query, candidates, selected reference), for tests and scripts. The
+viewer only reads what the core wrote (``groundviz.data``) and never recomputes
+retrievals. The GUI handles are in ``groundviz.panels``, the map's scene nodes and world
+frame in ``groundviz.map_scene``, the panel images in ``groundviz.drawing``.
+
+Modes: ``retrieval`` (query footprint, top-k shaded by true overlap, missed references,
+estimated/true pose, thumbnails with the shared region outlined in green), ``overlap debug``
+(any query and reference: both footprints, their intersection polygon, the overlap, the two
+images with the shared region marked) and ``coverage`` (references per floor point, gaps red).
+Clicking the map selects the reference under the pointer (nearest centre among those covering it).
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+
+from groundret.errors import InputError
+from groundret.geometry.overlap import footprints, intersection_polygon, pair_overlap
+
+from groundviz.data import QueryView, ViewData, order_queries, region_in_image
+from groundviz.drawing import contact_sheet, display_levels, draw_region, gray_to_rgb
+from groundviz.map_scene import (MapFrame, add_footprint_lines, add_map_image, add_polygon_outline, place_focus,
+                                 place_overview, reference_at)
+from groundviz.mosaic import MosaicConf, build_coverage, build_mosaic
+from groundviz.palette import ESTIMATE_COLOR, MISSED_COLOR, QUERY_COLOR, overlap_colors
+from groundviz.panels import (MODES, NO_SELECTION, SORTS, ControlPanel, coverage_text, debug_text, no_query_text,
+                              query_text, sort_label)
+
+if TYPE_CHECKING:  # viser loads only when a viewer starts
+    from viser import ClientHandle, LineSegmentsHandle, SceneNodePointerEvent
+
+# Scene nodes of one query, hidden while there is none.
+QUERY_NODES = ("/map/query", "/map/candidates", "/map/missed", "/map/estimate", "/map/truth", "/map/selected", "/map/intersection")
+
+
+@dataclass(frozen=True)
+class ViewerConf:
+    thumbnails: int = 6          # candidate thumbnails in the panel
+    thumb_width: int = 200       # px, one thumbnail of the contact sheet
+    labels: int = 5              # candidates labelled on the map
+    map_side: int = 2048         # px, longest side of the mosaic sent to the browser
+    world_size: float = 10.0     # the map's longest side in world units
+
+
+class Viewer:
+    """The app: server, control panel and every piece of state (texture, method, order, query, mode, reference)."""
+
+    def __init__(self, view: ViewData, host: str = "127.0.0.1", port: int = 8080, conf: ViewerConf = ViewerConf()) -> None:
+        import viser
+
+        self.view, self.conf = view, conf
+        self.textures = view.texture_names()
+        if not self.textures:
+            raise InputError(None, "no texture has retrievals")
+        self.lock = threading.RLock()
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server.scene.set_up_direction("+y")
+        self.texture = self.textures[0]
+        self.method = next(iter(view.methods))
+        self.mode = MODES[0]
+        self.sort = "file"
+        self.failures_only = False
+        self.order: list[int] = []
+        self.position = 0
+        self.reference: int | None = None  # the selected reference (overlap debug / click)
+        self.shown: dict = {}
+        self.last_update_ms = math.nan
+        self.frame = MapFrame()
+        self.coverage_stats: dict = {}
+        self._tables: dict[tuple[str, str], list[dict]] = {}
+        self.panel = ControlPanel(self.server.gui, self.textures, self.view.methods)
+        self._connect_panel()
+        self.server.on_client_connect(self.on_connect)
+        self.set_texture(self.texture)
+
+    def _connect_panel(self) -> None:
+        p = self.panel
+        p.texture.on_update(lambda _: self.set_texture(p.texture.value))
+        p.method.on_update(lambda _: self.set_method(p.method.value))
+        p.mode.on_update(lambda _: self.set_mode(p.mode.value))
+        p.sort.on_update(lambda _: self.set_order(sort=SORTS[p.sort.value]))
+        p.failures.on_update(lambda _: self.set_order(failures_only=bool(p.failures.value)))
+        p.query.on_update(lambda _: self.set_position(int(p.query.value)))
+        p.reference.on_update(lambda _: self.select_reference(int(p.reference.value), from_gui=True))
+
+    # ------------------------------------------------------------------ geometry and cameras
+    def world(self, xy: np.ndarray, z: float = 0.0) -> np.ndarray:
+        """Map px (..., 2) -> world (..., 3)."""
+        return self.frame.world(xy, z)
+
+    def map_point(self, origin: Sequence[float], direction: Sequence[float]) -> np.ndarray | None:
+        """Map px where a click ray meets the map plane z = 0."""
+        return self.frame.map_point(origin, direction)
+
+    def reference_at(self, xy: np.ndarray) -> int | None:
+        """The reference of the current texture whose footprint holds map point ``xy`` and whose centre is nearest."""
+        return reference_at(self.view.texture(self.texture), xy)
+
+    def _lines(self, name: str, quads: np.ndarray, colors: Sequence[int] | np.ndarray, z: float, width: float = 2.0,
+               visible: bool = True) -> LineSegmentsHandle:
+        return add_footprint_lines(self.server.scene, self.frame, name, quads, colors, z, width, visible)
+
+    def on_connect(self, client: ClientHandle) -> None:
+        """A new browser page: its camera over the whole map."""
+        place_overview(client.camera, self.frame, self.view.texture(self.texture).ref_footprints)
+
+    def _overview_all(self) -> None:
+        for client in self.server.get_clients().values():
+            self.on_connect(client)
+
+    def _focus(self, xy: np.ndarray, span_px: float) -> None:
+        """Every client's camera over map point ``xy``, ``span_px`` map px seen top to bottom."""
+        for client in self.server.get_clients().values():
+            place_focus(client.camera, self.frame, xy, span_px)
+
+    # ------------------------------------------------------------------ state changes
+    def set_texture(self, name: str) -> None:
+        with self.lock:
+            if name not in self.textures:
+                raise ValueError(f"unknown texture {name!r}")
+            self.texture = name
+            tv = self.view.texture(name)
+            self.frame = MapFrame.around(tv.ref_footprints, self.conf.world_size)
+            self.reference = None
+            self.panel.reference.max = len(tv.texture.database) - 1
+            self._draw_map()
+            self._overview_all()
+            if self.panel.texture.value != name:
+                self.panel.texture.value = name
+            self.set_order()
+
+    def set_method(self, name: str) -> None:
+        with self.lock:
+            if name not in self.view.methods:
+                raise ValueError(f"unknown method {name!r}")
+            self.method = name
+            self.set_order()
+
+    def set_mode(self, mode: str) -> None:
+        with self.lock:
+            if mode not in MODES:
+                raise ValueError(f"unknown mode {mode!r}")
+            self.mode = mode
+            if self.panel.mode.value != mode:
+                self.panel.mode.value = mode
+            if mode != "overlap debug":
+                self._overview_all()
+            self._render()
+
+    def table(self) -> list[dict]:
+        key = (self.method, self.texture)
+        if key not in self._tables:
+            self._tables[key] = self.view.query_table(self.method, self.texture)
+        return self._tables[key]
+
+    def set_order(self, sort: str | None = None, failures_only: bool | None = None) -> None:
+        """Re-filter and re-sort the queries of the current texture and method; show the first."""
+        with self.lock:
+            if sort is not None:
+                self.sort = sort
+            if failures_only is not None:
+                self.failures_only = failures_only
+            # Keep the controls in step when called from code (their on_update re-enters harmlessly).
+            label = sort_label(self.sort)
+            if self.panel.sort.value != label:
+                self.panel.sort.value = label
+            if bool(self.panel.failures.value) != self.failures_only:
+                self.panel.failures.value = self.failures_only
+            self.order = order_queries(self.table(), self.sort, self.failures_only)
+            self.panel.query.max = max(len(self.order) - 1, 1)
+            self.panel.query.disabled = len(self.order) <= 1
+            self.position = 0
+            if self.panel.query.value != 0:
+                self.panel.query.value = 0  # fires set_position
+            self._render()
+
+    def set_position(self, position: int) -> None:
+        """Show the query at ``position`` of the current order."""
+        with self.lock:
+            self.position = int(np.clip(position, 0, max(len(self.order) - 1, 0)))
+            if self.mode == "overlap debug":
+                self.reference = None  # follow the new query's top candidate
+            self._render()
+
+    def select_reference(self, index: int, from_gui: bool = False) -> None:
+        """Select a reference (click or number box): in retrieval mode it is outlined; the
+        overlap-debug view compares it with the current query."""
+        with self.lock:
+            n = len(self.view.texture(self.texture).texture.database)
+            if not 0 <= index < n:
+                return
+            if index == self.reference:
+                return
+            self.reference = index
+            if not from_gui and int(self.panel.reference.value) != index:
+                self.panel.reference.value = index
+            self._render()
+
+    def on_map_click(self, event: SceneNodePointerEvent) -> None:
+        """A click on the map (ray in world units): select the reference under it, if any."""
+        xy = self.map_point(event.ray_origin, event.ray_direction)
+        if xy is None:
+            return
+        ref = self.reference_at(xy)
+        if ref is not None:
+            self.select_reference(ref)
+
+    def current_query(self) -> int | None:
+        return self.order[self.position] if self.order else None
+
+    # ------------------------------------------------------------------ drawing
+    def _draw_map(self) -> None:
+        """The texture's static layers: mosaic, coverage and every reference footprint."""
+        tv = self.view.texture(self.texture)
+        mosaic = build_mosaic(tv.texture, MosaicConf(max_side=self.conf.map_side, tile=8192))
+        scene = self.server.scene
+        self.mosaic_layer = add_map_image(scene, self.frame, "/map/mosaic", gray_to_rgb(display_levels(mosaic.image)[::-1]), mosaic.scale,
+                                      mosaic.origin, -0.01, format="jpeg", jpeg_quality=85)
+        self.mosaic_layer.on_click(self.on_map_click)
+        cov = build_coverage(tv.texture, MosaicConf())
+        self.coverage_layer = add_map_image(scene, self.frame, "/map/coverage", cov.colors()[::-1], cov.scale, cov.origin, 0.0,
+                                        format="png", visible=self.mode == "coverage")
+        self.coverage_layer.on_click(self.on_map_click)
+        stats = cov.stats()
+        self.panel.coverage_info.content = coverage_text(self.texture, len(tv.texture.database), stats)
+        self.coverage_stats = stats
+        self._lines("/map/references", tv.ref_footprints, (175, 200, 230), 0.001, 1.0)
+
+    def _render(self) -> None:
+        t0 = time.perf_counter()
+        with self.lock, self.server.atomic():
+            self._render_query()
+        self.last_update_ms = 1000 * (time.perf_counter() - t0)
+
+    def _render_query(self) -> None:
+        """The current query: map layers, labels, info text and the contact sheet, then the selection."""
+        tv = self.view.texture(self.texture)
+        scene, size = self.server.scene, tv.texture.image_size
+        qi = self.current_query()
+        self.coverage_layer.visible = self.mode == "coverage"
+        self.panel.coverage_info.visible = self.mode == "coverage"
+        self.shown = {"texture": self.texture, "method": self.method, "mode": self.mode, "query": None, "position": self.position,
+                      "queries": len(self.order), "candidates": [], "reference": self.reference}
+        if qi is None:
+            self.panel.info.content = no_query_text(self.texture, self.method, self.failures_only)
+            for name in QUERY_NODES:
+                scene.add_frame(name, show_axes=False, visible=False)
+            return
+        qv = self.view.query_view(self.method, self.texture, qi)
+        self.shown.update(query=qv.query, sequence=qv.sequence, index=qi, candidates=[tv.texture.database.paths[int(r)] for r in qv.ranked],
+                          overlaps=[float(o) for o in qv.overlaps], recall=qv.recall, failure=qv.failure)
+        retrieval = self.mode == "retrieval"
+        k = len(qv.ranked)
+        # Map layers: candidates (worst drawn first so the best lie on top), missed, query, poses.
+        order = np.argsort(np.nan_to_num(qv.overlaps, nan=0.0), kind="stable")
+        self._lines("/map/candidates", tv.ref_footprints[qv.ranked[order]], overlap_colors(qv.overlaps[order]), 0.002, 2.5, retrieval)
+        self._lines("/map/missed", tv.ref_footprints[qv.missed], MISSED_COLOR, 0.0015, 1.5, retrieval)
+        qfp = footprints(qv.true_pose, size) if qv.true_pose is not None else np.zeros((0, 4, 2))
+        self._lines("/map/query", qfp, QUERY_COLOR, 0.004, 4.0, self.mode != "coverage")
+        efp = footprints(qv.estimated_pose, size) if qv.estimated_pose is not None else np.zeros((0, 4, 2))
+        self._lines("/map/estimate", efp, ESTIMATE_COLOR, 0.003, 2.5, retrieval)
+        for j in range(self.conf.labels):
+            name = f"/map/labels/rank_{j + 1}"
+            if retrieval and j < k:
+                c = tv.ref_centres[qv.ranked[j]]
+                scene.add_label(name, f"#{j + 1} {qv.overlaps[j]:.2f}", position=tuple(self.world(c, 0.01)), font_screen_scale=0.8, anchor="center-center")
+            else:
+                scene.add_label(name, "", visible=False)
+        self.panel.info.content = query_text(qv, self.position, len(self.order))
+        # Panel: query image and thumbnails with the shared region outlined (green).
+        w = self.conf.thumb_width
+        qimg = tv.texture.load_image(qv.query)
+        thumbs = [draw_region(qimg, np.zeros((0, 2)), w, "query", color=(0, 200, 255))]
+        for j in range(min(self.conf.thumbnails - 1, k)):
+            r = int(qv.ranked[j])
+            region = region_in_image(tv.texture.database.poses[r], qv.true_pose, size) if qv.true_pose is not None else np.zeros((0, 2))
+            thumbs.append(draw_region(tv.texture.load_image(tv.texture.database.paths[r]), region, w,
+                                      f"#{j + 1} o={qv.overlaps[j]:.2f} d={qv.distances[j]:.3g}"))
+        self.panel.sheet.image = contact_sheet(thumbs, columns=2)
+        self.shown["thumbnails"] = len(thumbs) - 1
+        self._render_selection(qv, qimg)
+
+    def _render_selection(self, qv: QueryView, qimg: np.ndarray) -> None:
+        """The selected reference: outlined on the map; in overlap-debug mode both footprints,
+        their intersection polygon, the overlap number and the two images with the shared region."""
+        tv = self.view.texture(self.texture)
+        size = tv.texture.image_size
+        debug = self.mode == "overlap debug"
+        ref = self.reference
+        if ref is None and debug and len(qv.ranked):
+            ref = self.reference = int(qv.ranked[0])
+            self.panel.reference.value = ref
+        self.shown["reference"] = ref
+        if ref is None:
+            self._lines("/map/selected", np.zeros((0, 4, 2)), (0, 255, 255), 0.005, 3.0, False)
+            self._lines("/map/intersection", np.zeros((0, 4, 2)), (0, 255, 0), 0.006, 3.0, False)
+            self.panel.debug_info.content = NO_SELECTION
+            return
+        rpose = tv.texture.database.poses[ref]
+        self._lines("/map/selected", footprints(rpose, size), (255, 255, 255), 0.005, 3.5, self.mode != "coverage")
+        if qv.true_pose is None:
+            self.panel.debug_info.content = f"reference {ref}: {tv.texture.database.paths[ref]} (the query has no true pose)"
+            return
+        poly = intersection_polygon(qv.true_pose, rpose, size)
+        o = float(pair_overlap(footprints(qv.true_pose, size), footprints(rpose, size))[0])
+        self.shown["debug_overlap"] = o
+        self.shown["intersection_vertices"] = len(poly)
+        if len(poly) >= 3:
+            add_polygon_outline(self.server.scene, self.frame, "/map/intersection", poly, (0, 230, 0), 0.006, 4.0, debug)
+        else:
+            self._lines("/map/intersection", np.zeros((0, 4, 2)), (0, 255, 0), 0.006, 3.0, False)
+        self.panel.debug_info.content = debug_text(qv, ref, tv.texture.database.paths[ref], o, len(poly))
+        if debug:
+            both = np.concatenate([footprints(qv.true_pose, size)[0], footprints(rpose, size)[0]])
+            lo, hi = both.min(0), both.max(0)
+            self._focus((lo + hi) / 2, 1.6 * float(max(hi - lo)))
+            w = self.conf.thumb_width
+            self.panel.debug_query.image = draw_region(qimg, region_in_image(qv.true_pose, rpose, size), w, f"query  o={o:.3f}")
+            self.panel.debug_ref.image = draw_region(tv.texture.load_image(tv.texture.database.paths[ref]), region_in_image(rpose, qv.true_pose, size),
+                                                     w, f"reference {ref}")
+
+    # ------------------------------------------------------------------ lifetime
+    @property
+    def url(self) -> str:
+        host = self.server.get_host()
+        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.server.get_port()}"
+
+    def stop(self) -> None:
+        self.server.stop()
