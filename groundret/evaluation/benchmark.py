@@ -8,10 +8,17 @@ Stages, in order (each writes files under ``OUT``):
    evaluation sequences, and dml with ``rerank_factor x k`` candidates for re-ranking
    -> ``retrievals/<method>.tsv``;
 3. ``bow-timing``: BoW extraction and query time per image, uncached -> ``bow_timing.json``;
-4. ``localize-*``: localization against all references, BoW / DML / random top-k, and DML
-   top-(factor x k) with ``rerank`` -> ``localization/<mode>/localization.json``;
+4. ``localize-*``: localization against all references, the plain OpenCV baseline against all
+   references (``opencv``), BoW / DML / random top-k, DML top-(factor x k) with ``rerank``,
+   and all references and DML top-k (BoW top-k without a DML model) on the faiss matcher
+   (``all-faiss``, ``dml-faiss``), the others on the default ``bf`` (the fastest exact back
+   end for the size) -> ``localization/<mode>/localization.json``;
 5. ``evaluate``: R_x@k of every retrieval file, the re-ranked one included -> ``evaluation/``;
-6. ``OUT/report.md`` and ``OUT/benchmark.json``: the comparison tables, plots and timings.
+6. ``OUT/report.md`` and ``OUT/benchmark.json`` (``benchmark_report``): the comparison tables,
+   plots and timings.
+
+A NetVLAD DML model embeds only the textures it has heads for: on a dataset with other
+texture names the dml stages are skipped with a warning (``--model`` gives one that has them).
 
 Resumable (``groundret.stages``): each stage records in ``OUT/stages/<stage>.json`` a key over
 everything that made its output (dataset fingerprint, parameters, digests of the files it read).
@@ -23,9 +30,7 @@ k defaults to the paper's k/R = 100/2,014 applied to the median map size (at mos
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 from pathlib import Path
 
@@ -33,8 +38,8 @@ from groundret.retrieval.bow_sweep import int_list
 from groundret.cache import file_digest, make_key
 from groundret.data.dataset import load_dataset, parse_name_list
 from groundret.errors import InputError
-from groundret.io import atomic_write_json, atomic_write_text
-from groundret.markdown import MISSING, percent, table
+from groundret.evaluation.benchmark_report import LocRun, write_report
+from groundret.io import atomic_write_json
 from groundret.stages import Runner, Stage
 
 METHODS = ("dml", "bow", "cnn", "random")
@@ -53,14 +58,28 @@ def _digest(path: Path) -> str | None:
     return file_digest(path) if Path(path).is_file() else None
 
 
+def dml_missing_heads(model_path: Path, textures: list[str]) -> list[str]:
+    """The textures a DML checkpoint cannot embed: a NetVLAD model holds one head per
+    texture it was trained on; the other families embed any texture."""
+    from groundret.models.checkpoint import read_checkpoint
+    from groundret.models.netvlad import LOCAL_MODELS
+
+    config = read_checkpoint(model_path)["config"]
+    if config.get("backbone") not in LOCAL_MODELS:
+        return []
+    heads = set(config.get("heads") or [])
+    return [t for t in textures if t not in heads]
+
+
 def main(conf: dict, data: Path, out_dir: Path) -> Path:
     """Run the benchmark; returns ``out_dir``/report.md.
 
     conf keys: ``k`` (None: scaled), ``textures``, ``model`` (DML checkpoint or None: the
-    shipped default; a missing default skips dml), ``bow_tuned`` (sweep.json or None: run
-    the sweep), ``sweep_features``, ``sweep_keypoints``, ``sweep_queries``, ``cnn_weights``,
-    ``cnn_backbone``, ``seed``, ``localization`` (bool), ``loc_sequence`` (None: the
-    evaluation sequences), ``rerank_factor``, ``timing_queries``.
+    shipped default; a missing default, or a model without a head for every texture, skips
+    dml), ``bow_tuned`` (sweep.json or None: run the sweep), ``sweep_features``,
+    ``sweep_keypoints``, ``sweep_queries``, ``cnn_weights``, ``cnn_backbone``, ``seed``,
+    ``localization`` (bool), ``loc_sequence`` (None: the evaluation sequences),
+    ``rerank_factor``, ``timing_queries``.
     """
     from groundret.retrieval import bow_sweep
     from groundret.evaluation import evaluate
@@ -103,6 +122,11 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     have_dml = "dml" in methods and model_path.is_file()
     if "dml" in methods and not have_dml:
         _say(f"warning: no DML model ({model_path} missing; pass --model CKPT): dml stages skipped")
+    missing_heads = dml_missing_heads(model_path, list(dataset.textures)) if have_dml else []
+    if missing_heads:
+        have_dml = False
+        _say(f"warning: DML model {model_path} has no head for texture {', '.join(missing_heads)} "
+             "(pass --model CKPT trained on them): dml stages skipped")
 
     rdir, ldir, edir = out / "retrievals", out / "localization", out / "evaluation"
     sweep_json = Path(bow_tuned) if bow_tuned is not None else out / "sweep" / "sweep.json"
@@ -164,35 +188,44 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     stages.append(Stage("bow-timing", [timing_path], {**common, "k": k, "n": timing_queries, "seed": seed,
                                                         "tuned": (lambda: _digest(sweep_json))}, bow_timing))
 
-    loc_runs: dict[str, Path] = {}
+    loc_runs: dict[str, LocRun] = {}
     if conf.get("localization", True):
+        from groundret.localization.conf import make_conf
+        from groundret.localization.opencv_baseline import BaselineConf
+
         loc_seq = conf.get("loc_sequence")
 
-        def loc_stage(name: str, retrievals: Path | None, kk: int, rerank: bool = False) -> None:
+        def loc_stage(name: str, retrievals: Path | None, kk: int, rerank: bool = False, pipeline: str = "groundret",
+                      matcher: str | None = None) -> None:
             target = ldir / name
-
-            def action() -> None:
-                lconf = {"mode": "all" if retrievals is None else "retrievals", "k": kk, "rerank": rerank,
-                         "textures": textures, "sequence": loc_seq}
-                localize.main(lconf, data, target, retrievals)
-
+            lconf = {"mode": "all" if retrievals is None else "retrievals", "k": kk, "rerank": rerank,
+                     "textures": textures, "sequence": loc_seq, "pipeline": pipeline}
+            if matcher is not None:
+                lconf["matcher"] = matcher
+            # The parameters in full: a changed default re-runs the stage.
+            described = BaselineConf().describe() if pipeline == "opencv" else make_conf(lconf).describe()
             outputs = [target / "localization.json"] + ([target / "reranked.tsv"] if rerank else [])
             stages.append(Stage(f"localize-{name}", outputs, {**common, "k": kk, "rerank": rerank, "sequence": loc_seq,
-                                                               "retrievals": (lambda: _digest(retrievals)) if retrievals else None},
-                                action))
-            loc_runs[name] = target
+                                                               "retrievals": (lambda: _digest(retrievals)) if retrievals else None,
+                                                               "pipeline": pipeline, "conf": described},
+                                lambda: localize.main(lconf, data, target, retrievals)))
+            loc_runs[name] = LocRun(target, retrievals, kk)
 
+        top = "dml" if have_dml else "bow"  # the top-k row run on the same back end as all references
         loc_stage("all", None, k)
+        loc_stage("opencv", None, k, pipeline="opencv")
+        loc_stage("all-faiss", None, k, matcher="faiss")
         loc_stage("bow", files["bow"], k)
         if have_dml:
             loc_stage("dml", files["dml"], k)
+        loc_stage(f"{top}-faiss", files[top], k, matcher="faiss")
         loc_stage("random", files["random"], k)
         if have_dml:
             loc_stage("dml-rerank", files["dml-wide"], k_wide, rerank=True)
 
     eval_files = [files[n] for n in ("dml", "bow", "cnn", "random") if n in files]
     if "dml-rerank" in loc_runs:
-        eval_files.append(loc_runs["dml-rerank"] / "reranked.tsv")
+        eval_files.append(loc_runs["dml-rerank"].folder / "reranked.tsv")
     stages.append(Stage("evaluate", [edir / "comparison.json"],
                         {**common, "k": k, "files": (lambda: [(str(p), _digest(p)) for p in eval_files])},
                         lambda: evaluate.main({"k": k, "plots": True}, data, edir, eval_files)))
@@ -209,96 +242,6 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     finally:
         bar.close()
     return write_report(out, data, k, k_wide, factor, sweep_json, bow_tuned is not None, timing_path, loc_runs, edir, runner, conf)
-
-
-# ----------------------------------------------------------------------------- report
-def _num(v: float | None, digits: int = 2) -> str:
-    return MISSING if v is None else f"{v:.{digits}f}"
-
-
-LOC_LABELS = {"all": "all references", "bow": "BoW top-k", "dml": "DML top-k", "random": "random top-k",
-              "dml-rerank": "DML top-{wide}, re-ranked by inliers"}
-
-
-def localization_table(runs: dict[str, dict], k: int, k_wide: int) -> str:
-    head = ["mode", "candidates", "success rate (%)", "median translation (mm)", "median rotation (deg)",
-            "matching (ms)", "total (ms)", "queries"]
-    rows = []
-    for name, rep in runs.items():
-        texs = rep["textures"].values()
-        n = sum(t["queries"] for t in texs)
-
-        def mean_of(key: str, sub: str | None = None) -> float | None:
-            vals = [(t["time_ms"][sub] if sub else t[key]) for t in texs]
-            vals = [v for v in vals if v is not None]
-            return sum(vals) / len(vals) if vals else None
-
-        cand = "all" if name == "all" else (str(k_wide) if name == "dml-rerank" else str(k))
-        rows.append([LOC_LABELS.get(name, name).format(wide=k_wide), cand, percent(rep["mean"].get("success_rate")),
-                     _num(mean_of("median_translation_mm")), _num(mean_of("median_rotation_deg")),
-                     _num(mean_of("", "matching"), 1), _num(mean_of("", "total"), 1), str(n)])
-    return table(head, rows)
-
-
-def localization_per_texture(runs: dict[str, dict], k_wide: int) -> str:
-    textures = list(dict.fromkeys(t for r in runs.values() for t in r["textures"]))
-    head = ["texture"] + [LOC_LABELS.get(n, n).format(wide=k_wide) for n in runs]
-    return table(head, ([t] + [percent(r["textures"].get(t, {}).get("success_rate")) for r in runs.values()]
-                        for t in textures))
-
-
-def write_report(out: Path, data: Path, k: int, k_wide: int, factor: int, sweep_json: Path, given_tuned: bool,
-                 timing_path: Path, loc_runs: dict[str, Path], edir: Path, runner: Runner, conf: dict) -> Path:
-    from groundret.evaluation import evaluate
-    from groundret.evaluation.evaluate import MethodReport
-
-    comp = json.loads((edir / "comparison.json").read_text(encoding="utf-8"))
-    reports = [MethodReport(label, comp["reports"][label], source=Path(comp["files"][label])) for label in comp["methods"]]
-    sweep = json.loads(sweep_json.read_text(encoding="utf-8"))
-    timing = json.loads(timing_path.read_text(encoding="utf-8"))
-    locs = {n: json.loads((p / "localization.json").read_text(encoding="utf-8")) for n, p in loc_runs.items()}
-    n_refs = [len(t.database) for t in load_dataset(data, conf.get("textures"), check_images=False).textures.values()]
-    queries = sum(t["queries"] for t in reports[0].report["textures"].values()) if reports else 0
-    parts = ["# groundret benchmark", "",
-             f"Dataset `{data}`: {len(n_refs)} textures, {min(n_refs)}–{max(n_refs)} references each, "
-             f"{queries} evaluation queries. k = {k} (the paper's k/R = 100/2,014 at the median map size, "
-             f"{int(sorted(n_refs)[len(n_refs) // 2])} references)" if not conf.get("k") else
-             f"Dataset `{data}`: {len(n_refs)} textures, {min(n_refs)}–{max(n_refs)} references each, {queries} evaluation queries. k = {k} (given).",
-             "", f"Machine: {os.cpu_count()} CPU cores, {platform.machine()}, Python {platform.python_version()}. "
-             f"Stage time, summed as each stage was computed: {sum(runner.times.values()) / 60:.1f} min"
-             + (f" (reused stages: {', '.join(runner.reused)})" if runner.reused else "") + ".", "",
-             "## Retrieval (evaluation sequences)", "", evaluate.comparison_table(reports), "",
-             "`dml+rerank`: DML top-" + str(k_wide) + f" ({factor} x k) verified by feature matching and re-ranked by inlier count, "
-             "then cut to k." if any(r.label.endswith("rerank") for r in reports) else "", "",
-             evaluate.DEFINITIONS, "",
-             "![R_0@k over k](evaluation/recall_at_k.png)", "", "![correct vs available below / at least 40 % overlap](evaluation/below_above_40.png)", "",
-             "Other thresholds: " + ", ".join(f"[R_{x}@k](evaluation/recall_at_k_{x}.png)" for x in (20, 40, 60, 80)), "",
-             "### Per texture", "", evaluate.per_texture_comparison(reports), ""]
-    parts += ["## Bag-of-Words: tuned setting per texture and timing", "",
-              ("Settings from `" + str(sweep_json) + "`." if given_tuned else
-               f"Tuned by this benchmark on the training sequences (features {', '.join(sweep['features'])}; n in "
-               f"{', '.join(map(str, sweep['keypoints']))}; up to {sweep['max_queries']} training queries per texture): "
-               "[sweep/sweep.md](sweep/sweep.md)."), "",
-              "| texture | feature | n | vocabulary words | extraction (ms/image) | BoW query (ms, features given) |",
-              "|---|---|---|---|---|---|"]
-    for t, v in timing["textures"].items():
-        parts.append(f"| {t} | {v['feature']} | {v['keypoints']} | {v['vocabulary_words']} | {v['extraction_ms']:.1f} | {v['query_ms']:.2f} |")
-    parts += ["", f"Timed on {next(iter(timing['textures'].values()))['images'] if timing['textures'] else 0} evaluation images per texture, "
-              "uncached; the query time covers quantization, TF-IDF, inverted-index scoring and the top-k.", ""]
-    if locs:
-        parts += ["## Localization", "", localization_table(locs, k, k_wide), "",
-                  "Success: translation error < 4.8 mm and orientation error < 1.5 degrees (SPEC section 2). "
-                  "Errors and times: the mean over textures of the per-texture medians / means.", "",
-                  "### Success rate per texture (%)", "", localization_per_texture(locs, k_wide), ""]
-    parts += ["## Stages", "", "| stage | seconds |", "|---|---|"]
-    parts += [f"| {n} | {s:.1f} |" for n, s in runner.times.items()]
-    atomic_write_text(out / "report.md", "\n".join(parts) + "\n")
-    atomic_write_json(out / "benchmark.json", {
-        "data": str(data), "k": k, "k_rerank": k_wide,
-        "retrieval": {r.label: r.report["mean"] for r in reports},
-        "localization": {n: {"success_rate": r["mean"].get("success_rate")} for n, r in locs.items()},
-        "bow": timing["textures"], "stage_seconds": runner.times, "reused": runner.reused})
-    return out / "report.md"
 
 
 # ----------------------------------------------------------------------------- CLI

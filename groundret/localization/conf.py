@@ -1,34 +1,62 @@
-"""Parameters of localization by local-feature matching: matching, voting and RANSAC."""
+"""Parameters of localization by local-feature matching: features, matching, voting and RANSAC.
+
+One set of defaults works from 128x96 to 1288x964 pixels: every pixel parameter is a fraction
+of the image width (``cell``, ``inlier``, ``distinct``) and the keypoint budget is a density
+per image area, so ``for_image`` turns them into pixels for one texture's image size. An
+explicit ``cell_px`` / ``inlier_px`` / ``distinct_px`` or ``feature.max_keypoints`` overrides
+them. Features are detected on a contrast-stretched image with a low SIFT contrast threshold
+(``groundret.models.local_features``): a dim, flat or blurred image keeps enough keypoints,
+and the budget keeps only the strongest.
+"""
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 
 from groundret.errors import InputError
-from groundret.models.local_features import FeatureConf, check_feature
+from groundret.models.local_features import NORMALIZATIONS, FeatureConf, check_feature
 
-MATCHERS = ("bf", "flann")
+# bf: exact search on the fastest back end for the map's size (torch product for a top-k's
+# few references, faiss flat for all); torch / faiss: that back end whatever the size
+# (timings side by side); flann: approximate kd-tree (float) or LSH (binary), as OpenCV's.
+MATCHERS = ("bf", "torch", "faiss", "flann")
+DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01)
 
 
 @dataclass(frozen=True)
 class LocalizeConf:
-    """Parameters of matching, voting and RANSAC (pixels are map pixels)."""
+    """Parameters of localization; pixel fields are map pixels (the image pixels of the poses).
 
-    feature: FeatureConf = FeatureConf()
-    matcher: str = "bf"          # bf: exact (faiss flat L2 / Hamming); flann: cv2 kd-tree (float) or LSH (binary)
-    ratio: float = 0.8           # Lowe ratio against the nearest neighbour at another map location
+    ``feature.max_keypoints`` 0 means ``keypoints_per_kpx`` per 1,000 image pixels (1,000 at
+    320x240), at least ``min_keypoints``; references keep ``reference_keypoint_factor`` times
+    as many, so that a blurred query's coarse keypoints are among theirs.
+    """
+
+    feature: FeatureConf = DEFAULT_FEATURE
+    keypoints_per_kpx: float = 13.0
+    min_keypoints: int = 150
+    reference_keypoint_factor: float = 2.0
+    # A query that finds no pose is tried once more with its illumination flattened (an LED's
+    # spot, a vignette at night): "none" turns the second try off.
+    retry_normalize: str = "flatten"
+    matcher: str = "bf"
+    ratio: float = 0.85          # Lowe ratio against the nearest neighbour at another map location
     knn: int = 8                 # neighbours searched per query descriptor
-    distinct_px: float = 6.0     # neighbours closer than this on the map are the same ground point
-    cell_px: float = 40.0        # voting cell of the image centre, map pixels
+    distinct: float = 0.02       # x width: neighbours closer than this on the map are the same ground point
+    cell: float = 0.125          # x width: voting cell of the image centre
     angle_bin_deg: float = 20.0  # voting bin of the orientation
-    min_matches: int = 8
-    min_votes: int = 6
+    min_matches: int = 5
+    min_votes: int = 4
     ransac_iters: int = 1000
-    inlier_px: float = 4.0
-    min_inliers: int = 10
+    inlier: float = 0.0125       # x width: RANSAC inlier threshold (at least 1.5 px)
+    min_inliers: int = 6
     refine_iters: int = 3
     seed: int = 0
     flann_trees: int = 4
     flann_checks: int = 128
+    cell_px: float | None = None
+    inlier_px: float | None = None
+    distinct_px: float | None = None
 
     def check(self) -> "LocalizeConf":
         check_feature(self.feature.name)
@@ -36,14 +64,39 @@ class LocalizeConf:
             raise InputError(None, f"unknown matcher {self.matcher!r} (known: {', '.join(MATCHERS)})")
         if not 0 < self.ratio <= 1:
             raise InputError(None, f"--ratio must be in (0, 1], got {self.ratio}")
-        if self.feature.max_keypoints <= 0:
-            raise InputError(None, f"--keypoints must be a positive integer, got {self.feature.max_keypoints}")
-        for name in ("cell_px", "angle_bin_deg", "inlier_px"):
+        if self.feature.max_keypoints < 0:
+            raise InputError(None, f"--keypoints must be a positive integer (0: by image size), got {self.feature.max_keypoints}")
+        for name in ("cell", "angle_bin_deg", "inlier", "distinct", "keypoints_per_kpx", "reference_keypoint_factor"):
             if not getattr(self, name) > 0:
                 raise InputError(None, f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("cell_px", "inlier_px", "distinct_px"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
+        if self.retry_normalize not in NORMALIZATIONS:
+            raise InputError(None, f"unknown retry normalization {self.retry_normalize!r} (known: {', '.join(NORMALIZATIONS)})")
         if self.knn < 2:
             raise InputError(None, f"knn must be at least 2, got {self.knn}")
         return self
+
+    def query_keypoints(self, image_size: tuple[int, int]) -> int:
+        if self.feature.max_keypoints:
+            return int(self.feature.max_keypoints)
+        w, h = image_size
+        return max(self.min_keypoints, int(round(self.keypoints_per_kpx * w * h / 1000.0)))
+
+    def for_image(self, image_size: tuple[int, int]) -> "LocalizeConf":
+        """This configuration in pixels for images of ``image_size`` (W, H)."""
+        w = float(image_size[0])
+        return replace(self, feature=replace(self.feature, max_keypoints=self.query_keypoints(image_size)),
+                       cell_px=self.cell_px or self.cell * w,
+                       inlier_px=self.inlier_px or max(1.5, self.inlier * w),
+                       distinct_px=self.distinct_px or self.distinct * w)
+
+    def reference_feature(self, image_size: tuple[int, int]) -> FeatureConf:
+        """The features of the map's references: the query's, with ``reference_keypoint_factor`` x the budget."""
+        n = self.query_keypoints(image_size)
+        return replace(self.feature, max_keypoints=int(math.ceil(n * self.reference_keypoint_factor)))
 
     def describe(self) -> dict:
         d = asdict(self)
@@ -51,12 +104,22 @@ class LocalizeConf:
         return d
 
 
+def feature_defaults(name: str) -> FeatureConf:
+    """The localization's feature defaults for a feature type: contrast-stretched, budget by image
+    size, and SIFT's low contrast threshold where the type detects with SIFT."""
+    from groundret.models.local_features import FEATURES
+
+    check_feature(name)
+    sift_detector = FEATURES[name][0] == ("SIFT_create",)
+    return replace(DEFAULT_FEATURE, name=name, contrast_threshold=DEFAULT_FEATURE.contrast_threshold if sift_detector else None)
+
+
 def make_conf(conf: dict) -> LocalizeConf:
     """A LocalizeConf from a stage conf dict: LocalizeConf field names, plus ``feature``
     (a name, a dict of FeatureConf fields, or a FeatureConf) and ``keypoints`` (max keypoints)."""
-    feat = conf.get("feature", FeatureConf())
+    feat = conf.get("feature", DEFAULT_FEATURE)
     if isinstance(feat, str):
-        feat = FeatureConf(name=feat)
+        feat = feature_defaults(feat)
     elif isinstance(feat, dict):
         feat = FeatureConf(**feat)
     if conf.get("keypoints") is not None:

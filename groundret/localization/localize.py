@@ -37,7 +37,7 @@ import math
 import sys
 import time
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,13 +46,15 @@ import numpy as np
 from groundret.geometry import rigid as g2
 from groundret.data.dataset import ImageSequence, Texture, load_dataset, parse_name_list, resolve_sequences
 from groundret.errors import InputError
-from groundret.formats import (LOCALIZE_STEPS, DetailRow, PoseRow, Retrievals, check_against_dataset, read_retrievals,
+from groundret.formats import (DetailRow, PoseRow, Retrievals, check_against_dataset, read_retrievals,
                                write_details, write_localization_summary, write_poses, write_retrievals)
 from groundret.localization.conf import MATCHERS, LocalizeConf, make_conf
-from groundret.localization.pose_estimation import localize_features
+from groundret.localization.pose_estimation import WRONG_POSE, QueryOutcome, localize_features
+from groundret.localization.summary import TextureTally, mean_report
 from groundret.localization.texture_map import Matcher, TextureMap, to_spec_pixels
 
 DEFAULT_K = 100
+PIPELINES = ("groundret", "opencv")
 SUCCESS_MM = 4.8
 SUCCESS_DEG = 1.5
 
@@ -126,8 +128,11 @@ def _plan(conf: dict, data: Path, retrievals: Path | None) -> tuple[list[Job], R
     return jobs, ret, k
 
 
-def _median(values: list[float]) -> float | None:
-    return float(np.median(values)) if values else None
+def condition_of(sequence: str) -> str:
+    """A query sequence's capture condition, by the Micro-GPS / synth naming: test_night -> night, test -> normal."""
+    if sequence == "test":
+        return "normal"
+    return sequence.split("_", 1)[1] if sequence.startswith("test_") else sequence
 
 
 def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> Path:
@@ -136,12 +141,14 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
     Args:
         conf: ``mode`` ('all' or 'retrievals'; default: 'retrievals' when ``retrievals`` is
             given), ``k`` (candidates per query from the retrievals file, default 100; in
-            'all' mode only the length of reranked.tsv lists), ``feature`` (a feature name,
-            a dict of FeatureConf fields or a FeatureConf; default SIFT 1000 keypoints),
-            ``keypoints`` (max keypoints, overrides the feature's), ``rerank`` (bool: also
-            write reranked.tsv), ``textures`` (list of names or None = all in the input),
-            ``sequence`` (name or None = the evaluation sequences / every sequence in the
-            retrievals file), and any LocalizeConf field (ratio, matcher, cell_px, ...).
+            'all' mode only the length of reranked.tsv lists), ``pipeline`` ('groundret',
+            the default, or 'opencv': the plain OpenCV baseline of ``opencv_baseline``),
+            ``feature`` (a feature name, a dict of FeatureConf fields or a FeatureConf;
+            default: contrast-stretched SIFT, budget by image size), ``keypoints`` (max
+            keypoints, overrides the budget), ``rerank`` (bool: also write reranked.tsv),
+            ``textures`` (list of names or None = all in the input), ``sequence`` (name or
+            None = the evaluation sequences / every sequence in the retrievals file), and any
+            LocalizeConf field (ratio, matcher, cell_px, ...).
         data: dataset folder (SPEC section 1).
         out: output folder.
         retrievals: RETRIEVALS.tsv for mode 'retrievals'.
@@ -150,124 +157,97 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
     """
     from tqdm import tqdm
 
-    from groundret.models.local_features import Extractor
+    from groundret.models.local_features import Extractor, image_contrast
 
     lconf = make_conf(conf)
+    pipeline = conf.get("pipeline") or "groundret"
+    if pipeline not in PIPELINES:
+        raise InputError(None, f"unknown pipeline {pipeline!r} (known: {', '.join(PIPELINES)})")
     jobs, ret, k = _plan(conf, Path(data), None if retrievals is None else Path(retrievals))
     mode = "all" if ret is None else "retrievals"
     rerank = bool(conf.get("rerank", False))
-    extractor = Extractor(lconf.feature)
     poses: list[tuple[tuple[str, str, str], PoseRow]] = []
     details: list[tuple[tuple[str, str, str], DetailRow]] = []
     reranked = Retrievals(method=(f"{ret.method}+rerank" if ret is not None else "all+rerank"),
                           meta={"k": k, "data": str(data), "reranked_from": str(retrievals) if ret is not None else "all",
-                                "feature": lconf.feature.key()})
-    per_texture: dict[str, dict[str, Any]] = {}
-    maps: dict[str, tuple[TextureMap, Matcher | None, float]] = {}
+                                "feature": lconf.feature.key(), "pipeline": pipeline})
+    tallies: dict[str, TextureTally] = {}
     total = sum(len(j.queries) for j in jobs)
     bar = tqdm(total=total, desc="localize", unit="query", disable=not sys.stderr.isatty(), leave=False)
     # One texture's map (and index) in memory at a time: a microgps texture's is gigabytes.
     order = {name: i for i, name in enumerate(dict.fromkeys(j.texture.name for j in jobs))}
     jobs.sort(key=lambda j: order[j.texture.name])
+    state: dict[str, Any] = {}
     for job in jobs:
         tex = job.texture
-        if tex.name not in maps:
-            maps.clear()
-            tmap = TextureMap.build(tex, lconf)
+        if state.get("texture") != tex.name:
+            state.clear()
+            tconf = lconf.for_image(tex.image_size)  # pixel parameters and budgets for this image size
             t0 = time.perf_counter()
-            matcher = Matcher(tmap.descriptors, lconf) if job.candidates is None else None
-            maps[tex.name] = (tmap, matcher, (time.perf_counter() - t0) * 1e3)
-        tmap, full_matcher, build_ms = maps[tex.name]
-        agg = per_texture.setdefault(tex.name, {"queries": 0, "scored": 0, "localized": 0, "successes": 0,
-                                                 "trans": [], "rot": [], "times": {s: [] for s in LOCALIZE_STEPS},
-                                                 "failures": {}, "candidates": [], "index_build_ms": build_ms})
+            if pipeline == "opencv":
+                from groundret.localization.opencv_baseline import OpenCVBaseline
+
+                baseline = OpenCVBaseline(tex)
+                state.update(texture=tex.name, baseline=baseline)
+            else:
+                tmap = TextureMap.build(tex, tconf)
+                t0 = time.perf_counter()
+                full = Matcher(tmap.descriptors, tconf) if job.candidates is None else None
+                retry = (Extractor(replace(tconf.feature, normalize=tconf.retry_normalize))
+                         if tconf.retry_normalize not in ("none", tconf.feature.normalize) else None)
+                state.update(texture=tex.name, tconf=tconf, tmap=tmap, matcher=full, extractor=Extractor(tconf.feature),
+                             retry=retry)
+            tallies[tex.name] = TextureTally(index_build_ms=(time.perf_counter() - t0) * 1e3)
+        tally = tallies[tex.name]
         gt_index = {p: i for i, p in enumerate(job.sequence.paths)}
         for qi, query in enumerate(job.queries):
-            # RANSAC seeded per query: a query's result does not depend on what else runs.
-            rng = np.random.default_rng([lconf.seed, zlib.crc32(f"{tex.name}/{query}".encode())])
             image = tex.load_image(query)
-            t0 = time.perf_counter()
-            qkps, qdesc = extractor(image)
-            qkps = to_spec_pixels(qkps, lconf.feature)
-            t_feat = (time.perf_counter() - t0) * 1e3
-            if job.candidates is None:
-                refs = np.arange(len(tex.database), dtype=np.int64)
-                res = localize_features(qkps, qdesc, tex.image_size, tmap, full_matcher, None, lconf, rng, len(refs))
+            refs = (np.arange(len(tex.database), dtype=np.int64) if job.candidates is None
+                    else np.asarray(job.candidates[qi], np.int64))
+            if pipeline == "opencv":
+                res = state["baseline"].localize(image, None if job.candidates is None else refs)
             else:
-                refs = np.asarray(job.candidates[qi], np.int64)
-                t1 = time.perf_counter()
-                rows = tmap.rows(refs)
-                matcher = Matcher(tmap.descriptors[rows], lconf)
-                t_build = (time.perf_counter() - t1) * 1e3
-                res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(refs))
-                res.times["matching"] = res.times.get("matching", 0.0) + t_build  # gathering + index per query
-            res.times["features"] = t_feat
-            for s in ("matching", "voting", "ransac"):
+                res = _localize_one(state, tex, query, image, refs, job.candidates is None, lconf.seed)
+            n_keypoints = res.keypoints
+            for s in ("features", "matching", "voting", "ransac"):
                 res.times.setdefault(s, 0.0)
             res.times["total"] = sum(res.times[s] for s in ("features", "matching", "voting", "ransac"))
-            # scoring
-            trans = rot = None
+            if res.reason == "too few keypoints":
+                res.reason = f"too few keypoints ({n_keypoints}, contrast {image_contrast(image):.0f} gray levels)"
             seq = job.sequence
+            errors = None
             success = res.pose is not None
-            if seq.has_poses:
-                agg["scored"] += 1
-                if res.pose is not None:
-                    trans, rot = g2.pose_errors(res.pose, seq.poses[gt_index[query]], tex.image_size, tex.mm_per_px)
-                    success = trans < SUCCESS_MM and rot < SUCCESS_DEG
-                    agg["trans"].append(trans)
-                    agg["rot"].append(rot)
-            agg["queries"] += 1
-            agg["localized"] += res.pose is not None
-            agg["successes"] += success
-            agg["candidates"].append(res.candidates)
-            if res.reason:
-                agg["failures"][res.reason] = agg["failures"].get(res.reason, 0) + 1
-            for s in LOCALIZE_STEPS:
-                agg["times"][s].append(res.times[s])
+            if seq.has_poses and res.pose is not None:
+                errors = g2.pose_errors(res.pose, seq.poses[gt_index[query]], tex.image_size, tex.mm_per_px)
+                success = errors[0] < SUCCESS_MM and errors[1] < SUCCESS_DEG
+                if not success:
+                    res.reason = f"{WRONG_POSE} ({errors[0]:.1f} mm, {errors[1]:.1f} deg)"
+            tally.add(seq.name, condition_of(seq.name), bool(success), res.pose is not None, seq.has_poses, errors,
+                      res.reason, res.candidates, res.times)
             x = y = th = math.nan  # empty cells: no pose found
             if res.pose is not None:
                 cx, cy = g2.apply(res.pose, np.array([[tex.image_size[0] / 2.0, tex.image_size[1] / 2.0]]))[0]
                 x, y, th = float(cx), float(cy), g2.angle_deg(res.pose)
             key = (tex.name, seq.name, query)
-            poses.append((key, PoseRow(bool(success), x, y, th, math.nan if trans is None else trans,
-                                       math.nan if rot is None else rot)))
-            details.append((key, DetailRow(res.reason, res.candidates, len(qkps), res.matches, res.votes, res.inliers,
+            poses.append((key, PoseRow(bool(success), x, y, th, math.nan if errors is None else errors[0],
+                                       math.nan if errors is None else errors[1])))
+            details.append((key, DetailRow(res.reason, res.candidates, n_keypoints, res.matches, res.votes, res.inliers,
                                            res.times, res.pose)))
             if rerank:
-                order = sorted(range(len(refs)), key=lambda i: (-res.ref_inliers.get(int(refs[i]), 0),
-                                                                 -res.ref_matches.get(int(refs[i]), 0), i))
+                ranked = sorted(range(len(refs)), key=lambda i: (-res.ref_inliers.get(int(refs[i]), 0),
+                                                                  -res.ref_matches.get(int(refs[i]), 0), i))
                 if k is not None:
-                    order = order[:k]
-                reranked.add(tex.name, seq.name, query, [tex.database.paths[int(refs[i])] for i in order],
-                             [1.0 / (1.0 + res.ref_inliers.get(int(refs[i]), 0)) for i in order])
+                    ranked = ranked[:k]
+                reranked.add(tex.name, seq.name, query, [tex.database.paths[int(refs[i])] for i in ranked],
+                             [1.0 / (1.0 + res.ref_inliers.get(int(refs[i]), 0)) for i in ranked])
             bar.update(1)
     bar.close()
 
-    report = {"mode": mode, "k": k if mode == "retrievals" else None,
+    report = {"mode": mode, "k": k if mode == "retrievals" else None, "pipeline": pipeline,
               "retrievals": None if ret is None else {"file": str(retrievals), "method": ret.method},
-              "conf": lconf.describe(), "success_mm": SUCCESS_MM, "success_deg": SUCCESS_DEG, "textures": {}}
-    for name, agg in per_texture.items():
-        n = agg["queries"]
-        report["textures"][name] = {
-            "queries": n,
-            "success_rate": agg["successes"] / n if n else None,
-            "median_translation_mm": _median(agg["trans"]),
-            "median_rotation_deg": _median(agg["rot"]),
-            "time_ms": {s: float(np.mean(v)) if v else None for s, v in agg["times"].items()},
-            "time_ms_median": {s: _median(v) for s, v in agg["times"].items()},
-            "scored": agg["scored"],
-            "localized": agg["localized"],
-            "successes": agg["successes"],
-            "failures": agg["failures"],
-            "candidates_mean": float(np.mean(agg["candidates"])) if agg["candidates"] else 0.0,
-            "index_build_ms": agg["index_build_ms"] if mode == "all" else None,
-        }
-    tex_reports = list(report["textures"].values())
-    rates = [t["success_rate"] for t in tex_reports if t["success_rate"] is not None]
-    report["mean"] = {
-        "success_rate": float(np.mean(rates)) if rates else None,
-        "time_ms": {s: (float(np.mean([t["time_ms"][s] for t in tex_reports])) if tex_reports else None) for s in LOCALIZE_STEPS},
-    }
+              "conf": lconf.describe(), "success_mm": SUCCESS_MM, "success_deg": SUCCESS_DEG,
+              "textures": {name: tally.report(mode) for name, tally in tallies.items()}}
+    report["mean"] = mean_report(report["textures"])
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a folder")
@@ -279,6 +259,38 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
     return out
 
 
+def _localize_one(state: dict[str, Any], tex: Texture, query: str, image: np.ndarray, refs: np.ndarray,
+                  against_all: bool, seed: int) -> QueryOutcome:
+    """This project's pipeline on one query image; a query that finds no pose is tried once more
+    with the retry normalization (its times add up, the second try's outcome is kept)."""
+    tconf, tmap = state["tconf"], state["tmap"]
+    matcher, rows, t_build = state["matcher"], None, 0.0
+    if not against_all:
+        t1 = time.perf_counter()
+        rows = tmap.rows(refs)
+        matcher = Matcher(tmap.descriptors[rows], tconf)
+        t_build = (time.perf_counter() - t1) * 1e3  # gathering + index, per query
+    spent: dict[str, float] = {}
+    for extractor in (state["extractor"], state["retry"]):
+        if extractor is None:
+            continue
+        # RANSAC seeded per query: a query's result does not depend on what else runs.
+        rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
+        t0 = time.perf_counter()
+        qkps, qdesc = extractor(image)
+        qkps = to_spec_pixels(qkps, tconf.feature)
+        t_feat = (time.perf_counter() - t0) * 1e3
+        res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, tconf, rng, len(refs))
+        res.times["features"] = t_feat
+        for step, ms in res.times.items():
+            spent[step] = spent.get(step, 0.0) + ms
+        if res.pose is not None:
+            break
+    res.times = spent
+    res.times["matching"] = res.times.get("matching", 0.0) + t_build
+    return res
+
+
 # ----------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = LocalizeConf()
@@ -287,14 +299,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--retrievals", type=Path, help="RETRIEVALS.tsv: match against each query's top-k references")
     src.add_argument("--all", action="store_true", help="match against all references of the texture")
     parser.add_argument("--k", type=int, default=DEFAULT_K, help="candidates per query from --retrievals (default 100)")
+    parser.add_argument("--pipeline", choices=PIPELINES, default="groundret",
+                        help="groundret (default) or opencv: the plain OpenCV baseline (SIFT, FLANN, estimateAffinePartial2D)")
     parser.add_argument("--feature", default=d.feature.name, help=f"local feature type (default {d.feature.name})")
-    parser.add_argument("--keypoints", type=int, default=d.feature.max_keypoints, help="strongest keypoints kept per image")
-    parser.add_argument("--ratio", type=float, default=d.ratio, help="ratio-test threshold (default 0.8)")
+    parser.add_argument("--keypoints", type=int, default=None,
+                        help=f"strongest keypoints kept per query image (default: {d.keypoints_per_kpx:g} per 1,000 pixels, "
+                             f"1,000 at 320x240; references keep {d.reference_keypoint_factor:g}x as many)")
+    parser.add_argument("--ratio", type=float, default=d.ratio, help=f"ratio-test threshold (default {d.ratio})")
     parser.add_argument("--matcher", choices=MATCHERS, default=d.matcher,
-                        help="bf: exact nearest neighbours (faiss); flann: approximate kd-tree / LSH (default bf)")
-    parser.add_argument("--cell-px", type=float, default=d.cell_px, help="voting cell size in map pixels")
-    parser.add_argument("--inlier-px", type=float, default=d.inlier_px, help="RANSAC inlier threshold in map pixels")
-    parser.add_argument("--min-inliers", type=int, default=d.min_inliers, help="fewer inliers is a failure")
+                        help="bf: exact, on the fastest back end for the map's size (default); torch, faiss: exact on that "
+                             "back end; flann: approximate kd-tree / LSH")
+    parser.add_argument("--cell-px", type=float, default=None,
+                        help=f"voting cell size in map pixels (default {d.cell:g} x the image width)")
+    parser.add_argument("--inlier-px", type=float, default=None,
+                        help=f"RANSAC inlier threshold in map pixels (default {d.inlier:g} x the image width, at least 1.5)")
+    parser.add_argument("--min-inliers", type=int, default=d.min_inliers, help=f"fewer inliers is a failure (default {d.min_inliers})")
     parser.add_argument("--rerank", action="store_true", help="also write DIR/reranked.tsv (candidates by inlier count)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--sequence", help="sequence name (default: the evaluation sequences)")
@@ -303,7 +322,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = {"mode": "all" if args.all else "retrievals", "k": args.k, "feature": args.feature,
+    conf = {"mode": "all" if args.all else "retrievals", "k": args.k, "pipeline": args.pipeline, "feature": args.feature,
             "keypoints": args.keypoints, "ratio": args.ratio, "matcher": args.matcher, "cell_px": args.cell_px,
             "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "rerank": args.rerank,
             "textures": parse_name_list(args.textures), "sequence": args.sequence, "max_queries": args.max_queries}

@@ -11,7 +11,12 @@ from groundret.geometry import rigid as g2
 from groundret.localization.conf import LocalizeConf
 from groundret.localization.texture_map import ANGLE_SIGN, Matcher, TextureMap
 
-REASONS = ("no query features", "no candidates", "too few matches", "no vote winner", "too few inliers")
+# Why a query found no pose, each a step a user can act on: the image gives too few keypoints
+# (the stage adds their count and the image's contrast), the candidates hold no match, the
+# matches agree on no pose, or the pose they agree on has too little support.
+REASONS = ("too few keypoints", "no candidates", "too few matches", "no consistent vote", "too few inliers")
+# A pose found that the ground truth refutes (the stage adds the errors).
+WRONG_POSE = "pose disagrees with the truth"
 
 
 @dataclass
@@ -19,8 +24,9 @@ class QueryOutcome:
     """Result of localizing one query image."""
 
     pose: np.ndarray | None          # (3, 3) image -> map, or None
-    reason: str                      # "" on success, else one of REASONS
+    reason: str                      # "" on success, else one of REASONS (the stage may add details)
     candidates: int = 0              # candidate references
+    keypoints: int = 0               # query keypoints
     matches: int = 0                 # matches passing the ratio test
     votes: int = 0                   # matches in the winning voting neighbourhood
     inliers: int = 0
@@ -161,12 +167,12 @@ def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int
     Timings of matching, voting and RANSAC are filled in (ms); never raises on bad luck.
     """
     times: dict[str, float] = {}
-    out = QueryOutcome(None, "", candidates=candidates, times=times)
+    out = QueryOutcome(None, "", candidates=candidates, keypoints=len(qkps), times=times)
     if candidates == 0 or tmap.xy.shape[0] == 0:
         out.reason = "no candidates"
         return out
-    if len(qkps) == 0:
-        out.reason = "no query features"
+    if len(qkps) < conf.min_matches:
+        out.reason = "too few keypoints"
         return out
     t0 = time.perf_counter()
     q, r = match(qkps, qdesc, tmap, matcher, rows, conf)
@@ -185,7 +191,7 @@ def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int
     times["voting"] = (t2 - t1) * 1e3
     out.votes = int(mask.sum())
     if votes < conf.min_votes:
-        out.reason = "no vote winner"
+        out.reason = "no consistent vote"
         return out
     src_all = qkps[q, :2].astype(np.float64)
     dst_all = tmap.xy[r]

@@ -20,8 +20,8 @@ ANGLE_SIGN: dict[str, float] = {"sift": 1.0, "orb": 1.0, "akaze": 1.0, "brisk": 
 # shifts them by a further -0.25 (measured with Gaussian blobs at known sub-pixel positions).
 KEYPOINT_OFFSET: dict[str, float] = {"sift": 0.25, "latch": 0.25, "brief": 0.25, "orb": 0.5, "akaze": 0.5, "brisk": 0.5}
 
-# Float descriptors up to this many rows (a top-k's references) are matched by one torch
-# product + top-k; more (all references) by faiss's flat index.
+# With matcher "bf", float descriptors up to this many rows (a top-k's references) are matched
+# by one torch product + top-k; more (all references) by faiss's flat index.
 SMALL_MAP_ROWS = 60_000
 
 
@@ -54,8 +54,9 @@ class TextureMap:
     def build(cls, texture: Texture, conf: LocalizeConf) -> "TextureMap":
         from groundret.models.local_features import texture_features
 
-        fs = texture_features(texture, conf=conf.feature)
-        return cls.from_features(to_spec_pixels(fs.keypoints, conf.feature), fs.descriptors, fs.offsets, texture.database.poses, conf.feature.name)
+        feature = conf.reference_feature(texture.image_size)
+        fs = texture_features(texture, conf=feature)
+        return cls.from_features(to_spec_pixels(fs.keypoints, feature), fs.descriptors, fs.offsets, texture.database.poses, feature.name)
 
     @classmethod
     def from_features(cls, keypoints: np.ndarray, descriptors: np.ndarray, offsets: np.ndarray,
@@ -104,7 +105,8 @@ class Matcher:
         self.small = None
         if self.n == 0:
             return
-        if conf.matcher == "bf" and not self.binary and self.n <= SMALL_MAP_ROWS:
+        exact = conf.matcher in ("bf", "torch", "faiss")
+        if not self.binary and (conf.matcher == "torch" or (conf.matcher == "bf" and self.n <= SMALL_MAP_ROWS)):
             # A few references' descriptors (a top-k): one BLAS product and a top-k selection
             # in torch beat faiss's per-search set-up by ~2x at this size (benchmarks: localize).
             import torch
@@ -113,7 +115,7 @@ class Matcher:
             self.small = torch.from_numpy(self.data)
             self.small_norms = (self.small * self.small).sum(dim=1)
             return
-        if conf.matcher == "bf":
+        if exact:
             import faiss
 
             if self.binary:
@@ -143,7 +145,7 @@ class Matcher:
             d2 = torch.addmm(self.small_norms[None, :], q, self.small.T, beta=1.0, alpha=-2.0)
             _, idx = torch.topk(d2, k, dim=1, largest=False, sorted=False)
             return exact_l2_neighbours(query, self.data, idx.numpy().astype(np.int64))
-        if self.conf.matcher == "bf":
+        if self.conf.matcher != "flann":
             dist, idx = self.index.search(np.ascontiguousarray(query), k)
             if not self.binary:
                 return exact_l2_neighbours(query, self.data, idx.astype(np.int64))

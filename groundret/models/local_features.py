@@ -38,7 +38,7 @@ DETECTOR_KWARGS: dict[str, dict] = {
 }
 
 
-NORMALIZATIONS = ("none", "stretch")
+NORMALIZATIONS = ("none", "stretch", "flatten")
 
 
 @dataclass(frozen=True)
@@ -155,6 +155,8 @@ class Extractor:
         work = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         if self.conf.normalize == "stretch":
             work = stretch_contrast(work)
+        elif self.conf.normalize == "flatten":
+            work = stretch_contrast(flatten_illumination(work))
         n = self.conf.max_keypoints
         kps = self.detector.detect(work, None)
         # A separate descriptor drops keypoints near the border: describe a margin more, then cut.
@@ -174,11 +176,27 @@ class Extractor:
         return pts, desc
 
 
+def image_contrast(image: np.ndarray, low: float = 0.5, high: float = 99.5) -> float:
+    """The spread of an image's intensities: its ``high``-th minus its ``low``-th percentile (gray levels)."""
+    lo, hi = np.percentile(image, (low, high))
+    return float(hi - lo)
+
+
+def flatten_illumination(image: np.ndarray, scale: float = 0.125) -> np.ndarray:
+    """(H, W) uint8 divided by its own low-pass (a Gaussian of ``scale`` x the width): an LED's
+    spot or a vignette becomes flat, the texture's local contrast stays. float32 result."""
+    import cv2
+
+    img = image.astype(np.float32)
+    low = cv2.GaussianBlur(img, (0, 0), max(1.0, scale * image.shape[1]))
+    return img / np.maximum(low, 1.0)
+
+
 def stretch_contrast(image: np.ndarray, low: float = 0.5, high: float = 99.5) -> np.ndarray:
     """(H, W) uint8 with its ``low``-th to ``high``-th intensity percentiles mapped onto 0-255."""
     lo, hi = np.percentile(image, (low, high))
     if hi <= lo:
-        return image
+        return np.clip(image, 0, 255).astype(np.uint8)
     scaled = (image.astype(np.float32) - float(lo)) * (255.0 / float(hi - lo))
     return np.clip(scaled + 0.5, 0, 255).astype(np.uint8)
 

@@ -7,7 +7,9 @@ import sys
 
 import pytest
 
-from groundret.evaluation.benchmark import main as benchmark_main
+from groundret.evaluation.benchmark import dml_missing_heads, main as benchmark_main
+from groundret.evaluation.benchmark_report import condition_table, sequence_rates
+from groundret.retrieval.methods.dml import default_model
 
 
 def _conf(**kw):
@@ -27,8 +29,20 @@ def test_benchmark_tiny_end_to_end_and_resume(tiny_data, tmp_path):
     assert bench["k"] == 3
     assert {"bow", "random"} <= set(bench["retrieval"])
     assert any(label.startswith("cnn (untrained") for label in bench["retrieval"])
-    for name in ("all", "bow", "random"):
+    for name in ("all", "opencv", "all-faiss", "bow", "bow-faiss", "random"):  # no dml: bow takes its faiss row
         assert name in bench["localization"]
+        loc = json.loads((out / "localization" / name / "localization.json").read_text())
+        assert loc["pipeline"] == ("opencv" if name == "opencv" else "groundret")
+        if name.endswith("-faiss"):
+            assert loc["conf"]["matcher"] == "faiss"
+        # Per condition: every test sequence of both textures, and the pooled rate.
+        assert set(bench["localization"][name]["sequences"]) == {"test", "all"}
+        assert bench["localization"][name]["time_ms_median"] is not None
+    # The plain baseline localizes tiny's clean queries; BoW top-3 mostly holds an overlapping reference.
+    assert bench["localization"]["opencv"]["sequences"]["all"] > 0.8
+    assert bench["localization"]["bow"]["overlap_counts"]["hit"]["queries"] > 0
+    assert "### Success rate per condition (%)" in text and "| OpenCV baseline, all references |" in text
+    assert "total median (ms)" in text and "first query (ms)" in text and "Success given an overlapping candidate" in text
     # BoW clearly beats random (tiny maps: 16 references, so the margin is modest).
     assert bench["retrieval"]["bow"]["recall"]["0"] > bench["retrieval"]["random"]["recall"]["0"]
     assert "| bow |" in text and "R_0@3" in text and "## Localization" in text and "extraction (ms/image)" in text
@@ -57,6 +71,40 @@ def test_benchmark_cli_errors(tiny_data, tmp_path):
     assert res.returncode == 2
     assert len(res.stderr.strip().splitlines()) == 1 and "missing.json" in res.stderr
     assert not (tmp_path / "b").exists()
+
+
+def test_condition_table_sums_over_textures():
+    rep = {"textures": {"a": {"queries": 4, "successes": 3, "sequences": {"test": {"queries": 2, "successes": 2},
+                                                                       "test_night": {"queries": 2, "successes": 1}}},
+                        "b": {"queries": 2, "successes": 0, "sequences": {"test": {"queries": 2, "successes": 0}}}}}
+    assert sequence_rates(rep) == {"test": 0.5, "test_night": 0.5, "all": 0.5}
+    old = {"textures": {"a": {"queries": 4, "successes": 1}}}  # a localization.json from before per-sequence counts
+    assert sequence_rates(old) == {"all": 0.25}
+    text = condition_table({"opencv": rep, "all": old}, 9)
+    assert text.splitlines()[0] == "| mode | test | test_night | all |"
+    assert "| OpenCV baseline, all references | 50.0 | 50.0 | 50.0 |" in text and "| all references | – | – | 25.0 |" in text
+
+
+def test_dml_heads_decide_whether_dml_runs():
+    if not default_model().is_file():
+        pytest.skip("no shipped DML model in this checkout")
+    assert dml_missing_heads(default_model(), ["carpet", "moon", "ihc"]) == ["moon", "ihc"]
+    assert dml_missing_heads(default_model(), ["carpet", "wood"]) == []
+
+
+@pytest.mark.slow
+def test_benchmark_skips_dml_on_textures_without_heads(tiny_copy, tmp_path, run_cli):
+    if not default_model().is_file():
+        pytest.skip("no shipped DML model in this checkout")
+    (tiny_copy / "carpet").rename(tiny_copy / "moon")
+    res = run_cli("groundret", "benchmark", tiny_copy, "--out", tmp_path / "b", "--textures", "moon", "--methods",
+                  "dml,bow,random", "--k", "3", "--sweep-features", "orb", "--sweep-keypoints", "100",
+                  "--sweep-queries", "5", "--timing-queries", "1", "--no-localization", timeout=600)
+    assert res.code == 0, res.stderr
+    warnings = [ln for ln in res.stderr.splitlines() if "warning" in ln and "DML" in ln]
+    assert len(warnings) == 1 and "moon" in warnings[0] and "--model" in warnings[0]
+    bench = json.loads((tmp_path / "b" / "benchmark.json").read_text())
+    assert "dml" not in bench["retrieval"] and "bow" in bench["retrieval"]
 
 
 @pytest.mark.slow

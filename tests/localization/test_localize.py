@@ -193,7 +193,7 @@ def test_bf_matcher_neighbours_equal_a_literal_search(rows):
     rng = np.random.default_rng(rows)
     base = rng.uniform(0, 100, (rows, 128)).astype(np.float32)
     queries = (base[rng.choice(rows, 40)] + rng.normal(0, 3, (40, 128))).astype(np.float32)
-    matcher = Matcher(base, LocalizeConf())
+    matcher = Matcher(base, LocalizeConf().for_image((320, 240)))
     assert (matcher.small is not None) == (rows <= SMALL_MAP_ROWS)
     dist, idx = matcher.knn(queries, 8)
     base64 = base.astype(np.float64)
@@ -211,7 +211,7 @@ def test_ransac_recovers_transform_among_outliers():
     src = rng.uniform(0, 320, (200, 2))
     dst = g2.apply(T, src) + rng.normal(0, 0.3, src.shape)
     dst[:120] = rng.uniform(-200, 900, (120, 2))  # 60 % outliers
-    conf = LocalizeConf()
+    conf = LocalizeConf().for_image((320, 240))  # pixel parameters of 320x240 images
     est, inl = ransac_rigid(src, dst, conf, np.random.default_rng(0))
     est, inl = refine(src, dst, est, conf)
     assert inl[120:].all() and inl[:120].sum() <= 2

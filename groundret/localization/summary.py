@@ -1,0 +1,91 @@
+"""The localization.json summary: success and errors per texture and per query sequence, and
+stage times with the warm-up apart.
+
+The first query of each texture pays for one-time work (OpenCV and torch kernels, caches,
+page faults): its times are reported on their own (``time_ms_warmup``) and left out of the
+means (``time_ms``) and medians (``time_ms_median``) of every step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from groundret.formats import LOCALIZE_STEPS
+
+
+def _median(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
+
+
+@dataclass
+class TextureTally:
+    """What the queries of one texture gave, query by query (in processing order)."""
+
+    index_build_ms: float | None = None
+    queries: int = 0
+    scored: int = 0
+    localized: int = 0
+    successes: int = 0
+    translation_mm: list[float] = field(default_factory=list)
+    rotation_deg: list[float] = field(default_factory=list)
+    times: list[dict[str, float]] = field(default_factory=list)
+    failures: dict[str, int] = field(default_factory=dict)
+    candidates: list[int] = field(default_factory=list)
+    sequences: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def add(self, sequence: str, condition: str | None, success: bool, localized: bool, scored: bool,
+            errors: tuple[float, float] | None, reason: str, candidates: int, times: dict[str, float]) -> None:
+        self.queries += 1
+        self.scored += scored
+        self.localized += localized
+        self.successes += success
+        if errors is not None:
+            self.translation_mm.append(errors[0])
+            self.rotation_deg.append(errors[1])
+        if reason:
+            kind = reason.split(" (")[0]  # the reason without its numbers
+            self.failures[kind] = self.failures.get(kind, 0) + 1
+        self.candidates.append(candidates)
+        self.times.append(times)
+        seq = self.sequences.setdefault(sequence, {"condition": condition, "queries": 0, "successes": 0})
+        seq["queries"] += 1
+        seq["successes"] += success
+
+    def report(self, mode: str) -> dict[str, Any]:
+        n = self.queries
+        timed = self.times[1:]  # warm-up excluded
+        steps = {s: [t[s] for t in timed] for s in LOCALIZE_STEPS}
+        return {
+            "queries": n,
+            "success_rate": self.successes / n if n else None,
+            "median_translation_mm": _median(self.translation_mm),
+            "median_rotation_deg": _median(self.rotation_deg),
+            "time_ms": {s: float(np.mean(v)) if v else None for s, v in steps.items()},
+            "time_ms_median": {s: _median(v) for s, v in steps.items()},
+            "time_ms_warmup": dict(self.times[0]) if self.times else None,
+            "scored": self.scored,
+            "localized": self.localized,
+            "successes": self.successes,
+            "wrong_poses": self.failures.get("pose disagrees with the truth", 0),
+            "failures": self.failures,
+            "candidates_mean": float(np.mean(self.candidates)) if self.candidates else 0.0,
+            "index_build_ms": self.index_build_ms if mode == "all" else None,
+            "sequences": {name: {**s, "success_rate": s["successes"] / s["queries"] if s["queries"] else None}
+                          for name, s in self.sequences.items()},
+        }
+
+
+def mean_report(textures: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The SPEC "mean" entry: plain average of the per-texture success rates and step times."""
+    reports = list(textures.values())
+    rates = [t["success_rate"] for t in reports if t["success_rate"] is not None]
+
+    def mean_of(key: str, step: str) -> float | None:
+        vals = [t[key][step] for t in reports if t[key][step] is not None]
+        return float(np.mean(vals)) if vals else None
+
+    return {"success_rate": float(np.mean(rates)) if rates else None,
+            "time_ms": {s: mean_of("time_ms", s) for s in LOCALIZE_STEPS},
+            "time_ms_median": {s: mean_of("time_ms_median", s) for s in LOCALIZE_STEPS}}
