@@ -17,11 +17,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-# Debian's Chromium for the real-browser tests (Playwright cannot download its own here).
+# Debian's Chromium for the real-browser tests (Playwright cannot download its own here) and
+# strace, which watches the durable-write order (fsync, rename, folder fsync) in the tests.
 browser-deps:
-	@command -v chromium >/dev/null 2>&1 || { \
-	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
-	  || echo "make browser-deps: could not install Debian's chromium; browser tests will be skipped" >&2; }
+	@{ command -v chromium >/dev/null 2>&1 && command -v strace >/dev/null 2>&1; } || { \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium strace >/dev/null) \
+	  || echo "make browser-deps: could not install Debian's chromium and strace; their tests will be skipped" >&2; }
 
 test: install browser-deps
 	OMP_NUM_THREADS=2 $(PY) -m pytest -q

@@ -1,7 +1,9 @@
 """The ``groundret`` command line: a thin layer over one module per pipeline stage.
 
 Each verb's module defines ``add_arguments(parser)`` and ``run(args) -> int``. Modules are
-imported only for the verb that runs, so ``groundret --help`` stays fast.
+imported only for the verb that runs, so ``groundret --help`` stays fast. Bad input ends a
+verb with one line and exit status 2; Ctrl-C or SIGTERM with one line saying what a rerun does
+(``ON_INTERRUPT``) and exit status 130; never with a traceback.
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import sys
 from typing import Callable, Sequence
 
 from groundret.errors import InputError
+from groundret.interrupts import terminate_interrupts
 
 # verb -> (module, one-line help)
 VERBS: dict[str, tuple[str, str]] = {
@@ -35,9 +38,33 @@ def _top_parser(prog: str, verbs: dict[str, tuple[str, str]], description: str) 
     return parser
 
 
+# What a rerun does after Ctrl-C, per "prog verb" (README: "Interrupted work").
+ON_INTERRUPT: dict[str, str] = {
+    "groundret synth": "rerun the same command to finish: the images already written are kept",
+    "groundret train": "rerun the same command with --resume to continue from the last checkpoint",
+    "groundret benchmark": "rerun the same command to resume: finished stages are reused",
+    "groundviz demo": "rerun the same command to resume: finished stages are reused",
+    "groundviz serve": "the viewer stopped",
+}
+DEFAULT_ON_INTERRUPT = "no output was left half-written; rerun the same command to redo it"
+
+
+def interrupted_message(prog: str, verb: str | None) -> str:
+    """The one line a command prints when Ctrl-C (or SIGTERM) stops it."""
+    what = f"{prog} {verb}" if verb else prog
+    return f"{what}: interrupted; {ON_INTERRUPT.get(what, DEFAULT_ON_INTERRUPT)}"
+
+
 def run_verbs(prog: str, verbs: dict[str, tuple[str, str]], description: str, argv: Sequence[str] | None = None) -> int:
-    """Dispatch ``argv`` to a verb module; turn InputError into one line and exit status 2."""
+    """Dispatch ``argv`` to a verb module; InputError -> one line and exit status 2, Ctrl-C or
+    SIGTERM -> one line and exit status 130 (never a traceback)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    verb = argv[0] if argv and argv[0] in verbs else None
+    with terminate_interrupts():
+        return guarded(prog, lambda: _dispatch(prog, verbs, description, argv), verb)
+
+
+def _dispatch(prog: str, verbs: dict[str, tuple[str, str]], description: str, argv: list[str]) -> int | None:
     top = _top_parser(prog, verbs, description)
     if not argv or argv[0] in ("-h", "--help"):
         top.print_help()
@@ -57,17 +84,18 @@ def run_verbs(prog: str, verbs: dict[str, tuple[str, str]], description: str, ar
     parser = argparse.ArgumentParser(prog=f"{prog} {verb}", description=help_text)
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
-    return guarded(prog, lambda: module.run(args))
+    return module.run(args)
 
 
-def guarded(prog: str, action: Callable[[], int | None]) -> int:
+def guarded(prog: str, action: Callable[[], int | None], verb: str | None = None) -> int:
+    """Run ``action``: its exit status, 2 after an InputError, 130 after Ctrl-C (one line each)."""
     try:
         code = action()
     except InputError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+        print(interrupted_message(prog, verb), file=sys.stderr, flush=True)
         return 130
     except BrokenPipeError:
         return 0

@@ -2,10 +2,14 @@
 
 A ``Stage`` names its outputs and its inputs (dataset fingerprint, parameters, digests of the
 files it reads); the key is ``make_key(stage=key_name, **inputs)``. ``Runner`` keeps one record
-per stage in ``OUT/stages/<stage>.json``: ``{"stage", "key", "seconds", "inputs"}``. A stage whose
-outputs all exist and whose record holds the same key is reused; otherwise its record is removed,
-the stage runs, and the record is written once it has finished, so a killed stage is never
-trusted. A changed input therefore re-runs exactly the stages it affects.
+per finished stage in ``OUT/stages/<stage>.json``: ``{"stage", "key", "seconds", "inputs"}``. A
+stage whose outputs all exist and whose record holds the same key is reused. Otherwise
+``OUT/stages/<stage>.started`` (``{"stage", "key", "inputs"}``) is written, then the old record
+removed, the stage runs, and its record is written once it has finished (the ``.started`` file
+goes last), so a killed stage is never trusted. What a killed stage left behind is still
+known to be this runner's (``has_record``, ``recorded_key``): a rerun with the same key may
+keep the parts it finished, as ``groundret synth`` keeps its images. A changed input re-runs
+exactly the stages it affects. Records are written atomically and durably (``groundret.io``).
 
 Used by ``groundret benchmark`` and ``groundviz demo``. The demo's folders from before this
 runner kept every key in one file, ``OUT/stages.json`` (``{stage: key}``); ``legacy`` reads it,
@@ -73,16 +77,30 @@ class Runner:
     def record_path(self, name: str) -> Path:
         return self.out / "stages" / f"{name}.json"
 
-    def _record(self, name: str) -> dict | None:
+    def started_path(self, name: str) -> Path:
+        return self.out / "stages" / f"{name}.started"
+
+    def _read(self, path: Path) -> dict | None:
         try:
-            rec = json.loads(self.record_path(name).read_text(encoding="utf-8"))
+            rec = json.loads(path.read_text(encoding="utf-8"))
         except (ValueError, OSError):
             return None
         return rec if isinstance(rec, dict) else None
 
+    def _record(self, name: str) -> dict | None:
+        return self._read(self.record_path(name))
+
     def has_record(self, name: str) -> bool:
-        """Whether some run of this runner finished stage ``name`` (its outputs may have changed since)."""
-        return self._record(name) is not None or name in self._legacy
+        """Whether some run of this runner started stage ``name`` (what it left is this runner's)."""
+        return self.recorded_key(name) is not None
+
+    def recorded_key(self, name: str) -> str | None:
+        """The key of the last run of stage ``name``, finished or killed (None: never run here)."""
+        for path in (self.started_path(name), self.record_path(name)):
+            rec = self._read(path)
+            if rec is not None and isinstance(rec.get("key"), str):
+                return rec["key"]
+        return self._legacy.get(name)
 
     def key(self, stage: Stage) -> str:
         return make_key(stage=stage.key_name or stage.name, **stage.inputs)
@@ -97,11 +115,14 @@ class Runner:
         rec = self._record(stage.name)
         if outputs_exist and rec is not None and rec.get("key") == key:
             self.times[stage.name] = float(rec.get("seconds", 0.0))
+            self.started_path(stage.name).unlink(missing_ok=True)  # killed just after finishing
         elif outputs_exist and rec is None and self._legacy.get(stage.name) == key:
             self._write(stage, key, 0.0)  # carried over from the legacy file
             self.times[stage.name] = 0.0
         else:
-            self._forget(stage.name)
+            atomic_write_json(self.started_path(stage.name), {"stage": stage.name, "key": key, "inputs": self._inputs(stage)})
+            self.record_path(stage.name).unlink(missing_ok=True)  # after: some record always says the outputs are ours
+            self._drop_legacy(stage.name)
             self.say(self.messages.start.format(**words, seconds=0.0))
             t0 = time.perf_counter()
             stage.action()
@@ -114,15 +135,14 @@ class Runner:
         self.say(self.messages.reused.format(**words, seconds=self.times[stage.name]))
         return False
 
-    def _forget(self, name: str) -> None:
-        self.record_path(name).unlink(missing_ok=True)
-        self._drop_legacy(name)
+    @staticmethod
+    def _inputs(stage: Stage) -> Any:
+        return json.loads(json.dumps(stage.inputs, default=str))  # as JSON would hash them (Paths as strings)
 
     def _write(self, stage: Stage, key: str, seconds: float) -> None:
-        # Inputs as JSON would hash them (Paths as strings).
-        inputs = json.loads(json.dumps(stage.inputs, default=str))
         atomic_write_json(self.record_path(stage.name), {"stage": stage.name, "key": key, "seconds": seconds,
-                                                          "inputs": inputs})
+                                                          "inputs": self._inputs(stage)})
+        self.started_path(stage.name).unlink(missing_ok=True)  # last: the finished record is in place
         self._drop_legacy(stage.name)
 
     def _drop_legacy(self, name: str) -> None:

@@ -1,7 +1,11 @@
 """``groundviz demo``: the whole job on the embedded default, for a new user after ``make demo``.
 
 Stages, each reused when its inputs are unchanged (``groundret.stages``: keys recorded in
-``DIR/stages/<stage>.json``; a ``DIR/stages.json`` from earlier versions is still honoured):
+``DIR/stages/<stage>.json``; a ``DIR/stages.json`` from earlier versions is still honoured).
+The inputs include the digest of the code each stage runs (``groundret.cache.code_digest``;
+the generator's for the data). A run stopped at any moment (Ctrl-C, SIGKILL) resumes when
+run again: finished stages are reused, and an interrupted ``data`` stage keeps the images
+it finished; a ``DIR/data`` that no run of the demo started is refused, never deleted:
 
 1. ``data``: the synthetic demo dataset, ``groundret.data.synth.generate(DIR/data, preset='demo')``;
 2. ``retrieve-M`` for M in the methods (default DML with the shipped model, and BoW):
@@ -20,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from groundret.cache import file_digest
+from groundret.cache import code_digest, file_digest
 from groundret.errors import InputError
 from groundret.stages import Messages, Runner, Stage
 
@@ -77,16 +81,18 @@ def main(conf: dict, out: Path) -> dict:
 
     if data.exists() and not stages.has_record("data") and any(data.iterdir()):
         raise InputError(data, "exists and was not made by groundviz demo; choose another --out")
+    from groundret.data.synth import generate, generator_digest
 
     def make_data() -> None:
-        from groundret.data.synth import generate
-
-        if data.exists():
+        if data.exists() and not resuming:
             shutil.rmtree(data)  # ours (its stage record says so) and out of date
         generate(data, preset=conf["preset"], textures=conf["textures"], seed=conf["seed"])
 
-    stages.run(Stage("data", [data], {"version": __version__, "preset": conf["preset"], "textures": conf["textures"],
-                                      "seed": conf["seed"]}, make_data))
+    data_stage = Stage("data", [data], {"version": __version__, "preset": conf["preset"], "textures": conf["textures"],
+                                        "seed": conf["seed"], "generator": generator_digest()}, make_data)
+    # The same data stage, killed earlier: generate keeps the images it finished.
+    resuming = stages.recorded_key("data") == stages.key(data_stage)
+    stages.run(data_stage)
     dataset = load_dataset(data, check_images=False)
     prints = {name: tex.fingerprint() for name, tex in dataset.textures.items()}
 
@@ -108,7 +114,8 @@ def main(conf: dict, out: Path) -> dict:
             # Every option at the default of `groundret retrieve`.
             retrieve.main({"method": m, "k": conf["k"], "textures": None, "sequence": None}, data, path)
 
-        stages.run(Stage(f"retrieve-{m}", [path], {"method": m, "k": conf["k"], "data": prints, "model": model}, make,
+        stages.run(Stage(f"retrieve-{m}", [path], {"method": m, "k": conf["k"], "data": prints, "model": model,
+                                                   "code": code_digest("groundret.retrieval.retrieve")}, make,
                          key_name="retrieve"))
         retrievals[m] = path
 
@@ -126,7 +133,8 @@ def main(conf: dict, out: Path) -> dict:
             localize.main({"mode": "retrievals", "k": conf["localize_k"]}, data, folder, retrievals[m])
 
         stages.run(Stage(f"localize-{m}", [folder / "poses.tsv"], {"retrievals": file_digest(retrievals[m]),
-                                                                   "k": conf["localize_k"], "data": prints},
+                                                                   "k": conf["localize_k"], "data": prints,
+                                                                   "code": code_digest("groundret.localization.localize")},
                          make, key_name="localize"))
         localizations[m] = folder
 
@@ -138,7 +146,7 @@ def main(conf: dict, out: Path) -> dict:
     from groundviz import recording
 
     rec_inputs = {"files": [file_digest(p) for p in files], "locs": [file_digest(p / "poses.tsv") for p in locs],
-                  "data": prints, "conf": recording.DEFAULTS}
+                  "data": prints, "conf": recording.DEFAULTS, "code": code_digest("groundviz.recording")}
     stages.run(Stage("record", [rrd], rec_inputs, lambda: recording.main({}, data, files, rrd, locs)))
     return {"data": data, "retrievals": files, "localization": locs, "recording": rrd}
 
@@ -172,4 +180,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from groundviz.app import serve_until_interrupted
 
-    serve_until_interrupted(made["data"], made["retrievals"], made["localization"], args.host, args.port)
+    try:
+        serve_until_interrupted(made["data"], made["retrievals"], made["localization"], args.host, args.port)
+    except KeyboardInterrupt:  # Ctrl-C is how the viewer is meant to stop: the work is all done
+        _say(f"viewer stopped; the outputs stay in {args.out}")
+    return 0

@@ -250,7 +250,7 @@ def main(conf: dict, data: Path, retrievals: Seq[Path], out: Path, localization:
         rec.save(tmp, default_blueprint=blueprint(textures, list(view.methods), conf["candidate_images"]))
         log_all(rec, view, conf)
         rec.flush()
-        rec.disconnect()  # finishes the file (footer) before the rename
+        rec.disconnect()  # finishes the file (footer); atomic_path then fsyncs it, renames it, fsyncs the folder
     return out
 
 

@@ -96,3 +96,62 @@ def sigkill_cli_when():
                 proc.kill()
 
     return run
+
+
+class Stopped:
+    """A command stopped by a signal: its exit status and everything it printed on stderr."""
+
+    def __init__(self, code: int, stderr: str) -> None:
+        self.code = code
+        self.stderr = stderr
+
+    def assert_interrupted(self, *fragments: str) -> str:
+        """Ctrl-C's contract: exit status 130, the last stderr line says so, no traceback."""
+        lines = [ln for ln in self.stderr.splitlines() if ln.strip()]
+        assert self.code == 130, (self.code, self.stderr)
+        assert "Traceback" not in self.stderr and "Exception ignored" not in self.stderr, self.stderr
+        assert lines and "interrupted" in lines[-1], self.stderr
+        for fragment in fragments:
+            assert fragment in lines[-1], (fragment, lines[-1])
+        return lines[-1]
+
+
+@pytest.fixture
+def stop_cli_when():
+    """Start ``prog ARGS`` in its own process group; once ``ready(stderr_lines)`` holds while it
+    still runs, send ``sig`` to the whole group (as a terminal's Ctrl-C does) and wait for it.
+
+    ``ready`` is polled every 20 ms with the stderr lines printed so far: a kill point chosen
+    by progress (lines printed, files appearing), never by a sleep.
+    """
+    import signal
+    import subprocess
+    import threading
+    import time
+
+    def run(prog: str, args, ready, sig: int = signal.SIGKILL, timeout: float = 300, env: dict | None = None) -> Stopped:
+        proc = subprocess.Popen(cli_command(prog, *args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True, env={**os.environ, **(env or {})})
+        lines: list[str] = []
+
+        def read() -> None:
+            for line in proc.stderr:
+                lines.append(line)
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        try:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline and proc.poll() is None and not ready(list(lines)):
+                time.sleep(0.02)
+            assert proc.poll() is None, "the command finished before it could be stopped; make the run longer:\n" + "".join(lines)
+            os.killpg(proc.pid, sig)
+            proc.wait(120)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(30)
+        reader.join(30)
+        return Stopped(proc.returncode, "".join(lines))
+
+    return run

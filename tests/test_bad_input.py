@@ -40,10 +40,16 @@ DATA_CASES = [
     ("pose-empty", lambda d: _set(d / TEX / "database.txt", ""), ["database.txt", "empty"]),
     ("pose-non-utf8", lambda d: _set(d / TEX / "database.txt", b"\xff\xfe\x00garbage\n"), ["database.txt:1:", "UTF-8"]),
     ("pose-wrong-count", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 0 0 1 0 0 0\n"), ["database.txt:2:", "8 numbers"]),
+    ("pose-seven-numbers", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 0 0 1 0 0\n"),
+     ["database.txt:2:", "7 numbers", "expected 9"]),
+    ("pose-word", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 x 0 1 0\n"), ["database.txt:2:", "non-number 'x'"]),
+    ("pose-degenerate", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 2 0 2 4 0 0 0 1\n"),
+     ["database.txt:2:", "degenerate"]),
     ("pose-nan", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 nan 0 1 0 0 0 1\n"), ["database.txt:2:", "non-finite"]),
     ("pose-inf", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 0 0 1 inf\n"), ["database.txt:2:", "non-finite"]),
     ("pose-duplicate", lambda d: _set(d / TEX / "database.txt", "database/000000.png\n1 0 0 0 1 0\n" * 2), ["database.txt:3:", "twice"]),
     ("pose-escape", lambda d: _set(d / TEX / "database.txt", "../../etc/passwd\n1 0 0 0 1 0\n"), ["database.txt:1:", "leaves the texture folder"]),
+    ("pose-absolute", lambda d: _set(d / TEX / "database.txt", "/etc/passwd\n1 0 0 0 1 0\n"), ["database.txt:1:", "is absolute"]),
     ("sequence-pose-missing", lambda d: _set(d / TEX / "test.txt", "\n".join((d / TEX / "test.txt").read_text().splitlines()[:2]) + "\n"),
      ["test.txt", "has no pose"]),
     ("test-list-empty", lambda d: _set(d / TEX / "test.test", ""), ["test.test", "empty"]),
@@ -168,10 +174,42 @@ def test_corrupt_cache_entry_is_recomputed(tiny_data, tmp_path, monkeypatch):
 
     monkeypatch.setenv("GROUNDRET_CACHE", str(tmp_path / "cache"))
     first = cached_arrays("demo", "k1", lambda: {"a": np.arange(3)})
-    path = tmp_path / "cache" / "demo" / "k1.npz"
+    (path,) = (tmp_path / "cache" / "demo").glob("*.npz")
     path.write_bytes(path.read_bytes()[:20])  # a killed writer cannot do this (atomic), a disk can
     again = cached_arrays("demo", "k1", lambda: {"a": np.arange(3) + 1})
     assert np.array_equal(first["a"], np.arange(3)) and np.array_equal(again["a"], np.arange(3) + 1)
     # An intact file with a foreign key is not trusted either.
-    shutil.copy(path, tmp_path / "cache" / "demo" / "k2.npz")
+    cached_arrays("demo", "k2", lambda: {"a": np.ones(1)})
+    (other,) = set((tmp_path / "cache" / "demo").glob("*.npz")) - {path}
+    shutil.copy(path, other)
     assert np.array_equal(cached_arrays("demo", "k2", lambda: {"a": np.zeros(1)})["a"], np.zeros(1))
+
+
+def test_corrupt_or_foreign_cache_entries_through_the_command_line(run_cli, tiny_data, tmp_path):
+    """Truncated cache files and files holding another entry are recomputed: the same output, no error."""
+    cache = tmp_path / "cache"
+    env = {"GROUNDRET_CACHE": str(cache)}
+    args = ["retrieve", tiny_data, "--method", "bow", "--textures", TEX, "--k", "3"]
+    assert run_cli("groundret", *args, "--out", tmp_path / "a.tsv", env=env).code == 0
+    entries = sorted(cache.rglob("*.npz"))
+    assert len(entries) >= 2
+    first, second = entries[0].read_bytes(), entries[1].read_bytes()
+    entries[0].write_bytes(second[: len(second) // 2])  # truncated
+    entries[1].write_bytes(first)  # whole, but another entry's
+    result = run_cli("groundret", *args, "--out", tmp_path / "b.tsv", env=env)
+    assert result.code == 0 and "Traceback" not in result.stderr, result.stderr
+    assert (tmp_path / "a.tsv").read_bytes() == (tmp_path / "b.tsv").read_bytes()
+    for entry in entries:  # rewritten whole, each under its own key
+        with np.load(entry) as data:
+            assert str(data["__key__"]) == entry.stem
+
+
+def test_broken_localization_json_in_the_viewer(run_cli, tiny_data, good_tsv, tmp_path):
+    loc = tmp_path / "loc"
+    assert run_cli("groundret", "localize", tiny_data, "--retrievals", good_tsv, "--k", "3", "--textures", TEX,
+                   "--max-queries", "2", "--out", loc).code == 0
+    (loc / "localization.json").write_text('{"textures": ')
+    out = tmp_path / "run.rrd"
+    run_cli("groundviz", "log", tiny_data, "--retrievals", good_tsv, "--localization", loc, "--out", out) \
+        .assert_input_error("localization.json", "invalid JSON")
+    assert not out.exists() and not list(tmp_path.glob(".run.rrd*"))

@@ -20,22 +20,26 @@ from groundret.models.local_features import NORMALIZATIONS, FeatureConf, check_f
 # few references, faiss flat for all); torch / faiss: that back end whatever the size
 # (timings side by side); flann: approximate kd-tree (float) or LSH (binary), as OpenCV's.
 MATCHERS = ("bf", "torch", "faiss", "flann")
-DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01)
+DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01, select="scale")
 
 
 @dataclass(frozen=True)
 class LocalizeConf:
     """Parameters of localization; pixel fields are map pixels (the image pixels of the poses).
 
-    ``feature.max_keypoints`` 0 means ``keypoints_per_kpx`` per 1,000 image pixels (1,000 at
-    320x240), at least ``min_keypoints``; references keep ``reference_keypoint_factor`` times
-    as many, so that a blurred query's coarse keypoints are among theirs.
+    ``feature.max_keypoints`` 0 means a budget that grows with the square root of the image
+    area, ``keypoints_at_320x240`` there (400 at 128x96, 2,000 at 640x480, 4,000 at 1288x964),
+    at least ``min_keypoints``: matching cost grows with the product of the query's and the
+    map's keypoints, so a linear law would make big images quadratically slower for little
+    gain. References keep ``reference_keypoint_factor`` times as many. Keypoints are kept
+    by octave of size (``select="scale"``), so that a blurred query's coarse keypoints are
+    among the references'.
     """
 
     feature: FeatureConf = DEFAULT_FEATURE
-    keypoints_per_kpx: float = 13.0
+    keypoints_at_320x240: int = 1000
     min_keypoints: int = 150
-    reference_keypoint_factor: float = 2.0
+    reference_keypoint_factor: float = 1.0
     # A query that finds no pose is tried once more with its illumination flattened (an LED's
     # spot, a vignette at night): "none" turns the second try off.
     retry_normalize: str = "flatten"
@@ -66,7 +70,7 @@ class LocalizeConf:
             raise InputError(None, f"--ratio must be in (0, 1], got {self.ratio}")
         if self.feature.max_keypoints < 0:
             raise InputError(None, f"--keypoints must be a positive integer (0: by image size), got {self.feature.max_keypoints}")
-        for name in ("cell", "angle_bin_deg", "inlier", "distinct", "keypoints_per_kpx", "reference_keypoint_factor"):
+        for name in ("cell", "angle_bin_deg", "inlier", "distinct", "keypoints_at_320x240", "reference_keypoint_factor"):
             if not getattr(self, name) > 0:
                 raise InputError(None, f"{name} must be positive, got {getattr(self, name)}")
         for name in ("cell_px", "inlier_px", "distinct_px"):
@@ -83,7 +87,7 @@ class LocalizeConf:
         if self.feature.max_keypoints:
             return int(self.feature.max_keypoints)
         w, h = image_size
-        return max(self.min_keypoints, int(round(self.keypoints_per_kpx * w * h / 1000.0)))
+        return max(self.min_keypoints, int(round(self.keypoints_at_320x240 * math.sqrt(w * h / (320.0 * 240.0)))))
 
     def for_image(self, image_size: tuple[int, int]) -> "LocalizeConf":
         """This configuration in pixels for images of ``image_size`` (W, H)."""

@@ -303,8 +303,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="groundret (default) or opencv: the plain OpenCV baseline (SIFT, FLANN, estimateAffinePartial2D)")
     parser.add_argument("--feature", default=d.feature.name, help=f"local feature type (default {d.feature.name})")
     parser.add_argument("--keypoints", type=int, default=None,
-                        help=f"strongest keypoints kept per query image (default: {d.keypoints_per_kpx:g} per 1,000 pixels, "
-                             f"1,000 at 320x240; references keep {d.reference_keypoint_factor:g}x as many)")
+                        help=f"keypoints kept per query image (default: {d.keypoints_at_320x240} at 320x240, growing with "
+                             "the square root of the image area)")
     parser.add_argument("--ratio", type=float, default=d.ratio, help=f"ratio-test threshold (default {d.ratio})")
     parser.add_argument("--matcher", choices=MATCHERS, default=d.matcher,
                         help="bf: exact, on the fastest back end for the map's size (default); torch, faiss: exact on that "

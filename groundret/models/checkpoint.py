@@ -21,7 +21,8 @@ CHECKPOINT_FORMAT = "groundret-dml-1"
 
 
 def write_state(path: Path, state: dict) -> Path:
-    """``torch.save`` ``state`` to ``path`` atomically (a temporary file, then rename)."""
+    """``torch.save`` ``state`` to ``path`` atomically and durably (a temporary file, fsynced,
+    renamed, the folder fsynced: a power cut leaves the old file or the new one, whole)."""
     import torch
 
     with atomic_path(path) as tmp:

@@ -51,6 +51,10 @@ class FeatureConf:
     is. ``contrast_threshold``: SIFT's (and the SIFT detector's of latch/brief) contrast
     threshold, None for OpenCV's default (0.04); a lower one finds the weaker keypoints of
     blurred or low-contrast images, and ``max_keypoints`` still keeps only the strongest.
+    ``select``: ``response`` keeps the strongest keypoints overall (rows strongest first);
+    ``scale`` keeps the same share of every octave of keypoint size, strongest first within
+    each, so that coarse keypoints, the ones a blurred image still has, are kept beside the
+    fine ones that dominate by response (rows in that balanced order).
     """
 
     name: str = "sift"
@@ -58,11 +62,12 @@ class FeatureConf:
     downscale: float = 1.0  # extract on an image resized by this factor; keypoints in full-res pixels
     normalize: str = "none"
     contrast_threshold: float | None = None
+    select: str = "response"
 
     def key(self) -> dict:
         d = asdict(self)
         # Fields at their defaults stay out of the key: caches made before they existed stay valid.
-        for name, default in (("normalize", "none"), ("contrast_threshold", None)):
+        for name, default in (("normalize", "none"), ("contrast_threshold", None), ("select", "response")):
             if d[name] == default:
                 del d[name]
         return d
@@ -124,6 +129,8 @@ class Extractor:
         check_feature(conf.name)
         det, desc, _ = FEATURES[conf.name]
         self.conf = conf
+        if conf.select not in ("response", "scale"):
+            raise InputError(None, f"unknown keypoint selection {conf.select!r} (known: response, scale)")
         if conf.normalize not in NORMALIZATIONS:
             raise InputError(None, f"unknown normalization {conf.normalize!r} (known: {', '.join(NORMALIZATIONS)})")
         kwargs = dict(DETECTOR_KWARGS.get(conf.name, {}))
@@ -137,6 +144,21 @@ class Extractor:
         # (D, dtype) of the descriptors, so that empty results concatenate with full ones.
         self.descriptor_dim = int(self.descriptor.descriptorSize())
         self.descriptor_dtype = np.float32 if not is_binary(conf.name) else np.uint8
+
+    def _order(self, kps: list) -> np.ndarray:
+        """Keypoint indices in selection order (see ``FeatureConf.select``)."""
+        response = np.array([k.response for k in kps], np.float64)
+        if self.conf.select != "scale" or len(kps) == 0:
+            return np.argsort(-response, kind="stable")
+        band = np.floor(np.log2(np.maximum([k.size for k in kps], 1e-3))).astype(np.int64)
+        order = np.lexsort((-response, band))  # by band, strongest first within it
+        sorted_band = band[order]
+        starts = np.searchsorted(sorted_band, sorted_band, side="left")
+        ends = np.searchsorted(sorted_band, sorted_band, side="right")
+        share = (np.arange(len(order)) - starts + 0.5) / (ends - starts)  # position within the band, 0..1
+        rank = np.empty(len(order))
+        rank[order] = share
+        return np.lexsort((-response, rank))
 
     def empty(self) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros((0, 4), np.float32), np.zeros((0, self.descriptor_dim), self.descriptor_dtype)
@@ -162,15 +184,15 @@ class Extractor:
         # A separate descriptor drops keypoints near the border: describe a margin more, then cut.
         want = n if self.descriptor is self.detector else 2 * n
         if len(kps) > want:
-            order = np.argsort([-k.response for k in kps], kind="stable")[:want]
+            order = self._order(kps)[:want]
             kps = [kps[i] for i in order]
         if not kps:
             return self.empty()
         kps, desc = self.descriptor.compute(work, kps)
         if desc is None or not kps:
             return self.empty()
-        # Strongest first, always: the first m rows of an image are then its m strongest.
-        order = np.argsort([-k.response for k in kps], kind="stable")[:n]
+        # In selection order, always: the first m rows of an image are then the m it would keep.
+        order = self._order(kps)[:n]
         kps, desc = [kps[i] for i in order], desc[order]
         pts = np.array([(k.pt[0] / scale, k.pt[1] / scale, k.response, k.angle) for k in kps], dtype=np.float32)
         return pts, desc

@@ -5,7 +5,7 @@ centroids of the reference descriptors with a least-squares scale (``initial_hea
 trained with the overlap loss over (training image, reference) pairs, and the penalties of
 the blurred reference variants are fitted on the training images afterwards
 (``fit_variant_penalties``). Validation recall on held-out images is recorded before and
-after training.
+after training. An interrupted run resumes exactly (``--resume``; ``netvlad_state``).
 """
 from __future__ import annotations
 
@@ -14,17 +14,21 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from groundret.data.dataset import Texture, load_dataset
 from groundret.errors import InputError
 from groundret.evaluation.metrics import recall_at_k
+from groundret.interrupts import deferred
 from groundret.models.checkpoint import CHECKPOINT_FORMAT, write_state
 from groundret.models.netvlad import (DESCRIPTOR_DIM, NetVladConf, NetVladHead, NetVladModel, embed_descriptors,
                                       image_descriptors, rank_with_penalties, squared_distances)
 from groundret.training.validation import split_validation, val_k
+
+DEFAULT_CHECKPOINT_EVERY = 10  # steps between saved states of a head in training (a few ms each)
+
 
 def kmeans_centroids(x: np.ndarray, mask: np.ndarray, k: int, iters: int, seed: int) -> np.ndarray:
     """k-means (faiss) of the valid descriptors -> (k, 128) float32; fewer points than k repeat some."""
@@ -177,38 +181,68 @@ def fit_variant_penalties(variants: list[np.ndarray], queries: np.ndarray, overl
                                         "with_variants": {"failures": fail, "R0": r0}}
 
 
-def train_texture(texture: Texture, conf: NetVladConf, deadline: float | None = None, log=print) -> tuple[Any, dict]:
-    """Initialise (``initial_head``) and train one texture's head. Returns (head, history)."""
+def progress(texture: str, step: int, head: Any, opt: Any, rng: np.random.Generator, history: dict,
+             done: bool = False) -> dict:
+    """The resumable state of a head in training after ``step`` (``done``: no step is left)."""
+    import torch
+
+    return {"texture": texture, "step": int(step), "done": bool(done), "head": head.state_dict(), "optimizer": opt.state_dict(),
+            "rng": rng.bit_generator.state, "rng_torch": torch.get_rng_state(), "history": history}
+
+
+def train_texture(texture: Texture, conf: NetVladConf, deadline: float | None = None, log=print,
+                  resume: dict | None = None, save: Callable[[dict], None] | None = None,
+                  every: int = DEFAULT_CHECKPOINT_EVERY) -> tuple[Any, dict]:
+    """Initialise (``initial_head``) and train one texture's head. Returns (head, history).
+
+    ``resume``: a ``progress`` state to continue from (exactly); ``save(progress)`` is called
+    every ``every`` steps, when the steps end, and at Ctrl-C or SIGTERM, which are held back
+    to the end of the step in progress so that the saved state is always whole.
+    """
     import torch
     from scipy import sparse
 
     from groundret.training.losses import cross_overlap_loss
+    from groundret.training.netvlad_state import optimizer_for
 
     td = training_data(texture, conf)
-    head = initial_head(td, conf)
-    history: dict = {"texture": texture.name, "training_images": td.training_images, "references": len(td.xr), "loss": []}
     k = val_k(None, len(td.xr))
-    if len(td.xv):
-        history["val_start"] = _recall0(embed_descriptors(head, td.xv, td.mv), embed_descriptors(head, td.xr, td.mr),
-                                        td.val_overlap, k)
-    opt = torch.optim.Adam([{"params": [head.centroids, head.projection], "lr": conf.lr},
-                            {"params": [head.log_alpha, head.log_scale], "lr": 10 * conf.lr}])
     rng = np.random.default_rng([conf.seed, 17])
+    if resume is None:
+        head = initial_head(td, conf)
+        history: dict = {"texture": texture.name, "training_images": td.training_images, "references": len(td.xr), "loss": []}
+        if len(td.xv):
+            history["val_start"] = _recall0(embed_descriptors(head, td.xv, td.mv), embed_descriptors(head, td.xr, td.mr),
+                                            td.val_overlap, k)
+        opt = optimizer_for(head, conf)
+        step, done = 0, False
+    else:
+        head = NetVladHead(conf.clusters, conf.alpha, conf.variants)
+        head.load_state_dict(resume["head"])
+        opt = optimizer_for(head, conf)
+        opt.load_state_dict(resume["optimizer"])
+        rng.bit_generator.state = resume["rng"]
+        torch.set_rng_state(resume["rng_torch"])
+        history, step, done = resume["history"], int(resume["step"]), bool(resume.get("done", False))
     xq, mq, xr, mr, ov = (torch.from_numpy(a) for a in (td.xq, td.mq, td.xr, td.mr, td.overlap))
     head.train()
-    step = 0
-    for step in range(1, conf.steps + 1):
-        rows = np.sort(rng.choice(len(xq), min(conf.batch_size, len(xq)), replace=False))
-        cols = _pick_references(td.overlap, rows, conf.references, rng)
-        rows_t, cols_t = torch.from_numpy(rows), torch.from_numpy(cols)
-        loss = cross_overlap_loss(head(xq[rows_t], mq[rows_t]), head(xr[cols_t], mr[cols_t]), ov[rows_t][:, cols_t],
-                                  conf.positive_weight)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        history["loss"].append(loss.item())
-        if deadline is not None and time.monotonic() > deadline:
-            break
+    with deferred() as interrupt:  # Ctrl-C waits for the end of the step; deferred raises it after the save below
+        while not done and step < conf.steps and not interrupt.pending:
+            step += 1
+            rows = np.sort(rng.choice(len(xq), min(conf.batch_size, len(xq)), replace=False))
+            cols = _pick_references(td.overlap, rows, conf.references, rng)
+            rows_t, cols_t = torch.from_numpy(rows), torch.from_numpy(cols)
+            loss = cross_overlap_loss(head(xq[rows_t], mq[rows_t]), head(xr[cols_t], mr[cols_t]), ov[rows_t][:, cols_t],
+                                      conf.positive_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            history["loss"].append(loss.item())
+            done = step >= conf.steps or (deadline is not None and time.monotonic() > deadline)
+            if save is not None and (done or step % every == 0):
+                save(progress(texture.name, step, head, opt, rng, history, done))
+        if interrupt.pending and save is not None:  # between two steps the state is whole: keep it
+            save(progress(texture.name, step, head, opt, rng, history, done))
     history["steps"] = step
     head.eval()
     # every reference variant embedded once, for the fit and the validation
@@ -232,13 +266,24 @@ def train_texture(texture: Texture, conf: NetVladConf, deadline: float | None = 
 
 
 def main(conf: NetVladConf, data: Path, out: Path, textures: list[str] | None = None, minutes: float | None = None,
-         threads: int | None = None, card: Path | None = None, command: str = "") -> Path:
-    """Train one head per texture of ``data`` and write the checkpoint ``out`` (atomically)."""
+         threads: int | None = None, card: Path | None = None, command: str = "", resume: bool = False,
+         checkpoint_every: int | None = None) -> Path:
+    """Train one head per texture of ``data`` and write the checkpoint ``out`` (atomically).
+
+    Progress is kept in ``OUT.partial`` (``groundret.training.netvlad_state``) after every
+    finished head, every ``checkpoint_every`` steps and at Ctrl-C; ``resume`` continues from it
+    and gives the weights of an uninterrupted run.
+    """
     import sys
 
     import torch
 
     from groundret.io import atomic_write_json
+    from groundret.training.netvlad_state import (RunState, drop_partial, head_from_state, partial_path, read_partial,
+                                                  write_partial)
+
+    def log(message: str) -> None:
+        print(message, file=sys.stderr, flush=True)
 
     conf = conf.check()
     if threads:
@@ -246,19 +291,44 @@ def main(conf: NetVladConf, data: Path, out: Path, textures: list[str] | None = 
     dataset = load_dataset(data, textures)
     if not dataset.textures:
         raise InputError(data, "no texture folder to train on")
-    start = time.monotonic()
-    heads, histories = {}, {}
     names = list(dataset.textures)
-    for i, name in enumerate(names):
-        deadline = None if minutes is None else start + 60.0 * minutes * (i + 1) / len(names)
-        heads[name], histories[name] = train_texture(dataset.textures[name], conf, deadline,
-                                                     log=lambda m: print(m, file=sys.stderr))
+    identity = json.loads(json.dumps({"netvlad": asdict(conf), "textures": names,  # as stored: tuples become lists
+                                      "data": {n: t.fingerprint() for n, t in dataset.textures.items()}}))
+    partial = partial_path(out)
+    state = RunState(identity)
+    if resume and partial.exists():
+        state = read_partial(partial, identity)
+        at = state.current
+        log(f"train: resuming {partial}: {len(state.finished)} of {len(names)} textures trained"
+            + (f", {at['texture']} at step {at['step']}" if at else ""))
+    elif resume:
+        log(f"groundret: warning: {partial} does not exist (nothing to resume); starting a new run")
+    elif partial.exists():
+        log(f"groundret: warning: {partial} holds an interrupted run; starting over (add --resume to continue it)")
+    start, before = time.monotonic(), state.elapsed_s
+
+    def save(current: dict | None) -> None:
+        state.current, state.elapsed_s = current, before + time.monotonic() - start
+        write_partial(partial, state)
+
+    heads, histories = {}, {}
+    todo = [n for n in names if n not in state.finished]
+    for name in names:
+        if name in state.finished:
+            heads[name], histories[name] = head_from_state(conf, state.finished[name]["head"]), state.finished[name]["history"]
+            continue
+        # --minutes is the budget of this invocation, shared by the heads it still has to train
+        deadline = None if minutes is None else start + 60.0 * minutes * (todo.index(name) + 1) / len(todo)
+        at = state.current if state.current is not None and state.current["texture"] == name else None
+        heads[name], histories[name] = train_texture(dataset.textures[name], conf, deadline, log, resume=at, save=save,
+                                                     every=checkpoint_every or DEFAULT_CHECKPOINT_EVERY)
+        state.finished[name] = {"head": heads[name].state_dict(), "history": histories[name]}
+        save(None)
     model = NetVladModel(heads, conf)
     config = {"backbone": "sift_netvlad", "embedding_dim": model.embedding_dim, "netvlad": asdict(conf), "heads": names}
-    state = {"format": CHECKPOINT_FORMAT, "config": json.dumps(config), "model": model.state_dict(),
-             "history": json.dumps(histories)}
-    write_state(out, state)
-    seconds = time.monotonic() - start
+    write_state(out, {"format": CHECKPOINT_FORMAT, "config": json.dumps(config), "model": model.state_dict(),
+                      "history": json.dumps(histories)})
+    seconds = before + time.monotonic() - start
     if card is not None:
         atomic_write_json(card, {"checkpoint": out.name, "command": command, "training_minutes": round(seconds / 60.0, 2),
                                  "data": {"folder": str(data), "textures": names}, "config": config,
@@ -267,4 +337,5 @@ def main(conf: NetVladConf, data: Path, out: Path, textures: list[str] | None = 
                                                     "variant_fit": h.get("variant_fit")}
                                                 for n, h in histories.items()},
                                  "size_bytes": out.stat().st_size})
+    drop_partial(partial)  # last: until the checkpoint and card are in place, a rerun can still finish them
     return out

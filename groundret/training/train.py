@@ -3,7 +3,10 @@
 * ``sift_netvlad`` (the default, the family of the shipped default model): a NetVLAD head
   per texture over RootSIFT descriptors (``groundret.training.netvlad``);
 * the image CNNs of ``groundret.models.backbones.BACKBONES`` (pixels in;
-  ``groundret.training.cnn``), with exact ``--resume`` and torchrun.
+  ``groundret.training.cnn``), with torchrun.
+
+Both resume a killed or interrupted run exactly with ``--resume`` (the CNNs from the
+checkpoint in ``--out``, NetVLAD from ``OUT.partial``): the same weights as one run.
 
 Each option's help gives its default for each family; an option that does not apply to
 the chosen family is refused, never silently ignored.
@@ -19,11 +22,12 @@ from groundret.data.dataset import parse_name_list
 from groundret.errors import InputError
 from groundret.models.netvlad import LOCAL_MODELS, NetVladConf, conf_with
 from groundret.training.cnn import DEFAULT_STEPS, DEFAULTS, LOSSES
+from groundret.training.netvlad import DEFAULT_CHECKPOINT_EVERY
 
 DEFAULT_BACKBONE = "sift_netvlad"
 # CNN-only options: refused with --backbone sift_netvlad rather than silently ignored
-CNN_ONLY = ("embedding_dim", "input_size", "weights", "resume", "loss", "group_size", "weight_decay", "no_augment",
-            "rotate_deg", "val_every", "val_k", "checkpoint_every", "curve")
+CNN_ONLY = ("embedding_dim", "input_size", "weights", "loss", "group_size", "weight_decay", "no_augment",
+            "rotate_deg", "val_every", "val_k", "curve")
 NETVLAD_ONLY = ("clusters", "descriptors", "reference_blur")
 
 
@@ -50,6 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-fraction", type=float, help=f"held-out tail of each training sequence ({_both(DEFAULTS['val_fraction'], nv.val_fraction)})")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     parser.add_argument("--card", type=Path, help="write a model card JSON (command, time, data, validation recall)")
+    parser.add_argument("--resume", action="store_true", help="continue the interrupted run of --out exactly where it stopped "
+                                                              "(sift_netvlad: from OUT.partial; CNNs: from the checkpoint OUT)")
+    parser.add_argument("--checkpoint-every", type=int, help="save the run's state every N steps "
+                                                             f"({_both('--val-every', DEFAULT_CHECKPOINT_EVERY)}; also at Ctrl-C)")
     nvg = parser.add_argument_group("sift_netvlad options")
     nvg.add_argument("--clusters", type=int, help=f"NetVLAD clusters K (default {nv.clusters})")
     nvg.add_argument("--descriptors", type=int, help=f"strongest SIFT descriptors aggregated per image (default {nv.descriptors})")
@@ -59,7 +67,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cnn.add_argument("--embedding-dim", type=int, help="embedding size (default: 1000 for torchvision backbones, 128 for smallcnn)")
     cnn.add_argument("--input-size", help="WxH the images are downscaled to (default: backbone width, images' aspect)")
     cnn.add_argument("--weights", type=Path, help="local ImageNet weights (state dict) for a torchvision backbone; never downloaded")
-    cnn.add_argument("--resume", action="store_true", help="continue the run stored in --out exactly where it stopped")
     cnn.add_argument("--loss", choices=list(LOSSES), help="allpairs: overlap loss on every in-batch pair, positives and zeros "
                                                           f"balanced; pairs: the paper's pair list (default {DEFAULTS['loss']})")
     cnn.add_argument("--group-size", type=int, help=f"allpairs: an anchor and group-size - 1 of its positives per group (default {DEFAULTS['group_size']})")
@@ -68,7 +75,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cnn.add_argument("--rotate-deg", type=float, help=f"rotation augmentation range +-degrees (default {DEFAULTS['rotate_deg']:g})")
     cnn.add_argument("--val-every", type=int, help="validate every N steps (default 200)")
     cnn.add_argument("--val-k", type=int, help="k of the validation recall (default: 100 per 2,014 references, as the benchmark)")
-    cnn.add_argument("--checkpoint-every", type=int, help="write the checkpoint every N steps (default: --val-every)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 
@@ -88,7 +94,8 @@ def run_netvlad(args: argparse.Namespace) -> int:
     conf = conf_with(reference_blur=blur, clusters=args.clusters, descriptors=args.descriptors, steps=args.steps,
                      batch_size=args.batch_size, lr=args.lr, seed=args.seed, val_fraction=args.val_fraction)
     command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
-    netvlad.main(conf, args.data, args.out, parse_name_list(args.textures), args.minutes, args.threads, args.card, command)
+    netvlad.main(conf, args.data, args.out, parse_name_list(args.textures), args.minutes, args.threads, args.card, command,
+                 resume=args.resume, checkpoint_every=args.checkpoint_every)
     print(args.out)
     return 0
 

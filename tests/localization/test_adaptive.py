@@ -42,11 +42,11 @@ def test_pixel_parameters_scale_with_the_image():
     conf = LocalizeConf()
     small, base, big = (conf.for_image(s) for s in ((160, 120), (320, 240), (1288, 964)))
     assert base.cell_px == pytest.approx(40.0) and base.inlier_px == pytest.approx(4.0)
-    assert base.feature.max_keypoints == 998  # 13 per 1,000 pixels
-    assert big.cell_px == pytest.approx(1288 * conf.cell) and big.feature.max_keypoints > 10 * base.feature.max_keypoints
-    assert small.inlier_px == pytest.approx(2.0) and small.feature.max_keypoints == 250
-    assert conf.query_keypoints((64, 48)) == conf.min_keypoints  # a floor for very small images
-    assert conf.reference_feature((320, 240)).max_keypoints == 2 * base.feature.max_keypoints
+    assert base.feature.max_keypoints == 1000
+    assert big.cell_px == pytest.approx(1288 * conf.cell) and big.feature.max_keypoints == round(1000 * (1288 * 964 / 76800) ** 0.5)
+    assert small.inlier_px == pytest.approx(2.0) and small.feature.max_keypoints == 500
+    assert conf.query_keypoints((40, 30)) == conf.min_keypoints  # a floor for very small images
+    assert conf.reference_feature((320, 240)).max_keypoints == base.feature.max_keypoints
     explicit = LocalizeConf(cell_px=33.0).for_image((1288, 964))
     assert explicit.cell_px == 33.0
 

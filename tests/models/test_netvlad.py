@@ -144,8 +144,8 @@ def test_dml_method_with_a_netvlad_model_retrieves_overlapping_references(tiny_d
 
 def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_cli):
     out = tmp_path / "x.pt"
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--resume").assert_input_error(
-        "--resume", "sift_netvlad")
+    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--no-augment").assert_input_error(
+        "--no-augment", "sift_netvlad")
     run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--input-size", "32x24").assert_input_error(
         "--input-size")
     run_cli("groundret", "train", tiny_data, "--backbone", "smallcnn", "--out", out, "--clusters", "8").assert_input_error("--clusters")

@@ -11,8 +11,9 @@ Per texture it writes (SPEC section 1): ``database/NNNNNN.png`` and ``database.t
 lawn-mower reference grid), ``<seq>/NNNNNN.png``, ``<seq>.test`` and ``<seq>.txt`` for each
 query sequence, ``calibration.json``, ``splits.json``, and ``synth.json`` (how it was made:
 preset, seed, grid, per-frame capture conditions). Images are written atomically and the
-pose files last, ``database.txt`` very last, so an interrupted run never leaves a
-``database.txt`` that lists a missing image.
+pose files last (after a sync of the images), ``database.txt`` very last, so an interrupted
+run never leaves a ``database.txt`` that lists a missing image. A rerun of an interrupted
+run keeps the textures and the whole images it finished (``resume``): the same bytes as one run.
 """
 from __future__ import annotations
 
@@ -26,9 +27,11 @@ from typing import Iterable, Iterator, Sequence
 import numpy as np
 
 from groundret.errors import InputError
+from groundret.io import sync_filesystem
 from groundret.data.synth.presets import PRESET_NAMES, PRESETS, Preset, SequenceSpec, resolve
 from groundret.data.synth.capture import mixed_conditions
 from groundret.data.synth.primitives import stable_seed
+from groundret.data.synth.resume import Progress, plan_key
 from groundret.data.synth.textures import FAMILIES, texture_salt
 from groundret.data.synth.world import Camera, Grid, make_grid, overlap_for_count, query_poses, reference_poses
 
@@ -136,6 +139,9 @@ def _exit_with_parent(parent: int) -> None:
 
 
 def _init_worker(parent: int) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # see _submit
     import cv2
 
     _exit_with_parent(parent)
@@ -153,8 +159,8 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     """Encode a PNG and put it in place atomically (temporary file, then rename).
 
     Unlike ``groundret.io.write_image`` it does not fsync each image (that costs ~20 ms an
-    image, more than rendering it): a killed run leaves whole images or none, and the pose
-    files, written last and synced, list only images that were completely written.
+    image, more than rendering it): a killed run leaves whole images or none, and ``generate``
+    syncs the filesystem once per texture before the pose files that list them.
     """
     import cv2
 
@@ -170,6 +176,23 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise InputError(path, f"cannot write image ({exc.strerror or exc})") from None
+
+
+def _submit(pool: ProcessPoolExecutor, *call: object) -> object:
+    """``pool.submit(*call)``, with SIGINT blocked while it may start a worker.
+
+    Ctrl-C reaches the terminal's whole process group; the parent stops the run and the
+    workers finish their chunk. A worker inherits the blocked signal from its first
+    instruction on (a Ctrl-C during its start-up would print a traceback), until
+    ``_init_worker`` ignores it; in the parent a Ctrl-C of that moment waits, never lost.
+    """
+    import signal
+
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        return pool.submit(*call)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def _render_chunk(texture: str, salt: int, width: int, height: int, chunk: Sequence[tuple]) -> int:
@@ -207,21 +230,6 @@ def _prepare_out(out: Path) -> None:
         probe.unlink()
     except OSError as exc:
         raise InputError(out, f"output folder is not writable ({exc.strerror or exc})") from None
-
-
-def _clear_stale(root: Path, plan: TexturePlan) -> None:
-    """Remove what an earlier run left that this one would not overwrite or list."""
-    (root / "database.txt").unlink(missing_ok=True)
-    keep = set(plan.database_paths) | {p for s in plan.sequences for p in s.paths}
-    for folder in ["database"] + [s.spec.name for s in plan.sequences]:
-        d = root / folder
-        if d.is_dir():
-            for f in d.glob("*.png"):
-                if f"{folder}/{f.name}" not in keep:
-                    f.unlink(missing_ok=True)
-    for seq in plan.sequences:
-        (root / f"{seq.spec.name}.test").unlink(missing_ok=True)
-        (root / f"{seq.spec.name}.txt").unlink(missing_ok=True)
 
 
 def _finish_texture(root: Path, plan: TexturePlan, preset: Preset) -> None:
@@ -298,28 +306,41 @@ def generate(out: Path | str, preset: str = "tiny", textures=None, seed: int = 0
 
             pool = ProcessPoolExecutor(max_workers=p.jobs, mp_context=multiprocessing.get_context("spawn"),
                                        initializer=_init_worker, initargs=(os.getpid(),))
+        generator = generator_digest()
+        progress_file = Progress(out)
         for plan in plans:
             root = out / plan.name
+            key = plan_key(plan, generator)
+            if progress_file.finished(plan.name, key):
+                print(f"synth: {plan.name}: kept, finished by an interrupted run", file=sys.stderr, flush=True)
+                bar.update(plan.image_count)
+                continue
             root.mkdir(parents=True, exist_ok=True)
-            _clear_stale(root, plan)
-            for folder in ["database"] + [s.spec.name for s in plan.sequences]:
-                (root / folder).mkdir(exist_ok=True)
+            kept = progress_file.start(root, plan, key)
+            if kept:
+                print(f"synth: {plan.name}: kept {len(kept)} of {plan.image_count} images from an interrupted run",
+                      file=sys.stderr, flush=True)
+                bar.update(len(kept))
+            todo = (job for job in plan.jobs(root) if job[0] not in kept)
             bar.set_description(f"synth {plan.name}")
             w, h = plan.camera.width, plan.camera.height
             if pool is None:
-                for chunk in _chunks(plan.jobs(root), 16):
+                for chunk in _chunks(todo, 16):
                     bar.update(_render_chunk(plan.name, plan.salt, w, h, chunk))
             else:
                 pending: set = set()
-                for chunk in _chunks(plan.jobs(root), 16):
-                    pending.add(pool.submit(_render_chunk, plan.name, plan.salt, w, h, chunk))
+                for chunk in _chunks(todo, 16):
+                    pending.add(_submit(pool, _render_chunk, plan.name, plan.salt, w, h, chunk))
                     if len(pending) >= 4 * p.jobs:   # bounded: never more than a few chunks queued
                         done, pending = wait(pending, return_when=FIRST_COMPLETED)
                         for f in done:
                             bar.update(f.result())
                 for f in pending:
                     bar.update(f.result())
+            sync_filesystem(root)  # the images are on the disk before the pose files that list them
             _finish_texture(root, plan, p)
+            progress_file.finish(plan.name)
+        progress_file.close()
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 
@@ -39,20 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from groundret.data.synth import generate
 
-    def terminated(signum, frame):  # `kill` ends a run like Ctrl-C: workers stop, no pose files
-        raise KeyboardInterrupt
-
-    previous = None
-    try:
-        previous = signal.signal(signal.SIGTERM, terminated)
-    except ValueError:  # not the main thread
-        pass
+    # Ctrl-C or SIGTERM (groundret.cli) stops the workers; a rerun keeps the whole images.
     start = time.perf_counter()
-    try:
-        out = generate(args.out, preset=args.preset, textures=args.textures, seed=args.seed,
-                       resolution=args.resolution, area_m2=args.area_m2, jobs=args.jobs)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+    out = generate(args.out, preset=args.preset, textures=args.textures, seed=args.seed,
+                   resolution=args.resolution, area_m2=args.area_m2, jobs=args.jobs)
     print(f"synth: wrote {args.preset} dataset to {out} in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return 0
