@@ -43,6 +43,9 @@ class LocalizeConf:
     # A query that finds no pose is tried once more with its illumination flattened (an LED's
     # spot, a vignette at night): "none" turns the second try off.
     retry_normalize: str = "flatten"
+    # A query that finds no pose among its retrieved candidates is tried again against them and
+    # every reference that overlaps them on the map, up to this many rings out (0: never).
+    expand_candidates: int = 2
     matcher: str = "bf"
     ratio: float = 0.85          # Lowe ratio against the nearest neighbour at another map location
     knn: int = 8                 # neighbours searched per query descriptor
@@ -79,6 +82,8 @@ class LocalizeConf:
                 raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
         if self.retry_normalize not in NORMALIZATIONS:
             raise InputError(None, f"unknown retry normalization {self.retry_normalize!r} (known: {', '.join(NORMALIZATIONS)})")
+        if self.expand_candidates < 0:
+            raise InputError(None, f"expand_candidates must be 0 or more, got {self.expand_candidates}")
         if self.knn < 2:
             raise InputError(None, f"knn must be at least 2, got {self.knn}")
         return self

@@ -259,35 +259,59 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
     return out
 
 
+def _map_neighbours(state: dict[str, Any], tex: Texture) -> Any:
+    """(R, R) CSR of the texture's reference-reference overlaps, computed once per texture."""
+    if "neighbours" not in state:
+        from groundret.geometry.overlap import overlap_matrix
+
+        state["neighbours"] = overlap_matrix(tex.database.poses, tex.database.poses, tex.image_size).tocsr()
+    return state["neighbours"]
+
+
 def _localize_one(state: dict[str, Any], tex: Texture, query: str, image: np.ndarray, refs: np.ndarray,
                   against_all: bool, seed: int) -> QueryOutcome:
-    """This project's pipeline on one query image; a query that finds no pose is tried once more
-    with the retry normalization (its times add up, the second try's outcome is kept)."""
+    """This project's pipeline on one query image, in tries, each only where the ones before
+    found no pose: the candidates with the query as detected, with its illumination
+    flattened (``retry_normalize``), then both again against the candidates and every
+    reference that overlaps them (``expand_candidates`` rings: a retrieval that found the right
+    neighbourhood but few of its references), ring after ring. Times add up; the last try's
+    outcome is kept."""
     tconf, tmap = state["tconf"], state["tmap"]
-    matcher, rows, t_build = state["matcher"], None, 0.0
-    if not against_all:
-        t1 = time.perf_counter()
-        rows = tmap.rows(refs)
-        matcher = Matcher(tmap.descriptors[rows], tconf)
-        t_build = (time.perf_counter() - t1) * 1e3  # gathering + index, per query
+    extractors = [e for e in (state["extractor"], state["retry"]) if e is not None]
+    candidate_sets = [refs]
+    if not against_all and len(refs):
+        for _ in range(tconf.expand_candidates):
+            last = candidate_sets[-1]
+            near = np.unique(_map_neighbours(state, tex)[last].indices)
+            wider = np.concatenate([last, np.setdiff1d(near, last)])
+            if len(wider) == len(last):
+                break
+            candidate_sets.append(wider)
+    features: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
     spent: dict[str, float] = {}
-    for extractor in (state["extractor"], state["retry"]):
-        if extractor is None:
-            continue
-        # RANSAC seeded per query: a query's result does not depend on what else runs.
-        rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
-        t0 = time.perf_counter()
-        qkps, qdesc = extractor(image)
-        qkps = to_spec_pixels(qkps, tconf.feature)
-        t_feat = (time.perf_counter() - t0) * 1e3
-        res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, tconf, rng, len(refs))
-        res.times["features"] = t_feat
-        for step, ms in res.times.items():
-            spent[step] = spent.get(step, 0.0) + ms
-        if res.pose is not None:
-            break
+    for cands in candidate_sets:
+        matcher, rows = state["matcher"], None
+        if not against_all:
+            t1 = time.perf_counter()
+            rows = tmap.rows(cands)
+            matcher = Matcher(tmap.descriptors[rows], tconf)
+            spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
+        for e, extractor in enumerate(extractors):
+            if e not in features:
+                t0 = time.perf_counter()
+                qkps, qdesc = extractor(image)
+                features[e] = (to_spec_pixels(qkps, tconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
+                spent["features"] = spent.get("features", 0.0) + features[e][2]
+            qkps, qdesc, _ = features[e]
+            # RANSAC seeded per query: a query's result does not depend on what else runs.
+            rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
+            res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, tconf, rng, len(cands))
+            for step, ms in res.times.items():
+                spent[step] = spent.get(step, 0.0) + ms
+            if res.pose is not None:
+                res.times = spent
+                return res
     res.times = spent
-    res.times["matching"] = res.times.get("matching", 0.0) + t_build
     return res
 
 
@@ -314,6 +338,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inlier-px", type=float, default=None,
                         help=f"RANSAC inlier threshold in map pixels (default {d.inlier:g} x the image width, at least 1.5)")
     parser.add_argument("--min-inliers", type=int, default=d.min_inliers, help=f"fewer inliers is a failure (default {d.min_inliers})")
+    parser.add_argument("--expand-rings", type=int, default=d.expand_candidates,
+                        help="a query with no pose among its candidates is tried again against the references that overlap "
+                             f"them, up to this many rings out (default {d.expand_candidates}; 0: never)")
     parser.add_argument("--rerank", action="store_true", help="also write DIR/reranked.tsv (candidates by inlier count)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--sequence", help="sequence name (default: the evaluation sequences)")
@@ -324,7 +351,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     conf = {"mode": "all" if args.all else "retrievals", "k": args.k, "pipeline": args.pipeline, "feature": args.feature,
             "keypoints": args.keypoints, "ratio": args.ratio, "matcher": args.matcher, "cell_px": args.cell_px,
-            "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "rerank": args.rerank,
+            "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "expand_candidates": args.expand_rings,
+            "rerank": args.rerank,
             "textures": parse_name_list(args.textures), "sequence": args.sequence, "max_queries": args.max_queries}
     out = main(conf, args.data, args.out, args.retrievals)
     print(out / "localization.json")

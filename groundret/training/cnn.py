@@ -56,6 +56,7 @@ import numpy as np
 
 from groundret.data.dataset import load_dataset
 from groundret.errors import InputError
+from groundret.interrupts import deferred
 from groundret.training.augment import Augment, draw_augment, make_batch
 from groundret.training.pair_table import batch_ids, build_data
 from groundret.training.report import write_card, write_curve
@@ -236,20 +237,22 @@ def main(conf: dict, data: Path, out: Path, resume: bool = False) -> Path:
                 stop = bool(flag.item())
             if stop:
                 break
-            if sampler is not None:
-                ids, params = sampler.draw(mconf["seed"], step, batch, aug)
-                shard = np.array_split(np.arange(len(ids)), world)[rank]  # each rank: the pairs within its shard
-                x, o, m = make_allpairs_batch(store, sampler, ids[shard], params.take(shard))
-                loss = train_step_allpairs(net, optimizer, x.to(device), o, m)
-            else:
-                ids = batch_ids(len(table), mconf["seed"], position, batch, order_cache)
-                params = draw_augment(aug, np.random.default_rng([mconf["seed"], 11, step]), len(ids))
-                shard = np.array_split(np.arange(len(ids)), world)[rank]
-                x, o = make_batch(store, table, ids[shard], params.take(shard))
-                loss = train_step(net, optimizer, x.to(device), o)
-            step += 1
-            position += batch
-            history["loss"].append([step, loss])  # every step: the history is the same however the run was split
+            # Ctrl-C waits for the step and its bookkeeping to finish: the checkpoint below is then whole.
+            with deferred():
+                if sampler is not None:
+                    ids, params = sampler.draw(mconf["seed"], step, batch, aug)
+                    shard = np.array_split(np.arange(len(ids)), world)[rank]  # each rank: the pairs within its shard
+                    x, o, m = make_allpairs_batch(store, sampler, ids[shard], params.take(shard))
+                    loss = train_step_allpairs(net, optimizer, x.to(device), o, m)
+                else:
+                    ids = batch_ids(len(table), mconf["seed"], position, batch, order_cache)
+                    params = draw_augment(aug, np.random.default_rng([mconf["seed"], 11, step]), len(ids))
+                    shard = np.array_split(np.arange(len(ids)), world)[rank]
+                    x, o = make_batch(store, table, ids[shard], params.take(shard))
+                    loss = train_step(net, optimizer, x.to(device), o)
+                step += 1
+                position += batch
+                history["loss"].append([step, loss])  # every step: the history is the same however the run was split
             window_loss, window_n, window_pairs = window_loss + loss, window_n + 1, window_pairs + len(ids)
             if step % 10 == 0 or step == steps:
                 rate = window_pairs / max(time.perf_counter() - window_t, 1e-9)

@@ -301,7 +301,14 @@ def test_known_pose_with_retrieved_candidates_and_far_query(hand_data, tmp_path)
     assert np.all(np.diff(d) >= 0)
     report = json.loads((out / "localization.json").read_text())
     assert report["mode"] == "retrievals" and report["k"] == 7
-    assert report["textures"]["ground"]["candidates_mean"] == 6.5  # 7 and 6 (the far query)
+    # q0 found its pose among its 7 candidates; the far query was tried again against the map
+    # neighbours of its 6 (two rings out) and still, rightly, found none
+    far_detail = read_details(out / "details.tsv")[("ground", "test", FAR)]
+    assert far_detail.pose is None and far_detail.candidates > 6
+    assert report["textures"]["ground"]["candidates_mean"] == (7 + far_detail.candidates) / 2
+    plain = loc.main({"mode": "retrievals", "k": 7, "expand_candidates": 0}, hand_data, tmp_path / "plain", rfile)
+    report = json.loads((plain / "localization.json").read_text())
+    assert report["textures"]["ground"]["candidates_mean"] == 6.5  # 7 and 6: no second try
 
 
 def test_output_formats_and_empty_cells_without_ground_truth(hand_data, tmp_path):
