@@ -294,3 +294,32 @@ def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data,
     assert a["step"] == b["step"] == steps
     for key in a["model"]:
         assert np.array_equal(a["model"][key].numpy(), b["model"][key].numpy()), key
+
+
+def test_ctrl_c_mid_run_then_resume_gives_the_uninterrupted_weights(world_data, tmp_path, stop_cli_when):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) ends a CNN training with
+    one line and exit status 130; the checkpoint it leaves is whole (the step in progress
+    finishes first) and --resume ends with the weights of a run that was never stopped."""
+    import signal
+
+    from groundret.training.cnn import main
+
+    steps = 60
+    full = tmp_path / "full.pt"
+    main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, full)
+
+    stopped = tmp_path / "stopped.pt"
+    args = ["train", world_data, "--backbone", "smallcnn", "--out", stopped, "--input-size", "32x24", "--batch-size", "16",
+            "--threads", "1", "--steps", steps, "--val-every", "1000", "--checkpoint-every", "2"]
+    # Stop once a checkpoint exists and the run is still going.
+    result = stop_cli_when("groundret", args, lambda lines: stopped.exists() and _state(stopped)["step"] >= 4,
+                           sig=signal.SIGINT, timeout=120)
+    result.assert_interrupted()
+    mid = _state(stopped)["step"]
+    assert 4 <= mid < steps
+    main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, stopped, resume=True)
+    a, b = _state(full), _state(stopped)
+    assert a["step"] == b["step"] == steps
+    assert a["history"]["loss"] == b["history"]["loss"]
+    for key in a["model"]:
+        assert np.array_equal(a["model"][key].numpy(), b["model"][key].numpy()), key
