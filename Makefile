@@ -22,7 +22,8 @@ $(STAMP): pyproject.toml
 browser-deps:
 	@{ command -v chromium >/dev/null 2>&1 && command -v strace >/dev/null 2>&1; } || { \
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium strace >/dev/null) \
-	  || echo "make browser-deps: could not install Debian's chromium and strace; their tests will be skipped" >&2; }
+	  || { echo "make browser-deps: could not install Debian's chromium and strace; their tests will be skipped (under CI=true: fail)" >&2; \
+	       test "$$CI" != true; }; }
 
 test: install browser-deps
 	OMP_NUM_THREADS=2 $(PY) -m pytest -q

@@ -1,6 +1,8 @@
 """groundviz serve: the Viser app in-process, its binding, and a real headless Chromium (Debian's package)."""
 from __future__ import annotations
 
+import os
+
 import socket
 import subprocess
 import threading
@@ -148,8 +150,11 @@ def chromium():
         subprocess.run(["make", "-C", str(REPO), "browser-deps"], check=False, timeout=900)
     path = chromium_path()
     if path is None:
-        pytest.skip("BROWSER TEST SKIPPED: Debian's chromium could not be installed (make browser-deps failed); "
-                    "the real-browser check of the viewer did not run")
+        message = ("Debian's chromium could not be installed (make browser-deps failed); "
+                   "the real-browser check of the viewer did not run")
+        if os.environ.get("CI") == "true":  # in CI a browser test that cannot run is a failure, not a skip
+            pytest.fail(message)
+        pytest.skip("BROWSER TEST SKIPPED: " + message)
     return path
 
 
