@@ -20,6 +20,7 @@ Same sources and seed, same bytes.
 """
 from __future__ import annotations
 
+import argparse
 import hashlib
 import math
 from dataclasses import asdict, dataclass
@@ -191,14 +192,14 @@ def main(conf: PhotoSetConf, sources: dict[str, Path] | None, out: Path) -> Path
     return out
 
 
-def add_arguments(parser) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", type=Path, help="output dataset folder (texture folders inside)")
     parser.add_argument("--images", help="comma-separated NAME=FILE photographs to cut maps from "
                                          f"(default: scikit-image's {', '.join(SKIMAGE_SOURCES)})")
     parser.add_argument("--seed", type=int, default=0, help="path and noise seed (default 0)")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     sources = None
     if args.images:
         sources = {}

@@ -183,21 +183,23 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
         if state.get("texture") != tex.name:
             state.clear()
             tconf = lconf.for_image(tex.image_size)  # pixel parameters and budgets for this image size
-            t0 = time.perf_counter()
+            # index_build_ms: the nearest-neighbour index alone, in both pipelines (not the references' features)
             if pipeline == "opencv":
                 from groundret.localization.opencv_baseline import OpenCVBaseline
 
                 baseline = OpenCVBaseline(tex)
                 state.update(texture=tex.name, baseline=baseline)
+                build_ms = baseline.build_ms["index_ms"]
             else:
                 tmap = TextureMap.build(tex, tconf)
                 t0 = time.perf_counter()
                 full = Matcher(tmap.descriptors, tconf) if job.candidates is None else None
+                build_ms = (time.perf_counter() - t0) * 1e3
                 retry = (Extractor(replace(tconf.feature, normalize=tconf.retry_normalize))
                          if tconf.retry_normalize not in ("none", tconf.feature.normalize) else None)
                 state.update(texture=tex.name, tconf=tconf, tmap=tmap, matcher=full, extractor=Extractor(tconf.feature),
                              retry=retry)
-            tallies[tex.name] = TextureTally(index_build_ms=(time.perf_counter() - t0) * 1e3)
+            tallies[tex.name] = TextureTally(index_build_ms=build_ms)
         tally = tallies[tex.name]
         gt_index = {p: i for i, p in enumerate(job.sequence.paths)}
         for qi, query in enumerate(job.queries):
