@@ -7,7 +7,8 @@ that of a retrieval that works), k = 10 and 50. Times are the stage's own per-qu
 from localization.json (features, matching, voting, ransac, total).
 
 With ``--full localize``: paper scale, the microgps preset's carpet (2,025 references at
-640x480) localized against all its references, with the time per query and peak memory.
+640x480) localized against all its references, every keypoint and Micro-GPS's sampled map,
+with the time per query and peak memory.
 """
 from __future__ import annotations
 
@@ -38,11 +39,16 @@ def oracle_retrievals(tex, sequence: str, k: int, path: Path) -> Path:
     return write_retrievals(path, ret)
 
 
+# Micro-GPS's map at paper scale (Zhang et al. 2019: 50 features a reference, 8-d PCA, FLANN):
+# here 50 keypoints a reference, 16-d PCA descriptors, OpenCV's kd-trees.
+SAMPLED = {"map_keypoints": 50, "descriptor_dims": 16, "matcher": "flann"}
+
+
 def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
-    """Localization against all references of a microgps texture, exact ("bf") and through
-    faiss's inverted file ("ivf"), on the same queries: time per query (median and mean, the
-    first query apart), success, and peak memory (this process: reference features, indexes
-    and the matching)."""
+    """Localization against all references of a microgps texture: every keypoint searched
+    exactly ("bf"), and Micro-GPS's sampled map (``SAMPLED``) on the same queries and on the
+    blurred ones: time per query (median and mean, the first query apart), success, and peak
+    memory (this process: reference features, indexes and the matching)."""
     import time
 
     from groundret.data.dataset import load_dataset
@@ -54,16 +60,19 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
     tex = load_dataset(data).textures["carpet"]
     budget = LocalizeConf().query_keypoints(tex.image_size)
     rows: list[Row] = []
+    runs = [("every keypoint, matcher bf", {"matcher": "bf"}, "test"),
+            ("Micro-GPS style (50 keypoints a reference, 16-d PCA, kd-tree)", SAMPLED, "test"),
+            ("Micro-GPS style (50 keypoints a reference, 16-d PCA, kd-tree)", SAMPLED, "test_blur")]
     with tempfile.TemporaryDirectory() as tmp:
-        for matcher in ("bf", "ivf"):
+        for i, (name, conf, sequence) in enumerate(runs):
             t0 = time.perf_counter()
-            out = localize.main({"mode": "all", "textures": ["carpet"], "sequence": "test", "max_queries": n_queries,
-                                 "matcher": matcher}, data, Path(tmp) / matcher)
+            out = localize.main({"mode": "all", "textures": ["carpet"], "sequence": sequence, "max_queries": n_queries,
+                                 **conf}, data, Path(tmp) / str(i))
             wall = time.perf_counter() - t0
             summary = read_localization_summary(out / "localization.json")
             rep = summary["textures"]["carpet"]
-            label = (f"microgps carpet, all {len(tex.database):,} references (640x480, SIFT {budget:,}), "
-                     f"matcher {matcher} ({summary.get('backends', {}).get('carpet', '?')})")
+            label = (f"microgps carpet {sequence}, all {len(tex.database):,} references (640x480, SIFT {budget:,}), "
+                     f"{name} ({summary.get('backends', {}).get('carpet', '?')})")
             for stage in LOCALIZE_STEPS:
                 rows.append(Row(SECTION, f"{label}: {stage}, median", rep["time_ms_median"][stage], "ms/query",
                                 f"{rep['queries']} queries, success {rep['success_rate']:.2f}" if stage == "total" else ""))
@@ -95,17 +104,24 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
         if quick:
             base["keypoints"] = 300
         tsvs = {k: oracle_retrievals(tex, "test", k, tmp / f"top-{k}.tsv") for k in ks}
-        for matcher in matchers:
+        # The default pipeline (a coarse try first), then one scale only (--coarse-scale 1): the
+        # search itself against all references and against a top-k, on the same back end.
+        variants = [(m, "") for m in matchers] + ([] if quick else [("bf", "one scale"), ("faiss", "one scale")])
+        for matcher, variant in variants:
             matching: dict[str, float] = {}
             for label, k in [("all", None)] + [(f"top-{k}", k) for k in ks]:
                 if matcher == "torch" and k is None:
                     continue  # a torch product over all references' rows: faiss's and bf's job
-                conf = {**base, "matcher": matcher}
-                out = (localize.main({**conf, "mode": "all"}, data, tmp / f"{matcher}-{label}") if k is None else
-                       localize.main({**conf, "k": k}, data, tmp / f"{matcher}-{label}", retrievals=tsvs[k]))
+                if variant and k not in (None, 11):
+                    continue
+                conf = {**base, "matcher": matcher, **({"coarse_scale": 1.0} if variant else {})}
+                tag = f"{matcher}-{label}" + ("-one-scale" if variant else "")
+                out = (localize.main({**conf, "mode": "all"}, data, tmp / tag) if k is None else
+                       localize.main({**conf, "k": k}, data, tmp / tag, retrievals=tsvs[k]))
                 summary = read_localization_summary(out / "localization.json")
                 rep = summary["textures"]["concrete"]
-                name = f"{label}, matcher {matcher} ({summary.get('backends', {}).get('concrete', '?')})"
+                name = (f"{label}, matcher {matcher} ({summary.get('backends', {}).get('concrete', '?')})"
+                        + (f", {variant} (--coarse-scale 1)" if variant else ""))
                 cands = rep.get("candidates_mean")
                 for stage in LOCALIZE_STEPS:
                     rows.append(Row(SECTION, f"{name}: {stage}, median", rep["time_ms_median"][stage], "ms/query",
@@ -117,7 +133,8 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
                     rows.append(Row(SECTION, f"{name}: descriptor index build (once per texture)", rep["index_build_ms"], "ms"))
             for k in ks:
                 if "all" in matching and matching.get(f"top-{k}"):
-                    rows.append(Row(SECTION, f"matching, all references / top-{k}, both on matcher {matcher}",
+                    rows.append(Row(SECTION, f"matching, all references / top-{k}, both on matcher {matcher}"
+                                    + (f", {variant}" if variant else ""),
                                     matching["all"] / matching[f"top-{k}"], "x", "medians; target >= 10x at k = 11"))
     if full:
         rows.extend(paper_scale_rows())

@@ -81,7 +81,7 @@ class MatchCache:
                 os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)  # this thread only
             except (AttributeError, OSError):
                 pass
-            self.inspector(tv, conf).map.warm(self.stop)
+            self.inspector(tv, conf).warm(self.stop)
 
         thread = threading.Thread(target=run, name=f"warm {tv.name}", daemon=True)
         thread.start()

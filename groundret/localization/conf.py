@@ -48,6 +48,13 @@ class LocalizeConf:
     # A query that finds no pose among its retrieved candidates is tried again against them and
     # every reference that overlaps them on the map, up to this many rings out (0: never).
     expand_candidates: int = 2
+    # A first, coarse try: the query resized by this factor against the references' features at
+    # the same scale (a quarter of the pixels: features and matching ~3x faster), with a budget
+    # smaller by the same factor. Most queries find their pose there; the full-resolution tries
+    # above run only for those that do not. 1: no coarse try; none either where the resized
+    # image would be narrower than ``coarse_min_width`` pixels (too few keypoints to matter).
+    coarse_scale: float = 0.5
+    coarse_min_width: int = 160
     matcher: str = "bf"
     ratio: float = 0.85          # Lowe ratio against the nearest neighbour at another map location
     knn: int = 8                 # neighbours searched per query descriptor
@@ -67,6 +74,9 @@ class LocalizeConf:
     # Keypoints of each reference in the map (its first, i.e. strongest by the selection, ones);
     # None: all. Fewer make a big map faster to search; Micro-GPS samples 50.
     map_keypoints: int | None = None
+    # Float descriptors projected onto this many principal components of the map's own
+    # (``descriptor_pca``; Micro-GPS matches 8-d ones) before matching; None: as extracted.
+    descriptor_dims: int | None = None
     cell_px: float | None = None
     inlier_px: float | None = None
     distinct_px: float | None = None
@@ -94,6 +104,12 @@ class LocalizeConf:
             raise InputError(None, f"--probe must be a positive integer, got {self.ivf_probe}")
         if self.map_keypoints is not None and self.map_keypoints < 1:
             raise InputError(None, f"--map-keypoints must be a positive integer, got {self.map_keypoints}")
+        if not 0 < self.coarse_scale <= 1:
+            raise InputError(None, f"--coarse-scale must be in (0, 1] (1: no coarse try), got {self.coarse_scale}")
+        if self.coarse_min_width < 1:
+            raise InputError(None, f"coarse_min_width must be a positive integer, got {self.coarse_min_width}")
+        if self.descriptor_dims is not None and self.descriptor_dims < 1:
+            raise InputError(None, f"--descriptor-dims must be a positive integer, got {self.descriptor_dims}")
         if self.knn < 2:
             raise InputError(None, f"knn must be at least 2, got {self.knn}")
         return self
@@ -111,6 +127,17 @@ class LocalizeConf:
                        cell_px=self.cell_px or self.cell * w,
                        inlier_px=self.inlier_px or max(1.5, self.inlier * w),
                        distinct_px=self.distinct_px or self.distinct * w)
+
+    def coarse(self, image_size: tuple[int, int]) -> "LocalizeConf | None":
+        """The configuration of the coarse first try for images of ``image_size`` (W, H), in
+        pixels like ``for_image``'s (the pixel parameters are map pixels, the same at every
+        scale); None where there is no coarse try."""
+        if self.coarse_scale >= 1 or image_size[0] * self.feature.downscale * self.coarse_scale < self.coarse_min_width:
+            return None
+        full = self.for_image(image_size)
+        budget = max(self.min_keypoints, int(round(full.feature.max_keypoints * self.coarse_scale)))
+        feature = replace(full.feature, downscale=self.feature.downscale * self.coarse_scale, max_keypoints=budget)
+        return replace(full, feature=feature, coarse_scale=1.0)
 
     def reference_feature(self, image_size: tuple[int, int]) -> FeatureConf:
         """The features of the map's references: the query's, with ``reference_keypoint_factor`` x the budget."""

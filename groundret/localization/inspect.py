@@ -2,8 +2,8 @@
 matches, the winning vote and the RANSAC inliers, recomputed in-process.
 
 It composes the public steps of ``pose_estimation`` (``match``, ``propose``, ``vote``,
-``ransac_rigid``, ``refine``) in the order and with the tries of the ``localize`` stage (the
-query as detected, then with its illumination flattened, then against the candidates and
+``ransac_rigid``, ``refine``) in the order and with the tries of the ``localize`` stage (at
+the coarse scale, then at full resolution the query as detected, then with its illumination flattened, then against the candidates and
 the references that overlap them, ring after ring), with the same per-query RANSAC seed, so
 that the pose it finds is the one the stage wrote to details.tsv. It keeps what the stage
 throws away: which query keypoint matched which reference keypoint, and which survived.
@@ -79,6 +79,12 @@ class Inspector:
         self.conf = lconf.for_image(texture.image_size)
         t0 = time.perf_counter()
         self.map = ReferenceMap(texture, self.conf)
+        # The stage's coarse first try (``LocalizeConf.coarse``): its own scale's keypoints.
+        self.coarse_conf = lconf.coarse(texture.image_size)
+        self.coarse_map = None if self.coarse_conf is None else ReferenceMap(texture, self.coarse_conf)
+        # The stage's descriptor projection, fitted as it fits it: on each scale's whole map.
+        self.levels = {"full": self.map} if self.coarse_map is None else {"coarse": self.coarse_map, "full": self.map}
+        self.projections = {name: self._fit_projection(refmap) for name, refmap in self.levels.items()}
         self.build_ms = (time.perf_counter() - t0) * 1e3
         self.features = [self.conf.feature]
         if self.conf.retry_normalize not in ("none", self.conf.feature.normalize):
@@ -87,12 +93,43 @@ class Inspector:
         self.neighbours = overlap_matrix(texture.database.poses, texture.database.poses, texture.image_size).tocsr()
         self.seed = lconf.seed
 
+    def _fit_projection(self, refmap: ReferenceMap):
+        if self.conf.descriptor_dims is None:
+            return None
+        from groundret.localization.descriptor_pca import DescriptorProjection
+
+        whole = refmap.subset(np.arange(len(self.texture.database)))
+        return DescriptorProjection.fit(whole.descriptors, self.conf.descriptor_dims, self.conf.seed)
+
+    def _map(self, level: str, cands: np.ndarray) -> TextureMap:
+        """The rows of ``cands`` at one scale ("coarse", "full"), their descriptors projected as the stage's are."""
+        tmap = self.levels[level].subset(cands)
+        projection = self.projections[level]
+        return tmap if projection is None else replace(tmap, descriptors=projection(tmap.descriptors))
+
+    def _describe(self, level: str, desc: np.ndarray) -> np.ndarray:
+        projection = self.projections[level]
+        return desc if projection is None else projection(desc)
+
     def extractors(self) -> list:
         from groundret.models.local_features import Extractor
 
         if not hasattr(self.local, "extractors"):
             self.local.extractors = [Extractor(f) for f in self.features]
         return self.local.extractors
+
+    def coarse_extractor(self):
+        from groundret.models.local_features import Extractor
+
+        if not hasattr(self.local, "coarse"):
+            self.local.coarse = Extractor(self.coarse_conf.feature)
+        return self.local.coarse
+
+    def warm(self, stop=None) -> None:
+        """Every reference's keypoints in memory, at each scale the tries use (``ReferenceMap.warm``)."""
+        for refmap in self.levels.values():
+            if not (stop is not None and stop.is_set()):
+                refmap.warm(stop)
 
     def candidate_sets(self, refs: np.ndarray | None) -> list[np.ndarray]:
         """The candidates, then ring after ring of the references that overlap them (as the stage tries them)."""
@@ -115,16 +152,32 @@ class Inspector:
         times: dict[str, float] = {}
         out = None
         tries = 0
-        for cands in self.candidate_sets(refs):
+        sets = self.candidate_sets(refs)
+        if self.coarse_map is not None:
             t0 = time.perf_counter()
-            tmap = self.map.subset(cands)
+            tmap = self._map("coarse", sets[0])
+            times["map"] = (time.perf_counter() - t0) * 1e3
+            t0 = time.perf_counter()
+            kps, desc = self.coarse_extractor()(image)
+            kps, desc = to_spec_pixels(kps, self.coarse_conf.feature), self._describe("coarse", desc)
+            times["features"] = (time.perf_counter() - t0) * 1e3
+            tries = 1
+            t0 = time.perf_counter()
+            out = self.one_try(kps, desc, tmap, Matcher(tmap.descriptors, self.conf), sets[0], query)
+            times["matching"] = (time.perf_counter() - t0) * 1e3
+            if out.pose is not None:
+                out.tries, out.times_ms = tries, times
+                return out
+        for cands in sets:
+            t0 = time.perf_counter()
+            tmap = self._map("full", cands)
             times["map"] = times.get("map", 0.0) + (time.perf_counter() - t0) * 1e3
             matcher = Matcher(tmap.descriptors, self.conf)
             for e, extractor in enumerate(self.extractors()):
                 if e not in features:
                     t0 = time.perf_counter()
                     kps, desc = extractor(image)
-                    features[e] = (to_spec_pixels(kps, self.conf.feature), desc)
+                    features[e] = (to_spec_pixels(kps, self.conf.feature), self._describe("full", desc))
                     times["features"] = times.get("features", 0.0) + (time.perf_counter() - t0) * 1e3
                 tries += 1
                 t0 = time.perf_counter()

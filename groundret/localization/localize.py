@@ -17,8 +17,13 @@ For each query image (Micro-GPS style, Zhang et al. 2019):
 4. RANSAC: 2-point rigid (rotation + translation, no scale) hypotheses, MSAC scoring with an
    inlier threshold of ``inlier_px`` map pixels, then least squares on the inliers (iterated).
 
-This module runs the stage; the map and its descriptor search are in ``texture_map``, steps
-2-4 for one query in ``pose_estimation``, the parameters in ``conf``, and the files it writes
+Each query is first tried at a coarse scale (``coarse_scale``, half the width: a quarter of
+the pixels, and the references' features at that scale), where most queries find their pose
+in a third of the time; the full-resolution tries (with a flattened illumination, then
+against wider candidate sets) run only for the others.
+
+This module runs the stage; a query's tries are in ``query_tries``, the map and its
+descriptor search in ``texture_map``, steps 2-4 of one try in ``pose_estimation``, the parameters in ``conf``, and the files it writes
 in ``groundret.formats``.
 
 Outputs (SPEC section 4): ``DIR/localization.json`` and ``DIR/poses.tsv``; besides them
@@ -35,9 +40,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
-import zlib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,10 +52,10 @@ from groundret.errors import InputError
 from groundret.formats import (DetailRow, PoseRow, Retrievals, check_against_dataset, read_retrievals,
                                write_details, write_localization_summary, write_poses, write_retrievals)
 from groundret.localization.conf import MATCHERS, LocalizeConf, make_conf
-from groundret.localization.pose_estimation import WRONG_POSE, QueryOutcome, localize_features
+from groundret.localization.pose_estimation import WRONG_POSE
 from groundret.localization.summary import TextureTally, mean_report
-from groundret.localization.descriptor_search import BF16Screen
-from groundret.localization.texture_map import Matcher, TextureMap, backend_name, to_spec_pixels, uses_bf16_screen
+from groundret.localization.query_tries import level_state, localize_query
+from groundret.localization.texture_map import backend_name
 
 DEFAULT_K = 100
 PIPELINES = ("groundret", "opencv")
@@ -158,7 +161,7 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
     """
     from tqdm import tqdm
 
-    from groundret.models.local_features import Extractor, image_contrast
+    from groundret.models.local_features import image_contrast
 
     lconf = make_conf(conf)
     pipeline = conf.get("pipeline") or "groundret"
@@ -193,22 +196,14 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
                 state.update(texture=tex.name, baseline=baseline)
                 build_ms = baseline.build_ms["index_ms"]
             else:
-                tmap = TextureMap.build(tex, tconf)
-                if tconf.map_keypoints is not None:
-                    tmap = tmap.first_keypoints(tconf.map_keypoints)
-                t0 = time.perf_counter()
-                full = Matcher(tmap.descriptors, tconf) if job.candidates is None else None
-                # A top-k's searches share one bfloat16 copy of the map, made here.
-                screen = (BF16Screen(tmap.descriptors) if job.candidates is not None
-                          and uses_bf16_screen(tconf, tmap.descriptors) else None)
-                build_ms = (time.perf_counter() - t0) * 1e3
-                searched = (len(tmap.descriptors) if job.candidates is None else  # rows of a top-k's references
-                            len(tmap.descriptors) * max(map(len, job.candidates), default=0) // max(1, len(tex.database)))
-                backends[tex.name] = backend_name(tconf, tmap.descriptors, searched)
-                retry = (Extractor(replace(tconf.feature, normalize=tconf.retry_normalize))
-                         if tconf.retry_normalize not in ("none", tconf.feature.normalize) else None)
-                state.update(texture=tex.name, tconf=tconf, tmap=tmap, matcher=full, screen=screen,
-                             extractor=Extractor(tconf.feature), retry=retry)
+                # The coarse first try's map and search beside the full-resolution ones.
+                levels = [level_state(tex, c, job.candidates) for c in (lconf.coarse(tex.image_size), tconf) if c is not None]
+                build_ms = sum(level["build_ms"] for level in levels)
+                full = levels[-1]
+                searched = (len(full["tmap"].descriptors) if job.candidates is None else  # rows of a top-k's references
+                            len(full["tmap"].descriptors) * max(map(len, job.candidates), default=0) // max(1, len(tex.database)))
+                backends[tex.name] = backend_name(tconf, full["tmap"].descriptors, searched)
+                state.update(texture=tex.name, tconf=tconf, levels=levels)
             tallies[tex.name] = TextureTally(index_build_ms=build_ms)
         tally = tallies[tex.name]
         gt_index = {p: i for i, p in enumerate(job.sequence.paths)}
@@ -219,7 +214,7 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
             if pipeline == "opencv":
                 res = state["baseline"].localize(image, None if job.candidates is None else refs)
             else:
-                res = _localize_one(state, tex, query, image, refs, job.candidates is None, lconf.seed)
+                res = localize_query(state, tex, query, image, refs, job.candidates is None, lconf.seed)
             n_keypoints = res.keypoints
             for s in ("features", "matching", "voting", "ransac"):
                 res.times.setdefault(s, 0.0)
@@ -271,62 +266,6 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
     return out
 
 
-def _map_neighbours(state: dict[str, Any], tex: Texture) -> Any:
-    """(R, R) CSR of the texture's reference-reference overlaps, computed once per texture."""
-    if "neighbours" not in state:
-        from groundret.geometry.overlap import overlap_matrix
-
-        state["neighbours"] = overlap_matrix(tex.database.poses, tex.database.poses, tex.image_size).tocsr()
-    return state["neighbours"]
-
-
-def _localize_one(state: dict[str, Any], tex: Texture, query: str, image: np.ndarray, refs: np.ndarray,
-                  against_all: bool, seed: int) -> QueryOutcome:
-    """This project's pipeline on one query image, in tries, each only where the ones before
-    found no pose: the candidates with the query as detected, with its illumination
-    flattened (``retry_normalize``), then both again against the candidates and every
-    reference that overlaps them (``expand_candidates`` rings: a retrieval that found the right
-    neighbourhood but few of its references), ring after ring. Times add up; the last try's
-    outcome is kept."""
-    tconf, tmap = state["tconf"], state["tmap"]
-    extractors = [e for e in (state["extractor"], state["retry"]) if e is not None]
-    candidate_sets = [refs]
-    if not against_all and len(refs):
-        for _ in range(tconf.expand_candidates):
-            last = candidate_sets[-1]
-            near = np.unique(_map_neighbours(state, tex)[last].indices)
-            wider = np.concatenate([last, np.setdiff1d(near, last)])
-            if len(wider) == len(last):
-                break
-            candidate_sets.append(wider)
-    features: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
-    spent: dict[str, float] = {}
-    for cands in candidate_sets:
-        matcher, rows = state["matcher"], None
-        if not against_all:
-            t1 = time.perf_counter()
-            rows = tmap.rows(cands)
-            matcher = Matcher(tmap.descriptors, tconf, screen=state["screen"], rows=rows)
-            spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
-        for e, extractor in enumerate(extractors):
-            if e not in features:
-                t0 = time.perf_counter()
-                qkps, qdesc = extractor(image)
-                features[e] = (to_spec_pixels(qkps, tconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
-                spent["features"] = spent.get("features", 0.0) + features[e][2]
-            qkps, qdesc, _ = features[e]
-            # RANSAC seeded per query: a query's result does not depend on what else runs.
-            rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
-            res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, tconf, rng, len(cands))
-            for step, ms in res.times.items():
-                spent[step] = spent.get(step, 0.0) + ms
-            if res.pose is not None:
-                res.times = spent
-                return res
-    res.times = spent
-    return res
-
-
 # ----------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = LocalizeConf()
@@ -356,10 +295,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-keypoints", type=int, default=None,
                         help="keypoints of each reference in the map, its strongest by the selection (default: all, "
                              "as many as the query's budget); fewer make a big map faster")
+    parser.add_argument("--descriptor-dims", type=int, default=None,
+                        help="project float descriptors onto this many principal components of the map's before "
+                             "matching (default: as extracted; Micro-GPS uses 8), with --map-keypoints for big maps")
     parser.add_argument("--min-inliers", type=int, default=d.min_inliers, help=f"fewer inliers is a failure (default {d.min_inliers})")
     parser.add_argument("--expand-rings", type=int, default=d.expand_candidates,
                         help="a query with no pose among its candidates is tried again against the references that overlap "
                              f"them, up to this many rings out (default {d.expand_candidates}; 0: never)")
+    parser.add_argument("--coarse-scale", type=float, default=d.coarse_scale,
+                        help=f"a first try on the query resized by this factor (default {d.coarse_scale:g}; 1: none); "
+                             "the full-resolution tries run only where it finds no pose")
     parser.add_argument("--rerank", action="store_true", help="also write DIR/reranked.tsv (candidates by inlier count)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--sequence", help="sequence name (default: the evaluation sequences)")
@@ -372,6 +317,7 @@ def run(args: argparse.Namespace) -> int:
             "keypoints": args.keypoints, "ratio": args.ratio, "matcher": args.matcher, "cell_px": args.cell_px,
             "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "ivf_probe": args.probe,
             "map_keypoints": args.map_keypoints, "expand_candidates": args.expand_rings,
+            "coarse_scale": args.coarse_scale, "descriptor_dims": args.descriptor_dims,
             "rerank": args.rerank,
             "textures": parse_name_list(args.textures), "sequence": args.sequence, "max_queries": args.max_queries}
     out = main(conf, args.data, args.out, args.retrievals)

@@ -2,6 +2,8 @@
 the Viser viewer (the play button clicked in the page), and a recording opened in Rerun's own web viewer."""
 from __future__ import annotations
 
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -106,7 +108,7 @@ def test_rerun_web_viewer_opens_the_recording_and_draws_the_map(free_port, chrom
     web, grpc = free_port(), free_port()
     rerun = Path(sys.executable).with_name("rerun")
     proc = subprocess.Popen([str(rerun), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc), str(rrd)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.time() + 60
         while time.time() < deadline:
@@ -132,7 +134,9 @@ def test_rerun_web_viewer_opens_the_recording_and_draws_the_map(free_port, chrom
             finally:
                 browser.close()
     finally:
-        proc.terminate()
+        # The ``rerun`` script runs the viewer binary as its child: end the whole process group,
+        # or the viewer outlives the test and keeps a core busy.
+        os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(timeout=20)
 
 

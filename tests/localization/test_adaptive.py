@@ -111,3 +111,52 @@ def test_real_photo_check_set_localizes_beside_the_plain_baseline(tmp_path):
     for tex in a["textures"].values():
         assert set(tex["sequences"]) == {"test", "test_lowlight"}
         assert tex["sequences"]["test_lowlight"]["condition"] == "lowlight"
+
+
+def test_coarse_try_is_the_full_conf_at_a_smaller_scale():
+    conf = LocalizeConf()
+    base, coarse = conf.for_image((320, 240)), conf.coarse((320, 240))
+    assert coarse.feature.downscale == 0.5 and coarse.feature.max_keypoints == 500
+    assert (coarse.cell_px, coarse.inlier_px, coarse.distinct_px) == (base.cell_px, base.inlier_px, base.distinct_px)
+    assert coarse.reference_feature((320, 240)) == coarse.feature  # the map at the query's scale
+    assert conf.coarse((160, 120)) is None  # 80 px wide: too small to be worth a try
+    assert LocalizeConf(coarse_scale=1.0).coarse((640, 480)) is None
+
+
+def _stage_rows(out: Path) -> dict:
+    from groundret.formats import read_details
+
+    return {query: row for (_, _, query), row in read_details(out / "details.tsv").items()}
+
+
+def test_coarse_try_finds_poses_and_the_full_resolution_tries_follow_where_it_cannot(worlds, tmp_path):
+    """At 320x240 the coarse try (160x120, a budget of 500) localizes queries on its own; a
+    coarse scale so small that it finds nothing leaves every query to the full-resolution tries,
+    which then give exactly the poses of a run without a coarse try."""
+    data = worlds[(320, 240)]
+    coarse = _localize(data, tmp_path / "coarse")
+    assert coarse["successes"] == QUERIES, coarse["failures"]
+    rows = _stage_rows(tmp_path / "coarse")
+    assert any(row.query_keypoints <= 500 for row in rows.values())  # found at the coarse scale
+    none = _localize(data, tmp_path / "none", coarse_scale=1.0)
+    useless = _localize(data, tmp_path / "useless", coarse_scale=0.05, coarse_min_width=1)  # 16x12 px
+    assert none["successes"] == useless["successes"] == QUERIES
+    a, b = _stage_rows(tmp_path / "none"), _stage_rows(tmp_path / "useless")
+    assert all(row.query_keypoints > 500 for row in b.values())  # every pose from the full resolution
+    for query in a:
+        assert np.allclose(a[query].pose, b[query].pose)
+
+
+def test_inspector_makes_the_stage_s_tries_with_the_coarse_one_first(worlds, tmp_path):
+    from groundret.data.dataset import load_texture
+    from groundret.localization.inspect import Inspector
+
+    data = worlds[(320, 240)]
+    _localize(data, tmp_path / "loc")
+    tex = load_texture(data / "concrete")
+    inspector = Inspector(tex)
+    assert inspector.coarse_map is not None
+    for query, row in _stage_rows(tmp_path / "loc").items():
+        got = inspector.explain(tex.load_image(query), None, query)
+        assert np.allclose(got.pose, row.pose), query
+        assert (got.tries == 1) == (row.query_keypoints <= 500)
