@@ -7,7 +7,7 @@ that of a retrieval that works), k = 10 and 50. Times are the stage's own per-qu
 from localization.json (features, matching, voting, ransac, total).
 
 With ``--full localize``: paper scale, the microgps preset's carpet (2,025 references at
-640x480) localized against all its references, every keypoint and Micro-GPS's sampled map,
+640x480) localized against all its references, every keypoint and a sampled map,
 with the time per query and peak memory.
 """
 from __future__ import annotations
@@ -39,15 +39,17 @@ def oracle_retrievals(tex, sequence: str, k: int, path: Path) -> Path:
     return write_retrievals(path, ret)
 
 
-# Micro-GPS's map at paper scale (Zhang et al. 2019: 50 features a reference, 8-d PCA, FLANN):
-# here 50 keypoints a reference, 16-d PCA descriptors, OpenCV's kd-trees.
-SAMPLED = {"map_keypoints": 50, "descriptor_dims": 16, "matcher": "flann"}
+# A sampled map at paper scale, after Micro-GPS (Zhang et al. 2019: 50 features a reference,
+# 8-d PCA, FLANN): 200 keypoints a reference (50 keep the normal queries but lose most blurred
+# ones), 16-d PCA descriptors, OpenCV's kd-trees.
+SAMPLED = {"map_keypoints": 200, "descriptor_dims": 16, "matcher": "flann"}
+CONDITIONS = ("test", "test_blur", "test_night", "test_occlusion", "test_otherday")
 
 
 def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
     """Localization against all references of a microgps texture: every keypoint searched
-    exactly ("bf"), and Micro-GPS's sampled map (``SAMPLED``) on the same queries and on the
-    blurred ones: time per query (median and mean, the first query apart), success, and peak
+    exactly ("bf", normal and blurred queries), and a sampled map (``SAMPLED``) on the queries of
+    every condition: time per query (median and mean, the first query apart), success, and peak
     memory (this process: reference features, indexes and the matching)."""
     import time
 
@@ -60,9 +62,9 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
     tex = load_dataset(data).textures["carpet"]
     budget = LocalizeConf().query_keypoints(tex.image_size)
     rows: list[Row] = []
-    runs = [("every keypoint, matcher bf", {"matcher": "bf"}, "test"),
-            ("Micro-GPS style (50 keypoints a reference, 16-d PCA, kd-tree)", SAMPLED, "test"),
-            ("Micro-GPS style (50 keypoints a reference, 16-d PCA, kd-tree)", SAMPLED, "test_blur")]
+    sampled = f"sampled map ({SAMPLED['map_keypoints']} keypoints a reference, {SAMPLED['descriptor_dims']}-d PCA, kd-tree)"
+    runs = ([("every keypoint, matcher bf", {"matcher": "bf"}, s) for s in ("test", "test_blur")]
+            + [(sampled, SAMPLED, s) for s in CONDITIONS])
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, conf, sequence) in enumerate(runs):
             t0 = time.perf_counter()
