@@ -139,6 +139,12 @@ class LocalizeConf:
         feature = replace(full.feature, downscale=self.feature.downscale * self.coarse_scale, max_keypoints=budget)
         return replace(full, feature=feature, coarse_scale=1.0)
 
+    def query_features(self) -> list[FeatureConf]:
+        """The query's features, try by try: as detected, then with the retry's normalization."""
+        if self.retry_normalize in ("none", self.feature.normalize):
+            return [self.feature]
+        return [self.feature, replace(self.feature, normalize=self.retry_normalize)]
+
     def reference_feature(self, image_size: tuple[int, int]) -> FeatureConf:
         """The features of the map's references: the query's, with ``reference_keypoint_factor`` x the budget."""
         n = self.query_keypoints(image_size)

@@ -23,10 +23,6 @@ class DescriptorProjection:
     mean: np.ndarray
     basis: np.ndarray
 
-    @property
-    def dims(self) -> int:
-        return int(self.basis.shape[1])
-
     @classmethod
     def fit(cls, descriptors: np.ndarray, dims: int, seed: int = 0) -> "DescriptorProjection":
         """The ``dims`` leading principal axes of (N, D) float descriptors (N >= 1, dims <= D)."""

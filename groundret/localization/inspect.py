@@ -19,6 +19,7 @@ import numpy as np
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf, make_conf
 from groundret.localization.pose_estimation import match, propose, ransac_rigid, refine, vote
+from groundret.localization.query_tries import candidate_rings
 from groundret.localization.texture_map import Matcher, ReferenceMap, TextureMap, to_spec_pixels
 
 
@@ -82,52 +83,36 @@ class Inspector:
         # The stage's coarse first try (``LocalizeConf.coarse``): its own scale's keypoints.
         self.coarse_conf = lconf.coarse(texture.image_size)
         self.coarse_map = None if self.coarse_conf is None else ReferenceMap(texture, self.coarse_conf)
-        # The stage's descriptor projection, fitted as it fits it: on each scale's whole map.
-        self.levels = {"full": self.map} if self.coarse_map is None else {"coarse": self.coarse_map, "full": self.map}
-        self.projections = {name: self._fit_projection(refmap) for name, refmap in self.levels.items()}
+        # The scales in the order the stage tries them: (conf, reference keypoints, projection).
+        self.levels = [(c, m, self._fit_projection(m)) for c, m in ((self.coarse_conf, self.coarse_map),
+                                                                   (self.conf, self.map)) if m is not None]
         self.build_ms = (time.perf_counter() - t0) * 1e3
-        self.features = [self.conf.feature]
-        if self.conf.retry_normalize not in ("none", self.conf.feature.normalize):
-            self.features.append(replace(self.conf.feature, normalize=self.conf.retry_normalize))
         self.local = threading.local()  # extractors are not thread-safe: one set per thread
         self.neighbours = overlap_matrix(texture.database.poses, texture.database.poses, texture.image_size).tocsr()
         self.seed = lconf.seed
 
-    def _fit_projection(self, refmap: ReferenceMap):
+    def _fit_projection(self, refmap: ReferenceMap) -> tuple | None:
+        """The stage's descriptor projection, fitted as it fits it (on the scale's whole map), and
+        that map projected once; None without ``descriptor_dims``."""
         if self.conf.descriptor_dims is None:
             return None
         from groundret.localization.descriptor_pca import DescriptorProjection
 
         whole = refmap.subset(np.arange(len(self.texture.database)))
-        return DescriptorProjection.fit(whole.descriptors, self.conf.descriptor_dims, self.conf.seed)
+        projection = DescriptorProjection.fit(whole.descriptors, self.conf.descriptor_dims, self.conf.seed)
+        return projection, replace(whole, descriptors=projection(whole.descriptors))
 
-    def _map(self, level: str, cands: np.ndarray) -> TextureMap:
-        """The rows of ``cands`` at one scale ("coarse", "full"), their descriptors projected as the stage's are."""
-        tmap = self.levels[level].subset(cands)
-        projection = self.projections[level]
-        return tmap if projection is None else replace(tmap, descriptors=projection(tmap.descriptors))
-
-    def _describe(self, level: str, desc: np.ndarray) -> np.ndarray:
-        projection = self.projections[level]
-        return desc if projection is None else projection(desc)
-
-    def extractors(self) -> list:
+    def extractors(self, level: int) -> list:
+        """The query extractors of the ``level``-th scale (``levels``), this thread's."""
         from groundret.models.local_features import Extractor
 
         if not hasattr(self.local, "extractors"):
-            self.local.extractors = [Extractor(f) for f in self.features]
-        return self.local.extractors
-
-    def coarse_extractor(self):
-        from groundret.models.local_features import Extractor
-
-        if not hasattr(self.local, "coarse"):
-            self.local.coarse = Extractor(self.coarse_conf.feature)
-        return self.local.coarse
+            self.local.extractors = [[Extractor(f) for f in c.query_features()] for c, _, _ in self.levels]
+        return self.local.extractors[level]
 
     def warm(self, stop=None) -> None:
         """Every reference's keypoints in memory, at each scale the tries use (``ReferenceMap.warm``)."""
-        for refmap in self.levels.values():
+        for _, refmap, _ in self.levels:
             if not (stop is not None and stop.is_set()):
                 refmap.warm(stop)
 
@@ -135,58 +120,37 @@ class Inspector:
         """The candidates, then ring after ring of the references that overlap them (as the stage tries them)."""
         if refs is None:
             return [np.arange(len(self.texture.database), dtype=np.int64)]
-        sets = [np.asarray(refs, np.int64)]
-        for _ in range(self.conf.expand_candidates if len(refs) else 0):
-            last = sets[-1]
-            near = np.unique(self.neighbours[last].indices)
-            wider = np.concatenate([last, np.setdiff1d(near, last)])
-            if len(wider) == len(last):
-                break
-            sets.append(wider)
-        return sets
+        return candidate_rings(refs, self.conf.expand_candidates, lambda: self.neighbours)
 
     def explain(self, image: np.ndarray, refs: np.ndarray | None, query: str = "") -> MatchExplanation:
         """The tries of the stage for ``image`` (named ``query`` for its RANSAC seed) against
-        ``refs`` (None: every reference); the first try that finds a pose, else the last."""
-        features: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        ``refs`` (None: every reference), in the stage's order (``query_tries.localize_query``):
+        the first try that finds a pose, else the last."""
         times: dict[str, float] = {}
         out = None
         tries = 0
         sets = self.candidate_sets(refs)
-        if self.coarse_map is not None:
-            t0 = time.perf_counter()
-            tmap = self._map("coarse", sets[0])
-            times["map"] = (time.perf_counter() - t0) * 1e3
-            t0 = time.perf_counter()
-            kps, desc = self.coarse_extractor()(image)
-            kps, desc = to_spec_pixels(kps, self.coarse_conf.feature), self._describe("coarse", desc)
-            times["features"] = (time.perf_counter() - t0) * 1e3
-            tries = 1
-            t0 = time.perf_counter()
-            out = self.one_try(kps, desc, tmap, Matcher(tmap.descriptors, self.conf), sets[0], query)
-            times["matching"] = (time.perf_counter() - t0) * 1e3
-            if out.pose is not None:
-                out.tries, out.times_ms = tries, times
-                return out
-        for cands in sets:
-            t0 = time.perf_counter()
-            tmap = self._map("full", cands)
-            times["map"] = times.get("map", 0.0) + (time.perf_counter() - t0) * 1e3
-            matcher = Matcher(tmap.descriptors, self.conf)
-            for e, extractor in enumerate(self.extractors()):
-                if e not in features:
-                    t0 = time.perf_counter()
-                    kps, desc = extractor(image)
-                    features[e] = (to_spec_pixels(kps, self.conf.feature), self._describe("full", desc))
-                    times["features"] = times.get("features", 0.0) + (time.perf_counter() - t0) * 1e3
-                tries += 1
+        for li, (conf, refmap, projected) in enumerate(self.levels):
+            coarse = li < len(self.levels) - 1  # one try only: the full resolution's tries follow
+            features: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+            for cands in sets[:1] if coarse else sets:
                 t0 = time.perf_counter()
-                out = self.one_try(features[e][0], features[e][1], tmap, matcher, cands, query)
-                times["matching"] = times.get("matching", 0.0) + (time.perf_counter() - t0) * 1e3
-                if out.pose is not None:
-                    break
-            if out.pose is not None:
-                break
+                tmap = refmap.subset(cands) if projected is None else projected[1].subset(cands)
+                times["map"] = times.get("map", 0.0) + (time.perf_counter() - t0) * 1e3
+                matcher = Matcher(tmap.descriptors, self.conf)
+                for e, extractor in enumerate(self.extractors(li)[:1] if coarse else self.extractors(li)):
+                    if e not in features:
+                        t0 = time.perf_counter()
+                        kps, desc = extractor(image)
+                        features[e] = (to_spec_pixels(kps, conf.feature), desc if projected is None else projected[0](desc))
+                        times["features"] = times.get("features", 0.0) + (time.perf_counter() - t0) * 1e3
+                    tries += 1
+                    t0 = time.perf_counter()
+                    out = self.one_try(features[e][0], features[e][1], tmap, matcher, cands, query)
+                    times["matching"] = times.get("matching", 0.0) + (time.perf_counter() - t0) * 1e3
+                    if out.pose is not None:
+                        out.tries, out.times_ms = tries, times
+                        return out
         out.tries, out.times_ms = tries, times
         return out
 

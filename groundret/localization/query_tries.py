@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import replace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -27,6 +27,21 @@ def map_neighbours(state: dict[str, Any], tex: Texture) -> Any:
 
         state["neighbours"] = overlap_matrix(tex.database.poses, tex.database.poses, tex.image_size).tocsr()
     return state["neighbours"]
+
+
+def candidate_rings(refs: np.ndarray, rings: int, neighbours: Callable[[], Any]) -> list[np.ndarray]:
+    """The candidates, then ring after ring of the references that overlap them on the map (up
+    to ``rings``; fewer where a ring adds none). ``neighbours()``: the (R, R) CSR of reference
+    overlaps, asked for only when a ring is made."""
+    sets = [np.asarray(refs, np.int64)]
+    for _ in range(rings if len(refs) else 0):
+        last = sets[-1]
+        near = np.unique(neighbours()[last].indices)
+        wider = np.concatenate([last, np.setdiff1d(near, last)])
+        if len(wider) == len(last):
+            break
+        sets.append(wider)
+    return sets
 
 
 def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None) -> dict[str, Any]:
@@ -49,9 +64,7 @@ def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None) -> d
     screen = (BF16Screen(tmap.descriptors) if candidates is not None and uses_bf16_screen(tconf, tmap.descriptors)
               else None)
     build_ms = (time.perf_counter() - t0) * 1e3  # the nearest-neighbour index alone, not the features
-    extractors = [Extractor(tconf.feature)]
-    if tconf.retry_normalize not in ("none", tconf.feature.normalize):
-        extractors.append(Extractor(replace(tconf.feature, normalize=tconf.retry_normalize)))
+    extractors = [Extractor(f) for f in tconf.query_features()]
     return {"tconf": tconf, "tmap": tmap, "matcher": full, "screen": screen, "extractors": extractors,
             "projection": projection, "build_ms": build_ms}
 
@@ -65,16 +78,8 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     every reference that overlaps them (``expand_candidates`` rings: a retrieval that found the
     right neighbourhood but few of its references), ring after ring. Times add up; the last
     try's outcome is kept."""
-    tconf = state["tconf"]
-    candidate_sets = [refs]
-    if not against_all and len(refs):
-        for _ in range(tconf.expand_candidates):
-            last = candidate_sets[-1]
-            near = np.unique(map_neighbours(state, tex)[last].indices)
-            wider = np.concatenate([last, np.setdiff1d(near, last)])
-            if len(wider) == len(last):
-                break
-            candidate_sets.append(wider)
+    candidate_sets = ([refs] if against_all else
+                      candidate_rings(refs, state["tconf"].expand_candidates, lambda: map_neighbours(state, tex)))
     spent: dict[str, float] = {}
     levels = state["levels"]
     for li, level in enumerate(levels):
