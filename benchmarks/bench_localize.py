@@ -87,6 +87,61 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
     return rows
 
 
+def search_rows(data, tex, n_queries: int = 40, repeats: int = 5) -> list[Row]:
+    """The coarse try's top-11 search alone (the stage's first try, default "bf", oracle top 11):
+    its bfloat16 product, and the whole exact search (``BF16Screen.knn``) repeated back to back
+    (warm) and each right after the query's SIFT extraction, as the stage runs it. Medians and
+    means over the queries (each the median of ``repeats`` runs), the first query apart."""
+    import time
+
+    import torch
+
+    from groundret.geometry.overlap import overlap_matrix
+    from groundret.localization.conf import make_conf
+    from groundret.localization.query_tries import level_state
+
+    conf = make_conf({}).coarse(tex.image_size)
+    if conf is None:
+        return []
+    seq = tex.sequences["test"]
+    overlap = overlap_matrix(seq.poses, tex.database.poses, tex.image_size).toarray()
+    level = level_state(tex, conf, candidates=[[0]])
+    screen, tmap, extractor = level["screen"], level["tmap"], level["extractors"][0]
+    if screen is None:
+        return [Row(SECTION, "top-11 search alone", 0.0, "ms", "skipped: no bfloat16 units on this CPU")]
+    times: dict[str, list[float]] = {"product": [], "search, back to back": [], "search, after the query's SIFT": []}
+    sizes = []
+    for qi, query in enumerate(seq.paths[:n_queries]):
+        image = tex.load_image(query)
+        refs = np.lexsort((np.arange(overlap.shape[1]), -overlap[qi]))[:11]
+        rows = tmap.rows(refs)
+        _, qdesc = extractor(image)
+        sizes.append((len(qdesc), len(rows)))
+        qt, _, _ = screen._query_rows(qdesc)
+        sub = screen.low.index_select(0, torch.from_numpy(rows))
+        runs: dict[str, list[float]] = {name: [] for name in times}
+        for name in times:
+            for _ in range(repeats):
+                if name == "search, after the query's SIFT":
+                    extractor(image)
+                t0 = time.perf_counter()
+                if name == "product":
+                    qt @ sub.T
+                else:
+                    screen.knn(qdesc, conf.knn, rows)
+                runs[name].append(time.perf_counter() - t0)
+        if qi:  # the first query: warm-up
+            for name, values in runs.items():
+                times[name].append(float(np.median(values)) * 1e3)
+    q_mean, r_mean = np.mean(sizes, axis=0)
+    out = []
+    for name, values in times.items():
+        note = f"{len(values)} queries, ~{q_mean:.0f} query keypoints x ~{r_mean:.0f} rows" if name == "product" else ""
+        out.append(Row(SECTION, f"coarse top-11 search alone, {name}, median", float(np.median(values)), "ms", note))
+        out.append(Row(SECTION, f"coarse top-11 search alone, {name}, mean", float(np.mean(values)), "ms"))
+    return out
+
+
 def run(quick: bool = False, full: bool = False) -> list[Row]:
     """The demo preset's concrete ``test`` queries against all references and against oracle
     top-k candidates, on each exact back end: the matching ratio is then taken on one back
@@ -138,6 +193,7 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
                     rows.append(Row(SECTION, f"matching, all references / top-{k}, both on matcher {matcher}"
                                     + (f", {variant}" if variant else ""),
                                     matching["all"] / matching[f"top-{k}"], "x", "medians; target >= 10x at k = 11"))
+    rows.extend(search_rows(data, tex))
     if full:
         rows.extend(paper_scale_rows())
     return rows

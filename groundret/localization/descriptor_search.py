@@ -7,72 +7,84 @@ so the screen's scores are only near the true ones; what keeps the search exact 
 that error (the argument of ``groundret.retrieval.index_bf16``, here for descriptor rows and
 any subset of them):
 
-1. screen: ``s ~ ||q - r||^2 / 2`` for every row by one bfloat16 product, and the ``width``
-   smallest per query (``width`` = ``SCREEN_FACTOR`` x k);
-2. bound: ``|s - ||q - r||^2 / 2| <= E`` from the rounding of q, of r, of the norm columns,
-   of the float32 accumulation and of the bfloat16 result;
-3. ``T`` = the k-th smallest upper bound ``s + E`` of the screen. If every row outside the
-   screen has a lower bound above ``T``, the true k nearest are among the screen's rows whose
-   lower bound is under ``T``; their exact float64 distances decide. A query for which the bound
-   does not prove that (near-ties in bfloat16; rare) is searched again exactly in float32.
+1. screen: ``s ~ v = ||q - r||^2 / 2`` for every row by one bfloat16 product (in blocks);
+2. bound: ``|s - v| <= 2u |s| + c`` from the rounding of q, of r, of the norm columns, of the
+   float32 accumulation and of the bfloat16 result (u = 2^-9; c per query);
+3. threshold: the columns fall in groups of 32; the k smallest group minima are k rows'
+   scores, so with ``tau`` the largest of them the k-th smallest true value is at most
+   ``upper(tau) = tau (1 + 2u) + c``. Every row whose lower bound ``s (1 - 2u) - c`` reaches
+   that is a candidate (found group by group: only groups whose minimum is under the
+   threshold are looked into), and their exact float64 distances decide. The exact k-th
+   distance found in a block lowers the threshold for the blocks after it.
 
 So the k nearest returned are those of an exact float64 search, whatever the CPU (a CPU
-without bfloat16 units takes the float32 path, see ``bf16_supported``).
+without bfloat16 units takes the float32 path, see ``bf16_supported``). Near-ties in
+bfloat16 only make more candidates; the exact distances are computed in chunks, so even a
+map of identical rows costs time, not memory.
 """
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager
 from functools import lru_cache
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
 BF16_UNIT = 2.0 ** -9   # bfloat16 round-to-nearest: relative error at most 2^-9
 FP32_UNIT = 2.0 ** -24
-SCREEN_FACTOR = 3       # screen width per neighbour asked for
 # Score blocks of at most this many (query x row) values.
 BLOCK_ELEMENTS = 1 << 24
-# The screen's rows come in groups of this many (padded with rows that score -1e38).
+# The screen's columns come in groups of this many (padded with rows that score 1e38).
 GROUP = 32
+# Exact distances of at most this many candidate pairs at once.
+EXACT_CHUNK = 1 << 18
 
 
 def exact_l2_neighbours(query: np.ndarray, data: np.ndarray, idx: np.ndarray, rows: np.ndarray | None = None,
-                        data_integer_max: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                        data_integer_range: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Float64 L2 distances of found neighbours, each row sorted by (distance, index).
 
     ``||q||^2 - 2 q.r + ||r||^2`` in float32 (how a BLAS search ranks) is off by ~0.1 % for
     close SIFT pairs (norms ~512): the ratio test gets the true distances.
     Args: query (n, D), data (N, D), idx (n, k) int64 (-1: none), rows: (R,) int64, the data
-    row of each index (None: the index is the data row); data_integer_max: where the data are
-    whole numbers, their largest magnitude (see ``pair_distances``).
+    row of each index (None: the index is the data row); data_integer_range: where the data are
+    whole numbers, their (smallest, largest) value (see ``pair_distances``).
     Returns (dist (n, k), idx (n, k)).
     """
     valid = idx >= 0
     qi, col = np.nonzero(valid)
     dist = np.full(idx.shape, np.inf)
     data_rows = idx[qi, col] if rows is None else rows[idx[qi, col]]
-    dist[qi, col] = pair_distances(query, qi, data, data_rows, data_integer_max)
+    dist[qi, col] = pair_distances(query, qi, data, data_rows, data_integer_range)
     order = np.lexsort((np.where(valid, idx, np.iinfo(np.int64).max), dist), axis=1)
     return np.take_along_axis(dist, order, axis=1), np.take_along_axis(idx, order, axis=1)
 
 
 def pair_distances(query: np.ndarray, query_rows: np.ndarray, data: np.ndarray, data_rows: np.ndarray,
-                   data_integer_max: float | None = None) -> np.ndarray:
+                   data_integer_range: tuple[float, float] | None = None) -> np.ndarray:
     """``||query[query_rows[i]] - data[data_rows[i]]||`` (m,) float64, exact.
 
-    Where the data are whole numbers of magnitude at most ``data_integer_max`` and so is the
-    query, the sums are done in float32, where every difference, square and partial sum is a
-    whole number under 2^24 and so exact: the same numbers as float64, at half the bytes.
+    Where the data are whole numbers in ``data_integer_range`` (smallest, largest) and so is
+    the query, and D times the widest difference squared is under 2^24 (SIFT: 128 x 255^2),
+    the sums are done in float32, where every difference, square and partial sum is a whole
+    number under 2^24 and so exact: the same numbers as float64, at half the bytes and
+    without the float64 copies (3x faster at a few thousand pairs).
     """
     if len(query_rows) == 0:
         return np.zeros(0)
-    dtype = np.float64
-    if data_integer_max is not None:
-        q_max = float(np.abs(query).max())
-        if q_max + data_integer_max <= 2048 and query.shape[1] * (q_max + data_integer_max) ** 2 < 2 ** 24 \
-                and np.array_equal(query, np.round(query)):
-            dtype = np.float32
+    dtype = np.float32 if _float32_exact(data_integer_range, query) else np.float64
     diff = data[data_rows].astype(dtype, copy=False) - query[query_rows].astype(dtype, copy=False)
     return np.sqrt(np.einsum("md,md->m", diff, diff).astype(np.float64))
+
+
+def _float32_exact(data_integer_range: tuple[float, float] | None, query: np.ndarray) -> bool:
+    """Whether squared distances of these whole-number data to this query are exact in float32:
+    whole-number query too, and D times the widest difference squared under 2^24."""
+    if data_integer_range is None or query.size == 0:
+        return False
+    span = max(float(query.max()), data_integer_range[1]) - min(float(query.min()), data_integer_range[0])
+    return query.shape[1] * span ** 2 < 2 ** 24 and bool(np.array_equal(query, np.round(query)))
 
 
 @lru_cache(maxsize=1)
@@ -87,7 +99,7 @@ def bf16_supported() -> bool:
 
 
 class BF16Screen:
-    """The bfloat16 copy of a map's float descriptors and the per-row terms of the error bound.
+    """The bfloat16 copy of a map's float descriptors and the map's terms of the error bound.
 
     Each row is stored as ``[r', hi, lo, 1, 1, 0...]`` and each query as ``[-q', 1, 1, hi_q,
     lo_q, 0...]``, where ``hi + lo`` is ``||.||^2 / 2`` split into two bfloat16 numbers (the
@@ -111,33 +123,35 @@ class BF16Screen:
         # Rows padded to a multiple of 32 values: the bfloat16 product is ~2x faster aligned.
         self.width = -(-(dim + 4) // 32) * 32
         # Padded to a multiple of GROUP rows; the padding (and the sentinel row at index n that
-        # pads a subset) scores -1e38 against every query, below every real row.
+        # pads a subset) scores 1e38 against every query, above every real row.
         self.padded = -(-(n + 1) // GROUP) * GROUP
         self.low = torch.zeros((self.padded, self.width), dtype=torch.bfloat16)
         self.low[n:, dim] = 1e38
-        row_err, row_norm, col_err, col_abs = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+        max_row_err = max_row_norm = max_col_err = max_col = 0.0
         for a in range(0, n, 65536):
             block = torch.from_numpy(data[a:a + 65536])
             low = self.low[a:min(n, a + 65536)]
             low[:, :dim] = block
             hi, lo, err = _split((block.double() ** 2).sum(dim=1) / 2.0)
             low[:, dim], low[:, dim + 1], low[:, dim + 2:dim + 4] = hi, lo, 1.0
-            row_err[a:a + 65536] = (block.double() - low[:, :dim].double()).norm(dim=1).numpy()
-            row_norm[a:a + 65536] = block.double().norm(dim=1).numpy()
-            col_err[a:a + 65536] = err
-            col_abs[a:a + 65536] = (hi.double().abs() + lo.double().abs()).numpy()
-        self.row_norm = row_norm                                     # ||r||
-        self.row_err = row_err                                       # ||r - r'||
-        self.col_err = col_err                                       # |hi + lo + ||r||^2 / 2|
-        self.max_row_norm = float(row_norm.max(initial=0.0))
-        self.max_row_err = float(row_err.max(initial=0.0))
-        self.max_col_err = float(col_err.max(initial=0.0))
-        self.max_low_norm = self.max_row_norm + self.max_row_err     # >= ||r'||
-        self.max_col = float(col_abs.max(initial=0.0))
-        self.fallbacks = 0                                            # query rows searched again in float32
-        # Whole-number descriptors (OpenCV's SIFT) are re-ranked exactly in float32.
-        self.integer_max = (float(np.abs(data).max(initial=0.0))
-                            if n and np.array_equal(data, np.round(data)) else None)
+            max_row_err = max(max_row_err, float((block.double() - low[:, :dim].double()).norm(dim=1).max()))
+            max_row_norm = max(max_row_norm, float(block.double().norm(dim=1).max()))
+            max_col_err = max(max_col_err, float(err.max()))
+            max_col = max(max_col, float((hi.double().abs() + lo.double().abs()).max()))
+        self.max_row_norm = max_row_norm                             # max ||r||
+        self.max_row_err = max_row_err                               # max ||r - r'|| (r' its bfloat16 copy)
+        self.max_col_err = max_col_err                               # max |hi + lo - ||r||^2 / 2|
+        self.max_low_norm = max_row_norm + max_row_err               # >= ||r'||
+        self.max_col = max_col
+        self.candidates = 0                                           # exact distances computed, all searches
+        # The score blocks' buffer, reused from search to search: a fresh block costs page
+        # faults (and its release an unmap) that took as long as a top-k's product itself.
+        self._scores = torch.empty(0, dtype=torch.bfloat16)
+        self._scores_lock = threading.Lock()
+        # Whole-number descriptors (OpenCV's SIFT) are re-ranked exactly in float32, and where
+        # bfloat16 holds them exactly too (|x| <= 256), from the bfloat16 copy itself.
+        self.integer_range = ((float(data.min()), float(data.max()))
+                              if n and np.array_equal(data, np.round(data)) else None)
 
     def __len__(self) -> int:
         return len(self.data)
@@ -158,75 +172,109 @@ class BF16Screen:
         if k == 0 or len(query) == 0:
             return np.zeros((len(query), 0)), np.zeros((len(query), 0), np.int64)
         q = np.ascontiguousarray(query, dtype=np.float32)
+        n = len(q)
         global_rows = np.arange(len(self), dtype=np.int64) if rows is None else np.asarray(rows, np.int64)
-        width = min(n_rows, SCREEN_FACTOR * k)
-        if width >= n_rows:  # the screen would hold every row: exact outright
-            cand = np.broadcast_to(np.arange(n_rows), (len(q), n_rows))
-            return self._exact(q, global_rows, cand, k)
+        if n_rows <= GROUP * k:  # fewer groups than neighbours: every row exactly
+            self.candidates += n * n_rows
+            return self._exact(q, global_rows, np.broadcast_to(np.arange(n_rows), (n, n_rows)), k)
         if rows is None:
             sub = self.low
         else:
             padded = np.full(-(-n_rows // GROUP) * GROUP, len(self), np.int64)
             padded[:n_rows] = global_rows
             sub = self.low.index_select(0, torch.from_numpy(padded))
-        dim = self.dim
-        qt = torch.zeros((len(q), self.width), dtype=torch.bfloat16)
-        qd = torch.from_numpy(q)
-        qt[:, :dim] = -qd
-        hi, lo, q_col_err = _split((qd.double() ** 2).sum(dim=1) / 2.0)
-        qt[:, dim:dim + 2] = 1.0
-        qt[:, dim + 2], qt[:, dim + 3] = hi, lo
-        s, idx = _screen(qt, sub, width)
-        qlow = -qt[:, :dim].double().numpy()
-        alpha = np.linalg.norm(q.astype(np.float64) - qlow, axis=1)  # ||q - q'||
+        qt, const, q_exact = self._query_rows(q)
+        # Whole numbers that bfloat16 holds exactly on both sides: the candidates' exact
+        # distances come from the bfloat16 rows just multiplied (in cache), in float32.
+        from_low = self.max_row_err == 0.0 and q_exact and _float32_exact(self.integer_range, q)
+        best = _Best(n, k)
+        group_min = np.zeros((n, 0), np.int16)  # the k smallest group minima so far
+        step = min(len(sub), max(GROUP * k, BLOCK_ELEMENTS // n) // GROUP * GROUP)
+        with self._score_buffer(n * step) as buffer:
+            for start in range(0, len(sub), step):
+                block = sub[start:start + step]
+                scores = torch.matmul(qt, block.T, out=buffer[:n * len(block)].view(n, len(block)))
+                group_min, pair_query, pos = _candidates(scores.view(torch.int16), group_min, const, best.limit(), k)
+                pos += start
+                inside = pos < n_rows                                 # not the padding
+                pair_query, pos = pair_query[inside], pos[inside]
+                self.candidates += len(pos)
+                best.merge(pair_query, pos, self._distances(q, sub if from_low else None, global_rows, pair_query, pos))
+        return best.dist, best.pos
+
+    def _query_rows(self, q: np.ndarray) -> tuple[Any, np.ndarray, bool]:
+        """The queries as screen rows ``[-q', 1, 1, hi_q, lo_q, 0...]`` (q' = q in bfloat16), (n,
+        width) bfloat16; the constant c of each query's error bound ``|s - v| <= 2u |s| + c``
+        (n,) float64; and whether bfloat16 holds every query value exactly."""
+        import torch
+
+        n, dim = q.shape
+        q64 = q.astype(np.float64)
+        half = np.einsum("nd,nd->n", q64, q64) / 2.0                 # ||q||^2 / 2
+        hi = _bf16_bits(half)
+        lo = _bf16_bits(half - _bf16_value(hi))
+        q_col_err = np.abs(half - _bf16_value(hi) - _bf16_value(lo))
+        bits = _bf16_bits(q)
+        rows = np.zeros((n, self.width), np.uint16)
+        rows[:, :dim] = bits ^ np.uint16(0x8000)                     # -q': the sign bit flipped
+        rows[:, dim:dim + 2] = _bf16_bits(np.ones(2))
+        rows[:, dim + 2], rows[:, dim + 3] = hi, lo
+        qlow = _bf16_value(bits)
+        alpha = np.linalg.norm(q64 - qlow, axis=1)                   # ||q - q'||
         gamma = np.linalg.norm(qlow, axis=1)                         # ||q'||
-        q_col = (hi.double().abs() + lo.double().abs()).numpy()
-        # float32 accumulation over D + 4 terms, and the query's own column split
-        rest = 1.01 * (dim + 4) * FP32_UNIT * (gamma * self.max_low_norm + self.max_col + q_col) + q_col_err
-        # |q.r - q'.r'| <= ||q - q'|| ||r|| + ||q'|| ||r - r'||, per screened row, and its column split
-        g = global_rows[idx]
-        err = (2 * BF16_UNIT * np.abs(s) + alpha[:, None] * self.row_norm[g] + gamma[:, None] * self.row_err[g]
-               + self.col_err[g] + rest[:, None])
-        lower, upper = s - err, s + err
-        t_up = np.partition(upper, k - 1, axis=1)[:, k - 1]          # >= the k-th smallest true value
-        # Every row left out has a screen value >= s_last (the screen orders by the bfloat16
-        # bits, which order like the values where these are not negative: s_last >= 0).
-        s_last = s.max(axis=1)
-        outside = (s_last - 2 * BF16_UNIT * np.abs(s_last) - alpha * self.max_row_norm - gamma * self.max_row_err
-                   - self.max_col_err - rest)
-        sure = (outside > t_up) & (s_last >= 0)
-        cand = np.where(lower <= t_up[:, None], idx, -1)  # -1: cannot be among the k nearest
-        dist, out = self._exact(q, global_rows, cand, k)
-        if not sure.all():
-            unsure = np.nonzero(~sure)[0]
-            self.fallbacks += len(unsure)
-            dist[unsure], out[unsure] = self._float32(q[unsure], global_rows, k)
-        return dist, out
+        q_col = np.abs(_bf16_value(hi)) + np.abs(_bf16_value(lo))
+        # the bfloat16 result's rounding is the 2u |s|; then |q.r - q'.r'| <= ||q - q'|| ||r||
+        # + ||q'|| ||r - r'||, the columns' split and the float32 accumulation over D + 4 terms.
+        const = (alpha * self.max_row_norm + gamma * self.max_row_err + self.max_col_err + q_col_err
+                 + 1.01 * (dim + 4) * FP32_UNIT * (gamma * self.max_low_norm + self.max_col + q_col))
+        return torch.from_numpy(rows.view(np.int16)).view(torch.bfloat16), const, bool(np.all(alpha == 0.0))
+
+    @contextmanager
+    def _score_buffer(self, size: int) -> Iterator[Any]:
+        """A bfloat16 buffer of at least ``size`` values for the score blocks: this screen's own,
+        kept from search to search (a fresh block costs page faults, and its release an unmap,
+        that took as long as a top-k's product itself), or a fresh one while another thread's
+        search holds it."""
+        import torch
+
+        own = self._scores_lock.acquire(blocking=False)
+        buffer = self._scores if own else torch.empty(0, dtype=torch.bfloat16)
+        if buffer.numel() < size:
+            buffer = torch.empty(size, dtype=torch.bfloat16)
+        try:
+            yield buffer
+        finally:
+            if own:
+                self._scores = buffer
+                self._scores_lock.release()
+
+    def _distances(self, q: np.ndarray, sub: Any | None, global_rows: np.ndarray, pair_query: np.ndarray,
+                   pos: np.ndarray) -> np.ndarray:
+        """Exact distances (M,) float64 of candidate pairs (query row, position into
+        ``global_rows``): from the searched bfloat16 rows ``sub`` where they hold the values
+        exactly, else from the map. In chunks: a degenerate screen (a blank floor, every row
+        tied) costs time, not memory."""
+        import torch
+
+        dist = np.zeros(len(pos))
+        for c in range(0, len(pos), EXACT_CHUNK):
+            pq, pp = pair_query[c:c + EXACT_CHUNK], pos[c:c + EXACT_CHUNK]
+            if sub is not None:
+                diff = sub.index_select(0, torch.from_numpy(pp))[:, :self.dim].float().numpy() - q[pq]
+                dist[c:c + EXACT_CHUNK] = np.sqrt(np.einsum("md,md->m", diff, diff).astype(np.float64))
+            else:
+                dist[c:c + EXACT_CHUNK] = pair_distances(q, pq, self.data, global_rows[pp], self.integer_range)
+        return dist
 
     def _exact(self, q: np.ndarray, global_rows: np.ndarray, cand: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Exact distances of candidate positions (into ``global_rows``; -1: none), best k."""
         dist, pos = exact_l2_neighbours(q, self.data, np.ascontiguousarray(cand, dtype=np.int64), global_rows,
-                                        self.integer_max)
+                                        self.integer_range)
         return dist[:, :k].copy(), pos[:, :k].copy()
 
-    def _float32(self, q: np.ndarray, global_rows: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The float32 product over every row, a margin of 8 more, re-ranked exactly."""
-        import torch
 
-        data = torch.from_numpy(self.data[global_rows])
-        norms = (data * data).sum(dim=1)
-        m = min(len(global_rows), k + 8)
-        qt = torch.from_numpy(q)
-        parts = []
-        step = max(1, BLOCK_ELEMENTS // max(1, len(global_rows)))
-        for a in range(0, len(q), step):
-            d2 = torch.addmm(norms[None, :], qt[a:a + step], data.T, beta=1.0, alpha=-2.0)
-            parts.append(torch.topk(d2, m, dim=1, largest=False, sorted=False)[1])
-        return self._exact(q, global_rows, torch.cat(parts).numpy().astype(np.int64), k)
-
-
-def _split(values: "Any") -> tuple["Any", "Any", np.ndarray]:
-    """float64 values (n,) as two bfloat16 parts ``hi + lo``, and what they miss (n,) float64."""
+def _split(values: Any) -> tuple[Any, Any, np.ndarray]:
+    """float64 values (n,) (torch) as two bfloat16 parts ``hi + lo``, and what they miss (n,)."""
     import torch
 
     hi = values.to(torch.bfloat16)
@@ -234,48 +282,109 @@ def _split(values: "Any") -> tuple["Any", "Any", np.ndarray]:
     return hi, lo, (values - hi.double() - lo.double()).abs().numpy()
 
 
-def _screen(qt: Any, sub: Any, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``width`` smallest bfloat16 values of each query row over ``sub``'s rows (a multiple
-    of ``GROUP``), by blocks of rows merged into a running best; values (n, width) float64,
-    indices (n, width) int64.
+def _bf16_bits(values: np.ndarray) -> np.ndarray:
+    """Finite values -> the uint16 bit patterns of their nearest bfloat16 (ties to even, as
+    torch rounds); float64 goes through float32 first, so callers measure the error of what
+    they get rather than assume one rounding."""
+    bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
+    return ((bits + np.uint32(0x7FFF) + ((bits >> 16) & np.uint32(1))) >> 16).astype(np.uint16)
 
-    Values are compared as their bit patterns read as int16: for bfloat16 numbers that are not
-    negative that is the order of the values, and integer comparisons are several times faster.
+
+def _bf16_value(bits: np.ndarray) -> np.ndarray:
+    """uint16 (or int16) bit patterns of bfloat16 numbers -> their values, float64."""
+    return (np.asarray(bits).astype(np.uint16).astype(np.uint32) << 16).view(np.float32).astype(np.float64)
+
+
+def _candidates(keys: Any, group_min: np.ndarray, const: np.ndarray, limit: np.ndarray,
+                k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One block's candidates.
+
+    Args:
+        keys: (n, m) int16 torch view of the block's bfloat16 scores, m a multiple of ``GROUP``.
+        group_min: (n, k) the k smallest group minima of the blocks before ((n, 0) at first).
+        const: (n,) the bound's constant c. limit: (n,) ``v`` of the exact k-th nearest so far
+            (inf while none). k: neighbours asked for.
+    Returns:
+        the k smallest group minima so far (n, k), and the candidate pairs: query row
+        (ascending) and column, (M,) each: every row whose lower bound ``s (1 - 2u) - c``
+        reaches the k-th smallest upper bound.
+
+    At least k rows score <= tau, the largest of the k smallest group minima (each is a row's
+    score), so the k-th smallest true value is <= ``upper(tau) = tau (1 + 2u) + c``. Column c is
+    in group c mod (m / GROUP): the group minima are one vectorised pass over a strided view,
+    and only the groups whose minimum is under the threshold are looked into.
     """
-    import torch
-
-    n = len(qt)
-    step = max(GROUP * 4 * width, BLOCK_ELEMENTS // max(1, n)) // GROUP * GROUP
-    best_v = best_i = None
-    for a in range(0, len(sub), step):
-        v, i = _block_best((qt @ sub[a:a + step].T).view(torch.int16), width)
-        if best_v is None:
-            best_v, best_i = v, i + a
-            continue
-        allv, alli = torch.cat([best_v, v], 1), torch.cat([best_i, i + a], 1)
-        best_v, pos = torch.topk(allv, width, dim=1, largest=False, sorted=False)
-        best_i = torch.gather(alli, 1, pos)
-    return best_v.view(torch.bfloat16).double().numpy(), best_i.numpy().astype(np.int64)
-
-
-def _block_best(keys: Any, width: int) -> tuple[Any, Any]:
-    """The ``width`` smallest of each row of a (n, m) int16 block, m a multiple of ``GROUP``.
-
-    A full top-k costs ~2 ns a value. Instead: the minimum of each of ``GROUP`` interleaved
-    column groups (column c is in group c mod m / GROUP: one vectorised pass), the ``width``
-    best groups, and a top-k among their members only. Exact: each of a row's ``width``
-    smallest values lies in a group whose minimum is at most it, and no more than ``width``
-    groups can hold one, so the ``width`` best groups hold them all.
-    """
-    import torch
-
     n, m = keys.shape
     groups = m // GROUP
-    if groups <= 2 * width:
-        return torch.topk(keys, min(width, m), dim=1, largest=False, sorted=False)
-    grouped = keys.view(n, GROUP, groups)
-    _, top_groups = torch.topk(grouped.amin(dim=1), width, dim=1, largest=False, sorted=False)  # (n, width)
-    members = torch.gather(grouped, 2, top_groups[:, None, :].expand(n, GROUP, width))         # (n, GROUP, width)
-    v, pos = torch.topk(members.reshape(n, GROUP * width), width, dim=1, largest=False, sorted=False)
-    idx = (pos // width) * groups + top_groups.gather(1, pos % width)
-    return v, idx
+    block_min = keys.view(n, GROUP, groups).amin(dim=1).numpy()     # (n, groups)
+    grouped = keys.numpy().reshape(n, GROUP, groups)
+    group_min = np.partition(np.concatenate([group_min, block_min], 1), k - 1, axis=1)[:, :k]
+    tau = np.maximum(_bf16_value(group_min.max(axis=1)), 0.0)
+    upper = np.minimum(tau * (1 + 2 * BF16_UNIT) + const, limit)
+    threshold = _key_above((upper + const) / (1 - 2 * BF16_UNIT))    # (n,) int16
+    qi, g = np.divmod(np.flatnonzero(block_min <= threshold[:, None]), groups)
+    p, member = np.divmod(np.flatnonzero(grouped[qi, :, g] <= threshold[qi][:, None]), GROUP)
+    return group_min, qi[p], member * groups + g[p]
+
+
+class _Best:
+    """The k nearest found so far of each of n queries, merged block after block."""
+
+    def __init__(self, n: int, k: int) -> None:
+        self.k = k
+        self.dist = np.full((n, k), np.inf)
+        self.pos = np.full((n, k), -1, np.int64)
+
+    def limit(self) -> np.ndarray:
+        """(n,) float64: ``v = ||q - r||^2 / 2`` of the k-th nearest so far, a hair above (inf
+        while fewer than k): a row whose lower bound is over it cannot enter."""
+        d = self.dist[:, -1]
+        return d * d / 2 * (1 + 1e-9)
+
+    def merge(self, pair_query: np.ndarray, pos: np.ndarray, dist: np.ndarray) -> None:
+        """Add candidate pairs (query row, ascending; position; exact distance), (M,) each:
+        then each query's k best by (distance, position)."""
+        if len(pair_query) == 0:
+            return
+        n, k = self.dist.shape
+        none = np.iinfo(np.int64).max
+        counts = np.bincount(pair_query, minlength=n)
+        width = k + int(counts.max())
+        if n * width > 4 * (n * k + len(pair_query)) + 65536:
+            # A few queries with very many candidates (near-ties): one flat sort, not a wide table.
+            held = np.nonzero(self.pos >= 0)
+            all_q = np.concatenate([held[0], pair_query])
+            all_d = np.concatenate([self.dist[held], dist])
+            all_p = np.concatenate([self.pos[held], pos])
+            order = np.lexsort((all_p, all_d, all_q))
+            all_q, all_d, all_p = all_q[order], all_d[order], all_p[order]
+            rank = np.arange(len(all_q)) - np.searchsorted(all_q, all_q, side="left")
+            keep = rank < k
+            self.dist[all_q[keep], rank[keep]] = all_d[keep]
+            self.pos[all_q[keep], rank[keep]] = all_p[keep]
+            return
+        # Each query's row: its k held, then its new candidates; sorted along the row.
+        col = k + np.arange(len(pair_query)) - (np.cumsum(counts) - counts)[pair_query]
+        table_d = np.full((n, width), np.inf)
+        table_p = np.full((n, width), none)
+        table_d[:, :k] = self.dist
+        table_p[:, :k] = np.where(self.pos >= 0, self.pos, none)
+        table_d[pair_query, col] = dist
+        table_p[pair_query, col] = pos
+        order = np.lexsort((table_p, table_d), axis=1)[:, :k]
+        self.dist = np.take_along_axis(table_d, order, axis=1)
+        self.pos = np.where(np.isfinite(self.dist), np.take_along_axis(table_p, order, axis=1), -1)
+
+
+def _key_above(values: np.ndarray) -> np.ndarray:
+    """(n,) float64 not negative -> int16 bit patterns of the smallest bfloat16 >= each value
+    (+inf past the largest). For bfloat16 numbers that are not negative, the order of their
+    bit patterns read as int16 is the order of the values, and all negative numbers come
+    below: comparing the patterns (several times faster than comparing values) keeps them."""
+    values = np.asarray(values, np.float64)
+    with np.errstate(over="ignore"):
+        single = values.astype(np.float32)
+    single = np.where(single < values, np.nextafter(single, np.float32(np.inf)), single)  # >= value
+    bits = single.view(np.uint32)
+    # bfloat16 is float32's upper half: truncation rounds down, so up by one where it cut bits.
+    return ((bits >> 16) + ((bits & 0xFFFF) != 0)).astype(np.int16)

@@ -23,13 +23,10 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from groundret.errors import InputError
 from groundret.models.netvlad import NetVladHead
-
-if TYPE_CHECKING:  # pragma: no cover
-    import torch
 
 DENSE_MODELS = ("cnn",)
 STRIDE = 4  # image pixels per descriptor-grid step

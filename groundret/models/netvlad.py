@@ -38,16 +38,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.errors import InputError
 from groundret.models.local_features import FeatureConf, FeatureSet, texture_features
-
-if TYPE_CHECKING:  # pragma: no cover
-    import torch
 
 # model name -> the local feature it aggregates (checked when a checkpoint is loaded)
 LOCAL_MODELS: dict[str, str] = {"sift_netvlad": "sift"}

@@ -62,9 +62,31 @@ def test_screen_equals_literal_loop(kind: str) -> None:
     np.testing.assert_allclose(dist, ref_d, rtol=1e-12, atol=1e-12)
 
 
-def test_near_ties_fall_back_and_stay_exact() -> None:
-    """Many rows at almost the same distance: the bound cannot prove the screen, the float32
-    fallback runs, and the answer is still the literal one."""
+@pytest.mark.parametrize("kind", ["sift", "float"])
+def test_many_blocks_equal_literal_loop(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Score blocks of 256 rows: each block's threshold comes from the group minima and the
+    exact k-th distance of the blocks before it; the answer is still the literal one."""
+    import groundret.localization.descriptor_search as search
+
+    monkeypatch.setattr(search, "BLOCK_ELEMENTS", 40 * 256)
+    rng = np.random.default_rng(6)
+    if kind == "sift":
+        data = sift_like(rng, 1500)
+        query = np.round(data[rng.integers(0, 1500, 40)] + rng.normal(0, 3, (40, 128))).astype(np.float32)
+    else:
+        data = rng.standard_normal((1500, 48)).astype(np.float32)
+        query = (data[rng.integers(0, 1500, 40)] + 0.1 * rng.standard_normal((40, 48))).astype(np.float32)
+    screen = BF16Screen(data)
+    dist, idx = screen.knn(query, 8)
+    ref_d, ref_i = literal_knn(query, data, 8)
+    np.testing.assert_array_equal(idx, ref_i)
+    np.testing.assert_allclose(dist, ref_d, rtol=1e-12, atol=1e-12)
+    assert screen.candidates < 40 * 1500 / 10  # the thresholds prune: few rows are re-ranked
+
+
+def test_near_ties_widen_the_candidates_and_stay_exact() -> None:
+    """Many rows at almost the same distance: the bound cannot tell them apart, so they are all
+    candidates, and the answer is still the literal one."""
     rng = np.random.default_rng(2)
     base = sift_like(rng, 1)[0]
     data = np.repeat(base[None], 400, axis=0) + rng.integers(-2, 3, (400, 128))  # all ~20 from base
@@ -73,7 +95,23 @@ def test_near_ties_fall_back_and_stay_exact() -> None:
     screen = BF16Screen(data)
     dist, idx = screen.knn(query, 8)
     assert_exact_knn(query, data, dist, idx, 8)
-    assert screen.fallbacks >= 1
+    assert screen.candidates > 3 * 8  # far more than the 8 asked for: the near-tied rows
+
+
+def test_identical_rows_tie_by_index() -> None:
+    """A map of one row repeated (a blank floor): every row ties, all are candidates, and the
+    first k indices win, in the subset's numbering too."""
+    rng = np.random.default_rng(5)
+    row = sift_like(rng, 1)
+    data = np.concatenate([sift_like(rng, 300), np.repeat(row, 2000, axis=0)])
+    screen = BF16Screen(data)
+    dist, idx = screen.knn(row, 8)
+    np.testing.assert_array_equal(idx[0], 300 + np.arange(8))
+    np.testing.assert_array_equal(dist[0], 0.0)
+    assert screen.candidates >= 2000
+    rows = np.arange(len(data))[::-1].copy()
+    dist, idx = screen.knn(row, 8, rows)
+    np.testing.assert_array_equal(idx[0], np.arange(8))
 
 
 def test_empty_input_gives_empty_output() -> None:
@@ -88,8 +126,11 @@ def test_float32_rerank_of_whole_numbers_equals_float64() -> None:
     rng = np.random.default_rng(4)
     data = sift_like(rng, 300)
     query = sift_like(rng, 20)
+    # the widest differences SIFT allows (0 against 255 in every dimension: 128 x 255^2 < 2^24)
+    data[0], query[0] = 255.0, 0.0
     idx = rng.integers(-1, 300, (20, 12))
+    idx[0, 0] = 0
     d64, i64 = exact_l2_neighbours(query, data, idx)
-    d32, i32 = exact_l2_neighbours(query, data, idx, data_integer_max=float(np.abs(data).max()))
+    d32, i32 = exact_l2_neighbours(query, data, idx, data_integer_range=(float(data.min()), float(data.max())))
     np.testing.assert_array_equal(i64, i32)
     np.testing.assert_array_equal(d64, d32)
