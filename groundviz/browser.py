@@ -9,6 +9,7 @@ import argparse
 import shutil
 import time
 from pathlib import Path
+from typing import Callable
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
@@ -105,25 +106,35 @@ def screenshots(viewer, out: Path, texture_map: str, texture_failure: str, settl
     return made
 
 
-def main(argv=None) -> int:
+def screenshot_main(argv: list[str] | None, prog: str, description: str, options: dict[str, str], port: int,
+                    take: Callable[..., list[Path]]) -> int:
+    """The screenshot scripts' command line: ``DATA --retrievals A.tsv[,B.tsv] [--localization
+    DIR[,DIR]]``, the script's own string ``options`` (name -> default; passed to ``take``
+    after the viewer and the output folder, in this order) and ``--out``. The viewer is served
+    on 127.0.0.1:``port`` for the shots and stopped after; each PNG's path is printed."""
     from groundviz.app import serve
     from groundviz.data import split_paths
 
-    parser = argparse.ArgumentParser(prog="python -m groundviz.browser", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument("data", type=Path)
     parser.add_argument("--retrievals", action="append", required=True)
     parser.add_argument("--localization", action="append", default=[])
-    parser.add_argument("--map-texture", default="concrete")
-    parser.add_argument("--failure-texture", default="wood")
+    for name, default in options.items():
+        parser.add_argument("--" + name.replace("_", "-"), default=default)
     parser.add_argument("--out", type=Path, default=Path("assets"))
     args = parser.parse_args(argv)
-    viewer = serve(args.data, split_paths(args.retrievals), split_paths(args.localization), "127.0.0.1", 8090)
+    viewer = serve(args.data, split_paths(args.retrievals), split_paths(args.localization), "127.0.0.1", port)
     try:
-        for path in screenshots(viewer, args.out, args.map_texture, args.failure_texture):
+        for path in take(viewer, args.out, *(getattr(args, name) for name in options)):
             print(path)
     finally:
         viewer.stop()
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return screenshot_main(argv, "python -m groundviz.browser", __doc__.splitlines()[0],
+                           {"map_texture": "concrete", "failure_texture": "wood"}, 8090, screenshots)
 
 
 if __name__ == "__main__":

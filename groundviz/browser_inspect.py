@@ -5,11 +5,10 @@ writes viewer_compare.png, viewer_matches.png and viewer_replay.png.
 """
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
-from groundviz.browser import launch, open_viewer, save_small_png, wait_for_text
+from groundviz.browser import launch, open_viewer, save_small_png, screenshot_main, wait_for_text
 
 
 def screenshots(viewer, out: Path, texture: str, sequence: str | None = None, settle_s: float = 3.0) -> list[Path]:
@@ -49,25 +48,9 @@ def screenshots(viewer, out: Path, texture: str, sequence: str | None = None, se
     return made
 
 
-def main(argv=None) -> int:
-    from groundviz.app import serve
-    from groundviz.data import split_paths
-
-    parser = argparse.ArgumentParser(prog="python -m groundviz.browser_inspect", description=__doc__.splitlines()[0])
-    parser.add_argument("data", type=Path)
-    parser.add_argument("--retrievals", action="append", required=True)
-    parser.add_argument("--localization", action="append", default=[])
-    parser.add_argument("--texture", default="wood")
-    parser.add_argument("--sequence", default="test_night")
-    parser.add_argument("--out", type=Path, default=Path("assets"))
-    args = parser.parse_args(argv)
-    viewer = serve(args.data, split_paths(args.retrievals), split_paths(args.localization), "127.0.0.1", 8091)
-    try:
-        for path in screenshots(viewer, args.out, args.texture, args.sequence):
-            print(path)
-    finally:
-        viewer.stop()
-    return 0
+def main(argv: list[str] | None = None) -> int:
+    return screenshot_main(argv, "python -m groundviz.browser_inspect", __doc__.splitlines()[0],
+                           {"texture": "wood", "sequence": "test_night"}, 8091, screenshots)
 
 
 if __name__ == "__main__":

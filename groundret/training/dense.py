@@ -218,26 +218,19 @@ def main(conf: DenseConf, data: Path, out: Path, textures: list[str] | None = No
     Every finished texture is kept in ``OUT.partial``; ``resume`` starts again after the last
     finished texture (an interrupted texture is trained again from its start).
     """
-    import torch
-
     from groundret.io import atomic_write_json
     from groundret.models.checkpoint import CHECKPOINT_FORMAT, write_state
-    from groundret.training.netvlad_state import RunState, drop_partial, partial_path, read_partial, write_partial
+    from groundret.training.netvlad_state import (RunState, drop_partial, partial_path, read_partial, training_data,
+                                                  write_partial)
     from groundret.training.report import write_texture_curves
 
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
     conf = conf.check()
-    if threads:
-        torch.set_num_threads(int(threads))
-    dataset = load_dataset(data, textures)
-    if not dataset.textures:
-        raise InputError(data, "no texture folder to train on")
-    names = list(dataset.textures)
+    dataset, names, data_identity = training_data(data, textures, threads)
     size = tuple(size) if size else input_size(next(iter(dataset.textures.values())).image_size)
-    identity = json.loads(json.dumps({"dense": asdict(conf), "textures": names, "input_size": list(size),
-                                      "data": {n: t.fingerprint() for n, t in dataset.textures.items()}}))
+    identity = json.loads(json.dumps({"dense": asdict(conf), "input_size": list(size), **data_identity}))
     partial = partial_path(out)
     state = RunState(identity)
     if resume and partial.exists():

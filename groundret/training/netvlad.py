@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from groundret.data.dataset import Texture, load_dataset
+from groundret.data.dataset import Texture
 from groundret.errors import InputError
 from groundret.evaluation.metrics import recall_at_k
 from groundret.interrupts import deferred
@@ -308,24 +308,16 @@ def main(conf: NetVladConf, data: Path, out: Path, textures: list[str] | None = 
     """
     import sys
 
-    import torch
-
     from groundret.io import atomic_write_json
     from groundret.training.netvlad_state import (RunState, drop_partial, head_from_state, partial_path, read_partial,
-                                                  write_partial)
+                                                  training_data, write_partial)
 
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
     conf = conf.check()
-    if threads:
-        torch.set_num_threads(int(threads))
-    dataset = load_dataset(data, textures)
-    if not dataset.textures:
-        raise InputError(data, "no texture folder to train on")
-    names = list(dataset.textures)
-    identity = json.loads(json.dumps({"netvlad": asdict(conf), "textures": names,  # as stored: tuples become lists
-                                      "data": {n: t.fingerprint() for n, t in dataset.textures.items()}}))
+    dataset, names, data_identity = training_data(data, textures, threads)
+    identity = json.loads(json.dumps({"netvlad": asdict(conf), **data_identity}))  # as stored: tuples become lists
     partial = partial_path(out)
     state = RunState(identity)
     if resume and partial.exists():

@@ -23,6 +23,23 @@ from groundret.models.checkpoint import write_state
 PARTIAL_FORMAT = "groundret-netvlad-partial-1"
 
 
+def training_data(data: Path, textures: list[str] | None, threads: int | None) -> tuple[Any, list[str], dict]:
+    """A training run's data, shared by the families that keep ``OUT.partial``: torch's thread
+    count set, the dataset (``InputError`` where it has no texture folder), its texture names
+    and their part of the run's identity (names and dataset fingerprints)."""
+    import torch
+
+    from groundret.data.dataset import load_dataset
+
+    if threads:
+        torch.set_num_threads(int(threads))
+    dataset = load_dataset(data, textures)
+    if not dataset.textures:
+        raise InputError(data, "no texture folder to train on")
+    names = list(dataset.textures)
+    return dataset, names, {"textures": names, "data": {n: t.fingerprint() for n, t in dataset.textures.items()}}
+
+
 def partial_path(out: Path) -> Path:
     """Where the run writing ``out`` keeps its unfinished state."""
     out = Path(out)

@@ -41,11 +41,7 @@ def write_curve(history: dict, png: Path, title: str = "") -> Path:
     labels = ax.get_legend_handles_labels()[1] + ax2.get_legend_handles_labels()[1]
     ax.legend(lines, labels, loc="center right", fontsize=8)
     ax.set_title(title or "DML training", fontsize=10)
-    fig.tight_layout()
-    with atomic_path(png) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return png
+    return _save_figure(fig, png)
 
 
 
@@ -100,6 +96,13 @@ def write_texture_curves(histories: dict, png: Path, title: str = "") -> Path:
     ax2.set_ylim(0, 1)
     ax2.legend(fontsize=7, ncol=3)
     ax.set_title(title or "cnn training", fontsize=10)
+    return _save_figure(fig, png)
+
+
+def _save_figure(fig, png: Path) -> Path:
+    """Lay out, write atomically as PNG and close a matplotlib figure."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     with atomic_path(png) as tmp:
         fig.savefig(tmp, format="png")
