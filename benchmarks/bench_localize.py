@@ -87,7 +87,7 @@ def paper_scale_rows(n_queries: int = PAPER_SCALE_QUERIES) -> list[Row]:
     return rows
 
 
-def search_rows(data, tex, n_queries: int = 40, repeats: int = 5) -> list[Row]:
+def search_rows(tex, n_queries: int = 40, repeats: int = 5) -> list[Row]:
     """The coarse try's top-11 search alone (the stage's first try, default "bf", oracle top 11):
     its bfloat16 product, and the whole exact search (``BF16Screen.knn``) repeated back to back
     (warm) and each right after the query's SIFT extraction, as the stage runs it. Medians and
@@ -193,7 +193,7 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
                     rows.append(Row(SECTION, f"matching, all references / top-{k}, both on matcher {matcher}"
                                     + (f", {variant}" if variant else ""),
                                     matching["all"] / matching[f"top-{k}"], "x", "medians; target >= 10x at k = 11"))
-    rows.extend(search_rows(data, tex))
+    rows.extend(search_rows(tex))
     if full:
         rows.extend(paper_scale_rows())
     return rows

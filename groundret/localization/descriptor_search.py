@@ -132,20 +132,19 @@ class BF16Screen:
             block = torch.from_numpy(data[a:a + 65536])
             low = self.low[a:min(n, a + 65536)]
             low[:, :dim] = block
-            hi, lo, err = _split((block.double() ** 2).sum(dim=1) / 2.0)
-            low[:, dim], low[:, dim + 1], low[:, dim + 2:dim + 4] = hi, lo, 1.0
+            hi, lo, err, size = _half_norm_columns(data[a:a + 65536])
+            low[:, dim], low[:, dim + 1], low[:, dim + 2:dim + 4] = _as_bf16(hi), _as_bf16(lo), 1.0
             max_row_err = max(max_row_err, float((block.double() - low[:, :dim].double()).norm(dim=1).max()))
             max_row_norm = max(max_row_norm, float(block.double().norm(dim=1).max()))
             max_col_err = max(max_col_err, float(err.max()))
-            max_col = max(max_col, float((hi.double().abs() + lo.double().abs()).max()))
+            max_col = max(max_col, float(size.max()))
         self.max_row_norm = max_row_norm                             # max ||r||
         self.max_row_err = max_row_err                               # max ||r - r'|| (r' its bfloat16 copy)
         self.max_col_err = max_col_err                               # max |hi + lo - ||r||^2 / 2|
         self.max_low_norm = max_row_norm + max_row_err               # >= ||r'||
         self.max_col = max_col
         self.candidates = 0                                           # exact distances computed, all searches
-        # The score blocks' buffer, reused from search to search: a fresh block costs page
-        # faults (and its release an unmap) that took as long as a top-k's product itself.
+        # The score blocks' buffer, reused from search to search (``_score_buffer``).
         self._scores = torch.empty(0, dtype=torch.bfloat16)
         self._scores_lock = threading.Lock()
         # Whole-number descriptors (OpenCV's SIFT) are re-ranked exactly in float32, and where
@@ -173,7 +172,7 @@ class BF16Screen:
             return np.zeros((len(query), 0)), np.zeros((len(query), 0), np.int64)
         q = np.ascontiguousarray(query, dtype=np.float32)
         n = len(q)
-        global_rows = np.arange(len(self), dtype=np.int64) if rows is None else np.asarray(rows, np.int64)
+        global_rows = None if rows is None else np.asarray(rows, np.int64)  # None: the map's own rows
         if n_rows <= GROUP * k:  # fewer groups than neighbours: every row exactly
             self.candidates += n * n_rows
             return self._exact(q, global_rows, np.broadcast_to(np.arange(n_rows), (n, n_rows)), k)
@@ -206,14 +205,9 @@ class BF16Screen:
         """The queries as screen rows ``[-q', 1, 1, hi_q, lo_q, 0...]`` (q' = q in bfloat16), (n,
         width) bfloat16; the constant c of each query's error bound ``|s - v| <= 2u |s| + c``
         (n,) float64; and whether bfloat16 holds every query value exactly."""
-        import torch
-
         n, dim = q.shape
         q64 = q.astype(np.float64)
-        half = np.einsum("nd,nd->n", q64, q64) / 2.0                 # ||q||^2 / 2
-        hi = _bf16_bits(half)
-        lo = _bf16_bits(half - _bf16_value(hi))
-        q_col_err = np.abs(half - _bf16_value(hi) - _bf16_value(lo))
+        hi, lo, q_col_err, q_col = _half_norm_columns(q64)
         bits = _bf16_bits(q)
         rows = np.zeros((n, self.width), np.uint16)
         rows[:, :dim] = bits ^ np.uint16(0x8000)                     # -q': the sign bit flipped
@@ -222,19 +216,17 @@ class BF16Screen:
         qlow = _bf16_value(bits)
         alpha = np.linalg.norm(q64 - qlow, axis=1)                   # ||q - q'||
         gamma = np.linalg.norm(qlow, axis=1)                         # ||q'||
-        q_col = np.abs(_bf16_value(hi)) + np.abs(_bf16_value(lo))
         # the bfloat16 result's rounding is the 2u |s|; then |q.r - q'.r'| <= ||q - q'|| ||r||
         # + ||q'|| ||r - r'||, the columns' split and the float32 accumulation over D + 4 terms.
         const = (alpha * self.max_row_norm + gamma * self.max_row_err + self.max_col_err + q_col_err
                  + 1.01 * (dim + 4) * FP32_UNIT * (gamma * self.max_low_norm + self.max_col + q_col))
-        return torch.from_numpy(rows.view(np.int16)).view(torch.bfloat16), const, bool(np.all(alpha == 0.0))
+        return _as_bf16(rows), const, bool(np.all(alpha == 0.0))
 
     @contextmanager
     def _score_buffer(self, size: int) -> Iterator[Any]:
         """A bfloat16 buffer of at least ``size`` values for the score blocks: this screen's own,
-        kept from search to search (a fresh block costs page faults, and its release an unmap,
-        that took as long as a top-k's product itself), or a fresh one while another thread's
-        search holds it."""
+        kept from search to search (a fresh block costs page faults on every search, and its
+        release an unmap), or a fresh one while another thread's search holds it."""
         import torch
 
         own = self._scores_lock.acquire(blocking=False)
@@ -248,11 +240,11 @@ class BF16Screen:
                 self._scores = buffer
                 self._scores_lock.release()
 
-    def _distances(self, q: np.ndarray, sub: Any | None, global_rows: np.ndarray, pair_query: np.ndarray,
+    def _distances(self, q: np.ndarray, sub: Any | None, global_rows: np.ndarray | None, pair_query: np.ndarray,
                    pos: np.ndarray) -> np.ndarray:
         """Exact distances (M,) float64 of candidate pairs (query row, position into
-        ``global_rows``): from the searched bfloat16 rows ``sub`` where they hold the values
-        exactly, else from the map. In chunks: a degenerate screen (a blank floor, every row
+        ``global_rows``, None: map rows): from the searched bfloat16 rows ``sub`` where they hold
+        the values exactly, else from the map. In chunks: a degenerate screen (a blank floor, every row
         tied) costs time, not memory."""
         import torch
 
@@ -263,23 +255,36 @@ class BF16Screen:
                 diff = sub.index_select(0, torch.from_numpy(pp))[:, :self.dim].float().numpy() - q[pq]
                 dist[c:c + EXACT_CHUNK] = np.sqrt(np.einsum("md,md->m", diff, diff).astype(np.float64))
             else:
-                dist[c:c + EXACT_CHUNK] = pair_distances(q, pq, self.data, global_rows[pp], self.integer_range)
+                data_rows = pp if global_rows is None else global_rows[pp]
+                dist[c:c + EXACT_CHUNK] = pair_distances(q, pq, self.data, data_rows, self.integer_range)
         return dist
 
-    def _exact(self, q: np.ndarray, global_rows: np.ndarray, cand: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Exact distances of candidate positions (into ``global_rows``; -1: none), best k."""
+    def _exact(self, q: np.ndarray, global_rows: np.ndarray | None, cand: np.ndarray,
+               k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Exact distances of candidate positions (into ``global_rows``, None: map rows; -1: none), best k."""
         dist, pos = exact_l2_neighbours(q, self.data, np.ascontiguousarray(cand, dtype=np.int64), global_rows,
                                         self.integer_range)
         return dist[:, :k].copy(), pos[:, :k].copy()
 
 
-def _split(values: Any) -> tuple[Any, Any, np.ndarray]:
-    """float64 values (n,) (torch) as two bfloat16 parts ``hi + lo``, and what they miss (n,)."""
+def _half_norm_columns(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``||x||^2 / 2`` of each row of (n, D) ``x`` as two bfloat16 numbers ``hi + lo`` (the second
+    holds what the first rounds away): their bit patterns (n,) uint16 each; what they miss,
+    ``|hi + lo - ||x||^2 / 2|`` (n,) float64; and ``|hi| + |lo|`` (n,) float64."""
+    x64 = np.asarray(x, np.float64)
+    half = np.einsum("nd,nd->n", x64, x64) / 2.0
+    hi = _bf16_bits(half)
+    hi_value = _bf16_value(hi)
+    lo = _bf16_bits(half - hi_value)
+    lo_value = _bf16_value(lo)
+    return hi, lo, np.abs(half - hi_value - lo_value), np.abs(hi_value) + np.abs(lo_value)
+
+
+def _as_bf16(bits: np.ndarray) -> Any:
+    """uint16 bit patterns -> the torch bfloat16 tensor they spell (no copy)."""
     import torch
 
-    hi = values.to(torch.bfloat16)
-    lo = (values - hi.double()).to(torch.bfloat16)
-    return hi, lo, (values - hi.double() - lo.double()).abs().numpy()
+    return torch.from_numpy(np.ascontiguousarray(bits).view(np.int16)).view(torch.bfloat16)
 
 
 def _bf16_bits(values: np.ndarray) -> np.ndarray:
@@ -293,6 +298,20 @@ def _bf16_bits(values: np.ndarray) -> np.ndarray:
 def _bf16_value(bits: np.ndarray) -> np.ndarray:
     """uint16 (or int16) bit patterns of bfloat16 numbers -> their values, float64."""
     return (np.asarray(bits).astype(np.uint16).astype(np.uint32) << 16).view(np.float32).astype(np.float64)
+
+
+def _key_above(values: np.ndarray) -> np.ndarray:
+    """(n,) float64 not negative -> int16 bit patterns of the smallest bfloat16 >= each value
+    (+inf past the largest). For bfloat16 numbers that are not negative, the order of their
+    bit patterns read as int16 is the order of the values, and all negative numbers come
+    below: comparing the patterns (several times faster than comparing values) keeps them."""
+    values = np.asarray(values, np.float64)
+    with np.errstate(over="ignore"):
+        single = values.astype(np.float32)
+    single = np.where(single < values, np.nextafter(single, np.float32(np.inf)), single)  # >= value
+    bits = single.view(np.uint32)
+    # bfloat16 is float32's upper half: truncation rounds down, so up by one where it cut bits.
+    return ((bits >> 16) + ((bits & 0xFFFF) != 0)).astype(np.int16)
 
 
 def _candidates(keys: Any, group_min: np.ndarray, const: np.ndarray, limit: np.ndarray,
@@ -331,7 +350,6 @@ class _Best:
     """The k nearest found so far of each of n queries, merged block after block."""
 
     def __init__(self, n: int, k: int) -> None:
-        self.k = k
         self.dist = np.full((n, k), np.inf)
         self.pos = np.full((n, k), -1, np.int64)
 
@@ -374,17 +392,3 @@ class _Best:
         order = np.lexsort((table_p, table_d), axis=1)[:, :k]
         self.dist = np.take_along_axis(table_d, order, axis=1)
         self.pos = np.where(np.isfinite(self.dist), np.take_along_axis(table_p, order, axis=1), -1)
-
-
-def _key_above(values: np.ndarray) -> np.ndarray:
-    """(n,) float64 not negative -> int16 bit patterns of the smallest bfloat16 >= each value
-    (+inf past the largest). For bfloat16 numbers that are not negative, the order of their
-    bit patterns read as int16 is the order of the values, and all negative numbers come
-    below: comparing the patterns (several times faster than comparing values) keeps them."""
-    values = np.asarray(values, np.float64)
-    with np.errstate(over="ignore"):
-        single = values.astype(np.float32)
-    single = np.where(single < values, np.nextafter(single, np.float32(np.inf)), single)  # >= value
-    bits = single.view(np.uint32)
-    # bfloat16 is float32's upper half: truncation rounds down, so up by one where it cut bits.
-    return ((bits >> 16) + ((bits & 0xFFFF) != 0)).astype(np.int16)
