@@ -44,7 +44,11 @@ class DenseConf:
         steps: optimisation steps per texture (usually --minutes ends them first).
         batch_size: training images per step; references: references per step (the batch's
             overlapping ones first, the rest at random).
-        lr: Adam learning rate.
+        lr: Adam learning rate of the joint phase (trunk and head, both losses).
+        warmup: share of the budget (of ``--minutes``, or of ``steps``) spent first on the
+            InfoNCE alone, trunk only; at its end the head is fitted again to the trained
+            descriptors (k-means, sharpness, scale). 0: no warm-up.
+        warmup_lr: Adam learning rate of the warm-up.
         positive_weight: overlap-loss weight of an overlapping pair relative to a disjoint one.
         nce_weight: weight of the InfoNCE loss over corresponding dense descriptors (0: off).
         nce_points: descriptor-grid points sampled per overlapping pair for it.
@@ -67,13 +71,15 @@ class DenseConf:
     steps: int = 100_000
     batch_size: int = 4
     references: int = 12
-    lr: float = 5e-4
+    lr: float = 2e-4
+    warmup: float = 0.5
+    warmup_lr: float = 1e-3
     positive_weight: float = 4.0
     nce_weight: float = 0.2
     nce_points: int = 256
     temperature: float = 0.1
     val_fraction: float = 0.1
-    val_every: int = 10
+    val_every: int = 50
     kmeans_iters: int = 20
     rotate_deg: float = 45.0
     photometric: bool = True
@@ -86,8 +92,10 @@ class DenseConf:
                      "kmeans_iters"):
             if int(getattr(self, name)) <= 0:
                 raise InputError(None, f"cnn {name.replace('_', ' ')} must be positive, got {getattr(self, name)}")
-        if not (self.lr > 0 and self.positive_weight > 0 and self.temperature > 0):
-            raise InputError(None, "cnn lr, positive weight and temperature must be positive")
+        if not (self.lr > 0 and self.warmup_lr > 0 and self.positive_weight > 0 and self.temperature > 0):
+            raise InputError(None, "cnn lr, warm-up lr, positive weight and temperature must be positive")
+        if not 0 <= self.warmup < 1:
+            raise InputError(None, f"cnn warm-up must be in [0, 1), got {self.warmup}")
         if self.alpha < 0 or self.nce_weight < 0 or self.rotate_deg < 0:
             raise InputError(None, "cnn alpha, nce weight and rotation must not be negative")
         if not 0 <= self.val_fraction < 1:

@@ -14,9 +14,12 @@ Per texture, from scratch:
    is the overlap loss of SPEC section 2 over every (query, reference) pair, plus
    ``nce_weight`` times an InfoNCE over the dense descriptors of corresponding ground points
    of overlapping pairs (the poses give those correspondences to the pixel).
+   The first ``warmup`` share of the budget trains the trunk alone on the InfoNCE; then the
+   head is fitted again to the trained descriptors (as in 1.) and both losses train both.
 3. **Kept model.** Held-out recall (R_0@k on the tail of each training sequence) is measured
-   at step 0 and every ``val_every`` steps; the best validated weights are the ones kept, so
-   training never ends worse than it started on validation. The card names the kept step.
+   at step 0, at the end of the warm-up and every ``val_every`` steps after it; the best
+   validated weights are the ones kept, so training never ends worse than it started on
+   validation. The card names the kept step.
 
 ``--minutes`` is shared by the textures (each gets its share of what is left).
 """
@@ -67,13 +70,24 @@ def embed(net: Any, pixels: np.ndarray, batch: int = 32) -> np.ndarray:
 
 
 def initial_model(td: DenseData, conf: DenseConf, rng: np.random.Generator) -> Any:
-    """The untrained model: seeded trunk, k-means centroids, data-driven alpha, least-squares scale."""
-    import math
-
+    """The untrained model: seeded trunk, then ``fit_head``."""
     import torch
 
     torch.manual_seed(conf.seed)
     net = DenseNetVlad(conf)
+    fit_head(net, td, conf, rng)
+    return net
+
+
+def fit_head(net: Any, td: DenseData, conf: DenseConf, rng: np.random.Generator) -> None:
+    """Fit the head to the trunk's descriptors, in place: k-means centroids of the references'
+    descriptors, the sharpness that makes the nearest centroid 100 times as likely as the second
+    on the median descriptor, and the least-squares scale of the distances to ``1 - o``."""
+    import math
+
+    import torch
+
+    was = net.training
     net.eval()
     with torch.inference_mode():
         chunks = [net.dense(_tensor(td.pixels[td.ref_rows[s:s + 32]])).flatten(2).transpose(1, 2).reshape(-1, conf.dim)
@@ -92,7 +106,7 @@ def initial_model(td: DenseData, conf: DenseConf, rng: np.random.Generator) -> A
         head.log_alpha.fill_(math.log(alpha))
         d0 = torch.cdist(torch.from_numpy(embed(net, td.pixels[td.query_rows])), torch.from_numpy(embed(net, td.pixels[td.ref_rows])))
         head.log_scale.fill_(least_squares_log_scale(d0, torch.from_numpy(td.overlap), conf.positive_weight))
-    return net
+    net.train(was)
 
 
 def validate(net: Any, td: DenseData, k: int) -> dict:
@@ -117,13 +131,53 @@ def _augment(td: DenseData, conf: DenseConf, rows: np.ndarray,
     return x, rotated, frames, angle
 
 
-def step_loss(net: Any, td: DenseData, conf: DenseConf, rows: np.ndarray, cols: np.ndarray,
-              rng: np.random.Generator) -> tuple[Any, float, float]:
-    """The loss of one step: overlap loss over (rows x cols) plus ``nce_weight`` x dense InfoNCE.
-    Returns (loss tensor, overlap-loss value, InfoNCE value)."""
+def _infonce(net: Any, td: DenseData, conf: DenseConf, dq: Any, q_poses: np.ndarray, frames: np.ndarray,
+             refs: np.ndarray, dr: Any, rng: np.random.Generator) -> Any:
+    """The mean InfoNCE of query descriptor maps dq (B, D, h, w) against the descriptor maps
+    dr (B, D, h, w) of one reference each (``refs`` (B,) columns, -1: none); zero without pairs."""
     import torch
 
-    from groundret.training.losses import cross_overlap_loss, dense_infonce
+    from groundret.training.losses import dense_infonce
+
+    terms = []
+    for i, j in enumerate(refs):
+        if j < 0:
+            continue
+        idx, pts = correspondences(q_poses[i], td.ref_poses[j], tuple(dq.shape[-2:]), td.scale, frames[i], td.image_wh)
+        if len(idx) < 16:
+            continue
+        pick = rng.choice(len(idx), min(conf.nce_points, len(idx)), replace=False)
+        a = dq[i].flatten(1).T[torch.from_numpy(idx[pick])]
+        terms.append(dense_infonce(a, sample_grid(dr[i], pts[pick]), conf.temperature))
+    return torch.stack(terms).mean() if terms else torch.zeros(())
+
+
+def _overlapping(overlap: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(B,) one column of each row of ``overlap`` (B, C) with overlap >= 0.2, drawn; -1 where none."""
+    out = np.full(len(overlap), -1)
+    for i, row in enumerate(overlap):
+        cand = np.flatnonzero(row >= 0.2)
+        if len(cand):
+            out[i] = int(rng.choice(cand))
+    return out
+
+
+def warmup_loss(net: Any, td: DenseData, conf: DenseConf, rows: np.ndarray, rng: np.random.Generator) -> Any:
+    """The warm-up loss of one step: the InfoNCE alone, each of ``rows`` against one
+    overlapping reference (of all of them), the head untouched."""
+    xq, q_poses, frames, _ = _augment(td, conf, rows, rng)
+    refs = _overlapping(td.overlap[rows], rng)
+    dr = net.dense(_tensor(td.pixels[td.ref_rows[np.maximum(refs, 0)]]))
+    return _infonce(net, td, conf, net.dense(xq), q_poses, frames, refs, dr, rng)
+
+
+def step_loss(net: Any, td: DenseData, conf: DenseConf, rows: np.ndarray, cols: np.ndarray,
+              rng: np.random.Generator) -> tuple[Any, float, float]:
+    """The loss of one joint step: overlap loss over (rows x cols) plus ``nce_weight`` x dense
+    InfoNCE. Returns (loss tensor, overlap-loss value, InfoNCE value)."""
+    import torch
+
+    from groundret.training.losses import cross_overlap_loss
 
     xq, q_poses, frames, angle = _augment(td, conf, rows, rng)
     overlap = td.overlap[np.ix_(rows, cols)].copy()
@@ -138,20 +192,9 @@ def step_loss(net: Any, td: DenseData, conf: DenseConf, rows: np.ndarray, cols: 
                                  conf.positive_weight)
     nce = torch.zeros(())
     if conf.nce_weight > 0:
-        terms = []
-        for i in range(len(rows)):  # one overlapping reference per query, drawn
-            cand = np.flatnonzero(overlap[i] >= 0.2)
-            if not len(cand):
-                continue
-            j = int(rng.choice(cand))
-            idx, pts = correspondences(q_poses[i], td.ref_poses[cols[j]], tuple(dq.shape[-2:]), td.scale, frames[i], td.image_wh)
-            if len(idx) < 16:
-                continue
-            pick = rng.choice(len(idx), min(conf.nce_points, len(idx)), replace=False)
-            a = dq[i].flatten(1).T[torch.from_numpy(idx[pick])]
-            terms.append(dense_infonce(a, sample_grid(dr[j], pts[pick]), conf.temperature))
-        if terms:
-            nce = torch.stack(terms).mean()
+        pick = _overlapping(overlap, rng)
+        nce = _infonce(net, td, conf, dq, q_poses, frames, np.where(pick >= 0, cols[np.maximum(pick, 0)], -1),
+                       dr[torch.from_numpy(np.maximum(pick, 0))], rng)
     return loss_ov + conf.nce_weight * nce, float(loss_ov.detach()), float(nce.detach())
 
 
@@ -177,16 +220,41 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
             history["val"].append(v)
             kept = keeper.offer(step, v, net.state_dict())
             recent = np.array([l[1:] for l in history["loss"][-conf.val_every:]] or [[np.nan] * 3])
-            log(f"train: {texture.name}: step {step} loss {recent[:, 0].mean():.4f} (overlap {recent[:, 1].mean():.4f}, "
-                f"InfoNCE {recent[:, 2].mean():.3f}) "
+            mean = [float(np.nanmean(c)) if np.isfinite(c).any() else float("nan") for c in recent.T]
+            log(f"train: {texture.name}: step {step} loss {mean[0]:.4f} (overlap {mean[1]:.4f}, InfoNCE {mean[2]:.3f}) "
                 f"val R_0@{k} {v['R0']:.3f} failures {v['failures']}{' (best)' if kept else ''} {time.monotonic() - t0:.0f} s")
 
     check(0)
-    opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
     net.train()
     step = 0
+    # The warm-up: the trunk learns local descriptors that the poses' correspondences tell
+    # apart, the head left alone; then the head is fitted again to them. Without it the first
+    # joint steps pull the trunk away from the descriptors the k-means head was fitted to.
+    warm_steps = int(conf.warmup * conf.steps)
+    warm_until = None if deadline is None else t0 + conf.warmup * (deadline - t0)
     with deferred() as interrupt:
-        while step < conf.steps and not interrupt.pending and not (deadline is not None and time.monotonic() > deadline):
+        def go_on(until: float | None, last: int) -> bool:
+            return step < last and not interrupt.pending and not (until is not None and time.monotonic() > until)
+
+        if conf.warmup > 0:
+            opt = torch.optim.Adam(net.trunk.parameters(), lr=conf.warmup_lr)
+            while go_on(warm_until, warm_steps):
+                step += 1
+                rows = rng.choice(len(td.query_rows), min(conf.batch_size, len(td.query_rows)), replace=False)
+                loss = warmup_loss(net, td, conf, np.sort(rows), rng)
+                value = float("nan")  # no pair of the batch had enough corresponding points
+                if loss.requires_grad:
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    value = float(loss.detach())
+                history["loss"].append([step, value, float("nan"), value])
+            history["warmup_steps"] = step
+            if step and not interrupt.pending:
+                fit_head(net, td, conf, rng)
+                check(step)
+        opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
+        while go_on(deadline, conf.steps):
             step += 1
             rows = np.sort(rng.choice(len(td.query_rows), min(conf.batch_size, len(td.query_rows)), replace=False))
             cols = _pick_references(td.overlap, rows, conf.references, rng)
@@ -195,9 +263,9 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
             loss.backward()
             opt.step()
             history["loss"].append([step, float(loss.detach()), lov, lnce])
-            if step % conf.val_every == 0:
+            if (step - history.get("warmup_steps", 0)) % conf.val_every == 0:
                 check(step)
-    if step % conf.val_every and not interrupt.pending:
+    if history["val"] and history["val"][-1]["step"] != step and not interrupt.pending:
         check(step)
     history["steps"] = step
     history["seconds"] = round(time.monotonic() - t0, 1)
@@ -263,6 +331,7 @@ def main(conf: DenseConf, data: Path, out: Path, textures: list[str] | None = No
                                  "data": {"folder": str(data), "textures": names}, "config": model.config(),
                                  "validation": {n: {"start": h.get("val_start"), "kept": h.get("kept"),
                                                     "last": h["val"][-1] if h.get("val") else None, "steps": h["steps"],
+                                                    "warmup_steps": h.get("warmup_steps"),
                                                     "seconds": h.get("seconds")}
                                                 for n, h in histories.items()},
                                  "size_bytes": out.stat().st_size})

@@ -77,10 +77,13 @@ def write_texture_curves(histories: dict, png: Path, title: str = "") -> Path:
     for i, (name, h) in enumerate(histories.items()):
         color = f"C{i % 10}"
         loss = np.array([row[:2] for row in h.get("loss", [])], dtype=float).reshape(-1, 2)
+        loss = loss[np.isfinite(loss[:, 1])]  # steps without a loss (no corresponding points) are left out
         if len(loss):
             win = max(1, min(20, len(loss) // 5))
             smooth = np.convolve(loss[:, 1], np.ones(win) / win, mode="valid")
             ax.plot(loss[win - 1:, 0], smooth, color=color, lw=1.2, label=name)
+        if h.get("warmup_steps"):  # the InfoNCE warm-up ends there; the joint loss is on another scale
+            ax.axvline(h["warmup_steps"], color=color, lw=0.8, ls="--")
         val = h.get("val", [])
         if val:
             ax2.plot([v["step"] for v in val], [v["R0"] for v in val], "o-", ms=3, color=color, lw=1,
@@ -88,7 +91,7 @@ def write_texture_curves(histories: dict, png: Path, title: str = "") -> Path:
         kept = h.get("kept")
         if kept and kept.get("step") is not None:
             ax2.plot([kept["step"]], [kept["R0"]], "*", ms=12, color=color, mec="k")
-    ax.set_ylabel("training loss (overlap + weighted InfoNCE)")
+    ax.set_ylabel("training loss\n(to the dashed line: InfoNCE warm-up;\nthen overlap + weighted InfoNCE)", fontsize=8)
     ax.set_yscale("log")
     ax.legend(fontsize=7, ncol=3)
     ax2.set_ylabel("held-out R_0@k (star: kept)")

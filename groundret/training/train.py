@@ -35,8 +35,9 @@ DEFAULT_BACKBONE = "sift_netvlad"
 CNN_ONLY = ("embedding_dim", "input_size", "weights", "loss", "group_size", "weight_decay", "no_augment",
             "rotate_deg", "val_every", "val_k", "curve")
 NETVLAD_ONLY = ("clusters", "descriptors", "reference_blur")
+DENSE_ONLY = ("warmup",)
 # options the dense cnn family takes besides the common ones
-DENSE_OPTIONS = ("clusters", "input_size", "no_augment", "rotate_deg", "val_every", "curve")
+DENSE_OPTIONS = ("clusters", "input_size", "no_augment", "rotate_deg", "val_every", "curve") + DENSE_ONLY
 
 
 def _both(cnn: object, netvlad: object, dense: object = None) -> str:
@@ -64,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, help="per step: training images (sift_netvlad, cnn, allpairs) or pairs (pairs) "
                                                        f"({_both(DEFAULTS['batch_size'], nv.batch_size, dc.batch_size)}; "
                                                        f"sift_netvlad and cnn against {nv.references} and {dc.references} references)")
-    parser.add_argument("--lr", type=float, help=f"Adam learning rate ({_both(DEFAULTS['lr'], nv.lr, dc.lr)})")
+    parser.add_argument("--lr", type=float, help=f"Adam learning rate ({_both(DEFAULTS['lr'], nv.lr, f'{dc.lr:g} (joint phase; warm-up {dc.warmup_lr:g})')})")
     parser.add_argument("--seed", type=int, help=f"seed of k-means / initial weights, batches and augmentation (default {DEFAULTS['seed']})")
     parser.add_argument("--textures", help="comma-separated texture names (default: all; sift_netvlad and cnn: one model each, "
                                            "image CNNs: one model for all)")
@@ -97,13 +98,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                       f"cnn {dc.rotate_deg:g})")
     cnn.add_argument("--val-every", type=int, help=f"validate every N steps (default 200, cnn {dc.val_every}; also at step 0)")
     cnn.add_argument("--val-k", type=int, help="k of the validation recall (default: 100 per 2,014 references, as the benchmark)")
+    cnn.add_argument("--warmup", type=float, help=f"cnn: share of the budget spent first on the InfoNCE alone, trunk only, "
+                                                  f"before the head is fitted again and both losses train both (default "
+                                                  f"{dc.warmup:g}; 0: none)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 
 def run_netvlad(args: argparse.Namespace) -> int:
     from groundret.training import netvlad
 
-    for name in CNN_ONLY:
+    for name in CNN_ONLY + DENSE_ONLY:
         if getattr(args, name) not in (None, False):
             raise InputError(None, f"--{name.replace('_', '-')} does not apply to --backbone {args.backbone}")
     blur = None
@@ -130,7 +134,8 @@ def run_dense(args: argparse.Namespace) -> int:
         if name not in DENSE_OPTIONS and getattr(args, name) not in (None, False):
             raise InputError(None, f"--{name.replace('_', '-')} does not apply to --backbone {args.backbone}")
     conf = dense_conf(clusters=args.clusters, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                      val_fraction=args.val_fraction, val_every=args.val_every, rotate_deg=args.rotate_deg)
+                      val_fraction=args.val_fraction, val_every=args.val_every, rotate_deg=args.rotate_deg,
+                      warmup=args.warmup)
     if args.no_augment:
         conf = dense_conf(**{**conf.__dict__, "rotate_deg": 0.0, "photometric": False})
     command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
@@ -159,6 +164,9 @@ def run(args: argparse.Namespace) -> int:
     for name in NETVLAD_ONLY:
         if getattr(args, name) is not None:
             raise InputError(None, f"--{name.replace('_', '-')} applies only to --backbone {', '.join(LOCAL_MODELS)}")
+    for name in DENSE_ONLY:
+        if getattr(args, name) is not None:
+            raise InputError(None, f"--{name.replace('_', '-')} applies only to --backbone {', '.join(DENSE_MODELS)}")
 
     conf = {"backbone": args.backbone, "embedding_dim": args.embedding_dim,
             "input_size": list(parse_size(args.input_size)) if args.input_size else None,

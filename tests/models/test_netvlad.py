@@ -155,6 +155,12 @@ def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_
         "blur sigmas must be positive")
     run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--clusters", "0").assert_input_error(
         "--clusters", "positive")
+    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--warmup", "0.3").assert_input_error(
+        "--warmup", "sift_netvlad")
+    run_cli("groundret", "train", tiny_data, "--backbone", "smallcnn", "--out", out, "--warmup", "0.3").assert_input_error(
+        "--warmup", "applies only to --backbone cnn")
+    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--warmup", "1").assert_input_error(
+        "warm-up must be in [0, 1)")
     assert not out.exists()
 
 
