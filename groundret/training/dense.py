@@ -254,6 +254,7 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
                 fit_head(net, td, conf, rng)
                 check(step)
         opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
+        joint_start = step
         while go_on(deadline, conf.steps):
             step += 1
             rows = np.sort(rng.choice(len(td.query_rows), min(conf.batch_size, len(td.query_rows)), replace=False))
@@ -263,7 +264,7 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
             loss.backward()
             opt.step()
             history["loss"].append([step, float(loss.detach()), lov, lnce])
-            if (step - history.get("warmup_steps", 0)) % conf.val_every == 0:
+            if (step - joint_start) % conf.val_every == 0:
                 check(step)
     if history["val"] and history["val"][-1]["step"] != step and not interrupt.pending:
         check(step)

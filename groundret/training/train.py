@@ -161,12 +161,10 @@ def run(args: argparse.Namespace) -> int:
         return run_netvlad(args)
     if args.backbone in DENSE_MODELS:
         return run_dense(args)
-    for name in NETVLAD_ONLY:
-        if getattr(args, name) is not None:
-            raise InputError(None, f"--{name.replace('_', '-')} applies only to --backbone {', '.join(LOCAL_MODELS)}")
-    for name in DENSE_ONLY:
-        if getattr(args, name) is not None:
-            raise InputError(None, f"--{name.replace('_', '-')} applies only to --backbone {', '.join(DENSE_MODELS)}")
+    for only, family in ((NETVLAD_ONLY, LOCAL_MODELS), (DENSE_ONLY, DENSE_MODELS)):
+        for name in only:
+            if getattr(args, name) is not None:
+                raise InputError(None, f"--{name.replace('_', '-')} applies only to --backbone {', '.join(family)}")
 
     conf = {"backbone": args.backbone, "embedding_dim": args.embedding_dim,
             "input_size": list(parse_size(args.input_size)) if args.input_size else None,
