@@ -117,7 +117,7 @@ def search_rows(tex, n_queries: int = 40, repeats: int = 5) -> list[Row]:
         rows = tmap.rows(refs)
         _, qdesc = extractor(image)
         sizes.append((len(qdesc), len(rows)))
-        qt, _, _ = screen._query_rows(qdesc)
+        qt, _ = screen._query_rows(qdesc)
         sub = screen.low.index_select(0, torch.from_numpy(rows))
         runs: dict[str, list[float]] = {name: [] for name in times}
         for name in times:

@@ -213,3 +213,11 @@ def test_broken_localization_json_in_the_viewer(run_cli, tiny_data, good_tsv, tm
     run_cli("groundviz", "log", tiny_data, "--retrievals", good_tsv, "--localization", loc, "--out", out) \
         .assert_input_error("localization.json", "invalid JSON")
     assert not out.exists() and not list(tmp_path.glob(".run.rrd*"))
+
+
+def test_photo_set_and_images_are_one_or_the_other(run_cli, tmp_path):
+    """``groundret photos --set`` names scikit-image's photographs; ``--images`` gives others:
+    both at once is refused before anything is written."""
+    result = run_cli("groundret", "photos", tmp_path / "p", "--set", "ground", "--images", "a=b.png")
+    assert result.code == 2 and "not allowed with argument" in result.stderr, result.stderr
+    assert not (tmp_path / "p").exists()

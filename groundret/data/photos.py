@@ -3,7 +3,9 @@
 The procedural generator makes every other dataset of this project, so its statistics are
 the project's own. This set is not made by it: each texture is one real photograph that a
 pip-installable package ships (scikit-image's ``moon``, ``hubble_deep_field`` and ``ihc``
-by default, or any image files given), with real sensor noise and fine texture. The photo
+by default; ``--set ground``: its ``brick``, ``grass`` and ``gravel``, photographs of real
+ground, held out: added after the defaults were set; or any image files given), with real
+sensor noise and fine texture. The photo
 is the ground; a downward camera of ``image_size`` pixels sees it at known poses:
 
 * ``database/``: a lawn-mower grid of ``grid`` references, axis-aligned, neighbours
@@ -30,8 +32,15 @@ import numpy as np
 
 from groundret.errors import InputError
 
-# texture name -> file inside the installed ``skimage/data`` folder (shipped in the wheel)
-SKIMAGE_SOURCES: dict[str, str] = {"moon": "moon.png", "hubble": "hubble_deep_field.jpg", "ihc": "ihc.png"}
+# Named sets: texture name -> file inside the installed ``skimage/data`` folder (shipped in the
+# wheel). "check" is the set the project was measured on while it was built; "ground" (brick
+# paving, grass, gravel: photographs of real ground) was added after, and nothing was tuned on
+# it: a held-out check of how the defaults carry over to ground the project has not seen.
+SKIMAGE_SETS: dict[str, dict[str, str]] = {
+    "check": {"moon": "moon.png", "hubble": "hubble_deep_field.jpg", "ihc": "ihc.png"},
+    "ground": {"brick": "brick.png", "grass": "grass.png", "gravel": "gravel.png"},
+}
+SKIMAGE_SOURCES: dict[str, str] = SKIMAGE_SETS["check"]
 
 
 @dataclass(frozen=True)
@@ -52,14 +61,15 @@ class PhotoSetConf:
     seed: int = 0
 
 
-def skimage_photo(name: str) -> Path:
-    """The path of a photograph that scikit-image ships in its wheel (no download)."""
+def skimage_photo(name: str, photo_set: str = "check") -> Path:
+    """The path of photograph ``name`` of the named set (``SKIMAGE_SETS``) that scikit-image
+    ships in its wheel (no download)."""
     import importlib.util
 
     spec = importlib.util.find_spec("skimage")
     if spec is None or spec.origin is None:
         raise InputError(None, "scikit-image is not installed (pip install scikit-image): it ships the check-set photographs")
-    path = Path(spec.origin).parent / "data" / SKIMAGE_SOURCES[name]
+    path = Path(spec.origin).parent / "data" / SKIMAGE_SETS[photo_set][name]
     if not path.is_file():
         raise InputError(path, "photograph missing from the scikit-image installation")
     return path
@@ -177,25 +187,34 @@ def build_texture(root: Path, name: str, photo: np.ndarray, conf: PhotoSetConf) 
     return entry
 
 
-def main(conf: PhotoSetConf, sources: dict[str, Path] | None, out: Path) -> Path:
-    """Build the check set under ``out`` from ``sources`` (texture name -> photo; default: scikit-image's)."""
+def main(conf: PhotoSetConf, sources: dict[str, Path] | None, out: Path, photo_set: str = "check") -> Path:
+    """Build the check set under ``out`` from ``sources`` (texture name -> photo; default: the
+    scikit-image photographs of ``photo_set``, a name of ``SKIMAGE_SETS``)."""
     from groundret.io import atomic_write_json
 
     out = Path(out)
-    sources = sources or {name: skimage_photo(name) for name in SKIMAGE_SOURCES}
+    named = None if sources else photo_set
+    if not sources and photo_set not in SKIMAGE_SETS:
+        raise InputError(None, f"unknown photo set {photo_set!r} (known: {', '.join(SKIMAGE_SETS)})")
+    sources = sources or {name: skimage_photo(name, photo_set) for name in SKIMAGE_SETS[photo_set]}
     described = {}
     for name, path in sources.items():
         entry = build_texture(out / name, name, load_photo(Path(path)), conf)
         entry["source"] = Path(path).name
         described[name] = entry
-    atomic_write_json(out / "photos.json", {"generator": "groundret photos", "conf": asdict(conf), "textures": described})
+    atomic_write_json(out / "photos.json", {"generator": "groundret photos", "set": named, "conf": asdict(conf),
+                                            "textures": described})
     return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", type=Path, help="output dataset folder (texture folders inside)")
-    parser.add_argument("--images", help="comma-separated NAME=FILE photographs to cut maps from "
-                                         f"(default: scikit-image's {', '.join(SKIMAGE_SOURCES)})")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--set", dest="photo_set", choices=sorted(SKIMAGE_SETS), default="check",
+                       help="scikit-image's photographs to cut maps from: " + "; ".join(
+                           f"{name}: {', '.join(files)}" for name, files in SKIMAGE_SETS.items())
+                       + " (default check; ground was added after the project was tuned: held out)")
+    which.add_argument("--images", help="comma-separated NAME=FILE photographs to cut maps from, instead of a --set")
     parser.add_argument("--seed", type=int, default=0, help="path and noise seed (default 0)")
 
 
@@ -210,5 +229,5 @@ def run(args: argparse.Namespace) -> int:
             if not Path(file).is_file():
                 raise InputError(Path(file), "image not found")
             sources[name.strip()] = Path(file.strip())
-    print(main(PhotoSetConf(seed=args.seed), sources, args.out))
+    print(main(PhotoSetConf(seed=args.seed), sources, args.out, args.photo_set))
     return 0

@@ -14,7 +14,8 @@ any subset of them):
    scores, so with ``tau`` the largest of them the k-th smallest true value is at most
    ``upper(tau) = tau (1 + 2u) + c``. Every row whose lower bound ``s (1 - 2u) - c`` reaches
    that is a candidate (found group by group: only groups whose minimum is under the
-   threshold are looked into), and their exact float64 distances decide. The exact k-th
+   threshold are looked into), and their exact distances decide (float64; for whole-number
+   descriptors such as OpenCV's SIFT, float32 sums, which are exact for them). The exact k-th
    distance found in a block lowers the threshold for the blocks after it.
 
 So the k nearest returned are those of an exact float64 search, whatever the CPU (a CPU
@@ -30,6 +31,8 @@ from functools import lru_cache
 from typing import Any, Iterator
 
 import numpy as np
+
+from groundret.localization.bf16_bits import as_bf16, bf16_bits, bf16_value, bf16_value32, half_norm_columns, key_above
 
 BF16_UNIT = 2.0 ** -9   # bfloat16 round-to-nearest: relative error at most 2^-9
 FP32_UNIT = 2.0 ** -24
@@ -132,8 +135,8 @@ class BF16Screen:
             block = torch.from_numpy(data[a:a + 65536])
             low = self.low[a:min(n, a + 65536)]
             low[:, :dim] = block
-            hi, lo, err, size = _half_norm_columns(data[a:a + 65536])
-            low[:, dim], low[:, dim + 1], low[:, dim + 2:dim + 4] = _as_bf16(hi), _as_bf16(lo), 1.0
+            hi, lo, err, size, _ = half_norm_columns(data[a:a + 65536])
+            low[:, dim], low[:, dim + 1], low[:, dim + 2:dim + 4] = as_bf16(hi), as_bf16(lo), 1.0
             max_row_err = max(max_row_err, float((block.double() - low[:, :dim].double()).norm(dim=1).max()))
             max_row_norm = max(max_row_norm, float(block.double().norm(dim=1).max()))
             max_col_err = max(max_col_err, float(err.max()))
@@ -144,11 +147,11 @@ class BF16Screen:
         self.max_low_norm = max_row_norm + max_row_err               # >= ||r'||
         self.max_col = max_col
         self.candidates = 0                                           # exact distances computed, all searches
-        # The score blocks' buffer, reused from search to search (``_score_buffer``).
-        self._scores = torch.empty(0, dtype=torch.bfloat16)
-        self._scores_lock = threading.Lock()
-        # Whole-number descriptors (OpenCV's SIFT) are re-ranked exactly in float32, and where
-        # bfloat16 holds them exactly too (|x| <= 256), from the bfloat16 copy itself.
+        # The score blocks' and exact distances' buffers, kept from search to search (``_workspace``).
+        self._kept = _Workspace()
+        self._kept_lock = threading.Lock()
+        self._data_t = torch.from_numpy(data)                         # the rows, shared, for index_select
+        # Whole-number descriptors (OpenCV's SIFT) are re-ranked exactly in float32 (``_distances``).
         self.integer_range = ((float(data.min()), float(data.max()))
                               if n and np.array_equal(data, np.round(data)) else None)
 
@@ -176,20 +179,21 @@ class BF16Screen:
         if n_rows <= GROUP * k:  # fewer groups than neighbours: every row exactly
             self.candidates += n * n_rows
             return self._exact(q, global_rows, np.broadcast_to(np.arange(n_rows), (n, n_rows)), k)
-        if rows is None:
-            sub = self.low
-        else:
-            padded = np.full(-(-n_rows // GROUP) * GROUP, len(self), np.int64)
-            padded[:n_rows] = global_rows
-            sub = self.low.index_select(0, torch.from_numpy(padded))
-        qt, const, q_exact = self._query_rows(q)
-        # Whole numbers that bfloat16 holds exactly on both sides: the candidates' exact
-        # distances come from the bfloat16 rows just multiplied (in cache), in float32.
-        from_low = self.max_row_err == 0.0 and q_exact and _float32_exact(self.integer_range, q)
+        qt, const = self._query_rows(q)
+        # Whole numbers on both sides (OpenCV's SIFT): the candidates' exact distances in float32.
+        whole = _float32_exact(self.integer_range, q)
         best = _Best(n, k)
         group_min = np.zeros((n, 0), np.int16)  # the k smallest group minima so far
-        step = min(len(sub), max(GROUP * k, BLOCK_ELEMENTS // n) // GROUP * GROUP)
-        with self._score_buffer(n * step) as buffer:
+        with self._workspace() as work:
+            if rows is None:
+                sub = self.low
+            else:
+                padded = np.full(-(-n_rows // GROUP) * GROUP, len(self), np.int64)
+                padded[:n_rows] = global_rows
+                sub = torch.index_select(self.low, 0, torch.from_numpy(padded),
+                                         out=work.get("rows_bf16", (len(padded), self.width), torch.bfloat16))
+            step = min(len(sub), max(GROUP * k, BLOCK_ELEMENTS // n) // GROUP * GROUP)
+            buffer = work.get("scores", (n * step,), torch.bfloat16)
             for start in range(0, len(sub), step):
                 block = sub[start:start + step]
                 scores = torch.matmul(qt, block.T, out=buffer[:n * len(block)].view(n, len(block)))
@@ -198,65 +202,66 @@ class BF16Screen:
                 inside = pos < n_rows                                 # not the padding
                 pair_query, pos = pair_query[inside], pos[inside]
                 self.candidates += len(pos)
-                best.merge(pair_query, pos, self._distances(q, sub if from_low else None, global_rows, pair_query, pos))
+                best.merge(pair_query, pos, self._distances(q, whole, global_rows, pair_query, pos, work))
         return best.dist, best.pos
 
-    def _query_rows(self, q: np.ndarray) -> tuple[Any, np.ndarray, bool]:
+    def _query_rows(self, q: np.ndarray) -> tuple[Any, np.ndarray]:
         """The queries as screen rows ``[-q', 1, 1, hi_q, lo_q, 0...]`` (q' = q in bfloat16), (n,
-        width) bfloat16; the constant c of each query's error bound ``|s - v| <= 2u |s| + c``
-        (n,) float64; and whether bfloat16 holds every query value exactly."""
+        width) bfloat16, and the constant c of each query's error bound ``|s - v| <= 2u |s| + c``
+        (n,) float64."""
         n, dim = q.shape
-        q64 = q.astype(np.float64)
-        hi, lo, q_col_err, q_col = _half_norm_columns(q64)
-        bits = _bf16_bits(q)
+        hi, lo, q_col_err, q_col, half = half_norm_columns(q)
+        bits = bf16_bits(q)
         rows = np.zeros((n, self.width), np.uint16)
         rows[:, :dim] = bits ^ np.uint16(0x8000)                     # -q': the sign bit flipped
-        rows[:, dim:dim + 2] = _bf16_bits(np.ones(2))
+        rows[:, dim:dim + 2] = bf16_bits(np.ones(2))
         rows[:, dim + 2], rows[:, dim + 3] = hi, lo
-        qlow = _bf16_value(bits)
-        alpha = np.linalg.norm(q64 - qlow, axis=1)                   # ||q - q'||
-        gamma = np.linalg.norm(qlow, axis=1)                         # ||q'||
+        qlow = bf16_value32(bits)
+        if np.array_equal(qlow, q):  # bfloat16 holds every value (SIFT's whole numbers <= 256)
+            alpha = np.zeros(n)
+            gamma = np.sqrt(2.0 * half) * (1 + 1e-12)                # ||q'|| = ||q||, a hair above
+        else:
+            alpha = np.linalg.norm(q.astype(np.float64) - qlow, axis=1)  # ||q - q'||
+            gamma = np.linalg.norm(qlow.astype(np.float64), axis=1)     # ||q'||
         # the bfloat16 result's rounding is the 2u |s|; then |q.r - q'.r'| <= ||q - q'|| ||r||
         # + ||q'|| ||r - r'||, the columns' split and the float32 accumulation over D + 4 terms.
         const = (alpha * self.max_row_norm + gamma * self.max_row_err + self.max_col_err + q_col_err
                  + 1.01 * (dim + 4) * FP32_UNIT * (gamma * self.max_low_norm + self.max_col + q_col))
-        return _as_bf16(rows), const, bool(np.all(alpha == 0.0))
+        return as_bf16(rows), const
 
     @contextmanager
-    def _score_buffer(self, size: int) -> Iterator[Any]:
-        """A bfloat16 buffer of at least ``size`` values for the score blocks: this screen's own,
-        kept from search to search (a fresh block costs page faults on every search, and its
-        release an unmap), or a fresh one while another thread's search holds it."""
-        import torch
-
-        own = self._scores_lock.acquire(blocking=False)
-        buffer = self._scores if own else torch.empty(0, dtype=torch.bfloat16)
-        if buffer.numel() < size:
-            buffer = torch.empty(size, dtype=torch.bfloat16)
+    def _workspace(self) -> Iterator["_Workspace"]:
+        """Buffers for one search: this screen's own, kept from search to search (a fresh score
+        block costs page faults on every search, and its release an unmap), or fresh ones while
+        another thread's search holds them."""
+        own = self._kept_lock.acquire(blocking=False)
         try:
-            yield buffer
+            yield self._kept if own else _Workspace()
         finally:
             if own:
-                self._scores = buffer
-                self._scores_lock.release()
+                self._kept_lock.release()
 
-    def _distances(self, q: np.ndarray, sub: Any | None, global_rows: np.ndarray | None, pair_query: np.ndarray,
-                   pos: np.ndarray) -> np.ndarray:
+    def _distances(self, q: np.ndarray, whole: bool, global_rows: np.ndarray | None, pair_query: np.ndarray,
+                   pos: np.ndarray, work: "_Workspace") -> np.ndarray:
         """Exact distances (M,) float64 of candidate pairs (query row, position into
-        ``global_rows``, None: map rows): from the searched bfloat16 rows ``sub`` where they hold
-        the values exactly, else from the map. In chunks: a degenerate screen (a blank floor, every row
-        tied) costs time, not memory."""
+        ``global_rows``, None: map rows). Where both sides are whole numbers that float32 sums
+        exactly (``whole``), in torch, in float32, into this screen's kept buffers (a fresh
+        temporary per search costs page faults, ~4x the arithmetic); else in float64. In chunks:
+        a degenerate screen (a blank floor, every row tied) costs time, not memory."""
         import torch
 
         dist = np.zeros(len(pos))
         for c in range(0, len(pos), EXACT_CHUNK):
             pq, pp = pair_query[c:c + EXACT_CHUNK], pos[c:c + EXACT_CHUNK]
-            if sub is not None:
-                diff = sub.index_select(0, torch.from_numpy(pp))[:, :self.dim].float().numpy() - q[pq]
-                dist[c:c + EXACT_CHUNK] = np.sqrt(np.einsum("md,md->m", diff, diff).astype(np.float64))
-            else:
-                data_rows = pp if global_rows is None else global_rows[pp]
+            data_rows = pp if global_rows is None else global_rows[pp]
+            if not whole:
                 dist[c:c + EXACT_CHUNK] = pair_distances(q, pq, self.data, data_rows, self.integer_range)
+                continue
+            shape = (len(pp), self.dim)
+            diff = torch.index_select(self._data_t, 0, torch.from_numpy(data_rows), out=work.get("rows", shape, torch.float32))
+            diff -= torch.index_select(torch.from_numpy(q), 0, torch.from_numpy(pq), out=work.get("query", shape, torch.float32))
+            # whole-number squares and sums under 2^24: exact in float32, in any order
+            dist[c:c + EXACT_CHUNK] = np.sqrt(diff.mul_(diff).sum(dim=1).numpy().astype(np.float64))
         return dist
 
     def _exact(self, q: np.ndarray, global_rows: np.ndarray | None, cand: np.ndarray,
@@ -265,53 +270,6 @@ class BF16Screen:
         dist, pos = exact_l2_neighbours(q, self.data, np.ascontiguousarray(cand, dtype=np.int64), global_rows,
                                         self.integer_range)
         return dist[:, :k].copy(), pos[:, :k].copy()
-
-
-def _half_norm_columns(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``||x||^2 / 2`` of each row of (n, D) ``x`` as two bfloat16 numbers ``hi + lo`` (the second
-    holds what the first rounds away): their bit patterns (n,) uint16 each; what they miss,
-    ``|hi + lo - ||x||^2 / 2|`` (n,) float64; and ``|hi| + |lo|`` (n,) float64."""
-    x64 = np.asarray(x, np.float64)
-    half = np.einsum("nd,nd->n", x64, x64) / 2.0
-    hi = _bf16_bits(half)
-    hi_value = _bf16_value(hi)
-    lo = _bf16_bits(half - hi_value)
-    lo_value = _bf16_value(lo)
-    return hi, lo, np.abs(half - hi_value - lo_value), np.abs(hi_value) + np.abs(lo_value)
-
-
-def _as_bf16(bits: np.ndarray) -> Any:
-    """uint16 bit patterns -> the torch bfloat16 tensor they spell (no copy)."""
-    import torch
-
-    return torch.from_numpy(np.ascontiguousarray(bits).view(np.int16)).view(torch.bfloat16)
-
-
-def _bf16_bits(values: np.ndarray) -> np.ndarray:
-    """Finite values -> the uint16 bit patterns of their nearest bfloat16 (ties to even, as
-    torch rounds); float64 goes through float32 first, so callers measure the error of what
-    they get rather than assume one rounding."""
-    bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
-    return ((bits + np.uint32(0x7FFF) + ((bits >> 16) & np.uint32(1))) >> 16).astype(np.uint16)
-
-
-def _bf16_value(bits: np.ndarray) -> np.ndarray:
-    """uint16 (or int16) bit patterns of bfloat16 numbers -> their values, float64."""
-    return (np.asarray(bits).astype(np.uint16).astype(np.uint32) << 16).view(np.float32).astype(np.float64)
-
-
-def _key_above(values: np.ndarray) -> np.ndarray:
-    """(n,) float64 not negative -> int16 bit patterns of the smallest bfloat16 >= each value
-    (+inf past the largest). For bfloat16 numbers that are not negative, the order of their
-    bit patterns read as int16 is the order of the values, and all negative numbers come
-    below: comparing the patterns (several times faster than comparing values) keeps them."""
-    values = np.asarray(values, np.float64)
-    with np.errstate(over="ignore"):
-        single = values.astype(np.float32)
-    single = np.where(single < values, np.nextafter(single, np.float32(np.inf)), single)  # >= value
-    bits = single.view(np.uint32)
-    # bfloat16 is float32's upper half: truncation rounds down, so up by one where it cut bits.
-    return ((bits >> 16) + ((bits & 0xFFFF) != 0)).astype(np.int16)
 
 
 def _candidates(keys: Any, group_min: np.ndarray, const: np.ndarray, limit: np.ndarray,
@@ -338,12 +296,30 @@ def _candidates(keys: Any, group_min: np.ndarray, const: np.ndarray, limit: np.n
     block_min = keys.view(n, GROUP, groups).amin(dim=1).numpy()     # (n, groups)
     grouped = keys.numpy().reshape(n, GROUP, groups)
     group_min = np.partition(np.concatenate([group_min, block_min], 1), k - 1, axis=1)[:, :k]
-    tau = np.maximum(_bf16_value(group_min.max(axis=1)), 0.0)
+    tau = np.maximum(bf16_value(group_min.max(axis=1)), 0.0)
     upper = np.minimum(tau * (1 + 2 * BF16_UNIT) + const, limit)
-    threshold = _key_above((upper + const) / (1 - 2 * BF16_UNIT))    # (n,) int16
+    threshold = key_above((upper + const) / (1 - 2 * BF16_UNIT))    # (n,) int16
     qi, g = np.divmod(np.flatnonzero(block_min <= threshold[:, None]), groups)
     p, member = np.divmod(np.flatnonzero(grouped[qi, :, g] <= threshold[qi][:, None]), GROUP)
     return group_min, qi[p], member * groups + g[p]
+
+
+class _Workspace:
+    """Named torch buffers that grow to the largest size asked for and are then reused."""
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, Any] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: Any) -> Any:
+        """A tensor of ``shape`` and ``dtype`` over this workspace's buffer ``name`` (its values are
+        whatever the last user left)."""
+        import torch
+
+        size = int(np.prod(shape))
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.dtype != dtype or buffer.numel() < size:
+            buffer = self._buffers[name] = torch.empty(size, dtype=dtype)
+        return buffer[:size].view(shape)
 
 
 class _Best:

@@ -91,13 +91,15 @@ def test_a_flat_image_fails_with_its_keypoint_count_and_contrast(worlds, tmp_pat
     assert row.pose is None and row.reason.startswith("too few keypoints (") and "contrast 0 gray levels" in row.reason
 
 
-def test_real_photo_check_set_localizes_beside_the_plain_baseline(tmp_path):
-    """Maps cut from real photographs (scikit-image's moon, hubble_deep_field, ihc): normal and
-    low-light queries. The project's defaults localize at least 90 % and no fewer than the plain
-    OpenCV pipeline on the same queries."""
+@pytest.mark.parametrize("photo_set", ["check", "ground"])
+def test_real_photo_check_set_localizes_beside_the_plain_baseline(tmp_path, photo_set):
+    """Maps cut from real photographs (scikit-image's moon, hubble_deep_field, ihc; and the
+    held-out ground set: brick, grass, gravel): normal and low-light queries. The project's
+    defaults localize at least 90 % and no fewer than the plain OpenCV pipeline on the same
+    queries."""
     from groundret.data import photos
 
-    data = photos.main(photos.PhotoSetConf(), None, tmp_path / "photos")
+    data = photos.main(photos.PhotoSetConf(), None, tmp_path / "photos", photo_set)
     ours = loc.main({"mode": "all"}, data, tmp_path / "ours")
     base = loc.main({"mode": "all", "pipeline": "opencv"}, data, tmp_path / "opencv")
     a = json.loads((ours / "localization.json").read_text())
@@ -105,7 +107,8 @@ def test_real_photo_check_set_localizes_beside_the_plain_baseline(tmp_path):
     n = sum(t["queries"] for t in a["textures"].values())
     ok = sum(t["successes"] for t in a["textures"].values())
     ok_base = sum(t["successes"] for t in b["textures"].values())
-    assert n == 72 and sorted(a["textures"]) == ["hubble", "ihc", "moon"]
+    assert n == 72 and sorted(a["textures"]) == sorted(photos.SKIMAGE_SETS[photo_set])
+    assert json.loads((data / "photos.json").read_text())["set"] == photo_set
     assert ok >= 0.9 * n, a["textures"]
     assert ok >= ok_base
     for tex in a["textures"].values():
