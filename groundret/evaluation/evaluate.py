@@ -252,7 +252,9 @@ def plot_recall_at_k(reports: list[MethodReport], x: int, path: Path) -> Path:
     panels = list(dict.fromkeys(t for mr in reports for t in mr.curves if t != "mean")) + ["mean"]
     cols = min(4, len(panels))
     rows = (len(panels) + cols - 1) // cols
-    fig = Figure(figsize=(3.4 * cols, 2.8 * rows))
+    ncol, legend_rows = _legend_columns([mr.label for mr in reports], 3.4 * cols)
+    # the legend's extra rows make the figure taller rather than the panels smaller
+    fig = Figure(figsize=(3.4 * cols, 2.8 * rows + 0.2 * max(0, legend_rows - 1)))
     axes = fig.subplots(rows, cols, squeeze=False, sharey=True)
     colors = _colors(len(reports))
     for i, name in enumerate(panels):
@@ -274,10 +276,10 @@ def plot_recall_at_k(reports: list[MethodReport], x: int, path: Path) -> Path:
     for j in range(len(panels), rows * cols):
         axes[j // cols][j % cols].set_visible(False)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    top = 1.0 - 0.62 / fig.get_figheight()  # room for the title and the legend, in figure fractions
+    top = 1.0 - (0.42 + 0.2 * legend_rows) / fig.get_figheight()  # room for the title and the legend
     fig.suptitle(f"R_{x}@k: share of the references with overlap {'> 0' if x == 0 else f'>= {x} %'} retrieved in the top k",
                  y=0.995, fontsize=11)
-    fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 6), bbox_to_anchor=(0.5, 1.0 - 0.26 / fig.get_figheight()),
+    fig.legend(handles, labels, loc="upper center", ncol=ncol, bbox_to_anchor=(0.5, 1.0 - 0.26 / fig.get_figheight()),
                frameon=False)
     fig.tight_layout(rect=(0, 0, 1, top))
     return _save(fig, path)
@@ -288,7 +290,9 @@ def plot_below_above(reports: list[MethodReport], path: Path) -> Path:
     from matplotlib.figure import Figure
 
     textures = list(dict.fromkeys(t for mr in reports for t in mr.report["textures"]))
-    fig = Figure(figsize=(max(6.0, 1.3 * len(textures) * (1 + 0.25 * len(reports))), 6.0))
+    width_in = max(6.0, 1.3 * len(textures) * (1 + 0.25 * len(reports)))
+    ncol, legend_rows = _legend_columns(["available"] + [mr.label for mr in reports], width_in, fontsize=9)
+    fig = Figure(figsize=(width_in, 5.6 + 0.2 * legend_rows))
     axes = fig.subplots(2, 1, sharex=True)
     colors = _colors(len(reports))
     n = len(reports) + 1
@@ -305,9 +309,19 @@ def plot_below_above(reports: list[MethodReport], path: Path) -> Path:
         ax.grid(axis="y", alpha=0.3)
     axes[1].set_xticks(xs, textures, rotation=20)
     handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=min(n, 6), fontsize=9, frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 1.0 - 0.35 / fig.get_figheight()))
+    fig.legend(handles, labels, loc="upper center", ncol=ncol, fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1.0 - (0.12 + 0.2 * legend_rows) / fig.get_figheight()))
     return _save(fig, path)
+
+
+def _legend_columns(labels: list[str], fig_width_in: float, fontsize: float = 10) -> tuple[int, int]:
+    """(columns, rows) of a figure legend whose entries fit the figure's width: each entry is
+    its marker (~0.5 in) and its text at ~0.55 em a character."""
+    if not labels:
+        return 1, 0
+    entry = 0.5 + 0.55 * fontsize / 72 * max(len(label) for label in labels)
+    ncol = max(1, min(len(labels), 6, int(0.95 * fig_width_in // entry)))
+    return ncol, -(-len(labels) // ncol)
 
 
 def _colors(n: int) -> list:

@@ -36,7 +36,8 @@ from groundret.retrieval.bow_sweep import float_list, int_list
 from groundret.stages import Runner, Stage
 
 DEFAULT_K = 100
-DEFAULT_FAMILIES = ("sift_netvlad", "smallcnn_wide_gem")
+# NetVLAD over SIFT, the pixels-in CPU CNN family, and an image CNN (the paper's kind)
+DEFAULT_FAMILIES = ("sift_netvlad", "cnn", "smallcnn_wide_gem")
 DEFAULT_FAMILY_MINUTES = 20.0
 DEFAULT_SWEEP_FEATURES = ("sift", "orb")
 DEFAULT_SWEEP_KEYPOINTS = (500, 1000)
@@ -67,6 +68,16 @@ def _train(family: str, data: Path, out: Path, conf: dict, resume: bool) -> None
         netvlad.main(nv, data, out, conf.get("textures"), minutes, conf.get("threads"), out.with_suffix(".json"),
                      f"groundret paper (family {family})", resume=resume)
         return
+    from groundret.models.dense_cnn import DENSE_MODELS
+
+    if family in DENSE_MODELS:
+        from groundret.models.dense_cnn import dense_conf
+        from groundret.training import dense
+
+        dense.main(dense_conf(steps=conf.get("steps"), seed=conf.get("seed")), data, out, conf.get("textures"),
+                   None if conf.get("steps") else minutes, conf.get("threads"), out.with_suffix(".json"),
+                   command=f"groundret paper (family {family})", resume=resume)
+        return
     from groundret.training import cnn
 
     cnn.main({"backbone": family, "textures": conf.get("textures"), "seed": conf.get("seed"),
@@ -77,14 +88,16 @@ def _train(family: str, data: Path, out: Path, conf: dict, resume: bool) -> None
 def check_conf(conf: dict) -> None:
     """Every option checked before any work: one line and exit status 2 on bad input."""
     from groundret.models.backbones import BACKBONES
+    from groundret.models.dense_cnn import DENSE_MODELS
     from groundret.models.netvlad import LOCAL_MODELS
 
     if conf.get("k") is not None and int(conf["k"]) <= 0:
         raise InputError(None, f"--k must be a positive integer, got {conf.get('k')}")
     families = list(conf.get("families") or [])
     for f in families:
-        if f not in LOCAL_MODELS and f not in BACKBONES:
-            raise InputError(None, f"--families: unknown family {f!r} (known: {', '.join([*LOCAL_MODELS, *BACKBONES])})")
+        if f not in LOCAL_MODELS and f not in DENSE_MODELS and f not in BACKBONES:
+            raise InputError(None, f"--families: unknown family {f!r} "
+                                   f"(known: {', '.join([*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES])})")
     for name in ("family_minutes", "family_steps", "loc_queries", "sweep_queries", "threads"):
         value = conf.get(name)
         if value is not None and not value > 0:

@@ -56,7 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"model family (default {DEFAULT_BACKBONE}: a NetVLAD head per texture over SIFT "
                              "descriptors, groundret.models.netvlad; cnn: the CPU CNN family, dense descriptors of a "
                              "small fully-convolutional net with a NetVLAD head per texture, pixels in, "
-                             "groundret.models.dense_cnn; the others are image CNNs with one pooled embedding)")
+                             "groundret.models.dense_cnn; the others are image CNNs with one pooled embedding. "
+                             "Measured (README, retrieval): cnn wins on images it sees whole, at most 192 px wide "
+                             "(two real-photo sets of 128x96); sift_netvlad wins on larger ones, which cnn downscales "
+                             "(the 320x240 demo floors))")
     parser.add_argument("--steps", type=int, help="optimisation steps ("
                         + _both(f"{DEFAULT_STEPS} unless --minutes", f"{nv.steps} per texture", f"{dc.steps:,} per texture, "
                                 "usually ended by --minutes") + ")")

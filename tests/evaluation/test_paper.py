@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-PAPER = ["--textures", "carpet", "--k", "5", "--families", "sift_netvlad,smallcnn", "--family-steps", "1",
+PAPER = ["--textures", "carpet", "--k", "5", "--families", "sift_netvlad,cnn,smallcnn", "--family-steps", "1",
          "--sweep-features", "sift", "--sweep-keypoints", "150", "--sweep-queries", "6", "--geo-soft", "1,2",
          "--geo-weights", "0,1", "--loc-queries", "2"]
-METHODS = ("dml", "dml-smallcnn", "bow", "bow-geo", "random")
+METHODS = ("dml", "dml-cnn", "dml-smallcnn", "bow", "bow-geo", "random")
 
 
 def _check_outputs(out: Path) -> None:
