@@ -1,7 +1,8 @@
 """Stage: fit a compact-embedding projection for a DML checkpoint -> a new checkpoint.
 
 ``groundret project MODEL DATA --dims 4096 --out MODEL_OUT [--float16]``: for every texture
-of DATA (NetVLAD: each texture's head; a CNN: one projection shared by all textures), the
+of DATA (NetVLAD: each texture's head; the cnn family: each texture's network; an image CNN:
+one projection shared by all textures), the
 embeddings of its training-sequence images (minus the held-out validation tail) and of its
 references (every reference variant) are the fit set of a PCA-whitening
 (``groundret.retrieval.compact``). NetVLAD's variant penalties are refitted in the projected
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -131,6 +133,7 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     if not (0 <= power <= 1 and shrink >= 0):
         raise InputError(None, f"--power must be in [0, 1] and --shrinkage >= 0, got {power}, {shrink}")
     local = loaded.on_local_features
+    per_texture = hasattr(loaded.model, "for_texture")  # the cnn family: one network per texture
     blocks = conf.get("blocks") or (loaded.model.conf.clusters if local else 1)
     if dim % int(blocks):
         raise InputError(None, f"--blocks {blocks} does not divide the embedding ({dim} dimensions)")
@@ -140,7 +143,9 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     for texture in dataset.textures.values():
         if local:
             loaded.model.head(texture.name, model_path)  # a texture without a head: one-line error
-        embs[texture.name] = _texture_embeddings(texture, loaded, batch)
+        # the cnn family: this texture's network (one without it: a one-line error)
+        own = replace(loaded, model=loaded.model.for_texture(texture.name, model_path)) if per_texture else loaded
+        embs[texture.name] = _texture_embeddings(texture, own, batch)
     if not embs:
         raise InputError(data, "no texture to fit a projection on")
     projections: dict[str, Projection] = {}
@@ -150,6 +155,12 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
             head = loaded.model.head(name, model_path)
             done = _finish(dataset.textures[name], emb, proj, head.variant_penalty.numpy(), True, log)
             proj.penalty, proj.info["validation"] = done["penalty"], done["validation"]
+            projections[name] = proj
+        scope = "texture"
+    elif per_texture:
+        for name, emb in embs.items():
+            proj = fit_projection(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink)
+            proj.info["validation"] = _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
             projections[name] = proj
         scope = "texture"
     else:

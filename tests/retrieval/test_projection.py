@@ -13,6 +13,7 @@ from groundret.retrieval.index import build_index
 ROOT = Path(__file__).resolve().parents[2]
 NETVLAD = ROOT / "assets" / "models" / "dml_netvlad_demo.pt"
 CNN = ROOT / "assets" / "models" / "dml_smallcnn_demo.pt"
+DENSE = ROOT / "assets" / "models" / "dml_cnn_demo.pt"  # the cnn family: one network per texture
 TEX = "concrete,wood"
 
 
@@ -38,9 +39,9 @@ def projected(tiny_data, tmp_path_factory) -> dict[str, Path]:
     import subprocess
 
     out = tmp_path_factory.mktemp("proj")
-    paths = {"f32": out / "p.pt", "f16": out / "p16.pt", "cnn": out / "cnn.pt"}
+    paths = {"f32": out / "p.pt", "f16": out / "p16.pt", "cnn": out / "cnn.pt", "dense": out / "dense.pt"}
     jobs = [(NETVLAD, paths["f32"], ["--dims", "256"]), (NETVLAD, paths["f16"], ["--dims", "256", "--float16"]),
-            (CNN, paths["cnn"], ["--dims", "32"])]
+            (CNN, paths["cnn"], ["--dims", "32"]), (DENSE, paths["dense"], ["--dims", "2048", "--power", "0", "--float16"])]
     for model, dst, extra in jobs:
         proc = subprocess.run(cli_command("groundret", "project", model, tiny_data, "--out", dst, "--textures", TEX, *extra),
                               capture_output=True, text=True, timeout=600)
@@ -116,6 +117,22 @@ def test_cnn_family_projection_retrieves(run_cli, tiny_data, tmp_path, projected
     full = _retrieve(run_cli, tiny_data, tmp_path / "cf.tsv", CNN)
     proj = _retrieve(run_cli, tiny_data, tmp_path / "cp.tsv", projected["cnn"])
     assert full.keys() == proj.keys() and all(len(v) == 5 for v in proj.values())
+
+
+def test_dense_cnn_projection_per_texture_keeps_each_ranking(run_cli, tiny_data, tmp_path, projected):
+    """The cnn family has one network per texture, so one projection per texture. Plain PCA
+    onto the span of the fit set, which holds every reference, keeps each query's ranking (its
+    part outside the span adds the same to all its distances); float16 storage may swap near-ties."""
+    from groundret.models.checkpoint import load_model
+
+    loaded = load_model(projected["dense"])
+    assert loaded.projection.scope == "texture" and loaded.projection.storage == "float16"
+    assert set(loaded.projection.projections) == set(TEX.split(","))
+    full = _retrieve(run_cli, tiny_data, tmp_path / "df.tsv", DENSE)
+    proj = _retrieve(run_cli, tiny_data, tmp_path / "dp.tsv", projected["dense"])
+    assert full.keys() == proj.keys()
+    same = np.mean([[a[0] == b[0] for a, b in zip(full[q], proj[q])] for q in full])
+    assert same >= 0.95, same
 
 
 def test_bad_input(run_cli, tiny_data, tmp_path, projected):
