@@ -61,6 +61,11 @@ class DenseConf:
         isotropic: every convolution kernel is radially symmetric (a learned profile over the
             distinct radii of its grid), so the descriptors do not change when the image turns
             (exactly for quarter turns, up to resampling otherwise): queries come at any heading.
+        local_norm: the input's standardisation window, a Gaussian of sigma ``local_norm`` x the
+            image width: each pixel minus its local mean, over its local standard deviation, so
+            a smooth change of gain (an LED spot at night, another day's light) leaves the input
+            as it was. 0 (the default, and every checkpoint before this field): the whole image's
+            mean and deviation.
         seed: initial weights, k-means, batches and augmentation.
     """
 
@@ -84,6 +89,7 @@ class DenseConf:
     rotate_deg: float = 45.0
     photometric: bool = True
     isotropic: bool = True
+    local_norm: float = 0.0
     seed: int = 0
 
     def check(self) -> "DenseConf":
@@ -96,8 +102,8 @@ class DenseConf:
             raise InputError(None, "cnn lr, warm-up lr, positive weight and temperature must be positive")
         if not 0 <= self.warmup < 1:
             raise InputError(None, f"cnn warm-up must be in [0, 1), got {self.warmup}")
-        if self.alpha < 0 or self.nce_weight < 0 or self.rotate_deg < 0:
-            raise InputError(None, "cnn alpha, nce weight and rotation must not be negative")
+        if self.alpha < 0 or self.nce_weight < 0 or self.rotate_deg < 0 or self.local_norm < 0:
+            raise InputError(None, "cnn alpha, nce weight, rotation and local norm must not be negative")
         if not 0 <= self.val_fraction < 1:
             raise InputError(None, f"--val-fraction must be in [0, 1), got {self.val_fraction}")
         return self
@@ -141,8 +147,9 @@ def _classes():
     class DenseTrunk(nn.Module):
         """(B, 1, H, W) gray in [0, 1] -> (B, dim, ceil(H/4), ceil(W/4)) descriptors (not normalised)."""
 
-        def __init__(self, width: int, dim: int, isotropic: bool = True) -> None:
+        def __init__(self, width: int, dim: int, isotropic: bool = True, local_norm: float = 0.0) -> None:
             super().__init__()
+            self.local_norm = float(local_norm)
             w2 = 2 * width
             conv = RadialConv2d if isotropic else nn.Conv2d
             self.net = nn.Sequential(
@@ -158,6 +165,8 @@ def _classes():
                     nn.init.zeros_(m.bias)
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
+            if self.local_norm > 0:
+                return self.net(local_standardize(x, self.local_norm * x.shape[-1]))
             mu = x.mean(dim=(2, 3), keepdim=True)
             sd = x.std(dim=(2, 3), keepdim=True).clamp_min(1e-3)
             return self.net((x - mu) / sd)
@@ -167,7 +176,7 @@ def _classes():
 
         def __init__(self, conf: DenseConf) -> None:
             super().__init__()
-            self.trunk = DenseTrunk(conf.width, conf.dim, conf.isotropic)
+            self.trunk = DenseTrunk(conf.width, conf.dim, conf.isotropic, conf.local_norm)
             self.head = NetVladHead(conf.clusters, conf.alpha or 1.0, 1, conf.dim)
 
         @property
@@ -189,6 +198,31 @@ def _classes():
             return self.aggregate(self.dense(x))
 
     return DenseNetVlad
+
+
+# Local deviations below this (in [0, 1] gray, 2 of 255 levels) are not blown up: flat, dark
+# corners of a night frame stay noise, not texture.
+LOCAL_STD_FLOOR = 2.0 / 255.0
+
+
+def local_standardize(x: Any, sigma: float) -> Any:
+    """(B, 1, H, W) -> each pixel minus its Gaussian-weighted local mean (sigma px), over the
+    local standard deviation (floored at ``LOCAL_STD_FLOOR``); reflected borders. Isotropic, so
+    a turned image gives the turned result."""
+    import torch
+    import torch.nn.functional as F
+
+    h, w = x.shape[-2:]
+    r = max(1, min(int(math.ceil(3.0 * sigma)), h - 1, w - 1))
+    taps = torch.exp(-torch.arange(-r, r + 1, dtype=x.dtype, device=x.device) ** 2 / (2.0 * sigma * sigma))
+    taps = taps / taps.sum()
+
+    def blur(img: Any) -> Any:
+        img = F.conv2d(F.pad(img, (r, r, 0, 0), mode="reflect"), taps.view(1, 1, 1, -1))
+        return F.conv2d(F.pad(img, (0, 0, r, r), mode="reflect"), taps.view(1, 1, -1, 1))
+
+    d = x - blur(x)
+    return d / blur(d * d).clamp_min(LOCAL_STD_FLOOR ** 2).sqrt()
 
 
 _CLASS: list = []
@@ -237,7 +271,7 @@ class DenseModel:
     def from_state(cls, config: dict, state: dict, path: Path | None = None) -> "DenseModel":
         """The model of a checkpoint's ``config`` and ``model`` state; a mismatch is an InputError."""
         try:
-            conf = dense_conf(**config["dense"])
+            conf = dense_conf(**{"local_norm": 0.0, **config["dense"]})  # before the field: whole-image norm
             nets = {}
             for name in config["heads"]:
                 net = DenseNetVlad(conf)

@@ -35,7 +35,7 @@ DEFAULT_BACKBONE = "sift_netvlad"
 CNN_ONLY = ("embedding_dim", "input_size", "weights", "loss", "group_size", "weight_decay", "no_augment",
             "rotate_deg", "val_every", "val_k", "curve")
 NETVLAD_ONLY = ("clusters", "descriptors", "reference_blur")
-DENSE_ONLY = ("warmup",)
+DENSE_ONLY = ("warmup", "local_norm")
 # options the dense cnn family takes besides the common ones
 DENSE_OPTIONS = ("clusters", "input_size", "no_augment", "rotate_deg", "val_every", "curve") + DENSE_ONLY
 
@@ -104,6 +104,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cnn.add_argument("--warmup", type=float, help=f"cnn: share of the budget spent first on the InfoNCE alone, trunk only, "
                                                   f"before the head is fitted again and both losses train both (default "
                                                   f"{dc.warmup:g}; 0: none)")
+    cnn.add_argument("--local-norm", type=float, help="cnn: standardise the input over a Gaussian window of sigma this share "
+                                                      "of the image width, so that a smooth change of gain (an LED spot at "
+                                                      f"night) leaves it as it was (default {dc.local_norm:g}: the whole "
+                                                      "image's mean and deviation; README: 0.1 measured better on the demo and the photos)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 
@@ -138,7 +142,7 @@ def run_dense(args: argparse.Namespace) -> int:
             raise InputError(None, f"--{name.replace('_', '-')} does not apply to --backbone {args.backbone}")
     conf = dense_conf(clusters=args.clusters, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       val_fraction=args.val_fraction, val_every=args.val_every, rotate_deg=args.rotate_deg,
-                      warmup=args.warmup)
+                      warmup=args.warmup, local_norm=args.local_norm)
     if args.no_augment:
         conf = dense_conf(**{**conf.__dict__, "rotate_deg": 0.0, "photometric": False})
     command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""

@@ -159,3 +159,35 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
     bad = run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", out, "--textures", "carpet",
                   "--out", tmp_path / "w.tsv")
     bad.assert_input_error("cnn.pt", "no network for texture 'carpet'")
+
+
+def test_local_standardisation_undoes_a_smooth_gain_and_an_offset():
+    """``--local-norm``: the input minus its local mean over its local deviation. A brightness
+    offset changes nothing; an LED-spot gain falling to a quarter at the corners (a night frame,
+    its texture still above the deviation floor) leaves the result close to the evenly lit one,
+    where the whole-image standardisation is far from it; a half turn turns the result."""
+    import torch
+
+    from groundret.models.dense_cnn import local_standardize
+
+    rng = np.random.default_rng(0)
+    h, w = 96, 128
+    tex = torch.from_numpy(rng.random((1, 1, h, w)).astype(np.float32))
+    tex = torch.nn.functional.avg_pool2d(tex, 3, 1, 1)                         # grains, not white noise
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    spot = torch.exp(-((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / (2 * (0.3 * w) ** 2))
+    night = tex * (0.25 + 0.75 * spot)
+    sigma = 0.1 * w
+    base = local_standardize(tex, sigma)
+    assert torch.allclose(local_standardize(tex + 0.2, sigma), base, atol=1e-4)
+
+    def corr(a, b):
+        a, b = a.flatten() - a.mean(), b.flatten() - b.mean()
+        return float((a @ b) / (a.norm() * b.norm()))
+
+    def whole(x):
+        return (x - x.mean()) / x.std()
+
+    assert corr(local_standardize(night, sigma), base) > 0.9   # measured 0.945
+    assert corr(whole(night), whole(tex)) < 0.7                # measured 0.596
+    assert torch.allclose(local_standardize(torch.rot90(tex, 2, (2, 3)), sigma), torch.rot90(base, 2, (2, 3)), atol=1e-5)
