@@ -40,7 +40,6 @@ SKIMAGE_SETS: dict[str, dict[str, str]] = {
     "check": {"moon": "moon.png", "hubble": "hubble_deep_field.jpg", "ihc": "ihc.png"},
     "ground": {"brick": "brick.png", "grass": "grass.png", "gravel": "gravel.png"},
 }
-SKIMAGE_SOURCES: dict[str, str] = SKIMAGE_SETS["check"]
 
 
 @dataclass(frozen=True)

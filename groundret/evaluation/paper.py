@@ -68,10 +68,9 @@ def _train(family: str, data: Path, out: Path, conf: dict, resume: bool) -> None
         netvlad.main(nv, data, out, conf.get("textures"), minutes, conf.get("threads"), out.with_suffix(".json"),
                      f"groundret paper (family {family})", resume=resume)
         return
-    from groundret.models.dense_cnn import DENSE_MODELS
+    from groundret.models.dense_cnn import DENSE_MODELS, dense_conf
 
     if family in DENSE_MODELS:
-        from groundret.models.dense_cnn import dense_conf
         from groundret.training import dense
 
         dense.main(dense_conf(steps=conf.get("steps"), seed=conf.get("seed")), data, out, conf.get("textures"),

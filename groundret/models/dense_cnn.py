@@ -209,20 +209,22 @@ def local_standardize(x: Any, sigma: float) -> Any:
     """(B, 1, H, W) -> each pixel minus its Gaussian-weighted local mean (sigma px), over the
     local standard deviation (floored at ``LOCAL_STD_FLOOR``); reflected borders. Isotropic, so
     a turned image gives the turned result."""
+    h, w = x.shape[-2:]
+    r = max(1, min(int(math.ceil(3.0 * sigma)), h - 1, w - 1))
+    d = x - gaussian_blur(x, sigma, r, "reflect")
+    return d / gaussian_blur(d * d, sigma, r, "reflect").clamp_min(LOCAL_STD_FLOOR ** 2).sqrt()
+
+
+def gaussian_blur(x: Any, sigma: float, radius: int, padding: str) -> Any:
+    """(B, 1, H, W) -> the same shape blurred by a separable Gaussian of ``sigma`` px cut at
+    ``radius`` px, borders padded by torch's ``padding`` mode ("reflect", "replicate")."""
     import torch
     import torch.nn.functional as F
 
-    h, w = x.shape[-2:]
-    r = max(1, min(int(math.ceil(3.0 * sigma)), h - 1, w - 1))
-    taps = torch.exp(-torch.arange(-r, r + 1, dtype=x.dtype, device=x.device) ** 2 / (2.0 * sigma * sigma))
+    taps = torch.exp(-torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device) ** 2 / (2.0 * sigma * sigma))
     taps = taps / taps.sum()
-
-    def blur(img: Any) -> Any:
-        img = F.conv2d(F.pad(img, (r, r, 0, 0), mode="reflect"), taps.view(1, 1, 1, -1))
-        return F.conv2d(F.pad(img, (0, 0, r, r), mode="reflect"), taps.view(1, 1, -1, 1))
-
-    d = x - blur(x)
-    return d / blur(d * d).clamp_min(LOCAL_STD_FLOOR ** 2).sqrt()
+    x = F.conv2d(F.pad(x, (radius, radius, 0, 0), mode=padding), taps.view(1, 1, 1, -1))
+    return F.conv2d(F.pad(x, (0, 0, radius, radius), mode=padding), taps.view(1, 1, -1, 1))
 
 
 _CLASS: list = []

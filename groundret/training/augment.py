@@ -143,7 +143,8 @@ def photometric(x: "Any", rng: np.random.Generator, scale: float = 1.0) -> "Any"
     share of the picture at any resolution. Geometry is untouched: overlaps stay true.
     """
     import torch
-    import torch.nn.functional as tf
+
+    from groundret.models.dense_cnn import gaussian_blur
 
     b, _, h, w = x.shape
     out = x.clone()
@@ -152,11 +153,7 @@ def photometric(x: "Any", rng: np.random.Generator, scale: float = 1.0) -> "Any"
         img = out[i:i + 1]
         if rng.random() < 0.3:
             sigma = float(rng.uniform(0.5, 2.0)) * scale
-            r = max(1, int(math.ceil(2.5 * sigma)))
-            k = torch.exp(-torch.arange(-r, r + 1, dtype=x.dtype) ** 2 / (2 * sigma * sigma))
-            k = k / k.sum()
-            img = tf.conv2d(tf.pad(img, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1))
-            img = tf.conv2d(tf.pad(img, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1))
+            img = gaussian_blur(img, sigma, max(1, int(math.ceil(2.5 * sigma))), "replicate")
         if rng.random() < 0.5:
             img = img.clamp(0, 1) ** float(rng.uniform(0.6, 1.6))
         if rng.random() < 0.3:
