@@ -111,7 +111,9 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
 
     Training on 2 CPU threads is not bit-reproducible from process to process (the joint
     phase amplifies rounding differences), and a tiny texture has 16 test queries: so the
-    recall is pooled over two textures, and 30 % of the training sequence validates."""
+    recall is pooled over two textures, and 30 % of the training sequence validates. 400
+    steps, not 200: with 200 (100 of them joint) the validation often stayed at or under its
+    start on one texture (4 of 5 runs failed), with 400 it rose on both in 6 of 6."""
     import json
 
     from groundret.data.dataset import load_dataset
@@ -125,7 +127,7 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
 
     out, card = tmp_path / "cnn.pt", tmp_path / "cnn.json"
     size, names = (64, 48), ["coarse_asphalt", "wood"]
-    conf = dense_conf(steps=200, val_every=20, references=8, val_fraction=0.3)
+    conf = dense_conf(steps=400, val_every=40, references=8, val_fraction=0.3)
     dense.main(conf, tiny_data, out, names, threads=2, card=card, size=size)
     cards = json.loads(card.read_text())["validation"]
     model, history = load_model(out).model, read_checkpoint(out)["history"]
@@ -133,9 +135,9 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
     for name in names:
         hist = cards[name]
         assert hist["kept"]["step"] > 0 and hist["kept"]["R0"] > hist["start"]["R0"]  # validation rose, a trained step kept
-        assert hist["warmup_steps"] == history[name]["warmup_steps"] == 100  # half of the 200 steps
+        assert hist["warmup_steps"] == history[name]["warmup_steps"] == 200  # half of the 400 steps
         # the loss went down: over the warm-up, the InfoNCE of its last third below its first third
-        losses = np.array([l[3] for l in history[name]["loss"] if l[0] <= 100])
+        losses = np.array([l[3] for l in history[name]["loss"] if l[0] <= 200])
         third = len(losses) // 3
         assert losses[-third:].mean() < losses[:third].mean(), losses
         texture = load_dataset(tiny_data, [name]).textures[name]
@@ -148,7 +150,7 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
             recall[kind].append(_recall0(dense.embed(net, store.pixels[store.rows(seq.paths)]),
                                          dense.embed(net, store.pixels[store.rows(texture.database.paths)]), truth, 5)["R0"])
     # held out twice over (the test sequences: neither trained on nor used to pick the kept step);
-    # measured: 0.606 -> 0.744 (2 x 16 queries, k = 5; concrete, not used here, did not gain on its 16)
+    # measured: 0.606 -> 0.69-0.76 in three runs (2 x 16 queries, k = 5; concrete, not used here, did not gain on its 16)
     assert np.mean(recall["trained"]) > np.mean(recall["untrained"]) + 0.03, recall
     raw = json.loads(json.dumps(load_model(out).config))
     assert raw["backbone"] == "cnn" and raw["input_size"] == list(size)
