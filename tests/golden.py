@@ -3,8 +3,14 @@
 ``run_pipeline(work)`` runs synth, retrieve with every method (and each shipped DML
 model), evaluate, localize (all references and top-k) and ``groundviz log``, then returns
 ``{relative path: content}`` for every output: text files as they are, JSON with its timing
-fields dropped, TSV with its timing columns dropped, images as SHA-256 digests, and the
-.rrd file as its sorted entity-path list.
+fields dropped, TSV with its timing columns dropped, images as their shape and 8 x 8 block
+means, and the .rrd file as its sorted entity-path list.
+
+``same(got, expected)`` compares them as a machine other than the one that wrote the
+expectation computes them: numbers (in JSON, and the numeric fields of TSV rows) to a relative
+1e-4, image block means to half a gray level, everything else exactly. Another CPU's vector
+units round floats differently (seen: a few rendered pixels one gray level off, distances off
+in their sixth digit), so byte digests failed on a correct run.
 
 The expectation lives in ``tests/golden/tiny.json``. When a change means to change outputs,
 regenerate it with::
@@ -18,6 +24,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import re
 import subprocess
@@ -33,6 +40,9 @@ TIMING = re.compile(r"(^|_)(time|times|seconds|ms|elapsed|duration)(_|$)|time_ms
 # CPU): the results are the same on every back end, these names are not.
 MACHINE = {"backends"}
 IMAGE_SUFFIXES = {".png", ".pgm", ".jpg", ".jpeg", ".tif", ".tiff"}
+REL_TOL, ABS_TOL = 1e-4, 1e-6  # numbers
+GRAY_TOL = 0.5                 # image block means, gray levels
+BLOCKS = 8
 
 # (name, method, extra arguments) of every retrieval the golden run makes.
 RETRIEVALS = (
@@ -64,7 +74,7 @@ def _normalise(path: Path, work: Path):
     rel = path.relative_to(work).as_posix()
     suffix = path.suffix.lower()
     if suffix in IMAGE_SUFFIXES:
-        return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+        return _image_fingerprint(path)
     if suffix == ".rrd":
         from rerun.chunk import RrdReader
 
@@ -79,6 +89,51 @@ def _normalise(path: Path, work: Path):
         return ["\t".join(row[i] for i in keep if i < len(row)) for row in rows]
     del rel
     return text.splitlines()
+
+
+def _image_fingerprint(path: Path) -> dict:
+    """{"image": shape, "blocks": the mean of each of BLOCKS x BLOCKS blocks (per channel)}."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return {"unreadable": hashlib.sha256(path.read_bytes()).hexdigest()}
+    h, w = img.shape[:2]
+    rows, cols = np.array_split(np.arange(h), BLOCKS), np.array_split(np.arange(w), BLOCKS)
+    means = [float(img[r[0]:r[-1] + 1, c[0]:c[-1] + 1].mean()) for r in rows if len(r) for c in cols if len(c)]
+    return {"image": list(img.shape), "blocks": " ".join(f"{m:.2f}" for m in means)}  # one line in the file
+
+
+def _same_field(a: str, b: str) -> bool:
+    if a == b:
+        return True
+    try:
+        x, y = float(a), float(b)
+    except ValueError:
+        return False
+    return math.isclose(x, y, rel_tol=REL_TOL, abs_tol=ABS_TOL)
+
+
+def same(got, expected, key: str = "") -> bool:
+    """Whether a normalised output matches its expectation up to another machine's rounding."""
+    if isinstance(got, dict) and isinstance(expected, dict):
+        if got.keys() != expected.keys():
+            return False
+        if "blocks" in got and "image" in got:
+            a, b = ([float(v) for v in d["blocks"].split()] for d in (got, expected))
+            return got["image"] == expected["image"] and len(a) == len(b) and all(abs(x - y) <= GRAY_TOL for x, y in zip(a, b))
+        return all(same(got[k], expected[k], k) for k in got)
+    if isinstance(got, list) and isinstance(expected, list):
+        return len(got) == len(expected) and all(same(a, b, key) for a, b in zip(got, expected))
+    if isinstance(got, bool) or isinstance(expected, bool):
+        return got == expected
+    if isinstance(got, (int, float)) and isinstance(expected, (int, float)):
+        return math.isclose(got, expected, rel_tol=REL_TOL, abs_tol=ABS_TOL)
+    if isinstance(got, str) and isinstance(expected, str) and "\t" in got:
+        fa, fb = got.split("\t"), expected.split("\t")
+        return len(fa) == len(fb) and all(_same_field(a, b) for a, b in zip(fa, fb))
+    return got == expected
 
 
 def run_pipeline(work: Path) -> dict:
@@ -120,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {EXPECTED} ({len(got)} files)")
         return 0
     expected = json.loads(EXPECTED.read_text(encoding="utf-8"))
-    differ = sorted(k for k in set(got) | set(expected) if got.get(k) != expected.get(k))
+    differ = sorted(k for k in set(got) | set(expected) if k not in got or k not in expected or not same(got[k], expected[k]))
     print("\n".join(differ) if differ else "golden outputs match")
     return 1 if differ else 0
 

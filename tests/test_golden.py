@@ -10,9 +10,27 @@ import json
 
 import pytest
 
-from golden import EXPECTED, run_pipeline
+from golden import EXPECTED, run_pipeline, same
 
 pytestmark = pytest.mark.slow
+
+
+def test_same_allows_another_machines_rounding_and_nothing_more():
+    """The comparison of ``tests/golden.py``: last-digit float noise and one-gray-level pixels
+    pass; a changed name, a changed count, a distance 1 % off, a darker image block fail."""
+    row = "carpet\ttest\ttest/000000.png\t2\tdatabase/000014.png\t0.0658896"
+    assert same([row], [row.replace("0.0658896", "0.0658895")])
+    assert not same([row], [row.replace("000014", "000015")])
+    assert not same([row], [row.replace("0.0658896", "0.0665")])
+    assert not same([row], [row, row])
+    assert same({"median_mm": 0.025122544714099977, "n": 16}, {"median_mm": 0.025122544714074158, "n": 16})
+    assert not same({"n": 16}, {"n": 15}) and not same({"n": 16}, {"n": 16, "m": 1})
+    assert not same({"ok": True}, {"ok": False}) and not same("a", "b")
+    image = {"image": [120, 160], "blocks": "100.00 50.25"}
+    assert same(image, {"image": [120, 160], "blocks": "100.30 50.00"})
+    assert not same(image, {"image": [120, 160], "blocks": "98.00 50.25"})
+    assert not same(image, {"image": [120, 161], "blocks": "100.00 50.25"})
+    assert not same(image, {"image": [120, 160], "blocks": "100.00"})
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +41,7 @@ def golden(tmp_path_factory) -> dict:
 def test_every_output_equals_the_expectation(golden):
     expected = json.loads(EXPECTED.read_text(encoding="utf-8"))
     assert sorted(golden) == sorted(expected), "the set of output files changed"
-    differ = [name for name in expected if golden[name] != expected[name]]
+    differ = [name for name in expected if not same(golden[name], expected[name])]
     assert not differ, f"{len(differ)} outputs differ from {EXPECTED.name}, first: {differ[:5]}"
 
 
