@@ -40,3 +40,33 @@ def test_runner_writes_results_for_a_section(tmp_path):
 
 def test_growth_exponent_of_a_power_law():
     assert abs(growth_exponent([10, 100, 1000], [2.0, 20.0, 200.0]) - 1.0) < 1e-9
+
+
+def test_gpu_backbones_script_runs_end_to_end_on_the_cpu(tmp_path):
+    """The prepared GPU run (``benchmarks/gpu_backbones.py``), its plumbing checked on tiny with
+    a small backbone on the CPU: synth, train, retrieve, evaluate, BoW beside it, the summary;
+    a failing stage stops it with its exit status."""
+    import subprocess
+    import sys
+
+    import pytest
+
+    from benchmarks import gpu_backbones
+
+    out = tmp_path / "gpu"
+    args = gpu_backbones.parse_args(["--out", str(out), "--preset", "tiny", "--backbones", "smallcnn",
+                                     "--steps", "2", "--k", "5"])
+    assert gpu_backbones.main(args) == out / "summary.md"
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["method"] for r in summary["rows"]] == ["smallcnn", "bow"]
+    model_row = summary["rows"][0]
+    assert model_row["k"] == 5 and model_row["steps"] == 2 and model_row["kept_step"] in (0, 2)
+    assert set(model_row["recall"]) == {"0", "20", "40", "60", "80"} and model_row["seconds"]["train"] > 0
+    md = (out / "summary.md").read_text()
+    assert "| smallcnn |" in md and "| bow |" in md and "R_0@5" in md
+    bad = gpu_backbones.parse_args(["--out", str(tmp_path / "bad"), "--preset", "tiny", "--backbones", "resnet50",
+                                    "--steps", "1", "--weights-dir", str(tmp_path / "none")])
+    with pytest.raises(SystemExit, match="train .* failed"):
+        gpu_backbones.main(bad)
+    assert not (tmp_path / "bad" / "summary.md").exists()
+    assert subprocess.run([sys.executable, "-m", "benchmarks.gpu_backbones", "--help"], capture_output=True).returncode == 0

@@ -26,7 +26,9 @@ from __future__ import annotations
 import argparse
 import resource
 import sys
+from dataclasses import asdict, is_dataclass
 from pathlib import Path
+from typing import Any
 
 from groundret.cache import file_digest, make_key
 from groundret.data.dataset import parse_name_list
@@ -57,31 +59,49 @@ def peak_rss_mb() -> float:
     return max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024.0
 
 
-def _train(family: str, data: Path, out: Path, conf: dict, resume: bool) -> None:
+def _family_settings(family: str, conf: dict) -> Any:
+    """What ``groundret train`` of ``family`` runs with under this ``conf``, defaults resolved:
+    a ``NetVladConf`` (sift_netvlad), a ``DenseConf`` (cnn), or the image CNN's options dict.
+    The training stage's key holds it, so a changed default retrains that family."""
+    from groundret.models.dense_cnn import DENSE_MODELS, dense_conf
     from groundret.models.netvlad import LOCAL_MODELS, conf_with
 
+    if family in LOCAL_MODELS:
+        return conf_with(steps=conf.get("steps"), seed=conf.get("seed"))
+    if family in DENSE_MODELS:
+        return dense_conf(steps=conf.get("steps"), seed=conf.get("seed"))
+    from groundret.training.cnn import DEFAULTS
+
+    return {**DEFAULTS, "backbone": family, "textures": conf.get("textures"), "seed": conf.get("seed"),
+            "steps": conf.get("steps")}
+
+
+def _settings_key(settings: Any) -> dict:
+    return asdict(settings) if is_dataclass(settings) else dict(settings)
+
+
+def _train(family: str, data: Path, out: Path, conf: dict, resume: bool) -> None:
+    from groundret.models.dense_cnn import DENSE_MODELS
+    from groundret.models.netvlad import LOCAL_MODELS
+
     minutes = conf.get("minutes")
+    settings = _family_settings(family, conf)
     if family in LOCAL_MODELS:
         from groundret.training import netvlad
 
-        nv = conf_with(steps=conf.get("steps"), seed=conf.get("seed"))
-        netvlad.main(nv, data, out, conf.get("textures"), minutes, conf.get("threads"), out.with_suffix(".json"),
+        netvlad.main(settings, data, out, conf.get("textures"), minutes, conf.get("threads"), out.with_suffix(".json"),
                      f"groundret paper (family {family})", resume=resume)
         return
-    from groundret.models.dense_cnn import DENSE_MODELS, dense_conf
-
     if family in DENSE_MODELS:
         from groundret.training import dense
 
-        dense.main(dense_conf(steps=conf.get("steps"), seed=conf.get("seed")), data, out, conf.get("textures"),
-                   None if conf.get("steps") else minutes, conf.get("threads"), out.with_suffix(".json"),
-                   command=f"groundret paper (family {family})", resume=resume)
+        dense.main(settings, data, out, conf.get("textures"), None if conf.get("steps") else minutes, conf.get("threads"),
+                   out.with_suffix(".json"), command=f"groundret paper (family {family})", resume=resume)
         return
     from groundret.training import cnn
 
-    cnn.main({"backbone": family, "textures": conf.get("textures"), "seed": conf.get("seed"),
-              "steps": conf.get("steps"), "minutes": None if conf.get("steps") else minutes,
-              "threads": conf.get("threads"), "card": out.with_suffix(".json")}, data, out, resume=resume)
+    cnn.main({**settings, "minutes": None if conf.get("steps") else minutes, "threads": conf.get("threads"),
+              "card": out.with_suffix(".json")}, data, out, resume=resume)
 
 
 def check_conf(conf: dict) -> None:
@@ -157,7 +177,8 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         tconf = {"minutes": float(conf.get("family_minutes") or DEFAULT_FAMILY_MINUTES), "steps": conf.get("family_steps"),
                  "seed": seed, "textures": textures, "threads": conf.get("threads")}
         stage = Stage(f"train-{family}", [path], {**common, "family": family,
-                                                   **{k2: v for k2, v in tconf.items() if k2 != "threads"}}, lambda: None)
+                                                   **{k2: v for k2, v in tconf.items() if k2 != "threads"},
+                                                   "settings": _settings_key(_family_settings(family, tconf))}, lambda: None)
         resume = runner.recorded_key(stage.name) == runner.key(stage)  # a killed run of these inputs: continue it
         stage.action = (lambda f=family, p=path, c=tconf, r=resume: _train(f, data, p, c, r))
         run(stage)

@@ -23,20 +23,34 @@ STREAM_CHUNK = 512  # images embedded at a time before a projection (NetVLAD: ~3
 
 
 def embed_pixels(model: Any, pixels: np.ndarray, batch_size: int = DEFAULT_BATCH) -> np.ndarray:
-    """Embed uint8 images (N, h, w) -> (N, D) float32, in batches, without autograd."""
+    """Embed uint8 images (N, h, w) -> (N, D) float32, in batches, without autograd, on the
+    device of the model's weights (a model trained on a GPU validates there)."""
     import torch
 
     n = len(pixels)
     dim = model.embedding_dim
     out = np.empty((n, dim), np.float32)
+    first = next(iter(model.parameters()), None)
+    device = first.device if first is not None else torch.device("cpu")
     was_training = model.training
     model.eval()
     with torch.inference_mode():
         for start in range(0, n, batch_size):
-            x = torch.from_numpy(np.ascontiguousarray(pixels[start:start + batch_size])).unsqueeze(1)
-            out[start:start + len(x)] = model(x.float().mul_(1.0 / 255.0)).numpy()
+            x = torch.from_numpy(np.ascontiguousarray(pixels[start:start + batch_size])).unsqueeze(1).to(device)
+            out[start:start + len(x)] = model(x.float().mul_(1.0 / 255.0)).cpu().numpy()
     model.train(was_training)
     return out
+
+
+def embedding_device() -> Any:
+    """Where retrieval runs an image CNN: ``cuda`` when ``GROUNDRET_DEVICE=cuda`` (as for
+    training) and a GPU is there, else the CPU."""
+    import os
+
+    import torch
+
+    wanted = os.environ.get("GROUNDRET_DEVICE", "") == "cuda" and torch.cuda.is_available()
+    return torch.device("cuda" if wanted else "cpu")
 
 
 def embed_texture(texture: Texture, paths: Sequence[str], checkpoint: str | Path | LoadedModel,
@@ -72,6 +86,8 @@ def embed_texture(texture: Texture, paths: Sequence[str], checkpoint: str | Path
     else:
         def full(some: list[str]) -> np.ndarray:
             store = texture_images(texture, loaded.input_size)
+            if hasattr(loaded.model, "to"):  # a torch module: an image CNN or a cnn-family texture network
+                loaded.model.to(embedding_device())
             return embed_pixels(loaded.model, store.pixels[store.rows(some)], batch_size)
 
         prep = preprocessing(loaded.input_size)

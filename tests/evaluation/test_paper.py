@@ -29,7 +29,15 @@ def _check_outputs(out: Path) -> None:
     assert summary["wall_s"] > 0 and summary["peak_rss_mb"] > 0 and set(summary["retrieval"]) == set(METHODS)
 
 
-def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path):
+def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, capsys):
+    """End to end, then reused whole; then with one family's default changed (the cnn's input
+    norm), only that family's training and what reads its model run again."""
+    import argparse
+    import dataclasses
+
+    from groundret.evaluation import paper
+    from groundret.models import dense_cnn
+
     out = tmp_path / "paper"
     res = run_cli("groundret", "paper", tiny_data, "--out", out, *PAPER)
     assert res.code == 0, res.stderr
@@ -37,6 +45,20 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path):
     again = run_cli("groundret", "paper", tiny_data, "--out", out, *PAPER)
     assert again.code == 0 and "ran" not in [line.split()[-1] for line in again.stderr.splitlines() if "paper:" in line]
     assert "localize-bow: up to date, reused" in again.stderr
+
+    real = dense_cnn.dense_conf
+    monkeypatch.setattr(dense_cnn, "dense_conf", lambda **kw: dataclasses.replace(real(**kw), local_norm=0.05))
+    parser = argparse.ArgumentParser()
+    paper.add_arguments(parser)
+    capsys.readouterr()
+    assert paper.run(parser.parse_args([str(tiny_data), "--out", str(out), *map(str, PAPER)])) == 0
+    err = capsys.readouterr().err
+    assert "train-cnn: up to date" not in err and "retrieve-dml-cnn: up to date" not in err
+    for kept in ("train-sift_netvlad", "train-smallcnn", "retrieve-bow", "localize-bow"):
+        assert f"{kept}: up to date, reused" in err, kept
+    from groundret.models.checkpoint import load_model
+
+    assert load_model(out / "models" / "cnn.pt").config["dense"]["local_norm"] == 0.05  # retrained with it
 
 
 def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
