@@ -64,8 +64,9 @@ class DenseConf:
         local_norm: the input's standardisation window, a Gaussian of sigma ``local_norm`` x the
             image width: each pixel minus its local mean, over its local standard deviation, so
             a smooth change of gain (an LED spot at night, another day's light) leaves the input
-            as it was. 0 (the default, and every checkpoint before this field): the whole image's
-            mean and deviation.
+            as it was (default 0.1; measured better than 0 on the demo floors and both real-photo
+            sets, README). 0: the whole image's mean and deviation, as every checkpoint before
+            this field (they load as 0).
         seed: initial weights, k-means, batches and augmentation.
     """
 
@@ -89,7 +90,7 @@ class DenseConf:
     rotate_deg: float = 45.0
     photometric: bool = True
     isotropic: bool = True
-    local_norm: float = 0.0
+    local_norm: float = 0.1
     seed: int = 0
 
     def check(self) -> "DenseConf":

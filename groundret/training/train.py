@@ -106,8 +106,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                   f"{dc.warmup:g}; 0: none)")
     cnn.add_argument("--local-norm", type=float, help="cnn: standardise the input over a Gaussian window of sigma this share "
                                                       "of the image width, so that a smooth change of gain (an LED spot at "
-                                                      f"night) leaves it as it was (default {dc.local_norm:g}: the whole "
-                                                      "image's mean and deviation; README: 0.1 measured better on the demo and the photos)")
+                                                      f"night) leaves it as it was (default {dc.local_norm:g}, measured better "
+                                                      "than 0 on the demo and both real-photo sets, README; 0: the whole image's "
+                                                      "mean and deviation, as checkpoints before the option)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 

@@ -193,3 +193,26 @@ def test_local_standardisation_undoes_a_smooth_gain_and_an_offset():
     assert corr(local_standardize(night, sigma), base) > 0.9   # measured 0.945
     assert corr(whole(night), whole(tex)) < 0.7                # measured 0.596
     assert torch.allclose(local_standardize(torch.rot90(tex, 2, (2, 3)), sigma), torch.rot90(base, 2, (2, 3)), atol=1e-5)
+
+
+def test_a_checkpoint_from_before_local_norm_loads_with_the_whole_image_norm():
+    """Checkpoints written before ``local_norm`` existed have no such field: they load with 0
+    (the whole image's standardisation they were trained with), not with today's default, and
+    embed exactly as a model built with 0; a checkpoint that has the field keeps its value."""
+    import torch
+
+    from groundret.models.dense_cnn import DenseConf, DenseModel, DenseNetVlad, dense_conf
+
+    assert DenseConf().local_norm > 0  # today's default is the local window
+    torch.manual_seed(0)
+    old = DenseNetVlad(dense_conf(local_norm=0.0, width=4, dim=8, clusters=4))
+    model = DenseModel({"wood": old}, old_conf := dense_conf(local_norm=0.0, width=4, dim=8, clusters=4), (32, 24))
+    config = model.config()
+    del config["dense"]["local_norm"]
+    loaded = DenseModel.from_state(config, model.state_dict())
+    assert loaded.conf.local_norm == 0.0 and loaded.conf == old_conf
+    x = torch.rand(2, 1, 24, 32) * torch.linspace(0.2, 1.0, 32)  # a gain ramp: the two norms differ on it
+    with torch.no_grad():
+        assert torch.equal(loaded.for_texture("wood")(x), old.eval()(x))
+    new = DenseModel({"wood": DenseNetVlad(dense_conf(width=4, dim=8, clusters=4))}, dense_conf(width=4, dim=8, clusters=4), (32, 24))
+    assert DenseModel.from_state(new.config(), new.state_dict()).conf.local_norm == DenseConf().local_norm
