@@ -42,7 +42,7 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -74,7 +74,7 @@ class Job:
     candidates: list[list[int]] | None  # per query reference indices (best first); None = all
 
 
-def _plan(conf: dict, data: Path, retrievals: Path | None) -> tuple[list[Job], Retrievals | None, int | None]:
+def _plan(conf: dict, data: Path, retrievals: list[Path] | None) -> tuple[list[Job], Retrievals | None, int | None]:
     mode = conf.get("mode", "retrievals" if retrievals is not None else "all")
     if mode not in ("all", "retrievals"):
         raise InputError(None, f"mode must be 'all' or 'retrievals', got {mode!r}")
@@ -98,16 +98,23 @@ def _plan(conf: dict, data: Path, retrievals: Path | None) -> tuple[list[Job], R
             for seq in seqs:
                 jobs.append(Job(tex, seq, list(seq.paths)[:limit], None))
         return jobs, None, k
-    if retrievals is None:
+    if not retrievals:
         raise InputError(None, "mode 'retrievals' needs a RETRIEVALS.tsv (--retrievals FILE)")
-    ret = read_retrievals(retrievals)
     dataset = load_dataset(data, None)
-    check_against_dataset(ret, dataset)
+    rets = [read_retrievals(p) for p in retrievals]
+    for r in rets:
+        check_against_dataset(r, dataset)
     if textures is not None:
-        missing = [t for t in textures if t not in ret.textures()]
+        missing = [t for t in textures if t not in rets[0].textures()]
         if missing:
-            raise InputError(retrievals, f"has no rows for texture {missing[0]!r}")
+            raise InputError(retrievals[0], f"has no rows for texture {missing[0]!r}")
     if k is None:
+        k = rets[0].k
+    ret = rets[0]
+    if len(rets) > 1:  # the top k of each, interleaved: up to len x k candidates
+        from groundret.retrieval.fusion import interleave
+
+        ret = interleave(rets, k)
         k = ret.k
     short: set[str] = set()
     for (tname, sname), block in ret.blocks.items():
@@ -121,7 +128,7 @@ def _plan(conf: dict, data: Path, retrievals: Path | None) -> tuple[list[Job], R
         queries = list(block)[:limit]
         for query in queries:
             res = block[query]
-            if len(res.references) < k:
+            if len(res.references) < k and len(rets) == 1:  # fused lists are short where the methods agree
                 short.add(tname)
             cands.append([index[r] for r in res.references[:k]])
         jobs.append(Job(tex, tex.sequences[sname], queries, cands))
@@ -139,7 +146,7 @@ def condition_of(sequence: str) -> str:
     return sequence.split("_", 1)[1] if sequence.startswith("test_") else sequence
 
 
-def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> Path:
+def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | None = None) -> Path:
     """Localize every selected query; write ``out``/localization.json, poses.tsv, details.tsv.
 
     Args:
@@ -155,7 +162,8 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
             LocalizeConf field (ratio, matcher, cell_px, ...).
         data: dataset folder (SPEC section 1).
         out: output folder.
-        retrievals: RETRIEVALS.tsv for mode 'retrievals'.
+        retrievals: RETRIEVALS.tsv for mode 'retrievals', or several: their top k each,
+            interleaved rank by rank (``groundret.retrieval.fusion``), up to k x files candidates.
     Returns:
         ``out`` (the folder).
     """
@@ -167,13 +175,15 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
     pipeline = conf.get("pipeline") or "groundret"
     if pipeline not in PIPELINES:
         raise InputError(None, f"unknown pipeline {pipeline!r} (known: {', '.join(PIPELINES)})")
-    jobs, ret, k = _plan(conf, Path(data), None if retrievals is None else Path(retrievals))
+    sources = None if retrievals is None else [Path(p) for p in ([retrievals] if isinstance(retrievals, (str, Path)) else retrievals)]
+    jobs, ret, k = _plan(conf, Path(data), sources)
+    source_names = None if sources is None else ",".join(str(p) for p in sources)
     mode = "all" if ret is None else "retrievals"
     rerank = bool(conf.get("rerank", False))
     poses: list[tuple[tuple[str, str, str], PoseRow]] = []
     details: list[tuple[tuple[str, str, str], DetailRow]] = []
     reranked = Retrievals(method=(f"{ret.method}+rerank" if ret is not None else "all+rerank"),
-                          meta={"k": k, "data": str(data), "reranked_from": str(retrievals) if ret is not None else "all",
+                          meta={"k": k, "data": str(data), "reranked_from": source_names if ret is not None else "all",
                                 "feature": lconf.feature.key(), "pipeline": pipeline})
     tallies: dict[str, TextureTally] = {}
     total = sum(len(j.queries) for j in jobs)
@@ -251,7 +261,7 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | None = None) -> P
     bar.close()
 
     report = {"mode": mode, "k": k if mode == "retrievals" else None, "pipeline": pipeline,
-              "retrievals": None if ret is None else {"file": str(retrievals), "method": ret.method},
+              "retrievals": None if ret is None else {"file": source_names, "method": ret.method},
               "conf": lconf.describe(), "backends": backends, "success_mm": SUCCESS_MM, "success_deg": SUCCESS_DEG,
               "textures": {name: tally.report(mode) for name, tally in tallies.items()}}
     report["mean"] = mean_report(report["textures"])
@@ -271,7 +281,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = LocalizeConf()
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout)")
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--retrievals", type=Path, help="RETRIEVALS.tsv: match against each query's top-k references")
+    src.add_argument("--retrievals", type=Path, action="append",
+                     help="RETRIEVALS.tsv: match against each query's top-k references; given twice or more, the top k of "
+                          "each, interleaved rank by rank without repeats (with --rerank: verified candidates of several methods)")
     src.add_argument("--all", action="store_true", help="match against all references of the texture")
     parser.add_argument("--k", type=int, default=DEFAULT_K, help="candidates per query from --retrievals (default 100)")
     parser.add_argument("--pipeline", choices=PIPELINES, default="groundret",
