@@ -55,7 +55,7 @@ def _row(name: str, report: Path, card: Path | None, times: dict) -> dict:
     if card is not None and card.exists():
         c = json.loads(card.read_text())
         row["kept_step"] = (c.get("kept") or {}).get("step")
-        row["steps"] = c.get("steps_run", c.get("steps"))
+        row["steps"] = c.get("steps")
     return row
 
 
@@ -63,10 +63,10 @@ def main(conf: argparse.Namespace) -> Path:
     out: Path = conf.out
     data = out / "data"
     out.mkdir(parents=True, exist_ok=True)
-    times: dict[str, dict] = {"synth": {}}
+    synth_seconds = None  # None: the data was there already
     if not (data / conf.texture / "database.txt").exists():
         synth = ["synth", "--preset", conf.preset, "--textures", conf.texture, "--jobs", str(os.cpu_count() or 1), data]
-        times["synth"]["seconds"] = _groundret(synth)
+        synth_seconds = _groundret(synth)
     gpu = {"GROUNDRET_DEVICE": "cuda"}
     rows = []
     for backbone in conf.backbones:
@@ -89,7 +89,7 @@ def main(conf: argparse.Namespace) -> Path:
 
     device = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "CPU (no GPU found)"
     summary = {"device": device, "preset": conf.preset, "texture": conf.texture, "k": conf.k,
-               "minutes": None if conf.steps else conf.minutes, "steps": conf.steps, "rows": rows, "synth": times["synth"]}
+               "minutes": None if conf.steps else conf.minutes, "steps": conf.steps, "rows": rows, "synth_seconds": synth_seconds}
     atomic_write_json(out / "summary.json", summary)
     lines = [f"# The paper's backbones on `{conf.preset}` {conf.texture}, k = {conf.k}", "",
              f"Device: {device}. Made by `python -m benchmarks.gpu_backbones {' '.join(sys.argv[1:])}`.", "",

@@ -80,12 +80,12 @@ def _settings_key(settings: Any) -> dict:
     return asdict(settings) if is_dataclass(settings) else dict(settings)
 
 
-def _train(family: str, data: Path, out: Path, conf: dict, resume: bool) -> None:
+def _train(family: str, settings: Any, data: Path, out: Path, conf: dict, resume: bool) -> None:
+    """Train ``family`` with its resolved ``settings`` (``_family_settings``) into ``out``."""
     from groundret.models.dense_cnn import DENSE_MODELS
     from groundret.models.netvlad import LOCAL_MODELS
 
     minutes = conf.get("minutes")
-    settings = _family_settings(family, conf)
     if family in LOCAL_MODELS:
         from groundret.training import netvlad
 
@@ -176,11 +176,12 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         path = out / "models" / f"{family}.pt"
         tconf = {"minutes": float(conf.get("family_minutes") or DEFAULT_FAMILY_MINUTES), "steps": conf.get("family_steps"),
                  "seed": seed, "textures": textures, "threads": conf.get("threads")}
+        settings = _family_settings(family, tconf)
         stage = Stage(f"train-{family}", [path], {**common, "family": family,
                                                    **{k2: v for k2, v in tconf.items() if k2 != "threads"},
-                                                   "settings": _settings_key(_family_settings(family, tconf))}, lambda: None)
+                                                   "settings": _settings_key(settings)}, lambda: None)
         resume = runner.recorded_key(stage.name) == runner.key(stage)  # a killed run of these inputs: continue it
-        stage.action = (lambda f=family, p=path, c=tconf, r=resume: _train(f, data, p, c, r))
+        stage.action = (lambda f=family, s=settings, p=path, c=tconf, r=resume: _train(f, s, data, p, c, r))
         run(stage)
         models[family] = path
 

@@ -42,9 +42,9 @@ def embed_pixels(model: Any, pixels: np.ndarray, batch_size: int = DEFAULT_BATCH
     return out
 
 
-def embedding_device() -> Any:
-    """Where retrieval runs an image CNN: ``cuda`` when ``GROUNDRET_DEVICE=cuda`` (as for
-    training) and a GPU is there, else the CPU."""
+def requested_device() -> Any:
+    """Where a single process trains or embeds with a torch model: ``cuda`` when
+    ``GROUNDRET_DEVICE=cuda`` and a GPU is there, else the CPU (torchrun picks per rank)."""
     import os
 
     import torch
@@ -87,7 +87,7 @@ def embed_texture(texture: Texture, paths: Sequence[str], checkpoint: str | Path
         def full(some: list[str]) -> np.ndarray:
             store = texture_images(texture, loaded.input_size)
             if hasattr(loaded.model, "to"):  # a torch module: an image CNN or a cnn-family texture network
-                loaded.model.to(embedding_device())
+                loaded.model.to(requested_device())
             return embed_pixels(loaded.model, store.pixels[store.rows(some)], batch_size)
 
         prep = preprocessing(loaded.input_size)

@@ -184,8 +184,10 @@ def main(conf: dict, data: Path, out: Path, resume: bool = False) -> Path:
             torch.cuda.set_device(device)
         if not dist.is_initialized():
             dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    elif torch.cuda.is_available() and os.environ.get("GROUNDRET_DEVICE", "") == "cuda":
-        device = torch.device("cuda")
+    else:
+        from groundret.retrieval.embed import requested_device
+
+        device = requested_device()
 
     textures, store, table, val_sets = build_data(mconf, data)
     digest = table.digest()
