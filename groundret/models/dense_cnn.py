@@ -7,16 +7,20 @@ image, at the resolution it was taken (``input_size``), into one local descripto
 pixels, and the NetVLAD head of ``groundret.models.netvlad`` (the one the SIFT family uses,
 here over ``dim``-dimensional descriptors) aggregates them:
 
-* input: the gray image in [0, 1], standardised per image (mean 0, std 1: a gain change, as
-  at night, changes nothing);
+* input: the gray image in [0, 1], standardised over a Gaussian window (``local_norm``), so a
+  smooth gain change, as the LED spot at night, changes nothing;
 * trunk: conv 5x5 / 2, conv 3x3 / 2, two conv 3x3 (the second dilated 2), conv 1x1, ReLU
-  between: a receptive field of 33 px, (B, dim, ceil(H/4), ceil(W/4)) descriptors;
+  between: a receptive field of 33 px, (B, dim, ceil(H/4), ceil(W/4)) descriptors. By default
+  the four 3x3 and 5x5 layers are C4 group convolutions (``c4``, ``groundret.models.c4_conv``):
+  each kernel at its four quarter turns, so the descriptors see directions and still do not
+  change when the image turns; ``c4=False`` uses radially symmetric kernels instead;
 * head: soft assignment of the L2-normalised descriptors to K centroids, intra-normalised
   residual sums, signed square root, L2 normalisation, a learned scale: K x dim numbers.
 
 One model (trunk and head) per texture, as the SIFT family has one head per texture and BoW
-one vocabulary per texture: a map is site-specific. The embedding is K x dim = 32 x 64 =
-2,048 floats by default.
+one vocabulary per texture: a map is site-specific. The embedding is K x dim = 128 x 32 =
+4,096 floats by default (many centroids over short descriptors measured better than 32 x 64
+on the demo floors, README).
 """
 from __future__ import annotations
 
@@ -41,7 +45,8 @@ class DenseConf:
         dim: descriptor size D.
         clusters: NetVLAD centroids K (embedding K x D).
         alpha: starting assignment sharpness; 0: set from the k-means (see training).
-        steps: optimisation steps per texture (usually --minutes ends them first).
+        steps: optimisation steps per texture when no --minutes ends them first (on 2 cores about
+            5.5 minutes a 160x120 texture; the shipped models were trained by --minutes instead).
         batch_size: training images per step; references: references per step (the batch's
             overlapping ones first, the rest at random).
         lr: Adam learning rate of the joint phase (trunk and head, both losses).
@@ -58,9 +63,15 @@ class DenseConf:
         kmeans_iters: k-means iterations of the head's start.
         rotate_deg: rotation augmentation of the training images, +- degrees (0: off).
         photometric: blur, gain, gamma, LED-spot and noise augmentation of the training images.
-        isotropic: every convolution kernel is radially symmetric (a learned profile over the
+        isotropic: (without ``c4``) every convolution kernel is radially symmetric (a learned profile over the
             distinct radii of its grid), so the descriptors do not change when the image turns
             (exactly for quarter turns, up to resampling otherwise): queries come at any heading.
+        c4: the trunk is a C4 group CNN (``groundret.models.c4_conv``): every kernel at its four
+            quarter turns, features with an orientation axis, a rotation-invariant read-out of
+            that axis before the last 1x1 convolution. It sees directions, which radially
+            symmetric kernels cannot, and stays invariant to quarter turns; ``width`` is then the
+            channel count with the orientations (``width / 4`` kernels), so a step costs about
+            what the radial trunk's does. ``isotropic`` is not used.
         local_norm: the input's standardisation window, a Gaussian of sigma ``local_norm`` x the
             image width: each pixel minus its local mean, over its local standard deviation, so
             a smooth change of gain (an LED spot at night, another day's light) leaves the input
@@ -71,10 +82,10 @@ class DenseConf:
     """
 
     width: int = 32
-    dim: int = 64
-    clusters: int = 32
+    dim: int = 32
+    clusters: int = 128
     alpha: float = 0.0
-    steps: int = 100_000
+    steps: int = 2_000
     batch_size: int = 4
     references: int = 12
     lr: float = 2e-4
@@ -90,6 +101,7 @@ class DenseConf:
     rotate_deg: float = 45.0
     photometric: bool = True
     isotropic: bool = True
+    c4: bool = True
     local_norm: float = 0.1
     seed: int = 0
 
@@ -148,10 +160,13 @@ def _classes():
     class DenseTrunk(nn.Module):
         """(B, 1, H, W) gray in [0, 1] -> (B, dim, ceil(H/4), ceil(W/4)) descriptors (not normalised)."""
 
-        def __init__(self, width: int, dim: int, isotropic: bool = True, local_norm: float = 0.0) -> None:
+        def __init__(self, width: int, dim: int, isotropic: bool = True, local_norm: float = 0.0, c4: bool = False) -> None:
             super().__init__()
             self.local_norm = float(local_norm)
             w2 = 2 * width
+            if c4:
+                self.net = c4_trunk(width, dim)
+                return
             conv = RadialConv2d if isotropic else nn.Conv2d
             self.net = nn.Sequential(
                 conv(1, width, 5, 2, 2), nn.ReLU(inplace=True),
@@ -177,7 +192,7 @@ def _classes():
 
         def __init__(self, conf: DenseConf) -> None:
             super().__init__()
-            self.trunk = DenseTrunk(conf.width, conf.dim, conf.isotropic, conf.local_norm)
+            self.trunk = DenseTrunk(conf.width, conf.dim, conf.isotropic, conf.local_norm, conf.c4)
             self.head = NetVladHead(conf.clusters, conf.alpha or 1.0, 1, conf.dim)
 
         @property
@@ -197,6 +212,20 @@ def _classes():
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             return self.aggregate(self.dense(x))
+
+    def c4_trunk(width: int, dim: int) -> nn.Module:
+        """The trunk's layers as C4 group convolutions (same strides, dilation and receptive
+        field), ``width // 4`` kernels in the first layer, then the invariant read-out."""
+        from groundret.models.c4_conv import c4_layers
+
+        lift, group, magnitudes = c4_layers()
+        b = max(1, width // 4)
+        return nn.Sequential(
+            lift(1, b, 5, 2, 2), nn.ReLU(inplace=True),
+            group(b, 2 * b, 3, 2, 1), nn.ReLU(inplace=True),
+            group(2 * b, 2 * b, 3, 1, 1), nn.ReLU(inplace=True),
+            group(2 * b, 2 * b, 3, 1, 2, dilation=2), nn.ReLU(inplace=True),
+            magnitudes(), nn.Conv2d(6 * b, dim, 1))
 
     return DenseNetVlad
 
@@ -274,7 +303,8 @@ class DenseModel:
     def from_state(cls, config: dict, state: dict, path: Path | None = None) -> "DenseModel":
         """The model of a checkpoint's ``config`` and ``model`` state; a mismatch is an InputError."""
         try:
-            conf = dense_conf(**{"local_norm": 0.0, **config["dense"]})  # before the field: whole-image norm
+            # checkpoints from before a field load as they were trained: whole-image norm, radial kernels
+            conf = dense_conf(**{"local_norm": 0.0, "c4": False, **config["dense"]})
             nets = {}
             for name in config["heads"]:
                 net = DenseNetVlad(conf)

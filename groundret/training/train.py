@@ -30,12 +30,14 @@ from groundret.models.netvlad import LOCAL_MODELS, NetVladConf, conf_with
 from groundret.training.cnn import DEFAULT_STEPS, DEFAULTS, LOSSES
 from groundret.training.netvlad import DEFAULT_CHECKPOINT_EVERY
 
-DEFAULT_BACKBONE = "sift_netvlad"
+# the family that won the measurements (README, retrieval): fewer retrieval failures and more
+# queries localized from its top k on the demo floors, ahead at every threshold on both real-photo sets
+DEFAULT_BACKBONE = "cnn"
 # CNN-only options: refused with --backbone sift_netvlad rather than silently ignored
 CNN_ONLY = ("embedding_dim", "input_size", "weights", "loss", "group_size", "weight_decay", "no_augment",
             "rotate_deg", "val_every", "val_k", "curve")
 NETVLAD_ONLY = ("clusters", "descriptors", "reference_blur")
-DENSE_ONLY = ("warmup", "local_norm")
+DENSE_ONLY = ("warmup", "local_norm", "kernels", "descriptor_dim")
 # options the dense cnn family takes besides the common ones
 DENSE_OPTIONS = ("clusters", "input_size", "no_augment", "rotate_deg", "val_every", "curve") + DENSE_ONLY
 
@@ -53,16 +55,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout)")
     parser.add_argument("--out", type=Path, required=True, help="checkpoint file to write (and to continue with --resume)")
     parser.add_argument("--backbone", choices=list(LOCAL_MODELS) + list(DENSE_MODELS) + list(BACKBONES), default=DEFAULT_BACKBONE,
-                        help=f"model family (default {DEFAULT_BACKBONE}: a NetVLAD head per texture over SIFT "
-                             "descriptors, groundret.models.netvlad; cnn: the CPU CNN family, dense descriptors of a "
-                             "small fully-convolutional net with a NetVLAD head per texture, pixels in, "
-                             "groundret.models.dense_cnn; the others are image CNNs with one pooled embedding. "
-                             "Measured (README, retrieval): cnn wins on images it sees whole, at most 192 px wide "
-                             "(two real-photo sets of 128x96); sift_netvlad wins on larger ones, which cnn downscales "
-                             "(the 320x240 demo floors))")
+                        help=f"model family (default {DEFAULT_BACKBONE}). cnn: the CPU CNN family, pixels in, dense "
+                             "descriptors of a small fully-convolutional net of C4 group convolutions with a NetVLAD "
+                             "head per texture, groundret.models.dense_cnn; sift_netvlad: a NetVLAD head per texture "
+                             "over SIFT descriptors, groundret.models.netvlad; the others are image CNNs with one "
+                             "pooled embedding. Measured (README, retrieval): cnn has half the failures of "
+                             "sift_netvlad on the 320x240 demo floors (15 against 32 of 720), its top 11 localizes "
+                             "more queries (714 against 700), and it is ahead at R_40..R_80; sift_netvlad is ahead "
+                             "there at R_0 and R_20 (57.5 against 38.2 %% R_0@11). On two real-photo sets of 128x96 "
+                             "cnn is ahead at every threshold)")
     parser.add_argument("--steps", type=int, help="optimisation steps ("
                         + _both(f"{DEFAULT_STEPS} unless --minutes", f"{nv.steps} per texture", f"{dc.steps:,} per texture, "
-                                "usually ended by --minutes") + ")")
+                                "about 5.5 min a 160x120 texture on 2 cores, unless --minutes ends them first") + ")")
     parser.add_argument("--minutes", type=float, help="time budget of this invocation, shared by the textures of the per-texture "
                                                       "families; stops cleanly and writes the checkpoint")
     parser.add_argument("--batch-size", type=int, help="per step: training images (sift_netvlad, cnn, allpairs) or pairs (pairs) "
@@ -109,6 +113,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                       f"night) leaves it as it was (default {dc.local_norm:g}, measured better "
                                                       "than 0 on the demo and both real-photo sets, README; 0: the whole image's "
                                                       "mean and deviation, as checkpoints before the option)")
+    cnn.add_argument("--descriptor-dim", type=int, help=f"cnn: size D of the dense local descriptors; the embedding is "
+                                                        f"clusters x D (default {dc.dim}: {dc.clusters} x {dc.dim} = "
+                                                        f"{dc.embedding_dim:,})")
+    cnn.add_argument("--kernels", choices=("c4", "radial"), help="cnn: the trunk's convolutions. c4: every kernel at its four "
+                                                                 "quarter turns, features with an orientation axis read out "
+                                                                 "invariantly (sees directions, invariant to quarter turns); "
+                                                                 "radial: radially symmetric kernels (invariant to any turn, "
+                                                                 "blind to directions; checkpoints before the option) "
+                                                                 f"(default {'c4' if dc.c4 else 'radial'}, measured better on "
+                                                                 "the demo and both real-photo sets, README)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 
@@ -143,7 +157,8 @@ def run_dense(args: argparse.Namespace) -> int:
             raise InputError(None, f"--{name.replace('_', '-')} does not apply to --backbone {args.backbone}")
     conf = dense_conf(clusters=args.clusters, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       val_fraction=args.val_fraction, val_every=args.val_every, rotate_deg=args.rotate_deg,
-                      warmup=args.warmup, local_norm=args.local_norm)
+                      warmup=args.warmup, local_norm=args.local_norm,
+                      c4=None if args.kernels is None else args.kernels == "c4", dim=args.descriptor_dim)
     if args.no_augment:
         conf = dense_conf(**{**conf.__dict__, "rotate_deg": 0.0, "photometric": False})
     command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""

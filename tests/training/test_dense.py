@@ -150,7 +150,8 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
             recall[kind].append(_recall0(dense.embed(net, store.pixels[store.rows(seq.paths)]),
                                          dense.embed(net, store.pixels[store.rows(texture.database.paths)]), truth, 5)["R0"])
     # held out twice over (the test sequences: neither trained on nor used to pick the kept step);
-    # measured: 0.606 -> 0.69-0.76 in three runs (2 x 16 queries, k = 5; concrete, not used here, did not gain on its 16)
+    # measured: 0.594 -> 0.769 in three runs with the C4 trunk (0.606 -> 0.69-0.76 with the radial one; 2 x 16 queries,
+    # k = 5; concrete, not used here, did not gain on its 16 with the radial trunk)
     assert np.mean(recall["trained"]) > np.mean(recall["untrained"]) + 0.03, recall
     raw = json.loads(json.dumps(load_model(out).config))
     assert raw["backbone"] == "cnn" and raw["input_size"] == list(size)
@@ -195,24 +196,28 @@ def test_local_standardisation_undoes_a_smooth_gain_and_an_offset():
     assert torch.allclose(local_standardize(torch.rot90(tex, 2, (2, 3)), sigma), torch.rot90(base, 2, (2, 3)), atol=1e-5)
 
 
-def test_a_checkpoint_from_before_local_norm_loads_with_the_whole_image_norm():
-    """Checkpoints written before ``local_norm`` existed have no such field: they load with 0
-    (the whole image's standardisation they were trained with), not with today's default, and
-    embed exactly as a model built with 0; a checkpoint that has the field keeps its value."""
+def test_a_checkpoint_from_before_local_norm_and_c4_loads_as_it_was_trained():
+    """Checkpoints written before ``local_norm`` and ``c4`` existed have no such fields: they
+    load with 0 (the whole image's standardisation) and radial kernels, as they were trained, not
+    with today's defaults, and embed exactly as a model built so; a checkpoint that has the
+    fields keeps their values."""
     import torch
 
     from groundret.models.dense_cnn import DenseConf, DenseModel, DenseNetVlad, dense_conf
 
-    assert DenseConf().local_norm > 0  # today's default is the local window
+    assert DenseConf().local_norm > 0 and DenseConf().c4  # today's defaults: the local window, C4 kernels
+    small = {"width": 4, "dim": 8, "clusters": 4}
     torch.manual_seed(0)
-    old = DenseNetVlad(dense_conf(local_norm=0.0, width=4, dim=8, clusters=4))
-    model = DenseModel({"wood": old}, old_conf := dense_conf(local_norm=0.0, width=4, dim=8, clusters=4), (32, 24))
+    old_conf = dense_conf(local_norm=0.0, c4=False, **small)
+    old = DenseNetVlad(old_conf)
+    model = DenseModel({"wood": old}, old_conf, (32, 24))
     config = model.config()
-    del config["dense"]["local_norm"]
+    del config["dense"]["local_norm"], config["dense"]["c4"]
     loaded = DenseModel.from_state(config, model.state_dict())
-    assert loaded.conf.local_norm == 0.0 and loaded.conf == old_conf
+    assert loaded.conf.local_norm == 0.0 and not loaded.conf.c4 and loaded.conf == old_conf
     x = torch.rand(2, 1, 24, 32) * torch.linspace(0.2, 1.0, 32)  # a gain ramp: the two norms differ on it
     with torch.no_grad():
         assert torch.equal(loaded.for_texture("wood")(x), old.eval()(x))
-    new = DenseModel({"wood": DenseNetVlad(dense_conf(width=4, dim=8, clusters=4))}, dense_conf(width=4, dim=8, clusters=4), (32, 24))
-    assert DenseModel.from_state(new.config(), new.state_dict()).conf.local_norm == DenseConf().local_norm
+    new = DenseModel({"wood": DenseNetVlad(dense_conf(**small))}, dense_conf(**small), (32, 24))
+    again = DenseModel.from_state(new.config(), new.state_dict()).conf
+    assert again.local_norm == DenseConf().local_norm and again.c4
