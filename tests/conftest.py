@@ -56,7 +56,6 @@ class CliResult:
 def run_cli():
     """Run ``groundret``/``groundviz`` in a subprocess, as a user would."""
     import subprocess
-    import sys
 
     def run(prog: str, *args, timeout: float = 300, **kwargs) -> CliResult:
         proc = subprocess.run(cli_command(prog, *args), capture_output=True, text=True,

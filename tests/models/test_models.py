@@ -1,7 +1,6 @@
 """Backbone registry, gray input, embedding head, local ImageNet weights."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from groundret.errors import InputError

@@ -214,8 +214,6 @@ def test_augmented_search_equals_the_literal_min_over_variants():
 
 
 def test_variant_penalties_are_fitted_and_used_by_the_dml_method(tiny_data, netvlad_ckpt):
-    import argparse
-
     from groundret.data.dataset import load_dataset
     from groundret.models.checkpoint import load_model
     from groundret.retrieval.embed import embed_texture
