@@ -21,33 +21,41 @@ def _classes():
     import torch.nn.functional as F
     from torch import nn
 
-    class C4LiftConv2d(nn.Module):
+    class C4Conv2d(nn.Module):
+        """What both C4 convolutions share: a kernel tensor of ``shape`` (He-initialised over
+        ``fan_in``), one bias per output channel for all its orientations, and the convolution
+        with the full kernel bank that ``full_weight`` expands it to."""
+
+        def __init__(self, shape: tuple[int, ...], fan_in: int, stride: int, padding: int, dilation: int) -> None:
+            super().__init__()
+            self.stride, self.padding, self.dilation = stride, padding, dilation
+            self.weight = nn.Parameter(torch.randn(*shape) * math.sqrt(2.0 / fan_in))
+            self.bias = nn.Parameter(torch.zeros(shape[0]))
+
+        def full_weight(self) -> torch.Tensor:
+            raise NotImplementedError
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return F.conv2d(x, self.full_weight(), self.bias.repeat_interleave(4), self.stride, self.padding, self.dilation)
+
+    class C4LiftConv2d(C4Conv2d):
         """(B, cin, H, W) plain features -> (B, cout * 4, H', W') C4 features: each of the
         ``cout`` kernels (cout, cin, k, k) at its quarter turns 0..3."""
 
         def __init__(self, cin: int, cout: int, k: int, stride: int = 1, padding: int = 0, dilation: int = 1) -> None:
-            super().__init__()
-            self.stride, self.padding, self.dilation = stride, padding, dilation
-            self.weight = nn.Parameter(torch.randn(cout, cin, k, k) * math.sqrt(2.0 / (cin * k * k)))
-            self.bias = nn.Parameter(torch.zeros(cout))
+            super().__init__((cout, cin, k, k), cin * k * k, stride, padding, dilation)
 
         def full_weight(self) -> torch.Tensor:
             w = torch.stack([torch.rot90(self.weight, r, dims=(2, 3)) for r in range(4)], dim=1)  # (cout, 4, cin, k, k)
             return w.flatten(0, 1)
 
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return F.conv2d(x, self.full_weight(), self.bias.repeat_interleave(4), self.stride, self.padding, self.dilation)
-
-    class C4GroupConv2d(nn.Module):
+    class C4GroupConv2d(C4Conv2d):
         """(B, cin * 4, H, W) -> (B, cout * 4, H', W') C4 features. Output orientation r uses
         the kernels (cout, cin, 4, k, k) turned r quarters, their orientation axis shifted by r,
         so that turning the input turns the output and shifts its orientations by one."""
 
         def __init__(self, cin: int, cout: int, k: int, stride: int = 1, padding: int = 0, dilation: int = 1) -> None:
-            super().__init__()
-            self.stride, self.padding, self.dilation = stride, padding, dilation
-            self.weight = nn.Parameter(torch.randn(cout, cin, 4, k, k) * math.sqrt(2.0 / (cin * 4 * k * k)))
-            self.bias = nn.Parameter(torch.zeros(cout))
+            super().__init__((cout, cin, 4, k, k), cin * 4 * k * k, stride, padding, dilation)
 
         def full_weight(self) -> torch.Tensor:
             turns = []
@@ -56,9 +64,6 @@ def _classes():
                 turns.append(torch.rot90(shifted, r, dims=(3, 4)))
             w = torch.stack(turns, dim=1)                              # (cout, 4, cin, 4, k, k)
             return w.flatten(0, 1).flatten(1, 2)
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return F.conv2d(x, self.full_weight(), self.bias.repeat_interleave(4), self.stride, self.padding, self.dilation)
 
     class InvariantMagnitudes(nn.Module):
         """``invariant_magnitudes`` as a layer."""

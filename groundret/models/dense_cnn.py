@@ -34,6 +34,10 @@ from groundret.models.netvlad import NetVladHead
 
 DENSE_MODELS = ("cnn",)
 STRIDE = 4  # image pixels per descriptor-grid step
+# The trunk's convolutions, shared by the radial and the C4 trunk: input and output channels in
+# units of the first layer's width (0: the one gray channel), kernel, stride, padding, dilation.
+# A receptive field of 33 px; two stride-2 layers make STRIDE.
+TRUNK_LAYERS = ((0, 1, 5, 2, 2, 1), (1, 2, 3, 2, 1, 1), (2, 2, 3, 1, 1, 1), (2, 2, 3, 1, 2, 2))
 
 
 @dataclass(frozen=True)
@@ -46,7 +50,7 @@ class DenseConf:
         clusters: NetVLAD centroids K (embedding K x D).
         alpha: starting assignment sharpness; 0: set from the k-means (see training).
         steps: optimisation steps per texture when no --minutes ends them first (on 2 cores about
-            5.5 minutes a 160x120 texture; the shipped models were trained by --minutes instead).
+            5.5 minutes a 160x120 texture, estimated from step times; the shipped models were trained by --minutes instead).
         batch_size: training images per step; references: references per step (the batch's
             overlapping ones first, the rest at random).
         lr: Adam learning rate of the joint phase (trunk and head, both losses).
@@ -163,17 +167,11 @@ def _classes():
         def __init__(self, width: int, dim: int, isotropic: bool = True, local_norm: float = 0.0, c4: bool = False) -> None:
             super().__init__()
             self.local_norm = float(local_norm)
-            w2 = 2 * width
             if c4:
                 self.net = c4_trunk(width, dim)
                 return
             conv = RadialConv2d if isotropic else nn.Conv2d
-            self.net = nn.Sequential(
-                conv(1, width, 5, 2, 2), nn.ReLU(inplace=True),
-                conv(width, w2, 3, 2, 1), nn.ReLU(inplace=True),
-                conv(w2, w2, 3, 1, 1), nn.ReLU(inplace=True),
-                conv(w2, w2, 3, 1, 2, dilation=2), nn.ReLU(inplace=True),
-                nn.Conv2d(w2, dim, 1))
+            self.net = nn.Sequential(*trunk_layers(conv, conv, width), nn.Conv2d(2 * width, dim, 1))
             for m in self.net:
                 if isinstance(m, nn.Conv2d):
                     if m.weight is not None:
@@ -213,19 +211,23 @@ def _classes():
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             return self.aggregate(self.dense(x))
 
+    def trunk_layers(first: Any, conv: Any, width: int) -> list:
+        """The convolutions of ``TRUNK_LAYERS`` made by ``first`` (the first) and ``conv`` (the
+        others), ``width`` channels a unit, each followed by a ReLU."""
+        layers: list = []
+        for i, (cin, cout, k, stride, padding, dilation) in enumerate(TRUNK_LAYERS):
+            make = first if i == 0 else conv
+            layers += [make(cin * width or 1, cout * width, k, stride, padding, dilation), nn.ReLU(inplace=True)]
+        return layers
+
     def c4_trunk(width: int, dim: int) -> nn.Module:
-        """The trunk's layers as C4 group convolutions (same strides, dilation and receptive
-        field), ``width // 4`` kernels in the first layer, then the invariant read-out."""
+        """The trunk's layers as C4 group convolutions (the same ``TRUNK_LAYERS``), ``width // 4``
+        kernels a unit, then the invariant read-out."""
         from groundret.models.c4_conv import c4_layers
 
         lift, group, magnitudes = c4_layers()
         b = max(1, width // 4)
-        return nn.Sequential(
-            lift(1, b, 5, 2, 2), nn.ReLU(inplace=True),
-            group(b, 2 * b, 3, 2, 1), nn.ReLU(inplace=True),
-            group(2 * b, 2 * b, 3, 1, 1), nn.ReLU(inplace=True),
-            group(2 * b, 2 * b, 3, 1, 2, dilation=2), nn.ReLU(inplace=True),
-            magnitudes(), nn.Conv2d(6 * b, dim, 1))
+        return nn.Sequential(*trunk_layers(lift, group, b), magnitudes(), nn.Conv2d(6 * b, dim, 1))
 
     return DenseNetVlad
 

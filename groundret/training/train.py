@@ -66,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "cnn is ahead at every threshold)")
     parser.add_argument("--steps", type=int, help="optimisation steps ("
                         + _both(f"{DEFAULT_STEPS} unless --minutes", f"{nv.steps} per texture", f"{dc.steps:,} per texture, "
-                                "about 5.5 min a 160x120 texture on 2 cores, unless --minutes ends them first") + ")")
+                                "about 5.5 min a 160x120 texture on 2 cores, estimated from step times, unless --minutes ends them first") + ")")
     parser.add_argument("--minutes", type=float, help="time budget of this invocation, shared by the textures of the per-texture "
                                                       "families; stops cleanly and writes the checkpoint")
     parser.add_argument("--batch-size", type=int, help="per step: training images (sift_netvlad, cnn, allpairs) or pairs (pairs) "
@@ -121,8 +121,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                                  "invariantly (sees directions, invariant to quarter turns); "
                                                                  "radial: radially symmetric kernels (invariant to any turn, "
                                                                  "blind to directions; checkpoints before the option) "
-                                                                 f"(default {'c4' if dc.c4 else 'radial'}, measured better on "
-                                                                 "the demo and both real-photo sets, README)")
+                                                                 f"(default {'c4' if dc.c4 else 'radial'}: measured better on "
+                                                                 "the demo floors and the real-photo check set, 3 points "
+                                                                 "lower on the held-out ground set, README)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 
