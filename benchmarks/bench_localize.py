@@ -167,8 +167,6 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
         for matcher, variant in variants:
             matching: dict[str, float] = {}
             for label, k in [("all", None)] + [(f"top-{k}", k) for k in ks]:
-                if matcher == "torch" and k is None:
-                    continue  # a torch product over all references' rows: faiss's and bf's job
                 if variant and k not in (None, 11):
                     continue
                 conf = {**base, "matcher": matcher, **({"coarse_scale": 1.0} if variant else {})}

@@ -101,7 +101,31 @@ def bf16_supported() -> bool:
         return False
 
 
-class BF16Screen:
+class MapRows:
+    """A map's float descriptor rows as the searches keep them: float32 (by reference where
+    already so), a torch view for ``index_select``, the range of whole-number rows (OpenCV's
+    SIFT: re-ranked exactly in float32), and buffers kept from search to search."""
+
+    def __init__(self, descriptors: np.ndarray) -> None:
+        import torch
+
+        self.data = np.ascontiguousarray(descriptors, dtype=np.float32)
+        self._data_t = torch.from_numpy(self.data)
+        self.integer_range = ((float(self.data.min()), float(self.data.max()))
+                              if len(self.data) and np.array_equal(self.data, np.round(self.data)) else None)
+        self._kept = _Workspace()
+        self._kept_lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def _sized(self, query: np.ndarray, k: int, rows: np.ndarray | None) -> tuple[int, int, np.ndarray]:
+        """A search's sizes: (rows searched, k capped at them, the query (n, D) as float32)."""
+        n_rows = len(self) if rows is None else len(rows)
+        return n_rows, min(k, n_rows), np.ascontiguousarray(query, dtype=np.float32)
+
+
+class BF16Screen(MapRows):
     """The bfloat16 copy of a map's float descriptors and the map's terms of the error bound.
 
     Each row is stored as ``[r', hi, lo, 1, 1, 0...]`` and each query as ``[-q', 1, 1, hi_q,
@@ -118,8 +142,8 @@ class BF16Screen:
 
         from groundret.retrieval.index_bf16 import check_bf16_accumulation
 
-        data = np.ascontiguousarray(descriptors, dtype=np.float32)
-        self.data = data
+        super().__init__(descriptors)
+        data = self.data
         n, dim = data.shape
         self.dim = dim
         check_bf16_accumulation(dim)
@@ -147,16 +171,6 @@ class BF16Screen:
         self.max_low_norm = max_row_norm + max_row_err               # >= ||r'||
         self.max_col = max_col
         self.candidates = 0                                           # exact distances computed, all searches
-        # The score blocks' and exact distances' buffers, kept from search to search (``_workspace``).
-        self._kept = _Workspace()
-        self._kept_lock = threading.Lock()
-        self._data_t = torch.from_numpy(data)                         # the rows, shared, for index_select
-        # Whole-number descriptors (OpenCV's SIFT) are re-ranked exactly in float32 (``_distances``).
-        self.integer_range = ((float(data.min()), float(data.max()))
-                              if n and np.array_equal(data, np.round(data)) else None)
-
-    def __len__(self) -> int:
-        return len(self.data)
 
     def knn(self, query: np.ndarray, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The k exact nearest rows (float64 L2) of each query descriptor.
@@ -169,12 +183,10 @@ class BF16Screen:
         """
         import torch
 
-        n_rows = len(self) if rows is None else len(rows)
-        k = min(k, n_rows)
-        if k == 0 or len(query) == 0:
-            return np.zeros((len(query), 0)), np.zeros((len(query), 0), np.int64)
-        q = np.ascontiguousarray(query, dtype=np.float32)
+        n_rows, k, q = self._sized(query, k, rows)
         n = len(q)
+        if k == 0 or n == 0:
+            return np.zeros((n, 0)), np.zeros((n, 0), np.int64)
         global_rows = None if rows is None else np.asarray(rows, np.int64)  # None: the map's own rows
         if n_rows <= GROUP * k:  # fewer groups than neighbours: every row exactly
             self.candidates += n * n_rows
@@ -184,7 +196,7 @@ class BF16Screen:
         whole = _float32_exact(self.integer_range, q)
         best = _Best(n, k)
         group_min = np.zeros((n, 0), np.int16)  # the k smallest group minima so far
-        with self._workspace() as work:
+        with kept_workspace(self._kept, self._kept_lock) as work:
             if rows is None:
                 sub = self.low
             else:
@@ -229,17 +241,6 @@ class BF16Screen:
                  + 1.01 * (dim + 4) * FP32_UNIT * (gamma * self.max_low_norm + self.max_col + q_col))
         return as_bf16(rows), const
 
-    @contextmanager
-    def _workspace(self) -> Iterator["_Workspace"]:
-        """Buffers for one search: this screen's own, kept from search to search (a fresh score
-        block costs page faults on every search, and its release an unmap), or fresh ones while
-        another thread's search holds them."""
-        own = self._kept_lock.acquire(blocking=False)
-        try:
-            yield self._kept if own else _Workspace()
-        finally:
-            if own:
-                self._kept_lock.release()
 
     def _distances(self, q: np.ndarray, whole: bool, global_rows: np.ndarray | None, pair_query: np.ndarray,
                    pos: np.ndarray, work: "_Workspace") -> np.ndarray:
@@ -248,8 +249,6 @@ class BF16Screen:
         exactly (``whole``), in torch, in float32, into this screen's kept buffers (a fresh
         temporary per search costs page faults, ~4x the arithmetic); else in float64. In chunks:
         a degenerate screen (a blank floor, every row tied) costs time, not memory."""
-        import torch
-
         dist = np.zeros(len(pos))
         for c in range(0, len(pos), EXACT_CHUNK):
             pq, pp = pair_query[c:c + EXACT_CHUNK], pos[c:c + EXACT_CHUNK]
@@ -257,11 +256,7 @@ class BF16Screen:
             if not whole:
                 dist[c:c + EXACT_CHUNK] = pair_distances(q, pq, self.data, data_rows, self.integer_range)
                 continue
-            shape = (len(pp), self.dim)
-            diff = torch.index_select(self._data_t, 0, torch.from_numpy(data_rows), out=work.get("rows", shape, torch.float32))
-            diff -= torch.index_select(torch.from_numpy(q), 0, torch.from_numpy(pq), out=work.get("query", shape, torch.float32))
-            # whole-number squares and sums under 2^24: exact in float32, in any order
-            dist[c:c + EXACT_CHUNK] = np.sqrt(diff.mul_(diff).sum(dim=1).numpy().astype(np.float64))
+            dist[c:c + EXACT_CHUNK] = whole_number_distances(self._data_t, q, data_rows, pq, work)
         return dist
 
     def _exact(self, q: np.ndarray, global_rows: np.ndarray | None, cand: np.ndarray,
@@ -302,6 +297,36 @@ def _candidates(keys: Any, group_min: np.ndarray, const: np.ndarray, limit: np.n
     qi, g = np.divmod(np.flatnonzero(block_min <= threshold[:, None]), groups)
     p, member = np.divmod(np.flatnonzero(grouped[qi, :, g] <= threshold[qi][:, None]), GROUP)
     return group_min, qi[p], member * groups + g[p]
+
+
+def whole_number_distances(data: Any, q: np.ndarray, data_rows: np.ndarray, query_rows: np.ndarray,
+                           work: "_Workspace") -> np.ndarray:
+    """``||q[query_rows[i]] - data[data_rows[i]]||`` (m,) float64 for whole-number rows and
+    queries whose squared distances float32 holds exactly (``_float32_exact``): torch
+    ``index_select`` into ``work``'s buffers "rows" and "query", summed in float32.
+    data: (N, D) float32 torch tensor; q: (n, D) float32."""
+    import torch
+
+    shape = (len(data_rows), q.shape[1])
+    diff = torch.index_select(data, 0, torch.from_numpy(np.asarray(data_rows, np.int64)),
+                              out=work.get("rows", shape, torch.float32))
+    diff -= torch.index_select(torch.from_numpy(q), 0, torch.from_numpy(np.asarray(query_rows, np.int64)),
+                               out=work.get("query", shape, torch.float32))
+    # whole-number squares and sums under 2^24: exact in float32, in any order
+    return np.sqrt(diff.mul_(diff).sum(dim=1).numpy().astype(np.float64))
+
+
+@contextmanager
+def kept_workspace(kept: "_Workspace", lock: threading.Lock) -> Iterator["_Workspace"]:
+    """Buffers for one search: a search object's own ``kept``, reused from search to search (a
+    fresh score block costs page faults on every search, and its release an unmap), or fresh
+    ones while another thread's search holds ``lock``."""
+    own = lock.acquire(blocking=False)
+    try:
+        yield kept if own else _Workspace()
+    finally:
+        if own:
+            lock.release()
 
 
 class _Workspace:

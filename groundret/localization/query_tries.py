@@ -17,7 +17,8 @@ from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
 from groundret.localization.descriptor_search import BF16Screen
 from groundret.localization.pose_estimation import QueryOutcome, localize_features
-from groundret.localization.texture_map import Matcher, TextureMap, to_spec_pixels, uses_bf16_screen
+from groundret.localization.texture_map import Matcher, TextureMap, backend_name, to_spec_pixels, uses_bf16_screen
+from groundret.localization.torch_search import TorchSearch
 
 
 def map_neighbours(state: dict[str, Any], tex: Texture) -> Any:
@@ -63,9 +64,13 @@ def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None) -> d
     full = Matcher(tmap.descriptors, tconf) if candidates is None else None
     screen = (BF16Screen(tmap.descriptors) if candidates is not None and uses_bf16_screen(tconf, tmap.descriptors)
               else None)
+    # a top-k's torch searches share one copy of the map's float32 rows and norms
+    torch_search = (TorchSearch(tmap.descriptors) if candidates is not None and screen is None
+                    and backend_name(tconf, tmap.descriptors, 0) == "torch" else None)
     build_ms = (time.perf_counter() - t0) * 1e3  # the nearest-neighbour index alone, not the features
     extractors = [Extractor(f) for f in tconf.query_features()]
-    return {"tconf": tconf, "tmap": tmap, "matcher": full, "screen": screen, "extractors": extractors,
+    return {"tconf": tconf, "tmap": tmap, "matcher": full, "screen": screen, "torch_search": torch_search,
+            "extractors": extractors,
             "projection": projection, "build_ms": build_ms}
 
 
@@ -91,7 +96,8 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
             if not against_all:
                 t1 = time.perf_counter()
                 rows = tmap.rows(cands)
-                matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows)
+                matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
+                                  torch_search=level["torch_search"])
                 spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
             for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
                 if e not in features:

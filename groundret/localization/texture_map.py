@@ -10,6 +10,7 @@ import numpy as np
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
 from groundret.localization.descriptor_search import BF16Screen, bf16_supported, exact_l2_neighbours
+from groundret.localization.torch_search import TorchSearch
 from groundret.models.local_features import FeatureConf, extraction_threads
 
 # Sign of a feature's keypoint angle in the y-down image frame: +1 when the angle a means
@@ -240,15 +241,16 @@ class Matcher:
     """k-nearest-neighbour search over a fixed set of descriptors (built once).
 
     Back ends (``conf.matcher``): "bf16", the exact bfloat16 screen of ``descriptor_search``
-    (the default "bf" where the CPU has bfloat16 matrix units); "torch", one float32 product
-    and a top-k; "faiss", faiss's flat index; "ivf", faiss's inverted file (approximate: the
+    (the default "bf" where the CPU has bfloat16 matrix units); "torch", float32 products and
+    top-k selections in blocks (``torch_search``; one per texture, shared by its top-k
+    searches as the screen is); "faiss", faiss's flat index; "ivf", faiss's inverted file (approximate: the
     ``ivf_probe`` nearest of ~2 sqrt(N) k-means cells are searched; for maps of millions of
     rows); "flann", OpenCV's approximate kd-tree or LSH.
     "bf" without bfloat16 units: torch for a top-k's few rows, faiss for all references.
     """
 
     def __init__(self, descriptors: np.ndarray, conf: LocalizeConf, screen: BF16Screen | None = None,
-                 rows: np.ndarray | None = None) -> None:
+                 rows: np.ndarray | None = None, torch_search: TorchSearch | None = None) -> None:
         self.binary = descriptors.dtype == np.uint8
         self.n = len(descriptors) if rows is None else len(rows)
         self.conf = conf
@@ -262,18 +264,16 @@ class Matcher:
             self.screen = screen if screen is not None else BF16Screen(descriptors)
             self.rows = rows
             return
+        if self.backend == "torch":
+            # A few references' descriptors (a top-k): one BLAS product and a top-k selection
+            # in torch beat faiss's per-search set-up by ~2x at this size (benchmarks: localize).
+            # The search holds the whole map (made once per texture); ``rows`` picks a top-k's.
+            self.small = torch_search if torch_search is not None else TorchSearch(descriptors)
+            self.rows = rows
+            return
         if rows is not None:
             descriptors = descriptors[rows]
         exact = conf.matcher in ("bf", "bf16", "torch", "faiss")
-        if not self.binary and (conf.matcher == "torch" or (conf.matcher == "bf" and self.n <= SMALL_MAP_ROWS)):
-            # A few references' descriptors (a top-k): one BLAS product and a top-k selection
-            # in torch beat faiss's per-search set-up by ~2x at this size (benchmarks: localize).
-            import torch
-
-            self.data = np.ascontiguousarray(descriptors, dtype=np.float32)
-            self.small = torch.from_numpy(self.data)
-            self.small_norms = (self.small * self.small).sum(dim=1)
-            return
         if conf.matcher == "ivf" and not self.binary:
             self.data = np.ascontiguousarray(descriptors, dtype=np.float32)
             self.index, self.quantizer = ivf_index(self.data, conf.ivf_probe, conf.seed)
@@ -303,13 +303,7 @@ class Matcher:
         if self.screen is not None:
             return self.screen.knn(query, k, self.rows)
         if self.small is not None:
-            import torch
-
-            q = torch.from_numpy(np.ascontiguousarray(query, dtype=np.float32))
-            # ||q - r||^2 = ||q||^2 - 2 q.r + ||r||^2, as faiss's flat L2 search computes it
-            d2 = torch.addmm(self.small_norms[None, :], q, self.small.T, beta=1.0, alpha=-2.0)
-            _, idx = torch.topk(d2, k, dim=1, largest=False, sorted=False)
-            return exact_l2_neighbours(query, self.data, idx.numpy().astype(np.int64))
+            return self.small.knn(query, k, self.rows)
         if self.conf.matcher != "flann":
             dist, idx = self.index.search(np.ascontiguousarray(query), k)
             if not self.binary:

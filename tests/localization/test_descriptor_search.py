@@ -134,3 +134,54 @@ def test_float32_rerank_of_whole_numbers_equals_float64() -> None:
     d32, i32 = exact_l2_neighbours(query, data, idx, data_integer_range=(float(data.min()), float(data.max())))
     np.testing.assert_array_equal(i64, i32)
     np.testing.assert_array_equal(d64, d32)
+
+
+def _data_and_queries(kind: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    if kind == "sift":
+        data = sift_like(rng, 1500)
+        query = np.round(data[rng.integers(0, 1500, 40)] + rng.normal(0, 3, (40, 128))).astype(np.float32)
+        query[:3] = data[:3]  # exact duplicates of rows
+    else:
+        data = rng.standard_normal((1500, 48)).astype(np.float32)
+        query = (data[rng.integers(0, 1500, 40)] + 0.1 * rng.standard_normal((40, 48))).astype(np.float32)
+    return data, query
+
+
+@pytest.mark.parametrize("kind", ["sift", "float"])
+@pytest.mark.parametrize("block_elements", [None, 40 * 256])
+def test_torch_search_equals_literal_loop(kind: str, block_elements: int | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The torch back end: in one score block and in many (each block's k best, then the k best
+    of those), over all rows and over a subset, twice in a row (kept buffers), the literal k
+    nearest with their exact distances."""
+    import groundret.localization.torch_search as torch_search
+
+    if block_elements is not None:
+        monkeypatch.setattr(torch_search, "BLOCK_ELEMENTS", block_elements)
+    rng = np.random.default_rng(7)
+    data, query = _data_and_queries(kind, rng)
+    search = torch_search.TorchSearch(data)
+    ref_d, ref_i = literal_knn(query, data, 8)
+    for _ in range(2):
+        dist, idx = search.knn(query, 8)
+        np.testing.assert_array_equal(idx, ref_i)
+        np.testing.assert_allclose(dist, ref_d, rtol=1e-12, atol=1e-12)
+    rows = np.sort(rng.choice(1500, 700, replace=False))[::-1].copy()
+    sub_d, sub_i = literal_knn(query, data[rows], 8)
+    for _ in range(2):
+        dist, idx = search.knn(query, 8, rows)
+        np.testing.assert_array_equal(idx, sub_i)
+        np.testing.assert_allclose(dist, sub_d, rtol=1e-12, atol=1e-12)
+    # fewer rows than neighbours asked for: all of them, sorted
+    dist, idx = search.knn(query[:2], 8, rows[:5])
+    assert idx.shape == (2, 5)
+    np.testing.assert_array_equal(idx, literal_knn(query[:2], data[rows[:5]], 5)[1])
+
+
+def test_torch_search_empty_input_gives_empty_output() -> None:
+    from groundret.localization.torch_search import TorchSearch
+
+    search = TorchSearch(sift_like(np.random.default_rng(3), 100))
+    d, i = search.knn(np.zeros((0, 128), np.float32), 8)
+    assert d.shape == (0, 0) and i.shape == (0, 0)
+    d, i = search.knn(np.zeros((5, 128), np.float32), 8, rows=np.zeros(0, np.int64))
+    assert d.shape == (5, 0) and i.shape == (5, 0)
