@@ -14,8 +14,9 @@ here over ``dim``-dimensional descriptors) aggregates them:
   the four 3x3 and 5x5 layers are C4 group convolutions (``c4``, ``groundret.models.c4_conv``):
   each kernel at its four quarter turns, so the descriptors see directions and still do not
   change when the image turns; ``c4=False`` uses radially symmetric kernels instead;
-* head: soft assignment of the L2-normalised descriptors to K centroids, intra-normalised
-  residual sums, signed square root, L2 normalisation, a learned scale: K x dim numbers.
+* head: soft assignment of the L2-normalised descriptors to K centroids, each descriptor's
+  assignments weighted by its trunk output's length (squared, over the image's mean:
+  ``attention``), intra-normalised residual sums, signed square root, L2 normalisation, a learned scale: K x dim numbers.
 
 One model (trunk and head) per texture, as the SIFT family has one head per texture and BoW
 one vocabulary per texture: a map is site-specific. The embedding is K x dim = 128 x 32 =
@@ -82,6 +83,12 @@ class DenseConf:
             as it was (default 0.1; measured better than 0 on the demo floors and both real-photo
             sets, README). 0: the whole image's mean and deviation, as every checkpoint before
             this field (they load as 0).
+        attention: each local descriptor's weight in the aggregation is the length of the
+            trunk's output there, over its mean in the image, to this power: a strong response
+            is a distinctive spot (as DELF weighs its descriptors, but read from the trunk's
+            output rather than learned apart). Default 2, chosen on the demo floors (README);
+            0: every descriptor weighs the same, as every checkpoint before this field (they
+            load as 0).
         seed: initial weights, k-means, batches and augmentation.
     """
 
@@ -107,6 +114,7 @@ class DenseConf:
     isotropic: bool = True
     c4: bool = True
     local_norm: float = 0.1
+    attention: float = 2.0
     seed: int = 0
 
     def check(self) -> "DenseConf":
@@ -119,8 +127,9 @@ class DenseConf:
             raise InputError(None, "cnn lr, warm-up lr, positive weight and temperature must be positive")
         if not 0 <= self.warmup < 1:
             raise InputError(None, f"cnn warm-up must be in [0, 1), got {self.warmup}")
-        if self.alpha < 0 or self.nce_weight < 0 or self.rotate_deg < 0 or self.local_norm < 0:
-            raise InputError(None, "cnn alpha, nce weight, rotation and local norm must not be negative")
+        for name in ("alpha", "nce_weight", "rotate_deg", "local_norm", "attention"):
+            if not getattr(self, name) >= 0:
+                raise InputError(None, f"cnn {name.replace('_', ' ')} must not be negative, got {getattr(self, name)}")
         if not 0 <= self.val_fraction < 1:
             raise InputError(None, f"--val-fraction must be in [0, 1), got {self.val_fraction}")
         return self
@@ -192,6 +201,7 @@ def _classes():
             super().__init__()
             self.trunk = DenseTrunk(conf.width, conf.dim, conf.isotropic, conf.local_norm, conf.c4)
             self.head = NetVladHead(conf.clusters, conf.alpha or 1.0, 1, conf.dim)
+            self.attention = float(conf.attention)
 
         @property
         def embedding_dim(self) -> int:
@@ -199,17 +209,29 @@ def _classes():
 
         def dense(self, x: torch.Tensor) -> torch.Tensor:
             """(B, 1, H, W) -> (B, dim, h, w) L2-normalised local descriptors."""
+            return self.dense_and_weight(x)[0]
+
+        def dense_and_weight(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+            """(B, 1, H, W) -> (B, dim, h, w) L2-normalised local descriptors, and their
+            aggregation weights (B, h, w): the trunk output's length over its image mean, to the
+            power ``attention`` (None where ``attention`` is 0)."""
             if x.ndim != 4 or x.shape[1] != 1:
                 raise ValueError(f"expected gray images (B, 1, H, W), got {tuple(x.shape)}")
-            return F.normalize(self.trunk(x), dim=1)
+            raw = self.trunk(x)
+            if not self.attention:
+                return F.normalize(raw, dim=1), None
+            length = raw.norm(dim=1)                                           # (B, h, w)
+            weight = (length / length.mean(dim=(1, 2), keepdim=True).clamp_min(1e-12)) ** self.attention
+            return F.normalize(raw, dim=1), weight
 
-        def aggregate(self, d: torch.Tensor) -> torch.Tensor:
-            """(B, dim, h, w) descriptors -> (B, K * dim) embeddings."""
+        def aggregate(self, d: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+            """(B, dim, h, w) descriptors (and (B, h, w) weights) -> (B, K * dim) embeddings."""
             flat = d.flatten(2).transpose(1, 2)                                # (B, h w, dim)
-            return self.head(flat, torch.ones(flat.shape[:2], dtype=torch.bool, device=flat.device))
+            return self.head(flat, torch.ones(flat.shape[:2], dtype=torch.bool, device=flat.device),
+                             None if weight is None else weight.flatten(1))
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return self.aggregate(self.dense(x))
+            return self.aggregate(*self.dense_and_weight(x))
 
     def trunk_layers(first: Any, conv: Any, width: int) -> list:
         """The convolutions of ``TRUNK_LAYERS`` made by ``first`` (the first) and ``conv`` (the
@@ -306,7 +328,7 @@ class DenseModel:
         """The model of a checkpoint's ``config`` and ``model`` state; a mismatch is an InputError."""
         try:
             # checkpoints from before a field load as they were trained: whole-image norm, radial kernels
-            conf = dense_conf(**{"local_norm": 0.0, "c4": False, **config["dense"]})
+            conf = dense_conf(**{"local_norm": 0.0, "c4": False, "attention": 0.0, **config["dense"]})
             nets = {}
             for name in config["heads"]:
                 net = DenseNetVlad(conf)

@@ -132,13 +132,16 @@ def _head_class():
         def embedding_dim(self) -> int:
             return int(self.centroids.shape[0]) * int(self.centroids.shape[1])
 
-        def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        def forward(self, x: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+            """weight: (B, N) optional non-negative weight of each descriptor's assignments."""
             m = mask.to(x.dtype)[..., None]                                   # (B, N, 1)
             x = F.normalize(x @ self.projection, dim=-1) * m                  # (B, N, D)
             c = self.centroids                                                # (K, D)
             alpha = self.log_alpha.exp()
             logits = alpha * (2.0 * x @ c.T - (c * c).sum(1))                 # -alpha |x - c|^2 + const(x)
             assign = torch.softmax(logits, dim=-1) * m                        # (B, N, K); padding rows 0
+            if weight is not None:
+                assign = assign * weight[..., None]
             resid = assign.transpose(1, 2) @ x - assign.sum(1)[..., None] * c  # (B, K, D)
             v = F.normalize(resid, dim=2).flatten(1)
             v = torch.sign(v) * torch.sqrt(v.abs() + 1e-12)

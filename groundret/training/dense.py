@@ -186,10 +186,10 @@ def step_loss(net: Any, td: DenseData, conf: DenseConf, rows: np.ndarray, cols: 
         wh = np.tile(np.asarray(td.image_wh, float), (len(pos), 1))
         params = AugmentParams(np.zeros(len(pos), bool), angle[pos[:, 0]], np.zeros(len(pos)))
         overlap[pos[:, 0], pos[:, 1]] = augmented_overlap(td.query_poses[rows][pos[:, 0]], td.ref_poses[cols][pos[:, 1]], wh, params)
-    dq = net.dense(xq)
-    dr = net.dense(_tensor(td.pixels[td.ref_rows[cols]]))
-    loss_ov = cross_overlap_loss(net.aggregate(dq), net.aggregate(dr), torch.from_numpy(overlap.astype(np.float32)),
-                                 conf.positive_weight)
+    dq, wq = net.dense_and_weight(xq)
+    dr, wr = net.dense_and_weight(_tensor(td.pixels[td.ref_rows[cols]]))
+    loss_ov = cross_overlap_loss(net.aggregate(dq, wq), net.aggregate(dr, wr),
+                                 torch.from_numpy(overlap.astype(np.float32)), conf.positive_weight)
     nce = torch.zeros(())
     if conf.nce_weight > 0:
         pick = _overlapping(overlap, rng)

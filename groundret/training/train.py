@@ -37,7 +37,7 @@ DEFAULT_BACKBONE = "cnn"
 CNN_ONLY = ("embedding_dim", "input_size", "weights", "loss", "group_size", "weight_decay", "no_augment",
             "rotate_deg", "val_every", "val_k", "curve")
 NETVLAD_ONLY = ("clusters", "descriptors", "reference_blur")
-DENSE_ONLY = ("warmup", "local_norm", "kernels", "descriptor_dim")
+DENSE_ONLY = ("warmup", "local_norm", "kernels", "descriptor_dim", "attention")
 # options the dense cnn family takes besides the common ones
 DENSE_OPTIONS = ("clusters", "input_size", "no_augment", "rotate_deg", "val_every", "curve") + DENSE_ONLY
 
@@ -122,8 +122,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                                  "radial: radially symmetric kernels (invariant to any turn, "
                                                                  "blind to directions; checkpoints before the option) "
                                                                  f"(default {'c4' if dc.c4 else 'radial'}: measured better on "
-                                                                 "the demo floors and the real-photo check set, 3 points "
+                                                                 "the demo floors and the real-photo check set, 2 to 3 points "
                                                                  "lower on the held-out ground set, README)")
+    cnn.add_argument("--attention", type=float, help="cnn: weigh each local descriptor in the aggregation by the length "
+                                                     "of the trunk's output there, over its image mean, to this power "
+                                                     f"(default {dc.attention:g}, measured better than 0 on the demo and "
+                                                     "both real-photo sets, README; 0: all alike, as checkpoints before "
+                                                     "the option)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 
@@ -159,7 +164,8 @@ def run_dense(args: argparse.Namespace) -> int:
     conf = dense_conf(clusters=args.clusters, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       val_fraction=args.val_fraction, val_every=args.val_every, rotate_deg=args.rotate_deg,
                       warmup=args.warmup, local_norm=args.local_norm,
-                      c4=None if args.kernels is None else args.kernels == "c4", dim=args.descriptor_dim)
+                      c4=None if args.kernels is None else args.kernels == "c4", dim=args.descriptor_dim,
+                      attention=args.attention)
     if args.no_augment:
         conf = dense_conf(**{**conf.__dict__, "rotate_deg": 0.0, "photometric": False})
     command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""

@@ -120,7 +120,8 @@ def test_dense_cnn_shapes_its_netvlad_head_and_checkpoint_round_trip(tmp_path):
     head.load_state_dict(nets["a"].head.state_dict())
     flat = d.flatten(2).transpose(1, 2)
     with torch.no_grad():
-        assert torch.allclose(head(flat, torch.ones(flat.shape[:2], dtype=torch.bool)), e, atol=1e-6)
+        _, weight = nets["a"].dense_and_weight(x)  # the trunk response's weights (``attention``)
+        assert torch.allclose(head(flat, torch.ones(flat.shape[:2], dtype=torch.bool), weight.flatten(1)), e, atol=1e-6)
     # a gain change does nothing (per-image standardisation)
     with torch.no_grad():
         assert torch.allclose(nets["a"](x * 0.3), e, atol=1e-4)

@@ -196,28 +196,66 @@ def test_local_standardisation_undoes_a_smooth_gain_and_an_offset():
     assert torch.allclose(local_standardize(torch.rot90(tex, 2, (2, 3)), sigma), torch.rot90(base, 2, (2, 3)), atol=1e-5)
 
 
-def test_a_checkpoint_from_before_local_norm_and_c4_loads_as_it_was_trained():
-    """Checkpoints written before ``local_norm`` and ``c4`` existed have no such fields: they
-    load with 0 (the whole image's standardisation) and radial kernels, as they were trained, not
-    with today's defaults, and embed exactly as a model built so; a checkpoint that has the
-    fields keeps their values."""
+def test_a_checkpoint_from_before_local_norm_c4_and_attention_loads_as_it_was_trained():
+    """Checkpoints written before ``local_norm``, ``c4`` and ``attention`` existed have no such
+    fields: they load with 0 (the whole image's standardisation), radial kernels and unweighted
+    aggregation, as they were trained, not with today's defaults, and embed exactly as a model
+    built so; a checkpoint that has the fields keeps their values."""
     import torch
 
     from groundret.models.dense_cnn import DenseConf, DenseModel, DenseNetVlad, dense_conf
 
-    assert DenseConf().local_norm > 0 and DenseConf().c4  # today's defaults: the local window, C4 kernels
+    assert DenseConf().local_norm > 0 and DenseConf().c4 and DenseConf().attention > 0  # today's defaults
     small = {"width": 4, "dim": 8, "clusters": 4}
     torch.manual_seed(0)
-    old_conf = dense_conf(local_norm=0.0, c4=False, **small)
+    old_conf = dense_conf(local_norm=0.0, c4=False, attention=0.0, **small)
     old = DenseNetVlad(old_conf)
     model = DenseModel({"wood": old}, old_conf, (32, 24))
     config = model.config()
-    del config["dense"]["local_norm"], config["dense"]["c4"]
+    del config["dense"]["local_norm"], config["dense"]["c4"], config["dense"]["attention"]
     loaded = DenseModel.from_state(config, model.state_dict())
-    assert loaded.conf.local_norm == 0.0 and not loaded.conf.c4 and loaded.conf == old_conf
+    assert loaded.conf.local_norm == 0.0 and not loaded.conf.c4 and loaded.conf.attention == 0.0
+    assert loaded.conf == old_conf
     x = torch.rand(2, 1, 24, 32) * torch.linspace(0.2, 1.0, 32)  # a gain ramp: the two norms differ on it
     with torch.no_grad():
         assert torch.equal(loaded.for_texture("wood")(x), old.eval()(x))
     new = DenseModel({"wood": DenseNetVlad(dense_conf(**small))}, dense_conf(**small), (32, 24))
     again = DenseModel.from_state(new.config(), new.state_dict()).conf
-    assert again.local_norm == DenseConf().local_norm and again.c4
+    assert again.local_norm == DenseConf().local_norm and again.c4 and again.attention == DenseConf().attention
+
+
+def test_attention_weighs_each_descriptor_by_its_trunk_response_as_defined():
+    """The embedding with ``attention`` p equals a literal NetVLAD over the trunk's descriptors
+    where each one's assignments are scaled by (|raw| / mean |raw|)^p; p = 0 is the head with
+    every weight 1."""
+    import torch
+    import torch.nn.functional as F
+
+    from groundret.models.dense_cnn import DenseNetVlad, dense_conf
+
+    torch.manual_seed(3)
+    net = DenseNetVlad(dense_conf(width=8, dim=8, clusters=4, attention=2.0)).eval()
+    x = torch.rand(2, 1, 24, 32)
+    with torch.no_grad():
+        raw = net.trunk(x).flatten(2).transpose(1, 2)                       # (B, N, D)
+        head = net.head
+        expect = []
+        for b in range(2):
+            length = raw[b].norm(dim=1)
+            weight = (length / length.mean()) ** 2
+            desc = F.normalize(F.normalize(raw[b], dim=1) @ head.projection, dim=1)
+            alpha = float(head.log_alpha.exp())
+            blocks = []
+            for c in head.centroids:
+                logits = torch.stack([-alpha * ((desc - cc) ** 2).sum(1) for cc in head.centroids], 1)
+                a = torch.softmax(logits, 1)[:, len(blocks)] * weight
+                blocks.append(F.normalize((a[:, None] * (desc - c)).sum(0), dim=0))
+            v = torch.cat(blocks)
+            v = torch.sign(v) * torch.sqrt(v.abs() + 1e-12)
+            expect.append(F.normalize(v, dim=0) * head.log_scale.exp())
+        assert torch.allclose(net(x), torch.stack(expect), atol=1e-5)
+        d, w = net.dense_and_weight(x)
+        assert w.shape == (2, 6, 8) and float(w.std()) > 0.1  # the weights do differ from place to place
+        net.attention = 0.0
+        assert net.dense_and_weight(x)[1] is None
+        assert torch.allclose(net(x), net.aggregate(d, torch.ones_like(w)), atol=1e-6)
