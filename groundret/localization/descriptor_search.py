@@ -241,7 +241,6 @@ class BF16Screen(MapRows):
                  + 1.01 * (dim + 4) * FP32_UNIT * (gamma * self.max_low_norm + self.max_col + q_col))
         return as_bf16(rows), const
 
-
     def _distances(self, q: np.ndarray, whole: bool, global_rows: np.ndarray | None, pair_query: np.ndarray,
                    pos: np.ndarray, work: "_Workspace") -> np.ndarray:
         """Exact distances (M,) float64 of candidate pairs (query row, position into

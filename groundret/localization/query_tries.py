@@ -64,7 +64,8 @@ def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None) -> d
     full = Matcher(tmap.descriptors, tconf) if candidates is None else None
     screen = (BF16Screen(tmap.descriptors) if candidates is not None and uses_bf16_screen(tconf, tmap.descriptors)
               else None)
-    # a top-k's torch searches share one copy of the map's float32 rows and norms
+    # a top-k's torch searches share one copy of the map's float32 rows and norms (the back end
+    # of a top k under SMALL_MAP_ROWS rows; a bigger one's matcher resolves to faiss)
     torch_search = (TorchSearch(tmap.descriptors) if candidates is not None and screen is None
                     and backend_name(tconf, tmap.descriptors, 0) == "torch" else None)
     build_ms = (time.perf_counter() - t0) * 1e3  # the nearest-neighbour index alone, not the features

@@ -254,7 +254,7 @@ class Matcher:
         self.binary = descriptors.dtype == np.uint8
         self.n = len(descriptors) if rows is None else len(rows)
         self.conf = conf
-        self.small = None
+        self.torch_search = None
         self.screen = None
         self.backend = backend_name(conf, descriptors, self.n)
         if self.n == 0:
@@ -265,11 +265,15 @@ class Matcher:
             self.rows = rows
             return
         if self.backend == "torch":
-            # A few references' descriptors (a top-k): one BLAS product and a top-k selection
-            # in torch beat faiss's per-search set-up by ~2x at this size (benchmarks: localize).
-            # The search holds the whole map (made once per texture); ``rows`` picks a top-k's.
-            self.small = torch_search if torch_search is not None else TorchSearch(descriptors)
-            self.rows = rows
+            # For a top-k's few rows, torch's products and top-k selections beat faiss's
+            # per-search set-up by ~2x (benchmarks: localize). A search shared by the texture's
+            # top-k searches holds the whole map and ``rows`` picks a top-k's; without one, this
+            # matcher's own search holds only its rows.
+            if torch_search is None and rows is not None:
+                self.torch_search, self.rows = TorchSearch(descriptors[rows]), None
+            else:
+                self.torch_search = torch_search if torch_search is not None else TorchSearch(descriptors)
+                self.rows = rows
             return
         if rows is not None:
             descriptors = descriptors[rows]
@@ -302,8 +306,8 @@ class Matcher:
             return np.zeros((len(query), 0)), np.zeros((len(query), 0), np.int64)
         if self.screen is not None:
             return self.screen.knn(query, k, self.rows)
-        if self.small is not None:
-            return self.small.knn(query, k, self.rows)
+        if self.torch_search is not None:
+            return self.torch_search.knn(query, k, self.rows)
         if self.conf.matcher != "flann":
             dist, idx = self.index.search(np.ascontiguousarray(query), k)
             if not self.binary:

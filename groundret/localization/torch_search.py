@@ -56,7 +56,8 @@ class TorchSearch(MapRows):
             if rows is None:
                 sub, norms = self._data_t, self.norms
             else:
-                take = torch.from_numpy(np.asarray(rows, np.int64))
+                rows = np.asarray(rows, np.int64)
+                take = torch.from_numpy(rows)
                 sub = torch.index_select(self._data_t, 0, take, out=work.get("subset", (n_rows, self.data.shape[1]),
                                                                                   torch.float32))
                 norms = torch.index_select(self.norms, 0, take, out=work.get("norms", (n_rows,), torch.float32))
@@ -77,7 +78,7 @@ class TorchSearch(MapRows):
                 idx = found[0].numpy()
             pair_query = np.repeat(np.arange(n), k)
             pos = idx.reshape(-1)
-            data_rows = pos if rows is None else np.asarray(rows, np.int64)[pos]
+            data_rows = pos if rows is None else rows[pos]
             if _float32_exact(self.integer_range, q):
                 dist = whole_number_distances(self._data_t, q, data_rows, pair_query, work)
             else:

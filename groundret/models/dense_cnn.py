@@ -207,17 +207,22 @@ def _classes():
         def embedding_dim(self) -> int:
             return self.head.embedding_dim
 
+        def raw(self, x: torch.Tensor) -> torch.Tensor:
+            """(B, 1, H, W) -> (B, dim, h, w) the trunk's output, not normalised."""
+            if x.ndim != 4 or x.shape[1] != 1:
+                raise ValueError(f"expected gray images (B, 1, H, W), got {tuple(x.shape)}")
+            return self.trunk(x)
+
         def dense(self, x: torch.Tensor) -> torch.Tensor:
-            """(B, 1, H, W) -> (B, dim, h, w) L2-normalised local descriptors."""
-            return self.dense_and_weight(x)[0]
+            """(B, 1, H, W) -> (B, dim, h, w) L2-normalised local descriptors (no weights: the
+            InfoNCE and the head's k-means need none)."""
+            return F.normalize(self.raw(x), dim=1)
 
         def dense_and_weight(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
             """(B, 1, H, W) -> (B, dim, h, w) L2-normalised local descriptors, and their
             aggregation weights (B, h, w): the trunk output's length over its image mean, to the
             power ``attention`` (None where ``attention`` is 0)."""
-            if x.ndim != 4 or x.shape[1] != 1:
-                raise ValueError(f"expected gray images (B, 1, H, W), got {tuple(x.shape)}")
-            raw = self.trunk(x)
+            raw = self.raw(x)
             if not self.attention:
                 return F.normalize(raw, dim=1), None
             length = raw.norm(dim=1)                                           # (B, h, w)

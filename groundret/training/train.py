@@ -126,9 +126,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                                  "lower on the held-out ground set, README)")
     cnn.add_argument("--attention", type=float, help="cnn: weigh each local descriptor in the aggregation by the length "
                                                      "of the trunk's output there, over its image mean, to this power "
-                                                     f"(default {dc.attention:g}, measured better than 0 on the demo and "
-                                                     "both real-photo sets, README; 0: all alike, as checkpoints before "
-                                                     "the option)")
+                                                     f"(default {dc.attention:g}: measured better than 0 on the demo and "
+                                                     "the held-out ground set, level on the real-photo check set, README; "
+                                                     "0: all alike, as checkpoints before the option)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 

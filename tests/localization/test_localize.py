@@ -200,7 +200,7 @@ def test_exact_matchers_neighbours_equal_a_literal_search(rows, matcher):
     if matcher == "bf16":
         assert m.screen is not None
     if matcher == "torch":
-        assert m.small is not None
+        assert m.torch_search is not None
     dist, idx = m.knn(queries, 8)
     base64 = base.astype(np.float64)
     literal = np.stack([np.sqrt(((base64 - q) ** 2).sum(1)) for q in queries.astype(np.float64)])
