@@ -89,6 +89,14 @@ class DenseConf:
             output rather than learned apart). Default 2, chosen on the demo floors (README);
             0: every descriptor weighs the same, as every checkpoint before this field (they
             load as 0).
+        regions: retrieval's region scale n. Besides the whole image, every image is embedded
+            over the windows of 1/n of its side at a stride of 1/(2n) ((2n - 1)^2 windows, each
+            aggregated by the same head: ``region_windows``), and a query's distance to a
+            reference is the smallest over every pair of their vectors, the whole image's
+            included. A reference that overlaps the query by a sliver shares a larger part of
+            some window than of the whole image. Training does not use it (it validates on
+            the whole image). Default 4, chosen on the demo floors (README); 0: the whole image
+            only, as every checkpoint before this field (they load as 0).
         seed: initial weights, k-means, batches and augmentation.
     """
 
@@ -115,6 +123,7 @@ class DenseConf:
     c4: bool = True
     local_norm: float = 0.1
     attention: float = 2.0
+    regions: int = 4
     seed: int = 0
 
     def check(self) -> "DenseConf":
@@ -130,6 +139,8 @@ class DenseConf:
         for name in ("alpha", "nce_weight", "rotate_deg", "local_norm", "attention"):
             if not getattr(self, name) >= 0:
                 raise InputError(None, f"cnn {name.replace('_', ' ')} must not be negative, got {getattr(self, name)}")
+        if int(self.regions) < 0:
+            raise InputError(None, f"cnn regions must not be negative, got {self.regions}")
         if not 0 <= self.val_fraction < 1:
             raise InputError(None, f"--val-fraction must be in [0, 1), got {self.val_fraction}")
         return self
@@ -238,6 +249,22 @@ def _classes():
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             return self.aggregate(*self.dense_and_weight(x))
 
+        def region_embeddings(self, x: torch.Tensor, scale: int) -> torch.Tensor:
+            """(B, 1, H, W) -> (B, R, K * dim): the whole image's embedding (``forward``), then one
+            per window of ``region_windows(h, w, scale)`` over the descriptor grid, each the
+            same head over that window's descriptors and weights alone."""
+            d, weight = self.dense_and_weight(x)
+            b, _, h, w = d.shape
+            flat = d.flatten(2).transpose(1, 2)                                # (B, h w, dim)
+            mask = torch.ones(flat.shape[:2], dtype=torch.bool, device=flat.device)
+            desc, assign = self.head.assignments(flat, mask, None if weight is None else weight.flatten(1))
+            assign = assign.view(b, h, w, -1)
+            out = [self.head.pool(desc, assign.flatten(1, 2))]
+            for y0, y1, x0, x1 in region_windows(h, w, scale)[1:]:
+                part = assign[:, y0:y1, x0:x1].reshape(b, -1, assign.shape[-1])
+                out.append(self.head.pool(desc.view(b, h, w, -1)[:, y0:y1, x0:x1].reshape(b, part.shape[1], -1), part))
+            return torch.stack(out, dim=1)
+
     def trunk_layers(first: Any, conv: Any, width: int) -> list:
         """The convolutions of ``TRUNK_LAYERS`` made by ``first`` (the first) and ``conv`` (the
         others), ``width`` channels a unit, each followed by a ReLU."""
@@ -257,6 +284,19 @@ def _classes():
         return nn.Sequential(*trunk_layers(lift, group, b), magnitudes(), nn.Conv2d(6 * b, dim, 1))
 
     return DenseNetVlad
+
+
+def region_windows(h: int, w: int, scale: int) -> list[tuple[int, int, int, int]]:
+    """The regions of an (h, w) grid as (y0, y1, x0, x1), the whole grid first, then, for
+    ``scale`` n > 0, the windows of round(side / n) cells (at least 1) at offsets i x side / (2n),
+    i = 0 .. 2n - 2, row by row: 1 + (2n - 1)^2 regions (n = 1: the whole grid once)."""
+    out = [(0, h, 0, w)]
+    if scale <= 1:
+        return out
+    wh, ww = max(1, round(h / scale)), max(1, round(w / scale))
+    ys = [min(round(i * h / (2 * scale)), h - wh) for i in range(2 * scale - 1)]
+    xs = [min(round(i * w / (2 * scale)), w - ww) for i in range(2 * scale - 1)]
+    return out + [(y, y + wh, x, x + ww) for y in ys for x in xs]
 
 
 # Local deviations below this (in [0, 1] gray, 2 of 255 levels) are not blown up: flat, dark
@@ -333,7 +373,7 @@ class DenseModel:
         """The model of a checkpoint's ``config`` and ``model`` state; a mismatch is an InputError."""
         try:
             # checkpoints from before a field load as they were trained: whole-image norm, radial kernels
-            conf = dense_conf(**{"local_norm": 0.0, "c4": False, "attention": 0.0, **config["dense"]})
+            conf = dense_conf(**{"local_norm": 0.0, "c4": False, "attention": 0.0, "regions": 0, **config["dense"]})
             nets = {}
             for name in config["heads"]:
                 net = DenseNetVlad(conf)

@@ -134,14 +134,26 @@ def _head_class():
 
         def forward(self, x: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
             """weight: (B, N) optional non-negative weight of each descriptor's assignments."""
+            x, assign = self.assignments(x, mask, weight)
+            return self.pool(x, assign)
+
+        def assignments(self, x: torch.Tensor, mask: torch.Tensor,
+                        weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+            """(B, N, D) descriptors, (B, N) mask (and weights) -> the projected, normalised
+            descriptors (B, N, D) and their weighted soft assignments (B, N, K), padding rows 0."""
             m = mask.to(x.dtype)[..., None]                                   # (B, N, 1)
             x = F.normalize(x @ self.projection, dim=-1) * m                  # (B, N, D)
             c = self.centroids                                                # (K, D)
             alpha = self.log_alpha.exp()
             logits = alpha * (2.0 * x @ c.T - (c * c).sum(1))                 # -alpha |x - c|^2 + const(x)
-            assign = torch.softmax(logits, dim=-1) * m                        # (B, N, K); padding rows 0
+            assign = torch.softmax(logits, dim=-1) * m                        # (B, N, K)
             if weight is not None:
                 assign = assign * weight[..., None]
+            return x, assign
+
+        def pool(self, x: torch.Tensor, assign: torch.Tensor) -> torch.Tensor:
+            """(B, N, D) descriptors and (B, N, K) assignments of ``assignments`` -> (B, K * D)."""
+            c = self.centroids
             resid = assign.transpose(1, 2) @ x - assign.sum(1)[..., None] * c  # (B, K, D)
             v = F.normalize(resid, dim=2).flatten(1)
             v = torch.sign(v) * torch.sqrt(v.abs() + 1e-12)

@@ -5,7 +5,9 @@ of DATA (NetVLAD: each texture's head; the cnn family: each texture's network; a
 one projection shared by all textures), the
 embeddings of its training-sequence images (minus the held-out validation tail) and of its
 references (every reference variant) are the fit set of a PCA-whitening
-(``groundret.retrieval.compact``). NetVLAD's variant penalties are refitted in the projected
+(``groundret.retrieval.compact``); a cnn-family model with region vectors (``DenseConf.regions``)
+adds its references' window vectors, since every one of them is projected and searched.
+NetVLAD's variant penalties are refitted in the projected
 space on the same training images (``groundret.training.netvlad.fit_variant_penalties``). The
 held-out tail measures R_0@k of the full and of the projected embedding (the model's
 validation k), printed and kept in the checkpoint's ``projection_config``. MODEL_OUT is MODEL
@@ -68,6 +70,18 @@ def _texture_embeddings(texture: Texture, loaded: Any, batch: int) -> dict[str, 
     variants += [embed_texture(texture, refs, loaded, batch, blur_sigma=s) for s in sigmas]
     return {"refs": refs, "variants": variants, "fit": embed_texture(texture, fit, loaded, batch), "fit_poses": fit_p,
             "val": embed_texture(texture, val, loaded, batch), "val_poses": val_p}
+
+
+def _region_rows(texture: Texture, loaded: Any, refs: list[str], batch: int, scale: int) -> list[np.ndarray]:
+    """The cnn family with region vectors (``DenseConf.regions`` > 1): its references' window
+    vectors, (<= MAX_FIT, D) evenly spaced, for the fit set, since every one of them is projected
+    and searched; [] for a model without regions."""
+    from groundret.retrieval.methods.dml_regions import embed_regions
+
+    if scale <= 1 or not refs:
+        return []
+    rows = embed_regions(texture, refs, loaded, scale, batch)[:, 1:].reshape(-1, loaded.model.embedding_dim)
+    return [rows[_spaced(list(range(len(rows))), MAX_FIT)]]
 
 
 def _overlap(texture: Texture, poses: np.ndarray, refs: list[str]) -> Any:
@@ -134,6 +148,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         raise InputError(None, f"--power must be in [0, 1] and --shrinkage >= 0, got {power}, {shrink}")
     local = loaded.on_local_features
     per_texture = hasattr(loaded.model, "for_texture")  # the cnn family: one network per texture
+    if per_texture:
+        from groundret.retrieval.methods.dml_regions import region_scale
     blocks = conf.get("blocks") or (loaded.model.conf.clusters if local else 1)
     if dim % int(blocks):
         raise InputError(None, f"--blocks {blocks} does not divide the embedding ({dim} dimensions)")
@@ -146,6 +162,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         # the cnn family: this texture's network (one without it: a one-line error)
         own = replace(loaded, model=loaded.model.for_texture(texture.name, model_path)) if per_texture else loaded
         embs[texture.name] = _texture_embeddings(texture, own, batch)
+        if per_texture:
+            embs[texture.name]["regions"] = _region_rows(texture, own, embs[texture.name]["refs"], batch, region_scale(loaded, None))
     if not embs:
         raise InputError(data, "no texture to fit a projection on")
     projections: dict[str, Projection] = {}
@@ -159,7 +177,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         scope = "texture"
     elif per_texture:
         for name, emb in embs.items():
-            proj = fit_projection(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink)
+            proj = fit_projection(np.concatenate([emb["fit"], *emb["variants"], *emb.get("regions", [])]), dims,
+                                  int(blocks), power, shrink)
             proj.info["validation"] = _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
             projections[name] = proj
         scope = "texture"

@@ -40,6 +40,8 @@ def options_from_meta(method: str, meta: dict) -> Any:
             given["model"] = Path(meta["model"])
         if meta.get("index"):
             given["index"] = str(meta["index"])
+        if meta.get("regions") is not None:
+            given["regions"] = int(meta["regions"])
     elif method == "bow":
         names = {f.name for f in fields(module.Options)}
         given = {k: v for k, v in dict(meta.get("bow") or {}).items() if k in names}
@@ -74,7 +76,11 @@ class SingleQuery:
         if not path.is_file():
             raise InputError(path, "DML model not found")
         loaded = load_model(path)
+        self.regions = 0
         if hasattr(loaded.model, "for_texture"):  # the cnn family: one network per texture
+            from groundret.retrieval.methods.dml_regions import region_scale
+
+            self.regions = max(0, region_scale(loaded, self.options.regions))
             loaded = replace(loaded, model=loaded.model.for_texture(self.texture.name, loaded.path))
         if loaded.projection is not None:
             raise InputError(path, "compact-embedding models are not supported by one-image retrieval")
@@ -93,6 +99,14 @@ class SingleQuery:
             self.embeddings = variants[0]
             self.variants = conf.variants
             self.extractor = Extractor(conf.feature())
+        elif self.regions > 1:  # region vectors, ranked by the best pair (groundret.retrieval.methods.dml_regions)
+            from groundret.retrieval.methods.dml_regions import embed_regions
+
+            emb = embed_regions(self.texture, refs, loaded, self.regions, batch)
+            self.embeddings = np.ascontiguousarray(emb[:, 0])
+            self.vectors = np.ascontiguousarray(emb.reshape(-1, emb.shape[-1]))
+            self.variants = emb.shape[1]
+            self.owner = np.repeat(np.arange(len(emb), dtype=np.int64), self.variants)
         else:
             self.vectors = self.embeddings = embed_texture(self.texture, refs, loaded, batch)
             self.owner, self.variants = None, 1
@@ -143,6 +157,13 @@ class SingleQuery:
             kp, desc = self.extractor(image)
             dist, idx = self.bow.search(self.bow.vectors(FeatureSet(kp, desc, np.array([0, len(kp)], np.int64))), k)
             return dist[0].astype(np.float64), idx[0].astype(np.int64)
+        if self.regions > 1:
+            from groundret.retrieval.methods.dml_regions import rank_by_best_pair
+
+            q = self._region_vectors(image)
+            dist, idx = self.index.search(q, min(len(self.vectors), self.variants * k))
+            refs_i, refs_d = rank_by_best_pair(dist, idx, self.owner, self.variants, k)
+            return refs_d[0].astype(np.float64), refs_i[0].astype(np.int64)
         q = self.embed(image)[None]
         if self.owner is None:
             dist, idx = self.index.search(q, k)
@@ -153,14 +174,26 @@ class SingleQuery:
         refs_i, refs_d = first_distinct(self.owner, idx, dist, k)
         return refs_d[0].astype(np.float64), refs_i[0].astype(np.int64)
 
+    def _region_vectors(self, image: np.ndarray) -> np.ndarray:
+        """(R, D) region embeddings of one (H, W) uint8 image (cnn family with regions)."""
+        import cv2
+        import torch
+
+        w, h = self.loaded.input_size
+        px = torch.from_numpy(cv2.resize(_gray(image), (w, h), interpolation=cv2.INTER_AREA)).float().div_(255.0)
+        with torch.inference_mode():
+            return self.loaded.model.region_embeddings(px[None, None], self.regions)[0].numpy()
+
     def reference_distances(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """(P,) float64 distances of reference pairs (a[i], b[i]), ``a`` taken as the query."""
+        """(P,) float64 distances of reference pairs (a[i], b[i]), ``a`` taken as the query.
+        A cnn model with regions: the whole images' embedding distance (the best pair of R x R
+        would cost R^2 times more for every pair of the scatter)."""
         a, b = np.asarray(a, np.int64).ravel(), np.asarray(b, np.int64).ravel()
         if self.method == "bow":
             refs = self.bow.refs
             return np.maximum(1.0 - np.asarray(refs[a].multiply(refs[b]).sum(axis=1), np.float64).ravel(), 0.0)
         q = np.asarray(self.embeddings[a], np.float64)
-        if self.owner is None:
+        if self.owner is None or self.regions > 1:
             return np.sqrt(np.sum((q - np.asarray(self.embeddings[b], np.float64)) ** 2, axis=1))
         # NetVLAD: the nearest of b's vectors (sharp and blurred, with their penalties), as a query sees it.
         n, dim = len(self), q.shape[1]

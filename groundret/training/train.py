@@ -37,7 +37,7 @@ DEFAULT_BACKBONE = "cnn"
 CNN_ONLY = ("embedding_dim", "input_size", "weights", "loss", "group_size", "weight_decay", "no_augment",
             "rotate_deg", "val_every", "val_k", "curve")
 NETVLAD_ONLY = ("clusters", "descriptors", "reference_blur")
-DENSE_ONLY = ("warmup", "local_norm", "kernels", "descriptor_dim", "attention")
+DENSE_ONLY = ("warmup", "local_norm", "kernels", "descriptor_dim", "attention", "regions")
 # options the dense cnn family takes besides the common ones
 DENSE_OPTIONS = ("clusters", "input_size", "no_augment", "rotate_deg", "val_every", "curve") + DENSE_ONLY
 
@@ -129,6 +129,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                      f"(default {dc.attention:g}: measured better than 0 on the demo and "
                                                      "the held-out ground set, level on the real-photo check set, README; "
                                                      "0: all alike, as checkpoints before the option)")
+    cnn.add_argument("--regions", type=int, metavar="N", help="cnn: the region scale retrieval uses with this model (stored "
+                                                                 "in it, not trained): besides the whole image, windows of 1/N "
+                                                                 "of its side at a stride of 1/(2N), references ranked by their "
+                                                                 f"best pair of vectors (default {dc.regions}: measured on the "
+                                                                 "demo floors, README; 0: the whole image only; groundret "
+                                                                 "retrieve --regions overrides it)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 
@@ -165,7 +171,7 @@ def run_dense(args: argparse.Namespace) -> int:
                       val_fraction=args.val_fraction, val_every=args.val_every, rotate_deg=args.rotate_deg,
                       warmup=args.warmup, local_norm=args.local_norm,
                       c4=None if args.kernels is None else args.kernels == "c4", dim=args.descriptor_dim,
-                      attention=args.attention)
+                      attention=args.attention, regions=args.regions)
     if args.no_augment:
         conf = dense_conf(**{**conf.__dict__, "rotate_deg": 0.0, "photometric": False})
     command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""

@@ -23,10 +23,13 @@ def tiny(tmp_path_factory):
     out = {"data": data}
     for m in ("dml", "bow"):
         out[m] = retrieve.main({"method": m, "k": 5, "textures": None, "sequence": None}, data, root / f"{m}.tsv")
+    # the shipped cnn-family model, with the region vectors its checkpoint names (regions 4)
+    out["cnn"] = retrieve.main({"method": "dml", "k": 5, "textures": None, "sequence": None,
+                                "options": {"model": REPO / "assets" / "models" / "dml_cnn_demo.pt"}}, data, root / "cnn.tsv")
     return out
 
 
-@pytest.mark.parametrize("method", ["dml", "bow"])
+@pytest.mark.parametrize("method", ["dml", "bow", "cnn"])
 def test_single_query_gives_the_top_k_of_groundret_retrieve(tiny, method):
     from groundret.data.dataset import load_dataset
     from groundret.formats import read_retrievals
@@ -34,7 +37,9 @@ def test_single_query_gives_the_top_k_of_groundret_retrieve(tiny, method):
 
     r = read_retrievals(tiny[method])
     tex = load_dataset(tiny["data"])["wood"]
-    sq = SingleQuery(tex, method, options_from_meta(method, r.meta))
+    base = "dml" if method == "cnn" else method
+    sq = SingleQuery(tex, base, options_from_meta(base, r.meta))
+    assert (sq.regions == 4) if method == "cnn" else (base == "bow" or sq.regions == 0)
     rows = [(s, q, res) for (t, s), block in r.blocks.items() for q, res in block.items()]
     assert len(rows) >= 16
     for _, query, res in rows:

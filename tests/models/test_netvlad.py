@@ -169,6 +169,10 @@ def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_
         "attention must not be negative")
     run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--attention", "2").assert_input_error(
         "--attention", "sift_netvlad")
+    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--regions", "-1").assert_input_error(
+        "regions must not be negative")
+    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--regions", "2").assert_input_error(
+        "--regions", "sift_netvlad")
     run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--kernels", "radial").assert_input_error(
         "--kernels", "sift_netvlad")
     run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--descriptor-dim", "0").assert_input_error(
@@ -177,12 +181,14 @@ def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_
 
 
 def test_cnn_kernels_and_descriptor_size_reach_the_checkpoint(tiny_data, tmp_path, run_cli):
-    """``--kernels radial --descriptor-dim 8 --clusters 4 --attention 0``: the checkpoint holds that
-    trunk, a 4 x 8 embedding and unweighted aggregation; the default is the C4 trunk, weighted."""
+    """``--kernels radial --descriptor-dim 8 --clusters 4 --attention 0 --regions 0``: the checkpoint
+    holds that trunk, a 4 x 8 embedding, unweighted aggregation and whole-image retrieval; the
+    default is the C4 trunk, weighted, with region vectors."""
     from groundret.models.checkpoint import load_model
     from groundret.models.dense_cnn import DenseConf
 
-    for extra, c4, dim in ((["--kernels", "radial", "--descriptor-dim", "8", "--attention", "0"], False, 8), ([], True, 32)):
+    for extra, c4, dim in ((["--kernels", "radial", "--descriptor-dim", "8", "--attention", "0", "--regions", "0"], False, 8),
+                           ([], True, 32)):
         out = tmp_path / f"k{int(c4)}.pt"
         res = run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--textures", "wood", "--steps", "2", "--clusters", "4",
                       "--input-size", "32x24", "--threads", "1", "--out", out, *extra)
@@ -190,6 +196,7 @@ def test_cnn_kernels_and_descriptor_size_reach_the_checkpoint(tiny_data, tmp_pat
         model = load_model(out).model
         assert model.conf.c4 is c4 and model.conf.dim == dim and model.embedding_dim == 4 * dim
         assert model.conf.attention == (DenseConf().attention if c4 else 0.0)
+        assert model.conf.regions == (DenseConf().regions if c4 else 0)
         assert model.for_texture("wood").attention == model.conf.attention
         trunk = model.for_texture("wood").trunk
         assert any(type(m).__name__ == "C4GroupConv2d" for m in trunk.modules()) is c4

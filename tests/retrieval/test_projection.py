@@ -17,10 +17,10 @@ DENSE = ROOT / "assets" / "models" / "dml_cnn_demo.pt"  # the cnn family: one ne
 TEX = "concrete,wood"
 
 
-def _retrieve(run_cli, data: Path, out: Path, model: Path | None = None, k: int = 5) -> dict:
+def _retrieve(run_cli, data: Path, out: Path, model: Path | None = None, k: int = 5, extra: tuple = ()) -> dict:
     from groundret.formats import read_retrievals
 
-    args = ["retrieve", data, "--method", "dml", "--k", k, "--textures", TEX, "--out", out]
+    args = ["retrieve", data, "--method", "dml", "--k", k, "--textures", TEX, "--out", out, *extra]
     res = run_cli("groundret", *args, *(["--model", model] if model else []))
     assert res.code == 0, res.stderr
     table = read_retrievals(out)
@@ -121,18 +121,40 @@ def test_cnn_family_projection_retrieves(run_cli, tiny_data, tmp_path, projected
 
 def test_dense_cnn_projection_per_texture_keeps_each_ranking(run_cli, tiny_data, tmp_path, projected):
     """The cnn family has one network per texture, so one projection per texture. Plain PCA
-    onto the span of the fit set, which holds every reference, keeps each query's ranking (its
-    part outside the span adds the same to all its distances); float16 storage may swap near-ties."""
+    onto the span of the fit set, which holds every reference, keeps each query's whole-image
+    ranking (its part outside the span adds the same to all its distances); float16 storage may
+    swap near-ties."""
     from groundret.models.checkpoint import load_model
 
     loaded = load_model(projected["dense"])
     assert loaded.projection.scope == "texture" and loaded.projection.storage == "float16"
     assert set(loaded.projection.projections) == set(TEX.split(","))
-    full = _retrieve(run_cli, tiny_data, tmp_path / "df.tsv", DENSE)
-    proj = _retrieve(run_cli, tiny_data, tmp_path / "dp.tsv", projected["dense"])
+    whole = ("--regions", "0")
+    full = _retrieve(run_cli, tiny_data, tmp_path / "df.tsv", DENSE, extra=whole)
+    proj = _retrieve(run_cli, tiny_data, tmp_path / "dp.tsv", projected["dense"], extra=whole)
     assert full.keys() == proj.keys()
     same = np.mean([[a[0] == b[0] for a, b in zip(full[q], proj[q])] for q in full])
     assert same >= 0.95, same
+
+
+def test_dense_cnn_projection_is_fitted_on_the_region_vectors_too(run_cli, tiny_data, tmp_path, projected):
+    """With region vectors (the shipped cnn model's default) every window vector is projected and
+    searched, so the fit set holds the references' window vectors: the kept span is far wider
+    than the whole-image fit set's, and the best-pair ranking stays close to the full one (a
+    query's out-of-span part differs between its vectors, so it is not kept exactly). Fitted on
+    whole-image embeddings only, the same projection keeps 42 directions on ``tiny`` and agrees
+    on the first reference for 38 % of the queries, on 76 % of the top 5."""
+    from groundret.models.checkpoint import load_model
+
+    loaded = load_model(projected["dense"])
+    assert loaded.model.conf.regions == 4
+    assert all(loaded.projection.for_texture(t).dims > 200 for t in TEX.split(","))
+    full = _retrieve(run_cli, tiny_data, tmp_path / "rf.tsv", DENSE)
+    proj = _retrieve(run_cli, tiny_data, tmp_path / "rp.tsv", projected["dense"])
+    assert full.keys() == proj.keys()
+    top1 = np.mean([full[q][0][0] == proj[q][0][0] for q in full])
+    shared = np.mean([len({r for r, _ in full[q]} & {r for r, _ in proj[q]}) / len(full[q]) for q in full])
+    assert top1 >= 0.75 and shared >= 0.9, (top1, shared)
 
 
 def test_bad_input(run_cli, tiny_data, tmp_path, projected):

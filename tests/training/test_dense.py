@@ -197,24 +197,26 @@ def test_local_standardisation_undoes_a_smooth_gain_and_an_offset():
 
 
 def test_a_checkpoint_from_before_local_norm_c4_and_attention_loads_as_it_was_trained():
-    """Checkpoints written before ``local_norm``, ``c4`` and ``attention`` existed have no such
-    fields: they load with 0 (the whole image's standardisation), radial kernels and unweighted
-    aggregation, as they were trained, not with today's defaults, and embed exactly as a model
-    built so; a checkpoint that has the fields keeps their values."""
+    """Checkpoints written before ``local_norm``, ``c4``, ``attention`` and ``regions`` existed
+    have no such fields: they load with 0 (the whole image's standardisation), radial kernels,
+    unweighted aggregation and whole-image retrieval, as they were trained and evaluated, not
+    with today's defaults, and embed exactly as a model built so; a checkpoint that has the
+    fields keeps their values."""
     import torch
 
     from groundret.models.dense_cnn import DenseConf, DenseModel, DenseNetVlad, dense_conf
 
-    assert DenseConf().local_norm > 0 and DenseConf().c4 and DenseConf().attention > 0  # today's defaults
+    assert DenseConf().local_norm > 0 and DenseConf().c4 and DenseConf().attention > 0 and DenseConf().regions > 1
     small = {"width": 4, "dim": 8, "clusters": 4}
     torch.manual_seed(0)
-    old_conf = dense_conf(local_norm=0.0, c4=False, attention=0.0, **small)
+    old_conf = dense_conf(local_norm=0.0, c4=False, attention=0.0, regions=0, **small)
     old = DenseNetVlad(old_conf)
     model = DenseModel({"wood": old}, old_conf, (32, 24))
     config = model.config()
-    del config["dense"]["local_norm"], config["dense"]["c4"], config["dense"]["attention"]
+    for field in ("local_norm", "c4", "attention", "regions"):
+        del config["dense"][field]
     loaded = DenseModel.from_state(config, model.state_dict())
-    assert loaded.conf.local_norm == 0.0 and not loaded.conf.c4 and loaded.conf.attention == 0.0
+    assert loaded.conf.local_norm == 0.0 and not loaded.conf.c4 and loaded.conf.attention == 0.0 and loaded.conf.regions == 0
     assert loaded.conf == old_conf
     x = torch.rand(2, 1, 24, 32) * torch.linspace(0.2, 1.0, 32)  # a gain ramp: the two norms differ on it
     with torch.no_grad():
@@ -222,6 +224,7 @@ def test_a_checkpoint_from_before_local_norm_c4_and_attention_loads_as_it_was_tr
     new = DenseModel({"wood": DenseNetVlad(dense_conf(**small))}, dense_conf(**small), (32, 24))
     again = DenseModel.from_state(new.config(), new.state_dict()).conf
     assert again.local_norm == DenseConf().local_norm and again.c4 and again.attention == DenseConf().attention
+    assert again.regions == DenseConf().regions
 
 
 def test_attention_weighs_each_descriptor_by_its_trunk_response_as_defined():

@@ -24,6 +24,7 @@ class Options:
     model: Path | None = None  # None: the shipped default_model()
     index: str = DEFAULT_INDEX
     batch_size: int = 256
+    regions: int | None = None  # the cnn family's region scale; None: the model's own (DenseConf.regions)
 
 
 def default_model() -> Path:
@@ -37,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="nearest-neighbour index (exact: kdtree = brute = brute-bf16 = faiss; faiss-hnsw "
                              "approximate; default brute; brute-bf16 is fastest for big maps on CPUs with bfloat16 units)")
     parser.add_argument("--batch-size", type=int, default=Options.batch_size, help="images per forward pass when embedding (default 256)")
+    parser.add_argument("--regions", type=int, default=None, metavar="N",
+                        help="cnn-family models: besides the whole image, embed every image over windows of 1/N of its "
+                             "side at a stride of 1/(2N) and rank references by their best pair of vectors "
+                             "(default: the model's own, 4 for models trained since the option; 0: the whole image only)")
 
 
 def _model_path(options: Options) -> Path:
@@ -54,6 +59,8 @@ def describe(options: Options) -> dict:
     path = _model_path(options)
     out = {"model": str(path), "model_sha256": file_digest(path) if path.is_file() else None,
            "index": options.index}
+    if options.regions is not None:
+        out["regions"] = int(options.regions)
     if path.is_file():
         from groundret.retrieval.methods.dml_compact import describe_projection
 
@@ -70,9 +77,21 @@ def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, o
     if batch <= 0:
         raise InputError(None, f"--batch-size must be positive, got {batch}")
     loaded = load_model(_model_path(options))
+    scale = 0
     if hasattr(loaded.model, "for_texture"):  # the cnn family: one network per texture (groundret.models.dense_cnn)
+        from groundret.retrieval.methods.dml_regions import region_scale
+
+        scale = region_scale(loaded, options.regions)
+        if scale < 0:
+            raise InputError(None, f"--regions must not be negative, got {scale}")
         loaded = replace(loaded, model=loaded.model.for_texture(texture.name, loaded.path))
+    elif options.regions is not None:
+        raise InputError(loaded.path, "--regions applies to cnn-family models (groundret train --backbone cnn) only")
     index_name = options.index
+    if scale > 1:
+        from groundret.retrieval.methods.dml_regions import retrieve_regions
+
+        return retrieve_regions(texture, sequences, k, loaded, index_name, batch, scale)
     if loaded.projection is not None:  # a compact-embedding model (groundret project)
         from groundret.retrieval.methods.dml_compact import retrieve_projected
 

@@ -42,7 +42,8 @@ def projected_embeddings(texture: Texture, paths: list[str], loaded: Any, batch:
                          transform_key=key, dtype=dtype)
 
 
-def _index(index_name: str, refs: np.ndarray, storage: str) -> Any:
+def projected_index(index_name: str, refs: np.ndarray, storage: str) -> Any:
+    """The index of projected reference vectors: float16 storage keeps float16 values."""
     from groundret.retrieval.index import build_index
 
     if storage == "float16":
@@ -59,7 +60,7 @@ def retrieve_projected(texture: Texture, sequences: list[ImageSequence], k: int,
     storage = loaded.projection.storage
     refs_paths = list(texture.database.paths)
     if not loaded.on_local_features:
-        index = _index(index_name, projected_embeddings(texture, refs_paths, loaded, batch, store=True), storage)
+        index = projected_index(index_name, projected_embeddings(texture, refs_paths, loaded, batch, store=True), storage)
         out = {}
         for seq in sequences:
             dist, idx = index.search(projected_embeddings(texture, list(seq.paths), loaded, batch), k)
@@ -73,7 +74,7 @@ def retrieve_projected(texture: Texture, sequences: list[ImageSequence], k: int,
     variants += [projected_embeddings(texture, refs_paths, loaded, batch, blur_sigma=s, store=True) for s in conf.reference_blur]
     penalty = proj.penalty if proj.penalty is not None else loaded.model.head(texture.name, loaded.path).variant_penalty.numpy()
     refs, owner = augmented_references([v.astype(np.float32) for v in variants], penalty)
-    index = _index(index_name, refs, storage)
+    index = projected_index(index_name, refs, storage)
     wide = min(len(refs), conf.variants * k)
     out = {}
     for seq in sequences:

@@ -1,0 +1,112 @@
+"""DML retrieval with region vectors (the cnn family's ``DenseConf.regions``).
+
+Every image is R vectors: the whole image's embedding and one per window of
+``groundret.models.dense_cnn.region_windows`` (the same head over that window's descriptors).
+A query's distance to a reference is the smallest over the R x R pairs of their vectors. All
+references' vectors go into one index of ``len(references) * R`` rows; every query vector asks
+for its ``k * R`` nearest rows, and the first k distinct references of that union, ordered by
+distance, are the answer. That is exact: a reference whose best pair is missing from its query
+vector's list is beaten by ``k * R`` rows of at least k other references (``rank_by_best_pair``,
+tested against a literal loop over every pair).
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from groundret.data.dataset import ImageSequence, Texture
+
+
+def region_scale(loaded: Any, override: int | None) -> int:
+    """The region scale a retrieval uses: ``override`` (--regions) where given, else the model's."""
+    if override is not None:
+        return int(override)
+    conf = getattr(loaded.model, "conf", None)
+    return int(getattr(conf, "regions", 0) or 0)
+
+
+def embed_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: int, batch_size: int) -> np.ndarray:
+    """(N, R, D) float32 region embeddings of ``paths`` by one texture's cnn network, cached by
+    the checkpoint's digest, the texture, the paths, the preprocessing and the scale."""
+    import torch
+
+    from groundret.cache import cached_arrays, make_key
+    from groundret.data.images import digest_paths, preprocessing, texture_images
+    from groundret.models.dense_cnn import region_windows
+
+    paths = list(paths)
+    net = loaded.model
+    regions = len(region_windows(64, 64, scale))
+
+    def run() -> dict[str, np.ndarray]:
+        store = texture_images(texture, loaded.input_size)
+        pixels = store.pixels[store.rows(paths)]
+        out = np.empty((len(paths), regions, net.embedding_dim), np.float32)
+        net.eval()
+        with torch.inference_mode():
+            for start in range(0, len(paths), batch_size):
+                x = torch.from_numpy(np.ascontiguousarray(pixels[start:start + batch_size])).unsqueeze(1)
+                out[start:start + len(x)] = net.region_embeddings(x.float().mul_(1.0 / 255.0), scale).numpy()
+        return {"embeddings": out}
+
+    if not paths:
+        return np.zeros((0, regions, net.embedding_dim), np.float32)
+    key = make_key(kind="dml-region-embeddings", checkpoint=loaded.digest, texture=texture.fingerprint(),
+                   paths=digest_paths(paths), prep=preprocessing(loaded.input_size), scale=int(scale))
+    return cached_arrays("embeddings", key, run)["embeddings"]
+
+
+def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regions: int,
+                      k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vector neighbour lists -> the k best references per query by their best pair.
+
+    Args:
+        dist, idx: (Q * R, m) distances and rows of each query vector's m nearest reference
+            vectors, a query's R vectors consecutive.
+        owner: (rows,) the reference of each row.
+        regions: R.
+    Returns:
+        (Q, k) reference indices and (Q, k) distances, best first (ties: the earlier query
+        vector, then the earlier list position).
+    """
+    from groundret.models.netvlad import first_distinct
+
+    q = len(dist) // regions
+    if q == 0:
+        return np.zeros((0, k), np.int64), np.zeros((0, k), np.float64)
+    dist = np.asarray(dist).reshape(q, -1)
+    idx = np.asarray(idx).reshape(q, -1)
+    order = np.argsort(dist, axis=1, kind="stable")
+    refs_i, refs_d = first_distinct(owner, np.take_along_axis(idx, order, 1), np.take_along_axis(dist, order, 1), k)
+    return refs_i, refs_d
+
+
+def retrieve_regions(texture: Texture, sequences: list[ImageSequence], k: int, loaded: Any, index_name: str,
+                     batch: int, scale: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """As ``dml.retrieve_texture`` with region vectors: {sequence: (dist (Q, k), idx (Q, k))}.
+    A compact-embedding model (``groundret project``) projects every region vector with its
+    texture's projection (fitted on whole-image embeddings) and keeps its storage."""
+    from groundret.retrieval.index import build_index
+    from groundret.retrieval.methods.dml_compact import projected_index
+
+    proj = None if loaded.projection is None else loaded.projection.for_texture(texture.name, loaded.path)
+
+    def vectors(paths: Sequence[str]) -> np.ndarray:
+        emb = embed_regions(texture, paths, loaded, scale, batch)
+        flat = np.ascontiguousarray(emb.reshape(-1, emb.shape[-1]))
+        return flat if proj is None else np.ascontiguousarray(proj.apply(flat), dtype=np.float32)
+
+    refs = vectors(texture.database.paths)
+    n = len(texture.database.paths)
+    regions = len(refs) // max(n, 1)
+    owner = np.repeat(np.arange(n, dtype=np.int64), regions)
+    index = build_index(index_name, refs) if proj is None else projected_index(index_name, refs, loaded.projection.storage)
+    wide = min(n * regions, k * regions)
+    out = {}
+    for seq in sequences:
+        queries = vectors(seq.paths)
+        dist, idx = index.search(queries, wide)
+        refs_i, refs_d = rank_by_best_pair(dist, idx, owner, regions, k)
+        out[seq.name] = (refs_d, refs_i)
+    return out
