@@ -26,6 +26,7 @@ SECTIONS: dict[str, str] = {
     "bow": "benchmarks.bench_bow",
     "localize": "benchmarks.bench_localize",
     "scale": "benchmarks.bench_scale",
+    "regions": "benchmarks.bench_regions",
     "groundviz": "benchmarks.bench_groundviz",
 }
 

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from benchmarks import bench_index, run
+from benchmarks import bench_index, bench_regions, run
 from benchmarks.common import growth_exponent
 
 
@@ -70,3 +70,10 @@ def test_gpu_backbones_script_runs_end_to_end_on_the_cpu(tmp_path):
         gpu_backbones.main(bad)
     assert not (tmp_path / "bad" / "summary.md").exists()
     assert subprocess.run([sys.executable, "-m", "benchmarks.gpu_backbones", "--help"], capture_output=True).returncode == 0
+
+
+def test_regions_section_on_toy_sizes_times_both_paths():
+    rows = bench_regions.measure(references=30, regions=5, dim=16, n_queries=3, ks=(4,))
+    assert [r.name.split(",")[0] for r in rows] == ["blocked best-pair search", "index + rank_by_best_pair"]
+    assert all(r.unit == "ms/query" and np.isfinite(r.value) and r.value > 0 for r in rows)
+    assert "regions" in run.SECTIONS

@@ -84,6 +84,32 @@ def test_best_pair_ranking_is_exact_against_a_literal_loop(index_name):
     assert empty[0].shape == (0, k)
 
 
+def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
+    """``best_pair_search`` (what every exact index uses) against the literal loop: float32 and
+    float16 references, blocks smaller than the map, a duplicated reference (a tie goes to the
+    lower index), k above the map's size, and empty input."""
+    from groundret.retrieval.methods import dml_regions
+    from groundret.retrieval.methods.dml_regions import best_pair_search
+
+    rng = np.random.default_rng(5)
+    n, regions, dim, k = 40, 5, 8, 6
+    refs = rng.normal(size=(n, regions, dim)).astype(np.float32)
+    refs[23] = refs[7]  # an exact tie: 7 ranks first
+    queries = rng.normal(size=(9, regions, dim)).astype(np.float32)
+    queries[0] = refs[7] + 0.01
+    monkeypatch.setattr(dml_regions, "PAIR_BLOCK_ELEMENTS", regions * regions * 3)  # 3 references a block
+    for stored in (refs, refs.astype(np.float16)):
+        got_i, got_d = best_pair_search(stored, queries, k)
+        want_i, want_d = _literal_best_pair(queries, stored.astype(np.float32), k)
+        assert np.array_equal(got_i, want_i)
+        assert np.allclose(got_d, want_d, atol=1e-9)
+    assert list(best_pair_search(refs, queries, k)[0][0, :2]) == [7, 23]
+    all_i, _ = best_pair_search(refs, queries, n + 5)
+    assert all_i.shape == (9, n) and all(sorted(row) == list(range(n)) for row in all_i)
+    assert best_pair_search(refs, queries[:0], k)[0].shape == (0, k)
+    assert best_pair_search(refs[:0], queries, k)[0].shape == (9, 0)
+
+
 def test_retrieve_with_regions_matches_the_literal_best_pair(run_cli, tiny_data, tmp_path):
     """``groundret retrieve --regions 2`` with the shipped cnn model gives, for every query, the
     references of the literal best-pair loop over the model's region embeddings; the sidecar

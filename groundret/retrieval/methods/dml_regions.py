@@ -7,7 +7,10 @@ references' vectors go into one index of ``len(references) * R`` rows; every que
 for its ``k * R`` nearest rows, and the first k distinct references of that union, ordered by
 distance, are the answer. That is exact: a reference whose best pair is missing from its query
 vector's list is beaten by ``k * R`` rows of at least k other references (``rank_by_best_pair``,
-tested against a literal loop over every pair).
+tested against a literal loop over every pair). That path serves the approximate indexes
+(``faiss-hnsw``, ``faiss-ivf``); every exact index gives the same answer as the blocked search of
+``best_pair_search``, which is used for them because it re-ranks k + 8 references a query in
+float64 instead of the ``k * R`` rows of each of its R vectors.
 """
 from __future__ import annotations
 
@@ -16,6 +19,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from groundret.data.dataset import ImageSequence, Texture
+from groundret.retrieval.index_base import RERANK_MARGIN
+
+# float32 elements of one (query vectors, reference vectors) distance block of best_pair_search
+PAIR_BLOCK_ELEMENTS = 1 << 23
 
 
 def region_scale(loaded: Any, override: int | None) -> int:
@@ -82,12 +89,59 @@ def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regi
     return refs_i, refs_d
 
 
+def best_pair_search(refs: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k references nearest each query by their best pair of vectors, exactly.
+
+    Args:
+        refs: (N, R, D) the references' vectors (float32, or float16 values: exact over them).
+        queries: (Q, R', D) the queries' vectors.
+    Returns:
+        (Q, k') reference indices and (Q, k') float64 best-pair L2 distances, best first, ties to
+        the lower index; k' = min(k, N).
+
+    A float32 product of each query's vectors with blocks of whole references (centred on the
+    references' mean, as ``BruteIndex``) gives every reference's best pair approximately; the
+    k + ``RERANK_MARGIN`` best by it are recomputed in float64 over all their pairs.
+    """
+    n, r, dim = refs.shape
+    k = min(int(k), n)
+    q_count = len(queries)
+    if q_count == 0 or k <= 0:
+        return np.zeros((q_count, max(k, 0)), np.int64), np.zeros((q_count, max(k, 0)))
+    flat = np.asarray(refs, np.float32).reshape(n * r, dim)
+    mean = flat.mean(axis=0, dtype=np.float64).astype(np.float32)
+    centred = flat - mean
+    norms = np.einsum("rd,rd->r", centred, centred)
+    keep = min(n, k + RERANK_MARGIN)
+    per_block = max(1, PAIR_BLOCK_ELEMENTS // max(1, queries.shape[1] * r))
+    out_i, out_d = np.empty((q_count, k), np.int64), np.empty((q_count, k))
+    approx = np.empty(n, np.float32)
+    for qi in range(q_count):
+        qv = np.asarray(queries[qi], np.float32) - mean                   # (R', D)
+        q_norms = np.einsum("rd,rd->r", qv, qv)[:, None]
+        for a in range(0, n, per_block):
+            b = min(n, a + per_block)
+            d = qv @ centred[a * r:b * r].T                              # (R', (b - a) R)
+            d *= -2.0
+            d += norms[None, a * r:b * r]
+            d += q_norms
+            approx[a:b] = d.reshape(len(qv), b - a, r).min(axis=(0, 2))
+        cand = np.arange(n) if keep == n else np.argpartition(approx, keep - 1)[:keep]
+        exact_q = np.asarray(queries[qi], np.float64)                      # (R', D)
+        rows = np.asarray(refs[cand], np.float64).reshape(len(cand) * r, dim)
+        sq = (exact_q * exact_q).sum(1)[:, None] + (rows * rows).sum(1)[None, :] - 2.0 * (exact_q @ rows.T)
+        best = np.sqrt(np.maximum(sq.reshape(len(exact_q), len(cand), r).min(axis=(0, 2)), 0.0))
+        order = np.lexsort((cand, best))[:k]
+        out_i[qi], out_d[qi] = cand[order], best[order]
+    return out_i, out_d
+
+
 def retrieve_regions(texture: Texture, sequences: list[ImageSequence], k: int, loaded: Any, index_name: str,
                      batch: int, scale: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """As ``dml.retrieve_texture`` with region vectors: {sequence: (dist (Q, k), idx (Q, k))}.
     A compact-embedding model (``groundret project``) projects every region vector with its
     texture's projection (fitted on whole-image embeddings) and keeps its storage."""
-    from groundret.retrieval.index import build_index
+    from groundret.retrieval.index import EXACT_INDEXES, build_index
     from groundret.retrieval.methods.dml_compact import projected_index
 
     proj = None if loaded.projection is None else loaded.projection.for_texture(texture.name, loaded.path)
@@ -99,11 +153,21 @@ def retrieve_regions(texture: Texture, sequences: list[ImageSequence], k: int, l
 
     refs = vectors(texture.database.paths)
     n = len(texture.database.paths)
-    regions = len(refs) // max(n, 1)
+    regions = len(refs) // n if n else 1
+    out = {}
+    if index_name in EXACT_INDEXES:
+        if proj is not None and loaded.projection.storage == "float16":
+            refs = refs.astype(np.float16)  # exact over the stored float16 values, as brute-fp16
+        dim = refs.shape[-1]
+        refs = refs.reshape(n, regions, dim)
+        for seq in sequences:
+            queries = vectors(seq.paths).reshape(len(seq.paths), regions, dim)
+            refs_i, refs_d = best_pair_search(refs, queries, k)
+            out[seq.name] = (refs_d, refs_i)
+        return out
     owner = np.repeat(np.arange(n, dtype=np.int64), regions)
     index = build_index(index_name, refs) if proj is None else projected_index(index_name, refs, loaded.projection.storage)
     wide = min(n * regions, k * regions)
-    out = {}
     for seq in sequences:
         queries = vectors(seq.paths)
         dist, idx = index.search(queries, wide)
