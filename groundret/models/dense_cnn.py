@@ -258,11 +258,12 @@ def _classes():
             flat = d.flatten(2).transpose(1, 2)                                # (B, h w, dim)
             mask = torch.ones(flat.shape[:2], dtype=torch.bool, device=flat.device)
             desc, assign = self.head.assignments(flat, mask, None if weight is None else weight.flatten(1))
-            assign = assign.view(b, h, w, -1)
-            out = [self.head.pool(desc, assign.flatten(1, 2))]
+            out = [self.head.pool(desc, assign)]
+            desc, assign = desc.view(b, h, w, -1), assign.view(b, h, w, -1)   # back on the grid
             for y0, y1, x0, x1 in region_windows(h, w, scale)[1:]:
-                part = assign[:, y0:y1, x0:x1].reshape(b, -1, assign.shape[-1])
-                out.append(self.head.pool(desc.view(b, h, w, -1)[:, y0:y1, x0:x1].reshape(b, part.shape[1], -1), part))
+                cells = (y1 - y0) * (x1 - x0)
+                out.append(self.head.pool(desc[:, y0:y1, x0:x1].reshape(b, cells, -1),
+                                          assign[:, y0:y1, x0:x1].reshape(b, cells, -1)))
             return torch.stack(out, dim=1)
 
     def trunk_layers(first: Any, conv: Any, width: int) -> list:

@@ -150,6 +150,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     per_texture = hasattr(loaded.model, "for_texture")  # the cnn family: one network per texture
     if per_texture:
         from groundret.retrieval.methods.dml_regions import region_scale
+
+        scale = region_scale(loaded, None)
     blocks = conf.get("blocks") or (loaded.model.conf.clusters if local else 1)
     if dim % int(blocks):
         raise InputError(None, f"--blocks {blocks} does not divide the embedding ({dim} dimensions)")
@@ -163,7 +165,7 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         own = replace(loaded, model=loaded.model.for_texture(texture.name, model_path)) if per_texture else loaded
         embs[texture.name] = _texture_embeddings(texture, own, batch)
         if per_texture:
-            embs[texture.name]["regions"] = _region_rows(texture, own, embs[texture.name]["refs"], batch, region_scale(loaded, None))
+            embs[texture.name]["regions"] = _region_rows(texture, own, embs[texture.name]["refs"], batch, scale)
     if not embs:
         raise InputError(data, "no texture to fit a projection on")
     projections: dict[str, Projection] = {}

@@ -100,13 +100,13 @@ class SingleQuery:
             self.variants = conf.variants
             self.extractor = Extractor(conf.feature())
         elif self.regions > 1:  # region vectors, ranked by the best pair (groundret.retrieval.methods.dml_regions)
-            from groundret.retrieval.methods.dml_regions import embed_regions
+            from groundret.retrieval.methods.dml_regions import RegionSearch, embed_regions
 
             emb = embed_regions(self.texture, refs, loaded, self.regions, batch)
             self.embeddings = np.ascontiguousarray(emb[:, 0])
-            self.vectors = np.ascontiguousarray(emb.reshape(-1, emb.shape[-1]))
-            self.variants = emb.shape[1]
-            self.owner = np.repeat(np.arange(len(emb), dtype=np.int64), self.variants)
+            self.owner, self.variants = None, emb.shape[1]
+            self.index = RegionSearch(emb, self.options.index)
+            return  # no flat index: the best-pair search keeps its own
         else:
             self.vectors = self.embeddings = embed_texture(self.texture, refs, loaded, batch)
             self.owner, self.variants = None, 1
@@ -157,12 +157,8 @@ class SingleQuery:
             kp, desc = self.extractor(image)
             dist, idx = self.bow.search(self.bow.vectors(FeatureSet(kp, desc, np.array([0, len(kp)], np.int64))), k)
             return dist[0].astype(np.float64), idx[0].astype(np.int64)
-        if self.regions > 1:
-            from groundret.retrieval.methods.dml_regions import rank_by_best_pair
-
-            q = self._region_vectors(image)
-            dist, idx = self.index.search(q, min(len(self.vectors), self.variants * k))
-            refs_i, refs_d = rank_by_best_pair(dist, idx, self.owner, self.variants, k)
+        if self.regions > 1:  # self.index is a RegionSearch
+            refs_i, refs_d = self.index.search(self._region_vectors(image)[None], k)
             return refs_d[0].astype(np.float64), refs_i[0].astype(np.int64)
         q = self.embed(image)[None]
         if self.owner is None:
@@ -193,7 +189,7 @@ class SingleQuery:
             refs = self.bow.refs
             return np.maximum(1.0 - np.asarray(refs[a].multiply(refs[b]).sum(axis=1), np.float64).ravel(), 0.0)
         q = np.asarray(self.embeddings[a], np.float64)
-        if self.owner is None or self.regions > 1:
+        if self.owner is None:  # also a cnn model with regions
             return np.sqrt(np.sum((q - np.asarray(self.embeddings[b], np.float64)) ** 2, axis=1))
         # NetVLAD: the nearest of b's vectors (sharp and blurred, with their penalties), as a query sees it.
         n, dim = len(self), q.shape[1]

@@ -110,6 +110,25 @@ def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
     assert best_pair_search(refs[:0], queries, k)[0].shape == (9, 0)
 
 
+def test_region_search_takes_the_blocked_search_for_exact_indexes_and_the_index_path_otherwise():
+    from groundret.retrieval.methods.dml_regions import RegionSearch
+
+    rng = np.random.default_rng(6)
+    refs = rng.normal(size=(30, 4, 8)).astype(np.float32)
+    queries = rng.normal(size=(5, 4, 8)).astype(np.float32)
+    queries[0] = refs[17] + 0.01
+    want_i, want_d = _literal_best_pair(queries, refs, 3)
+    for name in ("brute", "faiss", "kdtree"):
+        search = RegionSearch(refs, name)
+        assert search.index is None  # exact: the blocked search
+        got_i, got_d = search.search(queries, 3)
+        assert np.array_equal(got_i, want_i) and np.allclose(got_d, want_d, atol=1e-9)
+    hnsw = RegionSearch(refs, "faiss-hnsw")
+    assert hnsw.index is not None  # approximate: that index over the 30 x 4 rows
+    got_i, _ = hnsw.search(queries, 3)
+    assert got_i.shape == (5, 3) and got_i[0, 0] == 17
+
+
 def test_retrieve_with_regions_matches_the_literal_best_pair(run_cli, tiny_data, tmp_path):
     """``groundret retrieve --regions 2`` with the shipped cnn model gives, for every query, the
     references of the literal best-pair loop over the model's region embeddings; the sidecar

@@ -136,41 +136,52 @@ def best_pair_search(refs: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.
     return out_i, out_d
 
 
+class RegionSearch:
+    """The best-pair search over references' region vectors, for batch and one-image retrieval.
+
+    ``refs`` (N, R, D); ``storage`` the vectors' stored precision ("float16": exact over those
+    values). An exact index name gets ``best_pair_search``; an approximate one is built over the
+    N x R rows and ranked by ``rank_by_best_pair``.
+    """
+
+    def __init__(self, refs: np.ndarray, index_name: str, storage: str = "float32") -> None:
+        from groundret.retrieval.index import EXACT_INDEXES
+        from groundret.retrieval.methods.dml_compact import projected_index
+
+        self.n, self.regions, dim = refs.shape
+        self.index = None
+        if index_name in EXACT_INDEXES:
+            self.refs = refs.astype(np.float16) if storage == "float16" else refs
+        else:
+            self.index = projected_index(index_name, np.ascontiguousarray(refs.reshape(-1, dim)), storage)
+            self.owner = np.repeat(np.arange(self.n, dtype=np.int64), self.regions)
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, R, D) query vectors -> (Q, k) reference indices and (Q, k) distances, best first."""
+        if self.index is None:
+            return best_pair_search(self.refs, queries, k)
+        dist, idx = self.index.search(queries.reshape(-1, queries.shape[-1]), min(self.n * self.regions, k * self.regions))
+        return rank_by_best_pair(dist, idx, self.owner, self.regions, k)
+
+
 def retrieve_regions(texture: Texture, sequences: list[ImageSequence], k: int, loaded: Any, index_name: str,
                      batch: int, scale: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """As ``dml.retrieve_texture`` with region vectors: {sequence: (dist (Q, k), idx (Q, k))}.
     A compact-embedding model (``groundret project``) projects every region vector with its
-    texture's projection (fitted on whole-image embeddings) and keeps its storage."""
-    from groundret.retrieval.index import EXACT_INDEXES, build_index
-    from groundret.retrieval.methods.dml_compact import projected_index
-
+    texture's projection (fitted on whole-image and window vectors) and keeps its storage."""
     proj = None if loaded.projection is None else loaded.projection.for_texture(texture.name, loaded.path)
 
     def vectors(paths: Sequence[str]) -> np.ndarray:
         emb = embed_regions(texture, paths, loaded, scale, batch)
-        flat = np.ascontiguousarray(emb.reshape(-1, emb.shape[-1]))
-        return flat if proj is None else np.ascontiguousarray(proj.apply(flat), dtype=np.float32)
+        if proj is None:
+            return emb
+        flat = np.ascontiguousarray(proj.apply(emb.reshape(-1, emb.shape[-1])), dtype=np.float32)
+        return flat.reshape(len(emb), emb.shape[1], flat.shape[-1])
 
-    refs = vectors(texture.database.paths)
-    n = len(texture.database.paths)
-    regions = len(refs) // n if n else 1
+    search = RegionSearch(vectors(texture.database.paths), index_name,
+                          "float32" if proj is None else loaded.projection.storage)
     out = {}
-    if index_name in EXACT_INDEXES:
-        if proj is not None and loaded.projection.storage == "float16":
-            refs = refs.astype(np.float16)  # exact over the stored float16 values, as brute-fp16
-        dim = refs.shape[-1]
-        refs = refs.reshape(n, regions, dim)
-        for seq in sequences:
-            queries = vectors(seq.paths).reshape(len(seq.paths), regions, dim)
-            refs_i, refs_d = best_pair_search(refs, queries, k)
-            out[seq.name] = (refs_d, refs_i)
-        return out
-    owner = np.repeat(np.arange(n, dtype=np.int64), regions)
-    index = build_index(index_name, refs) if proj is None else projected_index(index_name, refs, loaded.projection.storage)
-    wide = min(n * regions, k * regions)
     for seq in sequences:
-        queries = vectors(seq.paths)
-        dist, idx = index.search(queries, wide)
-        refs_i, refs_d = rank_by_best_pair(dist, idx, owner, regions, k)
+        refs_i, refs_d = search.search(vectors(seq.paths), k)
         out[seq.name] = (refs_d, refs_i)
     return out
