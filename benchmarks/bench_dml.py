@@ -7,7 +7,7 @@ all (more capacity, more steps, pretrained weights). Each shipped model is compa
 its untrained start, and both with random retrieval, on the demo preset's concrete texture:
 R_0@11 of the training sequence ``train_a``, of the held-out ``test`` sequence, and of every
 reference against the other references. The CNN (``dml_smallcnn_demo.pt``) starts from
-random weights; the NetVLAD model (``dml_netvlad_demo.pt``, the default) from k-means
+random weights; the NetVLAD model (``dml_netvlad_demo.pt``) from k-means
 centroids of the references with the least-squares scale (``groundret.training.netvlad.initial_head``).
 """
 from __future__ import annotations
@@ -50,7 +50,7 @@ def run(quick: bool = False) -> list[Row]:
     cnn = load_model(default_model().parent / "dml_smallcnn_demo.pt")
     torch.manual_seed(0)
     untrained = build_model(cnn.config["backbone"], cnn.config["embedding_dim"]).eval()
-    nv = load_model(default_model())
+    nv = load_model(default_model().parent / "dml_netvlad_demo.pt")
     start = NetVladModel({"concrete": initial_head(training_data(tex, nv.model.conf), nv.model.conf)},
                                  nv.model.conf)
     models = {"smallcnn model": cnn,

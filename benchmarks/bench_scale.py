@@ -98,7 +98,7 @@ def step_project(data: Path) -> dict:
     from groundret.retrieval.methods.dml import default_model
     from groundret.retrieval.projection import main as project
 
-    out = project({"model": default_model(), "dims": COMPACT_DIMS, "float16": True}, data, data.parent / "compact.pt",
+    out = project({"model": default_model().parent / "dml_netvlad_demo.pt", "dims": COMPACT_DIMS, "float16": True}, data, data.parent / "compact.pt",
                   log=lambda m: print(m, file=sys.stderr))
     from groundret.models.checkpoint import load_model
 

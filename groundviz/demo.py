@@ -159,7 +159,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--textures", default=",".join(DEFAULTS["textures"]),
                         help="comma-separated textures of the preset, or 'all' (default: concrete,wood,carpet)")
     parser.add_argument("--methods", default=",".join(DEFAULTS["methods"]),
-                        help="retrieval methods (default dml,bow; dml needs the shipped assets/models/dml_netvlad_demo.pt)")
+                        help="retrieval methods (default dml,bow; dml needs the shipped assets/models/dml_cnn_compact_demo.pt)")
     parser.add_argument("--localize", default=",".join(DEFAULTS["localize"]), help="methods whose retrievals are localized (default dml; '' for none)")
     parser.add_argument("--preset", default=DEFAULTS["preset"], help="synthetic preset (default demo)")
     parser.add_argument("--k", type=int, default=DEFAULTS["k"], help="references retrieved per query (default 20)")

@@ -46,7 +46,8 @@ BLOCKS = 8
 
 # (name, method, extra arguments) of every retrieval the golden run makes.
 RETRIEVALS = (
-    ("dml", "dml", []),
+    ("dml", "dml", []),  # the default: the compact cnn-family model
+    ("dml_netvlad", "dml", ["--model", str(ROOT / "assets" / "models" / "dml_netvlad_demo.pt")]),
     ("dml_smallcnn", "dml", ["--model", str(ROOT / "assets" / "models" / "dml_smallcnn_demo.pt")]),
     ("bow", "bow", []),
     ("cnn", "cnn", ["--cnn-backbone", "smallcnn"]),

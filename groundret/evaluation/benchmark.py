@@ -60,12 +60,13 @@ def _digest(path: Path) -> str | None:
 
 def dml_missing_heads(model_path: Path, textures: list[str]) -> list[str]:
     """The textures a DML checkpoint cannot embed: a NetVLAD model holds one head per
-    texture it was trained on; the other families embed any texture."""
+    texture it was trained on, the cnn family one network per texture (both listed in the
+    config's ``heads``); the image CNNs embed any texture."""
     from groundret.models.checkpoint import read_checkpoint
     from groundret.models.netvlad import LOCAL_MODELS
 
     config = read_checkpoint(model_path)["config"]
-    if config.get("backbone") not in LOCAL_MODELS:
+    if config.get("backbone") not in (*LOCAL_MODELS, "cnn"):
         return []
     heads = set(config.get("heads") or [])
     return [t for t in textures if t not in heads]
@@ -252,7 +253,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--methods", default=",".join(METHODS),
                         help="retrieval methods to run (default: all four; bow and random always run, the others may be left out)")
-    parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_netvlad_demo.pt)")
+    parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_cnn_compact_demo.pt)")
     parser.add_argument("--bow-tuned", type=Path, default=None, help="sweep.json with BoW settings (default: run a sweep)")
     parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the sweep tries")
     parser.add_argument("--sweep-keypoints", type=int_list, default=list(DEFAULT_SWEEP_KEYPOINTS), help="keypoint counts the sweep tries")

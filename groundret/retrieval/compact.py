@@ -18,6 +18,12 @@ and ``projection_config``, a JSON string with ``format`` = ``PROJECTION_FORMAT``
 one projection per NetVLAD head; ``shared``: one, key ``*``, for a CNN) and, per scope key,
 ``blocks``, ``dims``, ``penalty`` (the variant penalties refitted in the projected space, or
 null). A checkpoint without these keys is a full-embedding model, as before.
+
+Storage ``pq`` (``groundret project --pq M``): every reference vector is kept as M one-byte codes
+of a product quantiser over the projected vectors (Jegou et al. 2011): the d outputs cut into M
+runs of d / M, each coded by the nearest of <= 256 centroids of its run (k-means by faiss on the
+fit set's projected vectors), tensor ``<scope>/codebook`` (M, K, d / M). A query stays unquantised;
+its distance to a reference is the distance to the reference's reconstruction (asymmetric).
 """
 from __future__ import annotations
 
@@ -30,7 +36,9 @@ import numpy as np
 from groundret.errors import InputError
 
 PROJECTION_FORMAT = "groundret-projection-1"
-STORAGES = ("float32", "float16")
+STORAGES = ("float32", "float16", "pq")
+PQ_CENTROIDS = 256  # one byte a code
+ENCODE_ROWS = 4096  # vectors encoded at a time: bounded memory
 SHARED = "*"
 
 
@@ -44,6 +52,7 @@ class Projection:
         penalty: (V,) float32 squared-distance penalties of the reference variants in the
             projected space (NetVLAD), or None.
         info: what the fit measured (JSON-serialisable).
+        codebook: (M, K, d / M) float32 product-quantiser centroids (storage ``pq``), or None.
     """
 
     mean: np.ndarray
@@ -52,6 +61,7 @@ class Projection:
     blocks: int
     penalty: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    codebook: np.ndarray | None = None
 
     @property
     def input_dim(self) -> int:
@@ -75,16 +85,72 @@ class Projection:
             out[:, lo:hi] = xc[:, b, :] @ self.components[lo:hi].T
         return out
 
+    def encode(self, y: np.ndarray) -> np.ndarray:
+        """(N, d) projected vectors -> (N, M) uint8 codes: each run's nearest centroid (ties: the lower)."""
+        book = self.codebook
+        m, _, sub = book.shape
+        y = np.asarray(y, np.float32)
+        codes = np.empty((len(y), m), np.uint8)
+        book_sq = np.einsum("mkd,mkd->mk", book, book)
+        for a in range(0, len(y), ENCODE_ROWS):
+            part = y[a:a + ENCODE_ROWS]
+            for j in range(m):  # ||y - c||^2 up to the constant ||y||^2
+                d = part[:, j * sub:(j + 1) * sub] @ book[j].T
+                d *= -2.0
+                d += book_sq[j]
+                codes[a:a + len(part), j] = d.argmin(axis=1)
+        return codes
+
+    def decode(self, codes: np.ndarray) -> np.ndarray:
+        """(N, M) codes -> (N, d) float32 reconstructions."""
+        codes = np.asarray(codes, np.int64)
+        m = self.codebook.shape[0]
+        return self.codebook[np.arange(m)[None, :], codes].reshape(len(codes), -1)
+
+    def stored(self, y: np.ndarray) -> np.ndarray:
+        """The values a reference's projected vectors (N, d) are searched as: their product-quantiser
+        reconstructions where this projection has a codebook, else ``y``."""
+        return y if self.codebook is None else self.decode(self.encode(y))
+
     def tensors(self, key: str) -> dict[str, Any]:
         import torch
 
-        return {f"{key}/mean": torch.from_numpy(np.ascontiguousarray(self.mean, np.float32)),
-                f"{key}/components": torch.from_numpy(np.ascontiguousarray(self.components, np.float32)),
-                f"{key}/block_of": torch.from_numpy(np.ascontiguousarray(self.block_of, np.int64))}
+        comp = np.ascontiguousarray(self.components, np.float32)
+        if np.array_equal(comp.astype(np.float16).astype(np.float32), comp):  # float16 values: half the file, exactly
+            comp = comp.astype(np.float16)
+        out = {f"{key}/mean": torch.from_numpy(np.ascontiguousarray(self.mean, np.float32)),
+               f"{key}/components": torch.from_numpy(comp),
+               f"{key}/block_of": torch.from_numpy(np.ascontiguousarray(self.block_of, np.int64))}
+        if self.codebook is not None:
+            out[f"{key}/codebook"] = torch.from_numpy(np.ascontiguousarray(self.codebook, np.float32))
+        return out
 
     def meta(self) -> dict:
         return {"blocks": int(self.blocks), "dims": self.dims,
-                "penalty": None if self.penalty is None else [float(v) for v in self.penalty], "fit": self.info}
+                "penalty": None if self.penalty is None else [float(v) for v in self.penalty], "fit": self.info,
+                "pq": None if self.codebook is None else int(self.codebook.shape[0])}
+
+
+def fit_codebook(y: np.ndarray, subquantizers: int, seed: int = 1234) -> np.ndarray:
+    """Product-quantiser centroids (M, K, d / M) for projected vectors (N, d): faiss k-means per run,
+    K = min(256, N). Raises InputError where M does not divide d."""
+    import faiss
+
+    y = np.ascontiguousarray(y, np.float32)
+    n, d = y.shape
+    m = int(subquantizers)
+    if m <= 0 or d % m:
+        raise InputError(None, f"--pq {m} must divide the projected vectors' {d} dimensions")
+    if n < 2:
+        raise InputError(None, f"a product quantiser needs at least 2 fit vectors, got {n}")
+    k = min(PQ_CENTROIDS, n)
+    sub = d // m
+    book = np.empty((m, k, sub), np.float32)
+    for j in range(m):
+        km = faiss.Kmeans(sub, k, niter=25, seed=seed + j, min_points_per_centroid=1)  # subsamples past 256 K
+        km.train(np.ascontiguousarray(y[:, j * sub:(j + 1) * sub]))
+        book[j] = km.centroids
+    return book
 
 
 def _block_eigen(xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -175,13 +241,19 @@ class ModelProjection:
             out = {}
             for key, meta in conf["entries"].items():
                 pen = meta.get("penalty")
+                book = tensors.get(f"{key}/codebook")
                 out[key] = Projection(tensors[f"{key}/mean"].numpy().astype(np.float32),
                                       tensors[f"{key}/components"].numpy().astype(np.float32),
                                       tensors[f"{key}/block_of"].numpy().astype(np.int64), int(meta["blocks"]),
-                                      None if pen is None else np.asarray(pen, np.float32), dict(meta.get("fit", {})))
+                                      None if pen is None else np.asarray(pen, np.float32), dict(meta.get("fit", {})),
+                                      None if book is None else book.numpy().astype(np.float32))
                 proj = out[key]
                 if proj.components.shape[0] != len(proj.block_of) or proj.input_dim % proj.blocks \
                         or proj.components.shape[1] != proj.input_dim // proj.blocks:
+                    raise ValueError(key)
+                if (storage == "pq") != (proj.codebook is not None) or (proj.codebook is not None and (
+                        proj.codebook.ndim != 3 or proj.codebook.shape[0] * proj.codebook.shape[2] != proj.dims
+                        or not 0 < proj.codebook.shape[1] <= PQ_CENTROIDS)):
                     raise ValueError(key)
         except InputError:
             raise

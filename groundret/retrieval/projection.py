@@ -1,6 +1,6 @@
 """Stage: fit a compact-embedding projection for a DML checkpoint -> a new checkpoint.
 
-``groundret project MODEL DATA --dims 4096 --out MODEL_OUT [--float16]``: for every texture
+``groundret project MODEL DATA --dims 4096 --out MODEL_OUT [--float16 | --pq M]``: for every texture
 of DATA (NetVLAD: each texture's head; the cnn family: each texture's network; an image CNN:
 one projection shared by all textures), the
 embeddings of its training-sequence images (minus the held-out validation tail) and of its
@@ -84,6 +84,19 @@ def _region_rows(texture: Texture, loaded: Any, refs: list[str], batch: int, sca
     return [rows[_spaced(list(range(len(rows))), MAX_FIT)]]
 
 
+def _fit(x: np.ndarray, dims: int, blocks: int, power: float, shrink: float, pq: int) -> Projection:
+    """The projection of fit set ``x`` (N, D); with ``pq`` > 0 sub-quantisers, its components rounded
+    to float16 (the checkpoint then keeps them in half the bytes; the codes' error is far larger)
+    and its product-quantiser codebook fitted on the projected fit set."""
+    from groundret.retrieval.compact import fit_codebook
+
+    proj = fit_projection(x, dims, blocks, power, shrink)
+    if pq:
+        proj.components = proj.components.astype(np.float16).astype(np.float32)
+        proj.codebook = fit_codebook(proj.apply(x), pq)
+    return proj
+
+
 def _overlap(texture: Texture, poses: np.ndarray, refs: list[str]) -> Any:
     from groundret.geometry.overlap import overlap_matrix
 
@@ -107,7 +120,7 @@ def _finish(texture: Texture, emb: dict, proj: Projection, base_penalty: np.ndar
     from groundret.training.validation import val_k
 
     k = val_k(None, len(emb["refs"]))
-    pv = [proj.apply(v) for v in emb["variants"]]
+    pv = [proj.stored(proj.apply(v)) for v in emb["variants"]]
     penalty = base_penalty
     if refit and len(pv) > 1 and len(emb["fit"]):
         penalty, _ = fit_variant_penalties(pv, proj.apply(emb["fit"]), _overlap(texture, emb["fit_poses"], emb["refs"]).tocsr(), k)
@@ -128,7 +141,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     """Fit the projection of ``conf["model"]`` on ``data`` and write the projected checkpoint ``out``.
 
     conf keys: ``model`` (checkpoint path), ``dims`` (outputs per embedding vector, <= the
-    embedding's), ``float16`` (store reference embeddings as float16), ``power``, ``shrinkage``
+    embedding's), ``float16`` (store reference embeddings as float16), ``pq`` (store each reference
+    vector as that many one-byte product-quantiser codes; 0: not), ``power``, ``shrinkage``
     (whitening), ``blocks`` (None: one per NetVLAD cluster, 1 for a CNN), ``textures`` (names or None).
     """
     from groundret.cache import file_digest
@@ -146,6 +160,11 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     power, shrink = float(conf.get("power", DEFAULT_POWER)), float(conf.get("shrinkage", DEFAULT_SHRINKAGE))
     if not (0 <= power <= 1 and shrink >= 0):
         raise InputError(None, f"--power must be in [0, 1] and --shrinkage >= 0, got {power}, {shrink}")
+    pq = int(conf.get("pq") or 0)
+    if pq < 0 or (pq and conf.get("float16")):
+        raise InputError(None, f"--pq must be positive and cannot go with --float16 (codes are not floats), got {pq}")
+    if pq and dims % pq:
+        raise InputError(None, f"--pq {pq} must divide --dims {dims}")
     local = loaded.on_local_features
     per_texture = hasattr(loaded.model, "for_texture")  # the cnn family: one network per texture
     if per_texture:
@@ -171,7 +190,7 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     projections: dict[str, Projection] = {}
     if local:
         for name, emb in embs.items():
-            proj = fit_projection(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink)
+            proj = _fit(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink, pq)
             head = loaded.model.head(name, model_path)
             done = _finish(dataset.textures[name], emb, proj, head.variant_penalty.numpy(), True, log)
             proj.penalty, proj.info["validation"] = done["penalty"], done["validation"]
@@ -179,19 +198,20 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         scope = "texture"
     elif per_texture:
         for name, emb in embs.items():
-            proj = fit_projection(np.concatenate([emb["fit"], *emb["variants"], *emb.get("regions", [])]), dims,
-                                  int(blocks), power, shrink)
+            proj = _fit(np.concatenate([emb["fit"], *emb["variants"], *emb.get("regions", [])]), dims,
+                        int(blocks), power, shrink, pq)
             proj.info["validation"] = _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
             projections[name] = proj
         scope = "texture"
     else:
         pooled = np.concatenate([x for emb in embs.values() for x in (emb["fit"], *emb["variants"])])
-        proj = fit_projection(pooled, dims, int(blocks), power, shrink)
+        proj = _fit(pooled, dims, int(blocks), power, shrink, pq)
         proj.info["validation"] = {name: _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
                                    for name, emb in embs.items()}
         projections[SHARED] = proj
         scope = "shared"
-    model_proj = ModelProjection(projections, "float16" if conf.get("float16") else "float32", scope,
+    storage = "pq" if pq else "float16" if conf.get("float16") else "float32"
+    model_proj = ModelProjection(projections, storage, scope,
                                  {"source": str(model_path), "source_sha256": file_digest(model_path), "data": str(data),
                                   "requested_dims": dims})
     tensors, pconf = model_proj.state()
@@ -209,6 +229,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"dimensions of each projected vector (default {DEFAULT_DIMS}; fewer where the fit set has fewer directions)")
     parser.add_argument("--out", type=Path, required=True, help="projected checkpoint to write")
     parser.add_argument("--float16", action="store_true", help="keep the reference embeddings (and the index) as float16")
+    parser.add_argument("--pq", type=int, default=0, metavar="M",
+                        help="keep each reference vector as M one-byte product-quantiser codes (M must divide --dims; "
+                             "queries stay unquantised; default 0: not)")
     parser.add_argument("--power", type=float, default=DEFAULT_POWER,
                         help=f"whitening power: 0 plain PCA, 1 full whitening (default {DEFAULT_POWER})")
     parser.add_argument("--shrinkage", type=float, default=DEFAULT_SHRINKAGE,
@@ -219,7 +242,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = {"model": args.model, "dims": args.dims, "float16": args.float16, "power": args.power,
+    conf = {"model": args.model, "dims": args.dims, "float16": args.float16, "pq": args.pq, "power": args.power,
             "shrinkage": args.shrinkage, "blocks": args.blocks, "textures": parse_name_list(args.textures)}
     print(main(conf, args.data, args.out))
     return 0

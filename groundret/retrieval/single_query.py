@@ -82,8 +82,11 @@ class SingleQuery:
 
             self.regions = max(0, region_scale(loaded, self.options.regions))
             loaded = replace(loaded, model=loaded.model.for_texture(self.texture.name, loaded.path))
-        if loaded.projection is not None:
-            raise InputError(path, "compact-embedding models are not supported by one-image retrieval")
+        if loaded.projection is not None and self.regions <= 1:
+            raise InputError(path, "compact-embedding models are supported by one-image retrieval for the cnn family "
+                                   "with region vectors only")
+        # a compact region model: its vectors projected (references as stored), as retrieve_regions
+        self.projection = None if loaded.projection is None else loaded.projection.for_texture(self.texture.name, path)
         self.loaded = loaded
         batch = int(self.options.batch_size or 256)
         refs = self.texture.database.paths
@@ -100,12 +103,13 @@ class SingleQuery:
             self.variants = conf.variants
             self.extractor = Extractor(conf.feature())
         elif self.regions > 1:  # region vectors, ranked by the best pair (groundret.retrieval.methods.dml_regions)
-            from groundret.retrieval.methods.dml_regions import RegionSearch, embed_regions
+            from groundret.retrieval.methods.dml_regions import RegionSearch, embed_regions, project_regions
 
             emb = embed_regions(self.texture, refs, loaded, self.regions, batch)
-            self.embeddings = np.ascontiguousarray(emb[:, 0])
+            self.embeddings = np.ascontiguousarray(emb[:, 0])  # full whole-image vectors (the scatter's distances)
             self.owner, self.variants = None, emb.shape[1]
-            self.index = RegionSearch(emb, self.options.index)
+            storage = "float32" if loaded.projection is None else loaded.projection.storage
+            self.index = RegionSearch(project_regions(emb, self.projection, True), self.options.index, storage)
             return  # no flat index: the best-pair search keeps its own
         else:
             self.vectors = self.embeddings = embed_texture(self.texture, refs, loaded, batch)
@@ -171,14 +175,18 @@ class SingleQuery:
         return refs_d[0].astype(np.float64), refs_i[0].astype(np.int64)
 
     def _region_vectors(self, image: np.ndarray) -> np.ndarray:
-        """(R, D) region embeddings of one (H, W) uint8 image (cnn family with regions)."""
+        """(R, D) region embeddings of one (H, W) uint8 image (cnn family with regions; (R, d) projected
+        for a compact model)."""
         import cv2
         import torch
 
         w, h = self.loaded.input_size
         px = torch.from_numpy(cv2.resize(_gray(image), (w, h), interpolation=cv2.INTER_AREA)).float().div_(255.0)
+        from groundret.retrieval.methods.dml_regions import project_regions
+
         with torch.inference_mode():
-            return self.loaded.model.region_embeddings(px[None, None], self.regions)[0].numpy()
+            emb = self.loaded.model.region_embeddings(px[None, None], self.regions).numpy()
+        return project_regions(emb, self.projection, False)[0]
 
     def reference_distances(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(P,) float64 distances of reference pairs (a[i], b[i]), ``a`` taken as the query.

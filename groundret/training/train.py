@@ -59,11 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "descriptors of a small fully-convolutional net of C4 group convolutions with a NetVLAD "
                              "head per texture, groundret.models.dense_cnn; sift_netvlad: a NetVLAD head per texture "
                              "over SIFT descriptors, groundret.models.netvlad; the others are image CNNs with one "
-                             "pooled embedding. Measured (README, retrieval): cnn has half the failures of "
-                             "sift_netvlad on the 320x240 demo floors (15 against 32 of 720), its top 11 localizes "
-                             "more queries (714 against 700), and it is ahead at R_40..R_80; sift_netvlad is ahead "
-                             "there at R_0 and R_20 (57.5 against 38.2 %% R_0@11). On two real-photo sets of 128x96 "
-                             "cnn is ahead at every threshold)")
+                             "pooled embedding. Measured (README, retrieval; cnn with its default region vectors): on the "
+                             "320x240 demo floors cnn has 4 failures of 720 against sift_netvlad's 32, R_0@11 57.9 "
+                             "against 57.5 %%, and is ahead at R_20..R_80; on the real-photo check set (128x96) R_0@5 "
+                             "93.1 against 69.4 %%)")
     parser.add_argument("--steps", type=int, help="optimisation steps ("
                         + _both(f"{DEFAULT_STEPS} unless --minutes", f"{nv.steps} per texture", f"{dc.steps:,} per texture, "
                                 "about 5.5 min a 160x120 texture on 2 cores, estimated from step times, unless --minutes ends them first") + ")")

@@ -90,6 +90,10 @@ def test_dml_heads_decide_whether_dml_runs():
         pytest.skip("no shipped DML model in this checkout")
     assert dml_missing_heads(default_model(), ["carpet", "moon", "ihc"]) == ["moon", "ihc"]
     assert dml_missing_heads(default_model(), ["carpet", "wood"]) == []
+    models = default_model().parent
+    for per_texture in ("dml_netvlad_demo.pt", "dml_cnn_demo.pt", "dml_cnn_photos.pt"):  # a head / network a texture
+        assert dml_missing_heads(models / per_texture, ["carpet", "moon"]) == (["carpet"] if "photos" in per_texture else ["moon"])
+    assert dml_missing_heads(models / "dml_smallcnn_demo.pt", ["moon"]) == []  # an image CNN embeds any texture
 
 
 @pytest.mark.slow

@@ -23,13 +23,15 @@ def tiny(tmp_path_factory):
     out = {"data": data}
     for m in ("dml", "bow"):
         out[m] = retrieve.main({"method": m, "k": 5, "textures": None, "sequence": None}, data, root / f"{m}.tsv")
-    # the shipped cnn-family model, with the region vectors its checkpoint names (regions 4)
-    out["cnn"] = retrieve.main({"method": "dml", "k": 5, "textures": None, "sequence": None,
-                                "options": {"model": REPO / "assets" / "models" / "dml_cnn_demo.pt"}}, data, root / "cnn.tsv")
+    # the shipped cnn-family model, with the region vectors its checkpoint names (regions 4); the
+    # default "dml" is its compact form (projected, product-quantised); the NetVLAD model over SIFT
+    for name, model in (("cnn", "dml_cnn_demo.pt"), ("netvlad", "dml_netvlad_demo.pt")):
+        out[name] = retrieve.main({"method": "dml", "k": 5, "textures": None, "sequence": None,
+                                   "options": {"model": REPO / "assets" / "models" / model}}, data, root / f"{name}.tsv")
     return out
 
 
-@pytest.mark.parametrize("method", ["dml", "bow", "cnn"])
+@pytest.mark.parametrize("method", ["dml", "bow", "cnn", "netvlad"])
 def test_single_query_gives_the_top_k_of_groundret_retrieve(tiny, method):
     from groundret.data.dataset import load_dataset
     from groundret.formats import read_retrievals
@@ -37,9 +39,11 @@ def test_single_query_gives_the_top_k_of_groundret_retrieve(tiny, method):
 
     r = read_retrievals(tiny[method])
     tex = load_dataset(tiny["data"])["wood"]
-    base = "dml" if method == "cnn" else method
+    base = "bow" if method == "bow" else "dml"
     sq = SingleQuery(tex, base, options_from_meta(base, r.meta))
-    assert (sq.regions == 4) if method == "cnn" else (base == "bow" or sq.regions == 0)
+    if base == "dml":
+        assert sq.regions == {"dml": 4, "cnn": 4, "netvlad": 0}[method]
+        assert (sq.projection is not None) == (method == "dml")  # the default model is the compact one
     rows = [(s, q, res) for (t, s), block in r.blocks.items() for q, res in block.items()]
     assert len(rows) >= 16
     for _, query, res in rows:
@@ -48,13 +52,13 @@ def test_single_query_gives_the_top_k_of_groundret_retrieve(tiny, method):
         np.testing.assert_allclose(dist, res.distances, atol=1e-4)  # the file keeps 6 digits
 
 
-@pytest.mark.parametrize("method", ["dml", "bow"])
+@pytest.mark.parametrize("method", ["netvlad", "bow"])
 def test_reference_distances_are_those_of_a_reference_retrieved_as_a_query(tiny, method):
     from groundret.data.dataset import load_dataset
     from groundret.retrieval.single_query import SingleQuery
 
     tex = load_dataset(tiny["data"])["wood"]
-    sq = SingleQuery(tex, method)
+    sq = SingleQuery(tex, "bow") if method == "bow" else SingleQuery(tex, "dml", {"model": REPO / "assets" / "models" / "dml_netvlad_demo.pt"})
     for a in (0, 7, len(tex.database) - 1):
         dist, idx = sq.retrieve(tex.load_image(tex.database.paths[a]), 6)
         np.testing.assert_allclose(sq.reference_distances(np.full(len(idx), a), idx), dist, atol=1e-4)

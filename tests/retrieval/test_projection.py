@@ -2,6 +2,7 @@
 storage against float32, old checkpoints, bad input. On ``tiny`` with the shipped models."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,9 +40,11 @@ def projected(tiny_data, tmp_path_factory) -> dict[str, Path]:
     import subprocess
 
     out = tmp_path_factory.mktemp("proj")
-    paths = {"f32": out / "p.pt", "f16": out / "p16.pt", "cnn": out / "cnn.pt", "dense": out / "dense.pt"}
+    paths = {"f32": out / "p.pt", "f16": out / "p16.pt", "cnn": out / "cnn.pt", "dense": out / "dense.pt",
+             "pq": out / "pq.pt"}
     jobs = [(NETVLAD, paths["f32"], ["--dims", "256"]), (NETVLAD, paths["f16"], ["--dims", "256", "--float16"]),
-            (CNN, paths["cnn"], ["--dims", "32"]), (DENSE, paths["dense"], ["--dims", "2048", "--power", "0", "--float16"])]
+            (CNN, paths["cnn"], ["--dims", "32"]), (DENSE, paths["dense"], ["--dims", "2048", "--power", "0", "--float16"]),
+            (DENSE, paths["pq"], ["--dims", "128", "--power", "0", "--pq", "32"])]
     for model, dst, extra in jobs:
         proc = subprocess.run(cli_command("groundret", "project", model, tiny_data, "--out", dst, "--textures", TEX, *extra),
                               capture_output=True, text=True, timeout=600)
@@ -95,7 +98,7 @@ def test_projected_checkpoint_dims_and_old_checkpoint_loads(projected):
 
 
 def test_projection_preserves_retrieval(run_cli, tiny_data, tmp_path, projected):
-    full = _retrieve(run_cli, tiny_data, tmp_path / "full.tsv")
+    full = _retrieve(run_cli, tiny_data, tmp_path / "full.tsv", NETVLAD)
     proj = _retrieve(run_cli, tiny_data, tmp_path / "proj.tsv", projected["f32"])
     assert full.keys() == proj.keys()
     top1 = np.mean([full[q][0][0] == proj[q][0][0] for q in full])
@@ -179,3 +182,90 @@ def test_broken_projection_block_is_one_line(run_cli, tiny_data, tmp_path, proje
                   "--textures", "concrete", "--out", tmp_path / "r.tsv")
     res.assert_input_error(str(bad), "projection is broken")
     assert not (tmp_path / "r.tsv").exists()
+
+
+def test_product_quantiser_codes_and_reconstructions_against_a_literal_loop():
+    """encode: each run's nearest centroid (ties: the lower index); decode: the centroids laid end
+    to end; stored: the reconstruction, or the input where there is no codebook."""
+    from groundret.retrieval.compact import Projection
+
+    rng = np.random.default_rng(3)
+    m, k, sub = 4, 7, 3
+    book = rng.normal(size=(m, k, sub)).astype(np.float32)
+    book[2, 5] = book[2, 1]  # an exact tie: the lower index wins
+    y = rng.normal(size=(50, m * sub)).astype(np.float32)
+    y[0, 6:9] = book[2, 1]
+    proj = Projection(np.zeros(m * sub, np.float32), np.eye(m * sub, dtype=np.float32), np.zeros(m * sub, np.int64), 1,
+                      codebook=book)
+    codes = proj.encode(y)
+    assert codes.dtype == np.uint8 and codes.shape == (50, m)
+    for i in range(len(y)):
+        for j in range(m):
+            d = [float(np.sum((y[i, j * sub:(j + 1) * sub] - book[j, c]) ** 2)) for c in range(k)]
+            assert codes[i, j] == int(np.argmin(d))
+    assert codes[0, 2] == 1
+    rec = proj.decode(codes)
+    for i in range(len(y)):
+        assert np.array_equal(rec[i], np.concatenate([book[j, codes[i, j]] for j in range(m)]))
+    assert np.array_equal(proj.stored(y), rec)
+    assert proj.encode(np.zeros((0, m * sub), np.float32)).shape == (0, m)
+    assert Projection(proj.mean, proj.components, proj.block_of, 1).stored(y) is y
+
+
+def test_fitted_codebook_reconstructs_a_set_of_few_distinct_vectors_exactly():
+    """faiss k-means per run: vectors drawn from 6 distinct ones come back exactly (K = min(256, N)
+    centroids, more than the distinct values); --pq that does not divide d is a one-line error."""
+    from groundret.errors import InputError
+    from groundret.retrieval.compact import Projection, fit_codebook
+
+    rng = np.random.default_rng(0)
+    y = np.repeat(rng.normal(size=(6, 8)).astype(np.float32), 20, axis=0)
+    book = fit_codebook(y, 2)
+    assert book.shape == (2, 120, 4)
+    proj = Projection(np.zeros(8, np.float32), np.eye(8, dtype=np.float32), np.zeros(8, np.int64), 1, codebook=book)
+    assert np.abs(proj.stored(y) - y).max() < 1e-5
+    with pytest.raises(InputError, match="--pq 3 must divide"):
+        fit_codebook(y, 3)
+
+
+def test_pq_storage_retrieves_as_the_literal_best_pair_over_the_reconstructions(run_cli, tiny_data, tmp_path, projected):
+    """``project --pq 32 --dims 128`` on the cnn family with region vectors: 32 one-byte codes a
+    vector (a reference: 50 x 32 bytes); ``retrieve`` gives, for every query, the references and
+    distances of the literal best-pair loop of its projected vectors against the references'
+    reconstructions; the one-image retrieval (groundviz's live query) gives the same."""
+    from groundret.data.dataset import load_dataset
+    from groundret.models.checkpoint import load_model
+    from groundret.retrieval.methods.dml_regions import embed_regions
+    from groundret.retrieval.single_query import SingleQuery
+
+    loaded = load_model(projected["pq"])
+    assert loaded.projection.storage == "pq"
+    got = _retrieve(run_cli, tiny_data, tmp_path / "pq.tsv", projected["pq"], k=3)
+    texture = load_dataset(tiny_data, ["wood"]).textures["wood"]
+    own = replace(loaded, model=loaded.model.for_texture("wood"))
+    proj = loaded.projection.for_texture("wood")
+    assert proj.codebook.shape[0] == 32 and proj.codebook.shape[2] == 4 and proj.dims == 128
+    refs = embed_regions(texture, texture.database.paths, own, 4, 64)
+    ref_v = proj.stored(proj.apply(refs.reshape(-1, refs.shape[-1]))).astype(np.float64).reshape(len(refs), refs.shape[1], -1)
+    seq = texture.sequences[texture.test_sequences[0]]
+    queries = embed_regions(texture, seq.paths, own, 4, 64)
+    names = list(texture.database.paths)
+    single = SingleQuery(texture, "dml", {"model": str(projected["pq"])})
+    for q, path in enumerate(seq.paths):
+        qv = proj.apply(queries[q]).astype(np.float64)
+        best = [min(float(np.linalg.norm(a - b)) for a in qv for b in ref_v[r]) for r in range(len(refs))]
+        want = sorted(range(len(refs)), key=lambda r: (best[r], r))[:3]
+        row = got[("wood", seq.name, path)]
+        assert [names.index(r) for r, _ in row] == want
+        assert np.allclose([d for _, d in row], [best[r] for r in want], atol=1e-5)
+        _, idx = single.retrieve(texture.load_image(path), 3)
+        assert list(idx) == want
+
+
+def test_pq_bad_input(run_cli, tiny_data, tmp_path):
+    out = tmp_path / "x.pt"
+    run_cli("groundret", "project", DENSE, tiny_data, "--dims", "128", "--pq", "3", "--out", out,
+            "--textures", "wood").assert_input_error("--pq 3 must divide --dims 128")
+    run_cli("groundret", "project", DENSE, tiny_data, "--dims", "128", "--pq", "32", "--float16", "--out", out,
+            "--textures", "wood").assert_input_error("cannot go with --float16")
+    assert not out.exists()

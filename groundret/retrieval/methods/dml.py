@@ -1,8 +1,9 @@
 """Deep metric learning retrieval: embed references and queries, k nearest by L2 distance.
 
-The default model is the shipped one, ``assets/models/dml_netvlad_demo.pt``, found at
-``Path(__file__).resolve().parents[3] / "assets/models/dml_netvlad_demo.pt"``: the repository root
-of a source checkout or an editable install (``pip install -e .``). A wheel install does
+The default model is the shipped one, ``assets/models/dml_cnn_compact_demo.pt`` (the cnn family
+with region vectors, projected and product-quantised to 8,000 bytes a reference by ``groundret
+project``), found at ``Path(__file__).resolve().parents[3] / "assets/models/"``: the repository
+root of a source checkout or an editable install (``pip install -e .``). A wheel install does
 not carry ``assets/``; pass ``--model`` there.
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ from groundret.data.dataset import ImageSequence, Texture
 from groundret.errors import InputError
 
 DEFAULT_INDEX = "brute"
+DEFAULT_MODEL = "dml_cnn_compact_demo.pt"  # in assets/models/; its card: dml_cnn_compact_demo.json
 
 
 @dataclass(frozen=True)
@@ -28,12 +30,14 @@ class Options:
 
 
 def default_model() -> Path:
-    return Path(__file__).resolve().parents[3] / "assets" / "models" / "dml_netvlad_demo.pt"
+    return Path(__file__).resolve().parents[3] / "assets" / "models" / DEFAULT_MODEL
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=None,
-                        help="DML checkpoint (default: the shipped assets/models/dml_netvlad_demo.pt, trained on the demo preset)")
+                        help=f"DML checkpoint (default: the shipped assets/models/{DEFAULT_MODEL}, the cnn family trained on the "
+                             "demo preset, region vectors in 8,000 bytes a reference; the NetVLAD model over SIFT: "
+                             "assets/models/dml_netvlad_demo.pt)")
     parser.add_argument("--index", choices=["kdtree", "brute", "brute-bf16", "faiss", "faiss-hnsw"], default=DEFAULT_INDEX,
                         help="nearest-neighbour index (exact: kdtree = brute = brute-bf16 = faiss; faiss-hnsw "
                              "approximate; default brute; brute-bf16 is fastest for big maps on CPUs with bfloat16 units)")

@@ -4,7 +4,8 @@ References and queries are embedded a chunk at a time and projected at once
 (``groundret.retrieval.embed.embed_texture`` with a transform), so the full embeddings are
 never held: memory grows with the compact size, R x d (x V variants for NetVLAD), not R x D.
 ``storage`` float16: the reference vectors are kept as float16 (the cache and the index:
-``brute`` becomes ``brute-fp16``; another index gets the float16 values as float32).
+``brute`` becomes ``brute-fp16``; another index gets the float16 values as float32); ``pq``:
+the references are searched as their product-quantiser reconstructions (``Projection.stored``).
 NetVLAD: every reference has V projected vectors (sharp + blurred), with the variant penalties
 refitted in the projected space; the search is ``groundret.models.netvlad``'s, unchanged.
 """
@@ -31,15 +32,17 @@ def describe_projection(path: Path) -> dict:
 
 def projected_embeddings(texture: Texture, paths: list[str], loaded: Any, batch: int, blur_sigma: float = 0.0,
                          store: bool = False) -> np.ndarray:
-    """(N, d) projected embeddings of ``paths``; float16 where ``store`` and the model stores float16."""
+    """(N, d) projected embeddings of ``paths``; where ``store``, as the model stores references
+    (float16 values, or product-quantiser reconstructions)."""
     from groundret.cache import make_key
     from groundret.retrieval.embed import embed_texture
 
     proj = loaded.projection.for_texture(texture.name, loaded.path)
     dtype = np.float16 if store and loaded.projection.storage == "float16" else np.float32
     key = make_key(dims=proj.dims, blocks=proj.blocks, digest=loaded.digest, scope=loaded.projection.scope)
-    return embed_texture(texture, paths, loaded, batch, blur_sigma=blur_sigma, transform=proj.apply,
-                         transform_key=key, dtype=dtype)
+    out = embed_texture(texture, paths, loaded, batch, blur_sigma=blur_sigma, transform=proj.apply,
+                        transform_key=key, dtype=dtype)
+    return proj.stored(out) if store else out
 
 
 def projected_index(index_name: str, refs: np.ndarray, storage: str) -> Any:

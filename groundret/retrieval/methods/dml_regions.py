@@ -33,35 +33,78 @@ def region_scale(loaded: Any, override: int | None) -> int:
     return int(getattr(conf, "regions", 0) or 0)
 
 
+def _region_batches(texture: Texture, paths: list[str], loaded: Any, scale: int, batch_size: int):
+    """Yield (start, (b, R, D) float32 region embeddings) of ``paths``, ``batch_size`` images at a time."""
+    import torch
+
+    from groundret.data.images import texture_images
+
+    store = texture_images(texture, loaded.input_size)
+    rows = store.rows(paths)
+    net = loaded.model
+    net.eval()
+    with torch.inference_mode():
+        for start in range(0, len(paths), batch_size):
+            x = torch.from_numpy(np.ascontiguousarray(store.pixels[rows[start:start + batch_size]])).unsqueeze(1)
+            yield start, net.region_embeddings(x.float().mul_(1.0 / 255.0), scale).numpy()
+
+
+def _region_key(texture: Texture, paths: list[str], loaded: Any, scale: int, form: str) -> str:
+    from groundret.cache import make_key
+    from groundret.data.images import digest_paths, preprocessing
+
+    return make_key(kind="dml-region-embeddings", checkpoint=loaded.digest, texture=texture.fingerprint(),
+                    paths=digest_paths(paths), prep=preprocessing(loaded.input_size), scale=int(scale), form=form)
+
+
 def embed_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: int, batch_size: int) -> np.ndarray:
     """(N, R, D) float32 region embeddings of ``paths`` by one texture's cnn network, cached by
     the checkpoint's digest, the texture, the paths, the preprocessing and the scale."""
-    import torch
-
-    from groundret.cache import cached_arrays, make_key
-    from groundret.data.images import digest_paths, preprocessing, texture_images
+    from groundret.cache import cached_arrays
     from groundret.models.dense_cnn import region_windows
 
     paths = list(paths)
-    net = loaded.model
-    regions = len(region_windows(64, 64, scale))
+    shape = (len(paths), len(region_windows(64, 64, scale)), loaded.model.embedding_dim)
 
     def run() -> dict[str, np.ndarray]:
-        store = texture_images(texture, loaded.input_size)
-        pixels = store.pixels[store.rows(paths)]
-        out = np.empty((len(paths), regions, net.embedding_dim), np.float32)
-        net.eval()
-        with torch.inference_mode():
-            for start in range(0, len(paths), batch_size):
-                x = torch.from_numpy(np.ascontiguousarray(pixels[start:start + batch_size])).unsqueeze(1)
-                out[start:start + len(x)] = net.region_embeddings(x.float().mul_(1.0 / 255.0), scale).numpy()
+        out = np.empty(shape, np.float32)
+        for start, emb in _region_batches(texture, paths, loaded, scale, batch_size):
+            out[start:start + len(emb)] = emb
         return {"embeddings": out}
 
     if not paths:
-        return np.zeros((0, regions, net.embedding_dim), np.float32)
-    key = make_key(kind="dml-region-embeddings", checkpoint=loaded.digest, texture=texture.fingerprint(),
-                   paths=digest_paths(paths), prep=preprocessing(loaded.input_size), scale=int(scale))
-    return cached_arrays("embeddings", key, run)["embeddings"]
+        return np.zeros(shape, np.float32)
+    return cached_arrays("embeddings", _region_key(texture, paths, loaded, scale, "full"), run)["embeddings"]
+
+
+def compact_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: int, batch_size: int, proj: Any,
+                    references: bool) -> np.ndarray:
+    """(N, R, d) float32 projected region vectors of ``paths`` (a compact model, ``proj`` its
+    texture's ``compact.Projection``), computed a batch of images at a time so the full (N, R, D)
+    vectors are never all held, and cached in their compact form: ``references`` of a
+    product-quantised model as their codes (N, R, M) uint8, returned decoded (as stored,
+    ``project_regions``); queries and other references as the projected float32 vectors."""
+    from groundret.cache import cached_arrays
+    from groundret.models.dense_cnn import region_windows
+
+    paths = list(paths)
+    regions = len(region_windows(64, 64, scale))
+    codes = references and proj.codebook is not None
+    if not paths:
+        return np.zeros((0, regions, proj.dims), np.float32)
+
+    def run() -> dict[str, np.ndarray]:
+        width = proj.codebook.shape[0] if codes else proj.dims
+        out = np.empty((len(paths), regions, width), np.uint8 if codes else np.float32)
+        for start, emb in _region_batches(texture, paths, loaded, scale, batch_size):
+            y = proj.apply(emb.reshape(-1, emb.shape[-1]))
+            out[start:start + len(emb)] = (proj.encode(y) if codes else y).reshape(len(emb), regions, width)
+        return {"vectors": out}
+
+    got = cached_arrays("embeddings", _region_key(texture, paths, loaded, scale, "codes" if codes else "projected"), run)["vectors"]
+    if not codes:
+        return got
+    return proj.decode(got.reshape(-1, got.shape[-1])).reshape(len(paths), regions, proj.dims)
 
 
 def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regions: int,
@@ -136,6 +179,16 @@ def best_pair_search(refs: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.
     return out_i, out_d
 
 
+def project_regions(emb: np.ndarray, proj: Any, references: bool) -> np.ndarray:
+    """(N, R, D) region vectors -> (N, R, d) float32 by ``proj`` (a ``compact.Projection``; None: as
+    they are); ``references``: as stored (product-quantiser reconstructions where it has a codebook)."""
+    if proj is None:
+        return emb
+    flat = proj.apply(emb.reshape(-1, emb.shape[-1]))
+    flat = np.ascontiguousarray(proj.stored(flat) if references else flat, dtype=np.float32)
+    return flat.reshape(len(emb), emb.shape[1], flat.shape[-1])
+
+
 class RegionSearch:
     """The best-pair search over references' region vectors, for batch and one-image retrieval.
 
@@ -168,17 +221,16 @@ def retrieve_regions(texture: Texture, sequences: list[ImageSequence], k: int, l
                      batch: int, scale: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """As ``dml.retrieve_texture`` with region vectors: {sequence: (dist (Q, k), idx (Q, k))}.
     A compact-embedding model (``groundret project``) projects every region vector with its
-    texture's projection (fitted on whole-image and window vectors) and keeps its storage."""
+    texture's projection (fitted on whole-image and window vectors) and keeps its storage (float16,
+    or product-quantiser codes: the references searched as their reconstructions)."""
     proj = None if loaded.projection is None else loaded.projection.for_texture(texture.name, loaded.path)
 
-    def vectors(paths: Sequence[str]) -> np.ndarray:
-        emb = embed_regions(texture, paths, loaded, scale, batch)
+    def vectors(paths: Sequence[str], references: bool = False) -> np.ndarray:
         if proj is None:
-            return emb
-        flat = np.ascontiguousarray(proj.apply(emb.reshape(-1, emb.shape[-1])), dtype=np.float32)
-        return flat.reshape(len(emb), emb.shape[1], flat.shape[-1])
+            return embed_regions(texture, paths, loaded, scale, batch)
+        return compact_regions(texture, paths, loaded, scale, batch, proj, references)
 
-    search = RegionSearch(vectors(texture.database.paths), index_name,
+    search = RegionSearch(vectors(texture.database.paths, True), index_name,
                           "float32" if proj is None else loaded.projection.storage)
     out = {}
     for seq in sequences:
