@@ -129,7 +129,10 @@ def _finish(texture: Texture, emb: dict, proj: Projection, base_penalty: np.ndar
         ov = _overlap(texture, emb["val_poses"], emb["refs"]).tocsr()
         report = {"full": _val_recall(emb["val"], emb["variants"], base_penalty, ov, k),
                   "projected": _val_recall(proj.apply(emb["val"]), pv, penalty, ov, k)}
-        log(f"project: {texture.name}: {proj.dims} dims ({len(pv)} vector(s) per reference), held-out R_0@{k} "
+        # a region model's references have 1 + windows vectors; its validation is of the whole image
+        shape = (f"{emb['region_count']} region vectors per reference, whole-image"
+                 if emb.get("region_count") else f"{len(pv)} vector(s) per reference,")
+        log(f"project: {texture.name}: {proj.dims} dims ({shape} held-out R_0@{k} "
             f"full {report['full']['R0']:.3f} -> projected {report['projected']['R0']:.3f} "
             f"(failures {report['full']['failures']} -> {report['projected']['failures']} of {report['full']['queries']})")
     else:
@@ -185,6 +188,10 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         embs[texture.name] = _texture_embeddings(texture, own, batch)
         if per_texture:
             embs[texture.name]["regions"] = _region_rows(texture, own, embs[texture.name]["refs"], batch, scale)
+            if scale > 1:
+                from groundret.models.dense_cnn import region_windows
+
+                embs[texture.name]["region_count"] = len(region_windows(64, 64, scale))
     if not embs:
         raise InputError(data, "no texture to fit a projection on")
     projections: dict[str, Projection] = {}
