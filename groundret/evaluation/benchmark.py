@@ -63,10 +63,11 @@ def dml_missing_heads(model_path: Path, textures: list[str]) -> list[str]:
     texture it was trained on, the cnn family one network per texture (both listed in the
     config's ``heads``); the image CNNs embed any texture."""
     from groundret.models.checkpoint import read_checkpoint
+    from groundret.models.dense_cnn import DENSE_MODELS
     from groundret.models.netvlad import LOCAL_MODELS
 
     config = read_checkpoint(model_path)["config"]
-    if config.get("backbone") not in (*LOCAL_MODELS, "cnn"):
+    if config.get("backbone") not in (*LOCAL_MODELS, *DENSE_MODELS):
         return []
     heads = set(config.get("heads") or [])
     return [t for t in textures if t not in heads]

@@ -300,6 +300,11 @@ def region_windows(h: int, w: int, scale: int) -> list[tuple[int, int, int, int]
     return out + [(y, y + wh, x, x + ww) for y in ys for x in xs]
 
 
+def region_count(scale: int) -> int:
+    """R, the vectors an image has at region scale ``scale`` (``region_windows``' length, on any grid)."""
+    return len(region_windows(64, 64, scale))
+
+
 # Local deviations below this (in [0, 1] gray, 2 of 255 levels) are not blown up: flat, dark
 # corners of a night frame stay noise, not texture.
 LOCAL_STD_FLOOR = 2.0 / 255.0

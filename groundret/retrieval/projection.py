@@ -171,6 +171,7 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     local = loaded.on_local_features
     per_texture = hasattr(loaded.model, "for_texture")  # the cnn family: one network per texture
     if per_texture:
+        from groundret.models.dense_cnn import region_count
         from groundret.retrieval.methods.dml_regions import region_scale
 
         scale = region_scale(loaded, None)
@@ -189,9 +190,7 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         if per_texture:
             embs[texture.name]["regions"] = _region_rows(texture, own, embs[texture.name]["refs"], batch, scale)
             if scale > 1:
-                from groundret.models.dense_cnn import region_windows
-
-                embs[texture.name]["region_count"] = len(region_windows(64, 64, scale))
+                embs[texture.name]["region_count"] = region_count(scale)
     if not embs:
         raise InputError(data, "no texture to fit a projection on")
     projections: dict[str, Projection] = {}

@@ -180,10 +180,10 @@ class SingleQuery:
         import cv2
         import torch
 
-        w, h = self.loaded.input_size
-        px = torch.from_numpy(cv2.resize(_gray(image), (w, h), interpolation=cv2.INTER_AREA)).float().div_(255.0)
         from groundret.retrieval.methods.dml_regions import project_regions
 
+        w, h = self.loaded.input_size
+        px = torch.from_numpy(cv2.resize(_gray(image), (w, h), interpolation=cv2.INTER_AREA)).float().div_(255.0)
         with torch.inference_mode():
             emb = self.loaded.model.region_embeddings(px[None, None], self.regions).numpy()
         return project_regions(emb, self.projection, False)[0]

@@ -34,6 +34,15 @@ def _ranked(table) -> dict:
             for (t, s), block in table.blocks.items() for q, r in block.items()}
 
 
+def _agreement(full: dict, proj: dict) -> tuple[float, float]:
+    """Over the same queries: the share whose first reference agrees, and the mean share of the top k
+    the two rankings have in common."""
+    assert full.keys() == proj.keys()
+    top1 = float(np.mean([full[q][0][0] == proj[q][0][0] for q in full]))
+    shared = float(np.mean([len({r for r, _ in full[q]} & {r for r, _ in proj[q]}) / len(full[q]) for q in full]))
+    return top1, shared
+
+
 @pytest.fixture(scope="session")
 def projected(tiny_data, tmp_path_factory) -> dict[str, Path]:
     from tests.conftest import cli_command
@@ -100,9 +109,7 @@ def test_projected_checkpoint_dims_and_old_checkpoint_loads(projected):
 def test_projection_preserves_retrieval(run_cli, tiny_data, tmp_path, projected):
     full = _retrieve(run_cli, tiny_data, tmp_path / "full.tsv", NETVLAD)
     proj = _retrieve(run_cli, tiny_data, tmp_path / "proj.tsv", projected["f32"])
-    assert full.keys() == proj.keys()
-    top1 = np.mean([full[q][0][0] == proj[q][0][0] for q in full])
-    shared = np.mean([len({r for r, _ in full[q]} & {r for r, _ in proj[q]}) / len(full[q]) for q in full])
+    top1, shared = _agreement(full, proj)
     assert top1 >= 0.6 and shared >= 0.6, (top1, shared)
 
 
@@ -154,9 +161,7 @@ def test_dense_cnn_projection_is_fitted_on_the_region_vectors_too(run_cli, tiny_
     assert all(loaded.projection.for_texture(t).dims > 200 for t in TEX.split(","))
     full = _retrieve(run_cli, tiny_data, tmp_path / "rf.tsv", DENSE)
     proj = _retrieve(run_cli, tiny_data, tmp_path / "rp.tsv", projected["dense"])
-    assert full.keys() == proj.keys()
-    top1 = np.mean([full[q][0][0] == proj[q][0][0] for q in full])
-    shared = np.mean([len({r for r, _ in full[q]} & {r for r, _ in proj[q]}) / len(full[q]) for q in full])
+    top1, shared = _agreement(full, proj)
     assert top1 >= 0.75 and shared >= 0.9, (top1, shared)
 
 

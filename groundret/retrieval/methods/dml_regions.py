@@ -61,10 +61,10 @@ def embed_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: in
     """(N, R, D) float32 region embeddings of ``paths`` by one texture's cnn network, cached by
     the checkpoint's digest, the texture, the paths, the preprocessing and the scale."""
     from groundret.cache import cached_arrays
-    from groundret.models.dense_cnn import region_windows
+    from groundret.models.dense_cnn import region_count
 
     paths = list(paths)
-    shape = (len(paths), len(region_windows(64, 64, scale)), loaded.model.embedding_dim)
+    shape = (len(paths), region_count(scale), loaded.model.embedding_dim)
 
     def run() -> dict[str, np.ndarray]:
         out = np.empty(shape, np.float32)
@@ -85,10 +85,10 @@ def compact_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: 
     product-quantised model as their codes (N, R, M) uint8, returned decoded (as stored,
     ``project_regions``); queries and other references as the projected float32 vectors."""
     from groundret.cache import cached_arrays
-    from groundret.models.dense_cnn import region_windows
+    from groundret.models.dense_cnn import region_count
 
     paths = list(paths)
-    regions = len(region_windows(64, 64, scale))
+    regions = region_count(scale)
     codes = references and proj.codebook is not None
     if not paths:
         return np.zeros((0, regions, proj.dims), np.float32)
