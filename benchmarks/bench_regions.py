@@ -1,7 +1,10 @@
 """Region-vector retrieval (the cnn family's ``--regions``): one query's best-pair search over a
 demo-sized map, the blocked search every exact index uses (``best_pair_search``) against the
 index path it replaced for them (``BruteIndex.search`` for k x R rows of each query vector,
-then ``rank_by_best_pair``), both on the same random unit vectors and this machine's CPU.
+then ``rank_by_best_pair``), both on the same random unit vectors and this machine's CPU; and
+the blocked search over product-quantiser codes as the default model stores them
+(``CODED_DIMS`` dimensions in ``CODES`` one-byte codes a vector, ``compact.CodedVectors``:
+decoded a block at a time) against the same search over the decoded vectors held in memory.
 Per-query latencies: median and mean, the first (warm-up) query excluded."""
 from __future__ import annotations
 
@@ -14,10 +17,35 @@ from .bench_index import unit_random
 from .common import Row, latencies
 
 REFERENCES, REGIONS, DIM = 225, 50, 4096  # the demo map: 225 references, scale 4, the cnn's 4,096-d head
+CODED_DIMS, CODES = 320, 160  # the default model's projection (dml_cnn_compact_demo)
 
 
 def run(quick: bool = False) -> list[Row]:
-    return measure(REFERENCES, REGIONS, DIM, 8 if quick else 30)
+    n = 8 if quick else 30
+    return measure(REFERENCES, REGIONS, DIM, n) + measure_coded(REFERENCES, REGIONS, CODED_DIMS, CODES, n)
+
+
+def measure_coded(references: int, regions: int, dims: int, codes: int, n_queries: int, k: int = 11) -> list[Row]:
+    """Rows of the blocked search over codes and over their decoded vectors (a random codebook)."""
+    from groundret.retrieval.compact import CodedVectors, Projection
+
+    rng = np.random.default_rng(2)
+    proj = Projection(np.zeros(dims, np.float32), np.eye(dims, dtype=np.float32), np.zeros(dims, np.int64), 1,
+                      codebook=rng.normal(size=(codes, 256, dims // codes)).astype(np.float32))
+    coded = CodedVectors(rng.integers(0, 256, size=(references, regions, codes)).astype(np.uint8), proj)
+    decoded = coded[:]
+    queries = rng.normal(size=(n_queries + 1, regions, dims)).astype(np.float32)
+    if not np.array_equal(best_pair_search(coded, queries[:1], k)[0], best_pair_search(decoded, queries[:1], k)[0]):
+        raise AssertionError("the search over codes and over the decoded vectors disagree")
+    label = f"{references} references x {regions} vectors x {dims} dims, k = {k}"
+    rows: list[Row] = []
+    for name, refs, per_ref in (("over product-quantiser codes", coded, regions * codes),
+                                ("over the decoded float32 vectors", decoded, regions * dims * 4)):
+        t = latencies(lambda i: best_pair_search(refs, queries[i + 1:i + 2], k), n_queries) * 1e3
+        rows.append(Row("regions", f"blocked best-pair search {name} ({codes} codes), {label}, median", float(np.median(t)),
+                        "ms/query", f"mean {t.mean():.1f} ms, {n_queries} queries after one warm-up; "
+                                    f"references held {per_ref:,} bytes each"))
+    return rows
 
 
 def measure(references: int, regions: int, dim: int, n_queries: int, ks: tuple[int, ...] = (11, 50)) -> list[Row]:

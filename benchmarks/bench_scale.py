@@ -8,14 +8,18 @@ sharded exact index over the memory-mapped file and the test queries' top-100. E
 runs in its own process; its wall time and the peak RSS of its process tree (psutil,
 sampled every 50 ms, worker processes included) go in the table.
 
-Then the same floor end to end with the shipped NetVLAD model in its compact form: ``groundret
-project`` (PCA-whitening fitted on the floor's training images and a sample of its references,
-``COMPACT_DIMS`` per vector, float16 storage), then ``groundret retrieve --method dml --k 100``
-over every reference (SIFT of each image and of its blurred copy, embedded and projected
-``STREAM_CHUNK`` images at a time: the 32,768-d embeddings are never all held), its cache in the
-temporary folder.
+Then the same floor end to end with the default DML model's recipe: the shipped cnn-family model
+``dml_cnn_demo.pt`` and ``groundret project`` as made the default ``dml_cnn_compact_demo.pt``
+(``CNN_PROJECTION``: 320 PCA dimensions in 160 one-byte product-quantiser codes, fitted on this
+floor), then ``groundret retrieve --method dml --k 100`` over every reference: 50 region vectors
+a reference embedded a batch at a time and cached as their codes (8,000 bytes a reference), the
+best-pair search reading them a block at a time. Without ``--full`` also the shipped NetVLAD
+model in its compact form (PCA-whitening, ``COMPACT_DIMS`` per vector, float16; SIFT of each
+image and of its blurred copy; not run at full size, which measures the default). Every
+cache in the temporary folder.
 
-    python -m benchmarks.bench_scale STEP DATA   (a step alone: generate AREA | embed | index | project | retrieve)
+    python -m benchmarks.bench_scale STEP DATA [ARG]   (a step alone: generate AREA | embed | index |
+        project | retrieve [MODEL] | project-cnn)
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -34,12 +39,14 @@ SECTION = "scale"
 CHUNK = 1024  # images decoded and embedded at a time: bounds the memory of the embed step
 FULL_AREA_M2 = 1000.0
 COMPACT_DIMS = 2048  # per vector; 2 vectors (sharp + blurred) per reference: 4,096 stored numbers
+# the command of assets/models/dml_cnn_compact_demo.json (the default), fitted on the floor instead
+CNN_PROJECTION = {"dims": 320, "power": 0.0, "pq": 160}
 
 
-def step_generate(data: Path, area: float) -> dict:
+def step_generate(data: Path, area: str) -> dict:
     from groundret.data.synth import generate
 
-    generate(data, preset="warehouse", area_m2=area, progress=False)
+    generate(data, preset="warehouse", area_m2=float(area), progress=False)
     return {}
 
 
@@ -106,18 +113,35 @@ def step_project(data: Path) -> dict:
     return {"dims": proj.dims, "validation": proj.info.get("validation", {})}
 
 
-def step_retrieve(data: Path) -> dict:
-    """groundret retrieve --method dml --k 100 with the compact model; R_0@100 of the test queries."""
+def step_project_cnn(data: Path) -> dict:
+    """The shipped cnn-family model + the default's projection recipe fitted on this floor -> DATA/../compact_cnn.pt."""
+    from groundret.retrieval.methods.dml import default_model
+    from groundret.retrieval.projection import main as project
+
+    out = project({"model": default_model().parent / "dml_cnn_demo.pt", **CNN_PROJECTION}, data,
+                  data.parent / "compact_cnn.pt", log=lambda m: print(m, file=sys.stderr))
+    from groundret.models.checkpoint import load_model
+    from groundret.models.dense_cnn import region_count
+
+    loaded = load_model(out)
+    proj = loaded.projection.for_texture("concrete")
+    return {"dims": proj.dims, "codes": int(proj.codebook.shape[0]), "vectors": region_count(loaded.model.conf.regions),
+            "input_dim": proj.input_dim,
+            "validation": proj.info.get("validation", {})}
+
+
+def step_retrieve(data: Path, model: str = "compact.pt") -> dict:
+    """groundret retrieve --method dml --k 100 with a compact model (DATA/../MODEL); R_0@100 of the test queries."""
     from groundret.evaluation.evaluate import main as evaluate
     from groundret.retrieval.retrieve import main as retrieve
 
-    tsv = retrieve({"method": "dml", "k": 100, "options": {"model": data.parent / "compact.pt"}}, data, data.parent / "r.tsv")
-    rep = json.loads((evaluate({"plots": False}, data, data.parent / "eval", [tsv]) / "report.json").read_text())
+    tsv = retrieve({"method": "dml", "k": 100, "options": {"model": data.parent / model}}, data, data.parent / f"r_{model}.tsv")
+    rep = json.loads((evaluate({"plots": False}, data, data.parent / f"eval_{model}", [tsv]) / "report.json").read_text())
     return {"R0": rep["mean"]["recall"]["0"], "failures": rep["mean"]["failures"]}
 
 
 STEPS = {"generate": step_generate, "embed": step_embed, "index": step_index, "project": step_project,
-         "retrieve": step_retrieve}
+         "retrieve": step_retrieve, "project-cnn": step_project_cnn}
 
 
 def measured(step: str, *args: str, timeout_s: float = 4 * 3600, env: dict | None = None) -> tuple[float, float, dict]:
@@ -169,34 +193,54 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
                 f"; recall@100 against float64 exact: sharded {idx['recall_vs_float64']:.4f}, unsharded {idx['unsharded_vs_float64']:.4f}",
                 {"peak_rss_mib": m_idx, **idx}),
         ]
-        rows += compact_rows(data, tag, n, Path(tmp) / "cache")
+        rows += cnn_compact_rows(data, tag, n, Path(tmp) / "cache")
+        if not full:
+            rows += compact_rows(data, tag, n, Path(tmp) / "cache")
     return rows
 
 
-def compact_rows(data: Path, tag: str, n: int, cache: Path) -> list[Row]:
-    """The shipped NetVLAD model, projected and float16, end to end on the floor (a fresh cache)."""
+def _end_to_end(data: Path, cache: Path, project_step: str, model: str, tag: str, n: int, what: str, fit: str,
+                stored: str, per_ref: Callable[[dict], int], full_per_ref: Callable[[dict], int]) -> list[Row]:
+    """``project_step`` then ``retrieve`` of DATA/../``model`` in a fresh cache: the two rows.
+    ``per_ref`` and ``full_per_ref``: bytes a reference, compact and full, functions of the
+    project step's result."""
     env = {"GROUNDRET_CACHE": str(cache)}
-    t_p, m_p, p = measured("project", str(data), env=env)
-    t_r, m_r, r = measured("retrieve", str(data), env=env)
-    stored = 2 * p["dims"]  # sharp + blurred vector per reference
-    per_ref = stored * 2 + 2 * 2  # float16 numbers, plus the penalty coordinate of each vector in the index
-    full_per_ref = 2 * (32768 + 1) * 4
+    t_p, m_p, p = measured(project_step, str(data), env=env)
+    t_r, m_r, r = measured("retrieve", str(data), model, env=env)
+    per_ref, full_per_ref = per_ref(p), full_per_ref(p)
     val = p.get("validation", {})
-    v = f"; held-out R_0 full {val['full']['R0']:.3f} -> compact {val['projected']['R0']:.3f}" if val else ""
+    v = f"; held-out R_0 full {val['full']['R0']:.3f} -> compact {val['projected']['R0']:.3f}" if val and val["full"]["queries"] else ""
     return [
-        Row(SECTION, f"{tag}: groundret project (shipped NetVLAD, {p['dims']} dims x 2 vectors, float16)", t_p, "s",
-            f"peak RSS {m_p:,.0f} MiB; fitted on the floor's training images + at most 2,000 references{v}",
+        Row(SECTION, f"{tag}: groundret project ({what.format(**p)})", t_p, "s", f"peak RSS {m_p:,.0f} MiB; {fit}{v}",
             {"peak_rss_mib": m_p, **p}),
-        Row(SECTION, f"{tag}: groundret retrieve --method dml --k 100, compact model, every reference", t_r, "s",
-            f"peak RSS {m_r:,.0f} MiB; {n / t_r:.0f} refs/s; {stored:,} stored numbers = {per_ref:,} bytes per reference "
+        Row(SECTION, f"{tag}: groundret retrieve --method dml --k 100, {model}, every reference", t_r, "s",
+            f"peak RSS {m_r:,.0f} MiB; {n / t_r:.0f} refs/s; {stored.format(**p)} = {per_ref:,} bytes per reference "
             f"(full: {full_per_ref:,}); test R_0@100 {r['R0']:.3f}, {r['failures']} failures",
             {"peak_rss_mib": m_r, "bytes_per_reference": per_ref, "full_bytes_per_reference": full_per_ref, **r}),
     ]
 
 
+def cnn_compact_rows(data: Path, tag: str, n: int, cache: Path) -> list[Row]:
+    """The default model's recipe (cnn family, region vectors, product-quantised) end to end on the floor."""
+    return _end_to_end(data, cache, "project-cnn", "compact_cnn.pt", tag, n,
+                       "shipped cnn family, {dims} dims in {codes} codes a vector",
+                       "fitted on the floor's training images, at most 2,000 references and 4,000 of their window vectors",
+                       "{vectors} vectors x {codes} codes", lambda p: p["vectors"] * p["codes"],
+                       lambda p: p["vectors"] * p["input_dim"] * 4)
+
+
+def compact_rows(data: Path, tag: str, n: int, cache: Path) -> list[Row]:
+    """The shipped NetVLAD model, projected and float16, end to end on the floor (a fresh cache)."""
+    # sharp + blurred vector per reference, float16, plus the penalty coordinate of each in the index
+    return _end_to_end(data, cache, "project", "compact.pt", tag, n, "shipped NetVLAD, {dims} dims x 2 vectors, float16",
+                       "fitted on the floor's training images + at most 2,000 references",
+                       "2 x {dims} float16 numbers", lambda p: 2 * p["dims"] * 2 + 2 * 2,
+                       lambda p: 2 * (32768 + 1) * 4)
+
+
 def main(argv: list[str]) -> int:
     step, data, *rest = argv
-    result = STEPS[step](Path(data), *(float(v) for v in rest))
+    result = STEPS[step](Path(data), *rest)
     print(json.dumps(result))
     return 0
 

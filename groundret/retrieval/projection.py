@@ -75,13 +75,20 @@ def _texture_embeddings(texture: Texture, loaded: Any, batch: int) -> dict[str, 
 def _region_rows(texture: Texture, loaded: Any, refs: list[str], batch: int, scale: int) -> list[np.ndarray]:
     """The cnn family with region vectors (``DenseConf.regions`` > 1): its references' window
     vectors, (<= MAX_FIT, D) evenly spaced, for the fit set, since every one of them is projected
-    and searched; [] for a model without regions."""
-    from groundret.retrieval.methods.dml_regions import embed_regions
+    and searched; [] for a model without regions. Embedded a batch at a time, keeping only the
+    chosen rows: memory bounded by MAX_FIT, not by the references' N x R vectors."""
+    from groundret.models.dense_cnn import region_count
+    from groundret.retrieval.methods.dml_regions import region_batches
 
     if scale <= 1 or not refs:
         return []
-    rows = embed_regions(texture, refs, loaded, scale, batch)[:, 1:].reshape(-1, loaded.model.embedding_dim)
-    return [rows[_spaced(list(range(len(rows))), MAX_FIT)]]
+    windows = region_count(scale) - 1
+    chosen = np.asarray(_spaced(list(range(len(refs) * windows)), MAX_FIT), np.int64)
+    out = np.empty((len(chosen), loaded.model.embedding_dim), np.float32)
+    for start, emb in region_batches(texture, refs, loaded, scale, batch):
+        lo, hi = np.searchsorted(chosen, [start * windows, (start + len(emb)) * windows])
+        out[lo:hi] = emb[:, 1:].reshape(-1, emb.shape[-1])[chosen[lo:hi] - start * windows]
+    return [out]
 
 
 def _fit(x: np.ndarray, dims: int, blocks: int, power: float, shrink: float, pq: int) -> Projection:
@@ -109,9 +116,19 @@ def _val_recall(queries: np.ndarray, variants: list[np.ndarray], penalty: np.nda
     from groundret.evaluation.metrics import recall_at_k
     from groundret.models.netvlad import rank_with_penalties, squared_distances
 
+    # only queries that overlap one of the sampled references (on a big map most held-out queries
+    # overlap none of them, and would count as failures whatever the ranking)
+    has = np.asarray((overlap > 0).sum(axis=1)).ravel() > 0
+    queries, overlap = queries[has], overlap[has]
+    if not len(queries):
+        return {"R0": None, "failures": 0, "queries": 0, "k": int(k)}
     idx = rank_with_penalties([squared_distances(queries, v) for v in variants], penalty, k)
     rec, fail = recall_at_k(overlap, idx)
     return {"R0": float(np.nan_to_num(rec[0])), "failures": int(fail), "queries": int(len(queries)), "k": int(k)}
+
+
+def _r0(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
 
 
 def _finish(texture: Texture, emb: dict, proj: Projection, base_penalty: np.ndarray, refit: bool, log) -> dict:
@@ -132,9 +149,10 @@ def _finish(texture: Texture, emb: dict, proj: Projection, base_penalty: np.ndar
         # a region model's references have 1 + windows vectors; its validation is of the whole image
         shape = (f"{emb['region_count']} region vectors per reference, whole-image"
                  if emb.get("region_count") else f"{len(pv)} vector(s) per reference,")
-        log(f"project: {texture.name}: {proj.dims} dims ({shape} held-out R_0@{k} "
-            f"full {report['full']['R0']:.3f} -> projected {report['projected']['R0']:.3f} "
-            f"(failures {report['full']['failures']} -> {report['projected']['failures']} of {report['full']['queries']})")
+        full, projected = (_r0(report[side]["R0"]) for side in ("full", "projected"))
+        log(f"project: {texture.name}: {proj.dims} dims ({shape} held-out R_0@{k} full {full} -> projected {projected} "
+            f"(failures {report['full']['failures']} -> {report['projected']['failures']} of "
+            f"{report['full']['queries']} held-out queries that overlap a sampled reference)")
     else:
         log(f"project: {texture.name}: {proj.dims} dims; no held-out images to validate on")
     return {"penalty": np.asarray(penalty, np.float32), "validation": report}

@@ -103,13 +103,19 @@ class SingleQuery:
             self.variants = conf.variants
             self.extractor = Extractor(conf.feature())
         elif self.regions > 1:  # region vectors, ranked by the best pair (groundret.retrieval.methods.dml_regions)
-            from groundret.retrieval.methods.dml_regions import RegionSearch, embed_regions, project_regions
+            from groundret.models.dense_cnn import region_count
+            from groundret.retrieval.methods.dml_regions import RegionSearch, compact_regions, embed_regions
 
-            emb = embed_regions(self.texture, refs, loaded, self.regions, batch)
-            self.embeddings = np.ascontiguousarray(emb[:, 0])  # full whole-image vectors (the scatter's distances)
-            self.owner, self.variants = None, emb.shape[1]
-            storage = "float32" if loaded.projection is None else loaded.projection.storage
-            self.index = RegionSearch(project_regions(emb, self.projection, True), self.options.index, storage)
+            self.owner, self.variants = None, region_count(self.regions)
+            if self.projection is None:
+                stored = embed_regions(self.texture, refs, loaded, self.regions, batch)
+                self.embeddings = np.ascontiguousarray(stored[:, 0])  # whole-image vectors (the scatter's distances)
+                storage = "float32"
+            else:  # retrieve's cache of the compact form (codes), never the map's N x R full vectors
+                stored = compact_regions(self.texture, refs, loaded, self.regions, batch, self.projection, True)
+                self.embeddings = embed_texture(self.texture, refs, loaded, batch)  # full whole-image vectors
+                storage = loaded.projection.storage
+            self.index = RegionSearch(stored, self.options.index, storage)
             return  # no flat index: the best-pair search keeps its own
         else:
             self.vectors = self.embeddings = embed_texture(self.texture, refs, loaded, batch)

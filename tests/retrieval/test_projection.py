@@ -274,3 +274,20 @@ def test_pq_bad_input(run_cli, tiny_data, tmp_path):
     run_cli("groundret", "project", DENSE, tiny_data, "--dims", "128", "--pq", "32", "--float16", "--out", out,
             "--textures", "wood").assert_input_error("cannot go with --float16")
     assert not out.exists()
+
+
+def test_validation_counts_only_queries_that_overlap_a_sampled_reference():
+    """On a big map the fit's references are a sample: a held-out query overlapping none of them
+    is neither a failure nor in R_0's denominator; with none such, R_0 is None, not 0."""
+    from scipy import sparse
+
+    from groundret.retrieval.projection import _val_recall
+
+    refs = np.eye(4, dtype=np.float32)
+    queries = refs[[0, 1, 2]] + 0.01
+    overlap = sparse.csr_matrix(np.array([[0.5, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0.3]]))
+    got = _val_recall(queries, [refs], np.zeros(1, np.float32), overlap, 1)
+    # query 0 finds its reference, query 2 (nearest to reference 2) misses reference 3, query 1 overlaps none
+    assert got == {"R0": 0.5, "failures": 1, "queries": 2, "k": 1}
+    none = _val_recall(queries[1:2], [refs], np.zeros(1, np.float32), overlap[1:2], 1)
+    assert none["R0"] is None and none["queries"] == 0 and none["failures"] == 0

@@ -19,10 +19,17 @@ from typing import Any, Sequence
 import numpy as np
 
 from groundret.data.dataset import ImageSequence, Texture
+from groundret.retrieval.compact import CodedVectors
 from groundret.retrieval.index_base import RERANK_MARGIN
 
-# float32 elements of one (query vectors, reference vectors) distance block of best_pair_search
+# best_pair_search's bounds: float32 elements of one (query vectors, reference vectors) distance
+# block, and of one block of references read (decoded) at a time; queries scored together
 PAIR_BLOCK_ELEMENTS = 1 << 23
+REFERENCE_BLOCK_ELEMENTS = 1 << 22
+QUERY_CHUNK = 16
+# product-quantised references are decoded once where all of them fit in this many bytes (the
+# demo map: 14 MB), else read a block at a time (the 41,209-reference warehouse floor: 2.6 GB)
+DECODED_BUDGET = 1 << 28
 
 
 def region_scale(loaded: Any, override: int | None) -> int:
@@ -33,7 +40,7 @@ def region_scale(loaded: Any, override: int | None) -> int:
     return int(getattr(conf, "regions", 0) or 0)
 
 
-def _region_batches(texture: Texture, paths: list[str], loaded: Any, scale: int, batch_size: int):
+def region_batches(texture: Texture, paths: list[str], loaded: Any, scale: int, batch_size: int):
     """Yield (start, (b, R, D) float32 region embeddings) of ``paths``, ``batch_size`` images at a time."""
     import torch
 
@@ -68,7 +75,7 @@ def embed_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: in
 
     def run() -> dict[str, np.ndarray]:
         out = np.empty(shape, np.float32)
-        for start, emb in _region_batches(texture, paths, loaded, scale, batch_size):
+        for start, emb in region_batches(texture, paths, loaded, scale, batch_size):
             out[start:start + len(emb)] = emb
         return {"embeddings": out}
 
@@ -82,8 +89,9 @@ def compact_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: 
     """(N, R, d) float32 projected region vectors of ``paths`` (a compact model, ``proj`` its
     texture's ``compact.Projection``), computed a batch of images at a time so the full (N, R, D)
     vectors are never all held, and cached in their compact form: ``references`` of a
-    product-quantised model as their codes (N, R, M) uint8, returned decoded (as stored,
-    ``project_regions``); queries and other references as the projected float32 vectors."""
+    product-quantised model as their codes (N, R, M) uint8, returned as ``CodedVectors`` (decoded
+    on reading: their values as ``project_regions`` stores them); queries and other references as
+    the projected float32 vectors."""
     from groundret.cache import cached_arrays
     from groundret.models.dense_cnn import region_count
 
@@ -96,15 +104,13 @@ def compact_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: 
     def run() -> dict[str, np.ndarray]:
         width = proj.codebook.shape[0] if codes else proj.dims
         out = np.empty((len(paths), regions, width), np.uint8 if codes else np.float32)
-        for start, emb in _region_batches(texture, paths, loaded, scale, batch_size):
+        for start, emb in region_batches(texture, paths, loaded, scale, batch_size):
             y = proj.apply(emb.reshape(-1, emb.shape[-1]))
             out[start:start + len(emb)] = (proj.encode(y) if codes else y).reshape(len(emb), regions, width)
         return {"vectors": out}
 
     got = cached_arrays("embeddings", _region_key(texture, paths, loaded, scale, "codes" if codes else "projected"), run)["vectors"]
-    if not codes:
-        return got
-    return proj.decode(got.reshape(-1, got.shape[-1])).reshape(len(paths), regions, proj.dims)
+    return CodedVectors(got, proj) if codes else got
 
 
 def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regions: int,
@@ -132,81 +138,96 @@ def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regi
     return refs_i, refs_d
 
 
-def best_pair_search(refs: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def best_pair_search(refs: Any, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The k references nearest each query by their best pair of vectors, exactly.
 
     Args:
-        refs: (N, R, D) the references' vectors (float32, or float16 values: exact over them).
+        refs: (N, R, D) the references' vectors: an array (float32, or float16 values: exact over
+            them) or anything indexed like one, as ``compact.CodedVectors`` (product-quantiser
+            codes decoded on reading).
         queries: (Q, R', D) the queries' vectors.
     Returns:
         (Q, k') reference indices and (Q, k') float64 best-pair L2 distances, best first, ties to
         the lower index; k' = min(k, N).
 
-    A float32 product of each query's vectors with blocks of whole references (centred on the
-    references' mean, as ``BruteIndex``) gives every reference's best pair approximately; the
-    k + ``RERANK_MARGIN`` best by it are recomputed in float64 over all their pairs.
+    ``QUERY_CHUNK`` queries at a time are multiplied in float32 with blocks of whole references
+    (read from ``refs`` a block at a time and centred on the references' mean, as ``BruteIndex``),
+    which gives every reference's best pair approximately; the k + ``RERANK_MARGIN`` best by it
+    are recomputed in float64 over all their pairs. Besides ``refs`` the search holds one block
+    of references and one (chunk, N) row of approximations: bounded memory over stored codes.
     """
     n, r, dim = refs.shape
     k = min(int(k), n)
     q_count = len(queries)
     if q_count == 0 or k <= 0:
         return np.zeros((q_count, max(k, 0)), np.int64), np.zeros((q_count, max(k, 0)))
-    flat = np.asarray(refs, np.float32).reshape(n * r, dim)
-    mean = flat.mean(axis=0, dtype=np.float64).astype(np.float32)
-    centred = flat - mean
-    norms = np.einsum("rd,rd->r", centred, centred)
+    per_read = max(1, REFERENCE_BLOCK_ELEMENTS // (r * dim))
+    total = np.zeros(dim, np.float64)
+    for a in range(0, n, per_read):
+        total += np.asarray(refs[a:a + per_read], np.float32).reshape(-1, dim).sum(axis=0, dtype=np.float64)
+    mean = (total / (n * r)).astype(np.float32)
     keep = min(n, k + RERANK_MARGIN)
-    per_block = max(1, PAIR_BLOCK_ELEMENTS // max(1, queries.shape[1] * r))
+    chunk = min(q_count, QUERY_CHUNK)
+    per_block = max(1, min(per_read, PAIR_BLOCK_ELEMENTS // (chunk * queries.shape[1] * r)))
     out_i, out_d = np.empty((q_count, k), np.int64), np.empty((q_count, k))
-    approx = np.empty(n, np.float32)
-    for qi in range(q_count):
-        qv = np.asarray(queries[qi], np.float32) - mean                   # (R', D)
+    for qa in range(0, q_count, chunk):
+        qv = np.asarray(queries[qa:qa + chunk], np.float32) - mean        # (c, R', D)
+        c, rq = qv.shape[:2]
+        qv = qv.reshape(c * rq, dim)
         q_norms = np.einsum("rd,rd->r", qv, qv)[:, None]
+        approx = np.empty((c, n), np.float32)
         for a in range(0, n, per_block):
-            b = min(n, a + per_block)
-            d = qv @ centred[a * r:b * r].T                              # (R', (b - a) R)
+            block = np.asarray(refs[a:a + per_block], np.float32).reshape(-1, dim) - mean
+            d = qv @ block.T                                              # (c R', (b - a) R)
             d *= -2.0
-            d += norms[None, a * r:b * r]
+            d += np.einsum("rd,rd->r", block, block)[None, :]
             d += q_norms
-            approx[a:b] = d.reshape(len(qv), b - a, r).min(axis=(0, 2))
-        cand = np.arange(n) if keep == n else np.argpartition(approx, keep - 1)[:keep]
-        exact_q = np.asarray(queries[qi], np.float64)                      # (R', D)
-        rows = np.asarray(refs[cand], np.float64).reshape(len(cand) * r, dim)
-        sq = (exact_q * exact_q).sum(1)[:, None] + (rows * rows).sum(1)[None, :] - 2.0 * (exact_q @ rows.T)
-        best = np.sqrt(np.maximum(sq.reshape(len(exact_q), len(cand), r).min(axis=(0, 2)), 0.0))
-        order = np.lexsort((cand, best))[:k]
-        out_i[qi], out_d[qi] = cand[order], best[order]
+            approx[:, a:a + len(block) // r] = d.reshape(c, rq, -1, r).min(axis=(1, 3))
+        for j in range(c):
+            cand = np.arange(n) if keep == n else np.sort(np.argpartition(approx[j], keep - 1)[:keep])
+            exact_q = np.asarray(queries[qa + j], np.float64)              # (R', D)
+            rows = np.asarray(refs[cand], np.float64).reshape(len(cand) * r, dim)
+            sq = (exact_q * exact_q).sum(1)[:, None] + (rows * rows).sum(1)[None, :] - 2.0 * (exact_q @ rows.T)
+            best = np.sqrt(np.maximum(sq.reshape(len(exact_q), len(cand), r).min(axis=(0, 2)), 0.0))
+            order = np.lexsort((cand, best))[:k]
+            out_i[qa + j], out_d[qa + j] = cand[order], best[order]
     return out_i, out_d
 
 
-def project_regions(emb: np.ndarray, proj: Any, references: bool) -> np.ndarray:
+def project_regions(emb: np.ndarray, proj: Any, references: bool) -> Any:
     """(N, R, D) region vectors -> (N, R, d) float32 by ``proj`` (a ``compact.Projection``; None: as
-    they are); ``references``: as stored (product-quantiser reconstructions where it has a codebook)."""
+    they are); ``references`` of a projection with a codebook: as stored, their product-quantiser
+    codes (``CodedVectors``, reconstructions on reading)."""
     if proj is None:
         return emb
     flat = proj.apply(emb.reshape(-1, emb.shape[-1]))
-    flat = np.ascontiguousarray(proj.stored(flat) if references else flat, dtype=np.float32)
-    return flat.reshape(len(emb), emb.shape[1], flat.shape[-1])
+    if references and proj.codebook is not None:
+        return CodedVectors(proj.encode(flat).reshape(len(emb), emb.shape[1], -1), proj)
+    return np.ascontiguousarray(flat, dtype=np.float32).reshape(len(emb), emb.shape[1], flat.shape[-1])
 
 
 class RegionSearch:
     """The best-pair search over references' region vectors, for batch and one-image retrieval.
 
-    ``refs`` (N, R, D); ``storage`` the vectors' stored precision ("float16": exact over those
+    ``refs`` (N, R, D), an array or ``CodedVectors`` (decoded here if they fit ``DECODED_BUDGET``,
+    else kept as codes); ``storage`` the vectors' stored precision ("float16": exact over those
     values). An exact index name gets ``best_pair_search``; an approximate one is built over the
     N x R rows and ranked by ``rank_by_best_pair``.
     """
 
-    def __init__(self, refs: np.ndarray, index_name: str, storage: str = "float32") -> None:
+    def __init__(self, refs: Any, index_name: str, storage: str = "float32") -> None:
         from groundret.retrieval.index import EXACT_INDEXES
         from groundret.retrieval.methods.dml_compact import projected_index
 
         self.n, self.regions, dim = refs.shape
         self.index = None
+        if isinstance(refs, CodedVectors) and refs.decoded_bytes <= DECODED_BUDGET:
+            refs = refs[:]
         if index_name in EXACT_INDEXES:
             self.refs = refs.astype(np.float16) if storage == "float16" else refs
         else:
-            self.index = projected_index(index_name, np.ascontiguousarray(refs.reshape(-1, dim)), storage)
+            rows = np.asarray(refs[:], np.float32).reshape(-1, dim)
+            self.index = projected_index(index_name, np.ascontiguousarray(rows), storage)
             self.owner = np.repeat(np.arange(self.n, dtype=np.int64), self.regions)
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -222,7 +243,8 @@ def retrieve_regions(texture: Texture, sequences: list[ImageSequence], k: int, l
     """As ``dml.retrieve_texture`` with region vectors: {sequence: (dist (Q, k), idx (Q, k))}.
     A compact-embedding model (``groundret project``) projects every region vector with its
     texture's projection (fitted on whole-image and window vectors) and keeps its storage (float16,
-    or product-quantiser codes: the references searched as their reconstructions)."""
+    or product-quantiser codes: the references held as their codes and searched as their
+    reconstructions, decoded a block at a time)."""
     proj = None if loaded.projection is None else loaded.projection.for_texture(texture.name, loaded.path)
 
     def vectors(paths: Sequence[str], references: bool = False) -> np.ndarray:
