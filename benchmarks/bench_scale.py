@@ -209,7 +209,8 @@ def _end_to_end(data: Path, cache: Path, project_step: str, model: str, tag: str
     t_r, m_r, r = measured("retrieve", str(data), model, env=env)
     per_ref, full_per_ref = per_ref(p), full_per_ref(p)
     val = p.get("validation", {})
-    v = f"; held-out R_0 full {val['full']['R0']:.3f} -> compact {val['projected']['R0']:.3f}" if val and val["full"]["queries"] else ""
+    v = (f"; held-out R_0 full {val['full']['R0']:.3f} -> compact {val['projected']['R0']:.3f} "
+         f"({val['full']['queries']} held-out queries overlap a sampled reference)") if val and val["full"]["queries"] else ""
     return [
         Row(SECTION, f"{tag}: groundret project ({what.format(**p)})", t_p, "s", f"peak RSS {m_p:,.0f} MiB; {fit}{v}",
             {"peak_rss_mib": m_p, **p}),

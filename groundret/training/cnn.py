@@ -238,8 +238,9 @@ def main(conf: dict, data: Path, out: Path, resume: bool = False) -> Path:
         history["val"].append(entry)
         best = keeper.offer(step, entry, model.state_dict())
         history["kept"] = keeper.summary()
-        recent = float(np.mean([l for _, l in history["loss"][-val_every:]])) if history["loss"] else float("nan")
-        print(f"groundret train: step {step} loss {recent:.4f} val R_0@k {v['R0']:.3f} R_20@k {v['R20']:.3f} "
+        # before the first step there is no loss to show ("-", not nan)
+        recent = f"{np.mean([l for _, l in history['loss'][-val_every:]]):.4f}" if history["loss"] else "-"
+        print(f"groundret train: step {step} loss {recent} val R_0@k {v['R0']:.3f} R_20@k {v['R20']:.3f} "
               f"failures {v['failures']} (k {ks}){' best' if best else ''} {time.perf_counter() - t_start:.0f} s",
               file=sys.stderr, flush=True)
 
