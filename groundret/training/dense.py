@@ -220,8 +220,9 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
             history["val"].append(v)
             kept = keeper.offer(step, v, net.state_dict())
             recent = np.array([l[1:] for l in history["loss"][-conf.val_every:]] or [[np.nan] * 3])
-            mean = [float(np.nanmean(c)) if np.isfinite(c).any() else float("nan") for c in recent.T]
-            log(f"train: {texture.name}: step {step} loss {mean[0]:.4f} (overlap {mean[1]:.4f}, InfoNCE {mean[2]:.3f}) "
+            # a term not computed yet (before the first step; the overlap loss during the warm-up) shows "-"
+            mean = [f"{np.nanmean(c):.{places}f}" if np.isfinite(c).any() else "-" for c, places in zip(recent.T, (4, 4, 3))]
+            log(f"train: {texture.name}: step {step} loss {mean[0]} (overlap {mean[1]}, InfoNCE {mean[2]}) "
                 f"val R_0@{k} {v['R0']:.3f} failures {v['failures']}{' (best)' if kept else ''} {time.monotonic() - t0:.0f} s")
 
     check(0)
