@@ -192,7 +192,7 @@ class SingleQuery:
         px = torch.from_numpy(cv2.resize(_gray(image), (w, h), interpolation=cv2.INTER_AREA)).float().div_(255.0)
         with torch.inference_mode():
             emb = self.loaded.model.region_embeddings(px[None, None], self.regions).numpy()
-        return project_regions(emb, self.projection, False)[0]
+        return project_regions(emb, self.projection)[0]
 
     def reference_distances(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(P,) float64 distances of reference pairs (a[i], b[i]), ``a`` taken as the query.

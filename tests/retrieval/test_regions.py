@@ -84,14 +84,23 @@ def test_best_pair_ranking_is_exact_against_a_literal_loop(index_name):
     assert empty[0].shape == (0, k)
 
 
+def _identity_pq(dim: int, runs: int, centroids: int, rng: np.random.Generator):
+    """A ``compact.Projection`` that leaves vectors as they are, with a random product-quantiser
+    codebook of ``runs`` x ``centroids`` (its codes decode to those centroids)."""
+    from groundret.retrieval.compact import Projection
+
+    return Projection(np.zeros(dim, np.float32), np.eye(dim, dtype=np.float32), np.zeros(dim, np.int64), 1,
+                      codebook=rng.normal(size=(runs, centroids, dim // runs)).astype(np.float32))
+
+
 def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
     """``best_pair_search`` (what every exact index uses) against the literal loop: float32 and
     float16 references and product-quantiser codes read a block at a time (``CodedVectors``),
     blocks smaller than the map, query chunks that do not divide the queries, a duplicated
     reference (a tie goes to the lower index), k above the map's size, and empty input."""
-    from groundret.retrieval.compact import CodedVectors, Projection
+    from groundret.retrieval.compact import CodedVectors
     from groundret.retrieval.methods import dml_regions
-    from groundret.retrieval.methods.dml_regions import best_pair_search
+    from groundret.retrieval.methods.dml_regions import best_pair_search, reference_mean
 
     rng = np.random.default_rng(5)
     n, regions, dim, k = 40, 5, 8, 6
@@ -99,8 +108,7 @@ def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
     refs[23] = refs[7]  # an exact tie: 7 ranks first
     queries = rng.normal(size=(9, regions, dim)).astype(np.float32)
     queries[0] = refs[7] + 0.01
-    identity = Projection(np.zeros(dim, np.float32), np.eye(dim, dtype=np.float32), np.zeros(dim, np.int64), 1,
-                          codebook=rng.normal(size=(4, 16, 2)).astype(np.float32))
+    identity = _identity_pq(dim, 4, 16, rng)
     codes = rng.integers(0, 16, size=(n, regions, 4)).astype(np.uint8)
     codes[23] = codes[7]
     coded = CodedVectors(codes, identity)
@@ -108,14 +116,17 @@ def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
     assert coded.shape == decoded.shape and np.array_equal(coded[3:5], decoded[3:5])
     assert np.array_equal(coded[np.array([9, 2])], decoded[[9, 2]])
     monkeypatch.setattr(dml_regions, "QUERY_CHUNK", 4)  # 4 + 4 + 1 queries
+    # (references a distance block of a 4-query chunk, references a read): 3 / all, all / 2, 1 / 1
     for pair_block, read_block in ((regions * regions * 3, 10 ** 6), (10 ** 6, regions * dim * 2), (1, 1)):
-        monkeypatch.setattr(dml_regions, "PAIR_BLOCK_ELEMENTS", pair_block * 4)  # 3 references a block
-        monkeypatch.setattr(dml_regions, "REFERENCE_BLOCK_ELEMENTS", read_block)  # 2 references a read
-        for stored, values in ((refs, refs), (refs.astype(np.float16), refs.astype(np.float16)), (coded, decoded)):
+        monkeypatch.setattr(dml_regions, "PAIR_BLOCK_ELEMENTS", pair_block * 4)
+        monkeypatch.setattr(dml_regions, "REFERENCE_BLOCK_ELEMENTS", read_block)
+        for stored in (refs, refs.astype(np.float16), coded):
             got_i, got_d = best_pair_search(stored, queries, k)
-            want_i, want_d = _literal_best_pair(queries, np.asarray(values, np.float32), k)
+            want_i, want_d = _literal_best_pair(queries, np.asarray(stored[:], np.float32), k)
             assert np.array_equal(got_i, want_i)
             assert np.allclose(got_d, want_d, atol=1e-9)
+            kept_i, kept_d = best_pair_search(stored, queries, k, reference_mean(stored))  # the mean given
+            assert np.array_equal(kept_i, got_i) and np.array_equal(kept_d, got_d)
     assert list(best_pair_search(refs, queries, k)[0][0, :2]) == [7, 23]
     all_i, _ = best_pair_search(refs, queries, n + 5)
     assert all_i.shape == (9, n) and all(sorted(row) == list(range(n)) for row in all_i)
@@ -143,10 +154,9 @@ def test_region_search_takes_the_blocked_search_for_exact_indexes_and_the_index_
     assert got_i.shape == (5, 3) and got_i[0, 0] == 17
     # product-quantiser codes: an exact index searches the codes as they are, an approximate one
     # is built over their reconstructions
-    from groundret.retrieval.compact import CodedVectors, Projection
+    from groundret.retrieval.compact import CodedVectors
 
-    proj = Projection(np.zeros(8, np.float32), np.eye(8, dtype=np.float32), np.zeros(8, np.int64), 1,
-                      codebook=rng.normal(size=(2, 32, 4)).astype(np.float32))
+    proj = _identity_pq(8, 2, 32, rng)
     coded = CodedVectors(proj.encode(refs.reshape(-1, 8)).reshape(30, 4, 2), proj)
     want_i, _ = _literal_best_pair(queries, coded[:], 3)
     small = RegionSearch(coded, "brute", "pq")  # within the budget: decoded once

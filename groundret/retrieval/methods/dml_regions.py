@@ -89,9 +89,8 @@ def compact_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: 
     """(N, R, d) float32 projected region vectors of ``paths`` (a compact model, ``proj`` its
     texture's ``compact.Projection``), computed a batch of images at a time so the full (N, R, D)
     vectors are never all held, and cached in their compact form: ``references`` of a
-    product-quantised model as their codes (N, R, M) uint8, returned as ``CodedVectors`` (decoded
-    on reading: their values as ``project_regions`` stores them); queries and other references as
-    the projected float32 vectors."""
+    product-quantised model as their codes (N, R, M) uint8, returned as ``CodedVectors`` (their
+    reconstructions on reading); queries and other references as the projected float32 vectors."""
     from groundret.cache import cached_arrays
     from groundret.models.dense_cnn import region_count
 
@@ -138,7 +137,24 @@ def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regi
     return refs_i, refs_d
 
 
-def best_pair_search(refs: Any, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _refs_per_read(regions: int, dim: int) -> int:
+    """References read (decoded) at a time: REFERENCE_BLOCK_ELEMENTS float32 numbers at most."""
+    return max(1, REFERENCE_BLOCK_ELEMENTS // (regions * dim))
+
+
+def reference_mean(refs: Any) -> np.ndarray:
+    """(D,) float32 mean of all (N, R, D) reference vectors, read a block at a time (as
+    ``best_pair_search`` reads them); zeros for an empty map."""
+    n, r, dim = refs.shape
+    per_read = _refs_per_read(r, dim)
+    total = np.zeros(dim, np.float64)
+    for a in range(0, n, per_read):
+        total += np.asarray(refs[a:a + per_read], np.float32).reshape(-1, dim).sum(axis=0, dtype=np.float64)
+    return (total / max(1, n * r)).astype(np.float32)
+
+
+def best_pair_search(refs: Any, queries: np.ndarray, k: int,
+                     mean: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The k references nearest each query by their best pair of vectors, exactly.
 
     Args:
@@ -146,6 +162,8 @@ def best_pair_search(refs: Any, queries: np.ndarray, k: int) -> tuple[np.ndarray
             them) or anything indexed like one, as ``compact.CodedVectors`` (product-quantiser
             codes decoded on reading).
         queries: (Q, R', D) the queries' vectors.
+        mean: ``reference_mean(refs)`` where the caller keeps it (a search of several batches
+            of queries over one map), else computed here.
     Returns:
         (Q, k') reference indices and (Q, k') float64 best-pair L2 distances, best first, ties to
         the lower index; k' = min(k, N).
@@ -161,11 +179,8 @@ def best_pair_search(refs: Any, queries: np.ndarray, k: int) -> tuple[np.ndarray
     q_count = len(queries)
     if q_count == 0 or k <= 0:
         return np.zeros((q_count, max(k, 0)), np.int64), np.zeros((q_count, max(k, 0)))
-    per_read = max(1, REFERENCE_BLOCK_ELEMENTS // (r * dim))
-    total = np.zeros(dim, np.float64)
-    for a in range(0, n, per_read):
-        total += np.asarray(refs[a:a + per_read], np.float32).reshape(-1, dim).sum(axis=0, dtype=np.float64)
-    mean = (total / (n * r)).astype(np.float32)
+    per_read = _refs_per_read(r, dim)
+    mean = reference_mean(refs) if mean is None else mean
     keep = min(n, k + RERANK_MARGIN)
     chunk = min(q_count, QUERY_CHUNK)
     per_block = max(1, min(per_read, PAIR_BLOCK_ELEMENTS // (chunk * queries.shape[1] * r)))
@@ -194,15 +209,13 @@ def best_pair_search(refs: Any, queries: np.ndarray, k: int) -> tuple[np.ndarray
     return out_i, out_d
 
 
-def project_regions(emb: np.ndarray, proj: Any, references: bool) -> Any:
-    """(N, R, D) region vectors -> (N, R, d) float32 by ``proj`` (a ``compact.Projection``; None: as
-    they are); ``references`` of a projection with a codebook: as stored, their product-quantiser
-    codes (``CodedVectors``, reconstructions on reading)."""
+def project_regions(emb: np.ndarray, proj: Any) -> np.ndarray:
+    """A query's side: (N, R, D) region vectors -> (N, R, d) float32 by ``proj`` (a
+    ``compact.Projection``; None: as they are), unquantised. References are stored by
+    ``compact_regions``."""
     if proj is None:
         return emb
     flat = proj.apply(emb.reshape(-1, emb.shape[-1]))
-    if references and proj.codebook is not None:
-        return CodedVectors(proj.encode(flat).reshape(len(emb), emb.shape[1], -1), proj)
     return np.ascontiguousarray(flat, dtype=np.float32).reshape(len(emb), emb.shape[1], flat.shape[-1])
 
 
@@ -220,7 +233,7 @@ class RegionSearch:
         from groundret.retrieval.methods.dml_compact import projected_index
 
         self.n, self.regions, dim = refs.shape
-        self.index = None
+        self.index, self.mean = None, None
         if isinstance(refs, CodedVectors) and refs.decoded_bytes <= DECODED_BUDGET:
             refs = refs[:]
         if index_name in EXACT_INDEXES:
@@ -233,7 +246,9 @@ class RegionSearch:
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(Q, R, D) query vectors -> (Q, k) reference indices and (Q, k) distances, best first."""
         if self.index is None:
-            return best_pair_search(self.refs, queries, k)
+            if self.mean is None:  # once per map, not once per batch of queries
+                self.mean = reference_mean(self.refs)
+            return best_pair_search(self.refs, queries, k, self.mean)
         dist, idx = self.index.search(queries.reshape(-1, queries.shape[-1]), min(self.n * self.regions, k * self.regions))
         return rank_by_best_pair(dist, idx, self.owner, self.regions, k)
 
