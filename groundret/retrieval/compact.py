@@ -211,9 +211,27 @@ def fit_projection(x: np.ndarray, dims: int, blocks: int = 1, power: float = 0.5
         vals.append(lam)
         vecs.append(vec)
         owner.append(np.full(len(lam), b))
-    lam = np.concatenate(vals)
-    vec = np.concatenate(vecs)
-    owner = np.concatenate(owner)
+    return _whitened(mean, np.concatenate(vals), np.concatenate(vecs), np.concatenate(owner), blocks, n, dims,
+                     power, shrinkage)
+
+
+def fit_projection_from_moments(moments: "MomentAccumulator", dims: int, power: float = 0.5,
+                                shrinkage: float = 0.1) -> Projection:
+    """As ``fit_projection`` with one block, from a streamed mean and covariance (the fit set
+    never held: (D, D) memory however many rows were added)."""
+    if moments.n < 2:
+        raise InputError(None, f"a projection needs at least 2 fit embeddings, got {moments.n}")
+    mean, cov = moments.mean_and_covariance()
+    lam, vec = np.linalg.eigh(cov)
+    lam = np.maximum(lam, 0.0)  # rounding: a covariance has no negative eigenvalue
+    order = np.argsort(lam)[::-1]
+    return _whitened(mean, lam[order], vec[:, order].T, np.zeros(len(lam), np.int64), 1, moments.n, dims, power, shrinkage)
+
+
+def _whitened(mean: np.ndarray, lam: np.ndarray, vec: np.ndarray, owner: np.ndarray, blocks: int, n: int, dims: int,
+              power: float, shrinkage: float) -> Projection:
+    """The projection onto the ``dims`` largest of eigenvalues ``lam`` (m,) with eigenvectors
+    ``vec`` (m, S) of blocks ``owner`` (m,), whitened (module docstring)."""
     keep = np.flatnonzero(lam > max(float(lam.max()), 1e-30) * 1e-9)
     keep = keep[np.argsort(-lam[keep], kind="stable")][:dims]
     keep = keep[np.lexsort((-lam[keep], owner[keep]))]  # by block, then by eigenvalue
@@ -225,6 +243,40 @@ def fit_projection(x: np.ndarray, dims: int, blocks: int = 1, power: float = 0.5
             "variance_kept": float(lam_k.sum() / lam.sum()) if lam.sum() > 0 else 1.0}
     return Projection(mean.astype(np.float32), (vec[keep] * scale[:, None]).astype(np.float32), owner[keep].astype(np.int64),
                       blocks, None, info)
+
+
+class MomentAccumulator:
+    """Streaming mean and covariance of (N, D) rows: ``add`` batches of rows, memory (D, D)
+    float64 whatever N. Rows are shifted by the first batch's mean before their products are
+    summed (float32 products per ``ROWS`` rows, float64 totals), which keeps the covariance from
+    cancelling where the mean is large against the spread."""
+
+    ROWS = 4096
+
+    def __init__(self, dim: int) -> None:
+        self.n = 0
+        self.shift: np.ndarray | None = None
+        self.total = np.zeros(dim, np.float64)
+        self.scatter = np.zeros((dim, dim), np.float64)
+
+    def add(self, x: np.ndarray) -> None:
+        """(n, D) rows more."""
+        x = np.asarray(x, np.float32)
+        if not len(x):
+            return
+        if self.shift is None:
+            self.shift = x.mean(0, dtype=np.float64).astype(np.float32)
+        for a in range(0, len(x), self.ROWS):
+            xs = x[a:a + self.ROWS] - self.shift
+            self.n += len(xs)
+            self.total += xs.sum(0, dtype=np.float64)
+            self.scatter += xs.T @ xs
+
+    def mean_and_covariance(self) -> tuple[np.ndarray, np.ndarray]:
+        """(D,) mean and (D, D) covariance (n - 1 normalised) of every row added."""
+        m = self.total / self.n
+        cov = (self.scatter - self.n * np.outer(m, m)) / max(self.n - 1, 1)
+        return self.shift.astype(np.float64) + m, (cov + cov.T) / 2.0
 
 
 @dataclass

@@ -6,7 +6,9 @@ one projection shared by all textures), the
 embeddings of its training-sequence images (minus the held-out validation tail) and of its
 references (every reference variant) are the fit set of a PCA-whitening
 (``groundret.retrieval.compact``); a cnn-family model with region vectors (``DenseConf.regions``)
-adds its references' window vectors, since every one of them is projected and searched.
+is fitted instead on every region vector (whole image and windows) of those references and
+training images, since every one of them is projected and searched, streamed into their mean
+and covariance (``compact.MomentAccumulator``) so the fit set is never held.
 NetVLAD's variant penalties are refitted in the projected
 space on the same training images (``groundret.training.netvlad.fit_variant_penalties``). The
 held-out tail measures R_0@k of the full and of the projected embedding (the model's
@@ -26,12 +28,13 @@ import numpy as np
 
 from groundret.data.dataset import Texture, load_dataset, parse_name_list
 from groundret.errors import InputError
-from groundret.retrieval.compact import SHARED, ModelProjection, Projection, fit_projection
+from groundret.retrieval.compact import SHARED, ModelProjection, Projection, fit_projection, fit_projection_from_moments
 
 DEFAULT_DIMS = 4096
 DEFAULT_POWER = 0.5
 DEFAULT_SHRINKAGE = 0.1
 MAX_FIT = 4000  # fit embeddings per texture at most (evenly spaced): bounded memory on big maps
+CODEBOOK_ROWS = 16384  # a region model's fit rows kept (float16, evenly spaced) to fit its product quantiser
 VAL_FRACTION = 0.1
 
 
@@ -68,39 +71,47 @@ def _texture_embeddings(texture: Texture, loaded: Any, batch: int) -> dict[str, 
     sigmas = list(loaded.model.conf.reference_blur) if loaded.on_local_features else []
     variants = [embed_texture(texture, refs, loaded, batch)]
     variants += [embed_texture(texture, refs, loaded, batch, blur_sigma=s) for s in sigmas]
-    return {"refs": refs, "variants": variants, "fit": embed_texture(texture, fit, loaded, batch), "fit_poses": fit_p,
+    return {"refs": refs, "variants": variants, "fit_paths": fit, "fit": embed_texture(texture, fit, loaded, batch), "fit_poses": fit_p,
             "val": embed_texture(texture, val, loaded, batch), "val_poses": val_p}
 
 
-def _region_rows(texture: Texture, loaded: Any, refs: list[str], batch: int, scale: int) -> list[np.ndarray]:
-    """The cnn family with region vectors (``DenseConf.regions`` > 1): its references' window
-    vectors, (<= MAX_FIT, D) evenly spaced, for the fit set, since every one of them is projected
-    and searched; [] for a model without regions. Embedded a batch at a time, keeping only the
-    chosen rows: memory bounded by MAX_FIT, not by the references' N x R vectors."""
+def _region_fit(texture: Texture, loaded: Any, paths: list[str], batch: int, scale: int) -> dict[str, Any]:
+    """The cnn family with region vectors (``DenseConf.regions`` > 1): the fit set is every
+    region vector (whole image and windows) of ``paths`` (the sampled references and training
+    images), since every one of them is projected and searched. Streamed a batch of images at a
+    time into their mean and covariance (``compact.MomentAccumulator``: (D, D) memory, not
+    N x R x D), keeping an evenly spaced sample of CODEBOOK_ROWS rows (float16) for the product
+    quantiser. {} for a model without regions."""
     from groundret.models.dense_cnn import region_count
+    from groundret.retrieval.compact import MomentAccumulator
     from groundret.retrieval.methods.dml_regions import region_batches
 
-    if scale <= 1 or not refs:
-        return []
-    windows = region_count(scale) - 1
-    chosen = np.asarray(_spaced(list(range(len(refs) * windows)), MAX_FIT), np.int64)
-    out = np.empty((len(chosen), loaded.model.embedding_dim), np.float32)
-    for start, emb in region_batches(texture, refs, loaded, scale, batch):
-        lo, hi = np.searchsorted(chosen, [start * windows, (start + len(emb)) * windows])
-        out[lo:hi] = emb[:, 1:].reshape(-1, emb.shape[-1])[chosen[lo:hi] - start * windows]
-    return [out]
+    if scale <= 1 or not paths:
+        return {}
+    per_image = region_count(scale)
+    moments = MomentAccumulator(int(loaded.model.embedding_dim))
+    chosen = np.asarray(_spaced(list(range(len(paths) * per_image)), CODEBOOK_ROWS), np.int64)
+    sample = np.empty((len(chosen), moments.total.shape[0]), np.float16)
+    for start, emb in region_batches(texture, paths, loaded, scale, batch):
+        rows = emb.reshape(-1, emb.shape[-1])
+        moments.add(rows)
+        lo, hi = np.searchsorted(chosen, [start * per_image, (start + len(emb)) * per_image])
+        sample[lo:hi] = rows[chosen[lo:hi] - start * per_image]
+    return {"moments": moments, "sample": sample}
 
 
-def _fit(x: np.ndarray, dims: int, blocks: int, power: float, shrink: float, pq: int) -> Projection:
-    """The projection of fit set ``x`` (N, D); with ``pq`` > 0 sub-quantisers, its components rounded
+def _fit(x: np.ndarray | dict, dims: int, blocks: int, power: float, shrink: float, pq: int) -> Projection:
+    """The projection of fit set ``x`` (N, D), or of a region model's streamed fit set
+    (``_region_fit``: its moments, and its sample for the codebook); with ``pq`` > 0 sub-quantisers, its components rounded
     to float16 (the checkpoint then keeps them in half the bytes; the codes' error is far larger)
     and its product-quantiser codebook fitted on the projected fit set."""
     from groundret.retrieval.compact import fit_codebook
 
-    proj = fit_projection(x, dims, blocks, power, shrink)
+    proj = fit_projection_from_moments(x["moments"], dims, power, shrink) if isinstance(x, dict) \
+        else fit_projection(x, dims, blocks, power, shrink)
     if pq:
         proj.components = proj.components.astype(np.float16).astype(np.float32)
-        proj.codebook = fit_codebook(proj.apply(x), pq)
+        proj.codebook = fit_codebook(proj.apply(x["sample"] if isinstance(x, dict) else x), pq)
     return proj
 
 
@@ -205,10 +216,10 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         # the cnn family: this texture's network (one without it: a one-line error)
         own = replace(loaded, model=loaded.model.for_texture(texture.name, model_path)) if per_texture else loaded
         embs[texture.name] = _texture_embeddings(texture, own, batch)
-        if per_texture:
-            embs[texture.name]["regions"] = _region_rows(texture, own, embs[texture.name]["refs"], batch, scale)
-            if scale > 1:
-                embs[texture.name]["region_count"] = region_count(scale)
+        if per_texture and scale > 1:
+            emb = embs[texture.name]
+            emb["regions"] = _region_fit(texture, own, [*emb["refs"], *emb["fit_paths"]], batch, scale)
+            emb["region_count"] = region_count(scale)
     if not embs:
         raise InputError(data, "no texture to fit a projection on")
     projections: dict[str, Projection] = {}
@@ -222,8 +233,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         scope = "texture"
     elif per_texture:
         for name, emb in embs.items():
-            proj = _fit(np.concatenate([emb["fit"], *emb["variants"], *emb.get("regions", [])]), dims,
-                        int(blocks), power, shrink, pq)
+            fit_set = emb.get("regions") or np.concatenate([emb["fit"], *emb["variants"]])
+            proj = _fit(fit_set, dims, int(blocks), power, shrink, pq)
             proj.info["validation"] = _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
             projections[name] = proj
         scope = "texture"

@@ -77,6 +77,60 @@ def test_fit_projection_dims_and_variance():
     assert fit_projection(x[:5], 64, blocks=1).dims <= 4
 
 
+def test_streamed_moments_and_projection_against_the_whole_fit_set():
+    """``MomentAccumulator`` over uneven batches (one longer than its ROWS) against numpy's mean
+    and covariance of all rows at once, far from the origin (a shift keeps it from cancelling);
+    the projection fitted from those moments against ``fit_projection`` of the rows (the same
+    directions up to sign, the same whitening); no rows: an error, not a projection."""
+    from groundret.errors import InputError
+    from groundret.retrieval.compact import MomentAccumulator, fit_projection_from_moments
+
+    rng = np.random.default_rng(3)
+    x = (rng.normal(size=(700, 6)) @ rng.normal(size=(6, 24)) + rng.normal(scale=0.05, size=(700, 24)) + 1000.0).astype(np.float32)
+    acc = MomentAccumulator(24)
+    acc.ROWS = 128
+    for a, b in [(0, 3), (3, 300), (300, 301), (301, 700)]:
+        acc.add(x[a:b])
+    acc.add(x[:0])
+    mean, cov = acc.mean_and_covariance()
+    assert acc.n == 700
+    assert np.allclose(mean, x.astype(np.float64).mean(0), rtol=0, atol=1e-6)
+    assert np.allclose(cov, np.cov(x.astype(np.float64), rowvar=False), rtol=1e-4, atol=1e-5)
+    for power in (0.0, 0.5):
+        got, want = fit_projection_from_moments(acc, 5, power, 0.1), fit_projection(x, 5, 1, power, 0.1)
+        assert got.dims == want.dims == 5 and np.allclose(got.mean, want.mean, atol=1e-3)
+        sign = np.sign((got.components * want.components).sum(1))[:, None]
+        assert np.allclose(got.components * sign, want.components, atol=1e-3), power
+    with pytest.raises(InputError):
+        fit_projection_from_moments(MomentAccumulator(24), 5)
+
+
+def test_region_fit_set_is_every_region_vector_of_the_sampled_images(tiny_data):
+    """A region model's projection is fitted on all R vectors of every sampled reference and
+    training image (streamed): the moments equal those of the literal stack of
+    ``embed_regions``, and the codebook sample is rows of it."""
+    from groundret.data.dataset import load_dataset
+    from groundret.models.checkpoint import load_model
+    from groundret.models.dense_cnn import region_count
+    from groundret.retrieval.methods.dml_regions import embed_regions, region_scale
+    from groundret.retrieval.projection import _region_fit
+
+    texture = load_dataset(tiny_data, ["wood"]).textures["wood"]
+    loaded = load_model(DENSE)
+    scale = region_scale(loaded, None)
+    own = replace(loaded, model=loaded.model.for_texture("wood", DENSE))
+    paths = [*texture.database.paths[:5], *texture.sequences[texture.train_sequences[0]].paths[:4]]
+    got = _region_fit(texture, own, paths, 3, scale)
+    rows = embed_regions(texture, paths, own, scale, 8).reshape(-1, loaded.model.embedding_dim).astype(np.float64)
+    mean, cov = got["moments"].mean_and_covariance()
+    assert got["moments"].n == len(rows) == 9 * region_count(scale)
+    assert np.allclose(mean, rows.mean(0), atol=1e-5) and np.allclose(cov, np.cov(rows, rowvar=False), atol=1e-5)
+    sample = got["sample"].astype(np.float32)
+    assert len(sample) == len(rows)  # fewer rows than CODEBOOK_ROWS: all of them, in order
+    assert np.allclose(sample, rows, atol=2e-3 * np.abs(rows).max())
+    assert _region_fit(texture, own, [], 3, scale) == {} and _region_fit(texture, own, paths, 3, 0) == {}
+
+
 def test_fp16_index_is_exact_over_its_float16_values():
     rng = np.random.default_rng(1)
     refs = rng.normal(size=(2000, 48)).astype(np.float32)
