@@ -46,7 +46,38 @@ DEFAULT_SWEEP_KEYPOINTS = (500, 1000)
 DEFAULT_SWEEP_QUERIES = 60
 DEFAULT_GEO_SOFT = (1, 3)
 DEFAULT_GEO_WEIGHTS = (0.0, 1.0, 4.0)
-DEFAULT_LOCALIZE = ("all", "dml", "bow")
+# "all" references, or the top k of one of this run's retrievals: NetVLAD's ("dml"), the cnn
+# family's (the default DML model of `groundret retrieve`), BoW's
+DEFAULT_LOCALIZE = ("all", "dml", "dml-cnn", "bow")
+FIXED_RETRIEVALS = ("bow", "bow-geo", "random")
+
+
+def family_minutes(text: str) -> dict[str, float]:
+    """argparse type of --family-minutes: ``"5"`` (every family) or ``"5,cnn=20"`` (cnn 20, the
+    rest 5) -> {"*": 5.0, "cnn": 20.0}."""
+    out: dict[str, float] = {}
+    try:
+        for part in (t.strip() for t in text.split(",")):
+            if part:
+                name, _, value = part.rpartition("=")
+                out[name.strip() or "*"] = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not MINUTES or a list of FAMILY=MINUTES") from None
+    return out
+
+
+def minutes_of(conf: dict, family: str) -> float:
+    """A family's training budget in minutes: its own entry of --family-minutes, else the entry
+    for every family, else DEFAULT_FAMILY_MINUTES (a plain number: every family)."""
+    given = conf.get("family_minutes")
+    if not isinstance(given, dict):
+        return float(given or DEFAULT_FAMILY_MINUTES)
+    return float(given.get(family, given.get("*", DEFAULT_FAMILY_MINUTES)))
+
+
+def retrieval_name(family: str) -> str:
+    """The name of a learned family's retrieval in this run (its file, report and localize mode)."""
+    return "dml" if family == "sift_netvlad" else f"dml-{family}"
 
 
 def _say(message: str) -> None:
@@ -117,13 +148,20 @@ def check_conf(conf: dict) -> None:
         if f not in LOCAL_MODELS and f not in DENSE_MODELS and f not in BACKBONES:
             raise InputError(None, f"--families: unknown family {f!r} "
                                    f"(known: {', '.join([*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES])})")
-    for name in ("family_minutes", "family_steps", "loc_queries", "sweep_queries", "threads"):
+    minutes = conf.get("family_minutes")
+    for name, value in (minutes if isinstance(minutes, dict) else {}).items():
+        if name != "*" and name not in families:
+            raise InputError(None, f"--family-minutes: {name!r} is not one of the --families ({', '.join(families) or 'none'})")
+        if not value > 0:
+            raise InputError(None, f"--family-minutes must be positive, got {name}={value:g}")
+    for name in ("family_steps", "loc_queries", "sweep_queries", "threads", *([] if isinstance(minutes, dict) else ["family_minutes"])):
         value = conf.get(name)
         if value is not None and not value > 0:
             raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
+    known = ["all", *(retrieval_name(f) for f in [*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES]), *FIXED_RETRIEVALS]
     for mode in conf.get("localize") or []:
-        if mode not in ("all", "dml", "bow", "bow-geo", "random"):
-            raise InputError(None, f"--localize: unknown mode {mode!r} (known: all, dml, bow, bow-geo, random)")
+        if mode not in known:
+            raise InputError(None, f"--localize: unknown mode {mode!r} (known: {', '.join(dict.fromkeys(known))})")
 
 
 def main(conf: dict, data: Path, out_dir: Path) -> Path:
@@ -174,7 +212,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     models: dict[str, Path] = {}
     for family in conf.get("families") or []:
         path = out / "models" / f"{family}.pt"
-        tconf = {"minutes": float(conf.get("family_minutes") or DEFAULT_FAMILY_MINUTES), "steps": conf.get("family_steps"),
+        tconf = {"minutes": minutes_of(conf, family), "steps": conf.get("family_steps"),
                  "seed": seed, "textures": textures, "threads": conf.get("threads")}
         settings = _family_settings(family, tconf)
         stage = Stage(f"train-{family}", [path], {**common, "family": family,
@@ -204,7 +242,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     files: dict[str, Path] = {}
     plans: list[tuple[str, str, dict, dict]] = []
     for family, path in models.items():
-        name = "dml" if family == "sift_netvlad" else f"dml-{family}"
+        name = retrieval_name(family)
         plans.append((name, "dml", {"model": path}, {"model": digest(path)}))
     for name, (folder, _) in sweeps.items():
         plans.append((name, "bow", {"tuned": folder / "sweep.json", "seed": seed}, {"tuned": digest(folder / "sweep.json")}))
@@ -263,8 +301,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k", type=int, default=DEFAULT_K, help="references per query (default 100, as the paper)")
     parser.add_argument("--families", default=",".join(DEFAULT_FAMILIES),
                         help=f"learned families to train (groundret train --backbone; default {','.join(DEFAULT_FAMILIES)}; '' for none)")
-    parser.add_argument("--family-minutes", type=float, default=DEFAULT_FAMILY_MINUTES,
-                        help=f"time budget of each family's training (default {DEFAULT_FAMILY_MINUTES:g})")
+    parser.add_argument("--family-minutes", type=family_minutes, default={"*": DEFAULT_FAMILY_MINUTES},
+                        help=f"time budget of each family's training, all its textures together (default "
+                             f"{DEFAULT_FAMILY_MINUTES:g}); FAMILY=MINUTES entries set one family's, e.g. 5,cnn=20")
     parser.add_argument("--family-steps", type=int, default=None, help="train each family for N steps instead (sift_netvlad: per texture)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads for training")
     parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the BoW sweeps try")
@@ -272,7 +311,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweep-queries", type=int, default=DEFAULT_SWEEP_QUERIES, help="training queries per texture in the sweeps")
     parser.add_argument("--geo-soft", type=int_list, default=list(DEFAULT_GEO_SOFT), help="improved BoW: soft-assignment widths to try")
     parser.add_argument("--geo-weights", type=float_list, default=list(DEFAULT_GEO_WEIGHTS), help="improved BoW: angle-vote weights to try")
-    parser.add_argument("--localize", default=",".join(DEFAULT_LOCALIZE), help="localization modes: all, dml, bow, bow-geo, random ('' for none)")
+    parser.add_argument("--localize", default=",".join(DEFAULT_LOCALIZE), help="localization modes: all, or a retrieval of this run: dml (sift_netvlad), dml-<family>, bow, bow-geo, random "
+                             f"(default {','.join(DEFAULT_LOCALIZE)}; '' for none)")
     parser.add_argument("--loc-queries", type=int, default=None, help="localize only the first N queries of each sequence (cut)")
     parser.add_argument("--loc-sequence", default=None, help="localize only this sequence (default: the evaluation sequences)")
     parser.add_argument("--seed", type=int, default=0, help="seed of data, training, k-means and the random baseline")

@@ -52,7 +52,11 @@ def cuts(conf: dict, k: int, textures: list) -> list[str]:
     if conf.get("family_steps"):
         out.append(f"training for {conf['family_steps']} steps per family")
     elif conf.get("families"):
-        out.append(f"training for at most {conf.get('family_minutes')} minutes per family (the paper trains for epochs on a GPU)")
+        from groundret.evaluation.paper import minutes_of
+
+        budgets = ", ".join(f"{f} {minutes_of(conf, f):g}" for f in conf["families"])
+        out.append(f"training for at most these minutes per family, all textures together: {budgets} "
+                   f"(the paper trains for epochs on a GPU)")
     return out
 
 
@@ -91,8 +95,8 @@ def _loc_rows(loc: dict[str, Path], k: int, n_refs: str) -> tuple[list[list[str]
         summary[mode] = {"success_rate": mean["success_rate"], "matching_ms_mean": mean["time_ms"]["matching"],
                          "matching_ms_median": mean["time_ms_median"]["matching"], "total_ms_mean": mean["time_ms"]["total"],
                          "queries": queries}
-        paper = PAPER_LOCALIZATION_MS.get(mode)
-        candidates = f"all ({n_refs})" if mode == "all" else f"{mode} top-{k}"
+        paper = PAPER_LOCALIZATION_MS.get("dml" if mode.startswith("dml") else mode)  # the paper's DML: any of ours
+        candidates = f"all ({n_refs})" if mode == "all" else f"{_label(mode)}: top {k}"
         rows.append([candidates, percent(mean["success_rate"]), f"{mean['time_ms']['matching']:.1f}",
                      f"{mean['time_ms_median']['matching']:.1f}", f"{mean['time_ms']['total']:.1f}", str(queries),
                      f"{paper[0]} ({paper[1]})" if paper else MISSING])

@@ -10,6 +10,7 @@ PAPER = ["--textures", "carpet", "--k", "5", "--families", "sift_netvlad,cnn,sma
          "--sweep-features", "sift", "--sweep-keypoints", "150", "--sweep-queries", "6", "--geo-soft", "1,2",
          "--geo-weights", "0,1", "--loc-queries", "2"]
 METHODS = ("dml", "dml-cnn", "dml-smallcnn", "bow", "bow-geo", "random")
+LOCALIZED = ("all", "dml", "dml-cnn", "bow")  # the default --localize: NetVLAD's and the cnn family's top k both
 
 
 def _check_outputs(out: Path) -> None:
@@ -17,13 +18,14 @@ def _check_outputs(out: Path) -> None:
         rep = json.loads((out / "retrieval" / method / "report.json").read_text())
         assert rep["k"] == 5 and set(rep["textures"]) == {"carpet"}  # SPEC section 4
         assert set(rep["mean"]["recall"]) == {"0", "20", "40", "60", "80"} and "failures" in rep["mean"]
-    for mode in ("all", "dml", "bow"):
+    for mode in LOCALIZED:
         loc = json.loads((out / "localization" / mode / "localization.json").read_text())
         assert loc["textures"]["carpet"]["queries"] > 0
     for png in ("recall_at_k.png", "below_above_40.png"):
         assert (out / "evaluation" / png).stat().st_size > 0
     md = (out / "results.paper.md").read_text()
-    for text in ("55.7", "22.7", "286.47", "15.25", "Cut from the paper's scale", "Peak memory", "improved BoW"):
+    for text in ("55.7", "22.7", "286.47", "15.25", "Cut from the paper's scale", "Peak memory", "improved BoW",
+                 "DML (cnn, trained here): top 5", "DML (NetVLAD over SIFT, trained here): top 5"):
         assert text in md, text
     summary = json.loads((out / "paper.json").read_text())
     assert summary["wall_s"] > 0 and summary["peak_rss_mb"] > 0 and set(summary["retrieval"]) == set(METHODS)
@@ -64,8 +66,21 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, cap
 def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--families", "nonsense").assert_input_error("--families", "nonsense")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--k", "0").assert_input_error("--k")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--family-minutes", "5,nonsense=3").assert_input_error("--family-minutes", "nonsense")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--family-minutes", "5,cnn=0").assert_input_error("--family-minutes", "cnn=0")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--localize", "all,dml-nonsense").assert_input_error("--localize", "dml-nonsense")
     run_cli("groundret", "paper", tmp_path / "missing", "--out", tmp_path / "o").assert_input_error()
     assert not (tmp_path / "o" / "results.paper.md").exists()
+
+
+def test_family_minutes_gives_each_family_its_own_budget_or_the_shared_one():
+    from groundret.evaluation.paper import DEFAULT_FAMILY_MINUTES, family_minutes, minutes_of
+
+    given = {"family_minutes": family_minutes("5,cnn=20")}
+    assert given["family_minutes"] == {"*": 5.0, "cnn": 20.0}
+    assert minutes_of(given, "cnn") == 20.0 and minutes_of(given, "sift_netvlad") == 5.0
+    assert minutes_of({"family_minutes": family_minutes("cnn=20")}, "sift_netvlad") == DEFAULT_FAMILY_MINUTES
+    assert minutes_of({"family_minutes": 7}, "cnn") == 7.0  # a plain number (main called from code): every family
 
 
 @pytest.mark.slow
@@ -90,6 +105,6 @@ def test_paper_killed_at_three_stages_resumes_to_the_results_of_one_run(tiny_dat
     for method in METHODS:
         got, want = (json.loads((d / "retrieval" / method / "report.json").read_text()) for d in (out, clean))
         assert got == want, method
-    for mode in ("all", "dml", "bow"):
+    for mode in LOCALIZED:
         got, want = (json.loads((d / "localization" / mode / "localization.json").read_text()) for d in (out, clean))
         assert got["textures"]["carpet"]["successes"] == want["textures"]["carpet"]["successes"], mode
