@@ -280,7 +280,8 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
                    "retrievals": digest(retrievals) if retrievals else None},
                   lambda c=lconf, t=target, r=retrievals: _localize(c, data, t, r)))
         loc[mode] = target
-    return write_results(out, data, conf, k, tex_list, files, loc, runner, memory)
+    budgets = {f: minutes_of(conf, f) for f in conf.get("families") or []}  # each family's, for the report's cuts
+    return write_results(out, data, {**conf, "family_budgets": budgets}, k, tex_list, files, loc, runner, memory)
 
 
 def _localize(lconf: dict, data: Path, target: Path, retrievals: Path | None) -> None:

@@ -52,9 +52,7 @@ def cuts(conf: dict, k: int, textures: list) -> list[str]:
     if conf.get("family_steps"):
         out.append(f"training for {conf['family_steps']} steps per family")
     elif conf.get("families"):
-        from groundret.evaluation.paper import minutes_of
-
-        budgets = ", ".join(f"{f} {minutes_of(conf, f):g}" for f in conf["families"])
+        budgets = ", ".join(f"{f} {m:g}" for f, m in (conf.get("family_budgets") or {}).items())
         out.append(f"training for at most these minutes per family, all textures together: {budgets} "
                    f"(the paper trains for epochs on a GPU)")
     return out

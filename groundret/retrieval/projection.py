@@ -207,6 +207,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     blocks = conf.get("blocks") or (loaded.model.conf.clusters if local else 1)
     if dim % int(blocks):
         raise InputError(None, f"--blocks {blocks} does not divide the embedding ({dim} dimensions)")
+    if per_texture and scale > 1 and int(blocks) != 1:
+        raise InputError(None, f"--blocks {blocks}: a region-vector model's projection has one block")
     dataset = load_dataset(data, conf.get("textures"))
     batch = int(conf.get("batch_size", 256))
     embs = {}
@@ -218,7 +220,9 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         embs[texture.name] = _texture_embeddings(texture, own, batch)
         if per_texture and scale > 1:
             emb = embs[texture.name]
-            emb["regions"] = _region_fit(texture, own, [*emb["refs"], *emb["fit_paths"]], batch, scale)
+            # fitted here, so one texture's moments (D x D) and codebook sample are held at a time
+            emb["region_projection"] = _fit(_region_fit(texture, own, [*emb["refs"], *emb["fit_paths"]], batch, scale),
+                                            dims, 1, power, shrink, pq)
             emb["region_count"] = region_count(scale)
     if not embs:
         raise InputError(data, "no texture to fit a projection on")
@@ -233,8 +237,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         scope = "texture"
     elif per_texture:
         for name, emb in embs.items():
-            fit_set = emb.get("regions") or np.concatenate([emb["fit"], *emb["variants"]])
-            proj = _fit(fit_set, dims, int(blocks), power, shrink, pq)
+            proj = emb.get("region_projection") or _fit(np.concatenate([emb["fit"], *emb["variants"]]), dims,
+                                                        int(blocks), power, shrink, pq)
             proj.info["validation"] = _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
             projections[name] = proj
         scope = "texture"

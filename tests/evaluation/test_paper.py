@@ -81,6 +81,10 @@ def test_family_minutes_gives_each_family_its_own_budget_or_the_shared_one():
     assert minutes_of(given, "cnn") == 20.0 and minutes_of(given, "sift_netvlad") == 5.0
     assert minutes_of({"family_minutes": family_minutes("cnn=20")}, "sift_netvlad") == DEFAULT_FAMILY_MINUTES
     assert minutes_of({"family_minutes": 7}, "cnn") == 7.0  # a plain number (main called from code): every family
+    from groundret.evaluation.paper_report import cuts
+
+    said = cuts({"families": ["sift_netvlad", "cnn"], "family_budgets": {"sift_netvlad": 5.0, "cnn": 20.0}}, 100, [])
+    assert any("sift_netvlad 5, cnn 20" in line for line in said), said
 
 
 @pytest.mark.slow

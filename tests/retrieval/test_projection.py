@@ -227,6 +227,7 @@ def test_bad_input(run_cli, tiny_data, tmp_path, projected):
     junk.write_text("not a checkpoint\n")
     run_cli("groundret", "project", junk, tiny_data, "--out", out).assert_input_error(str(junk), "not a readable")
     run_cli("groundret", "project", projected["f32"], tiny_data, "--out", out).assert_input_error("already has a projection")
+    run_cli("groundret", "project", DENSE, tiny_data, "--blocks", "2", "--out", out).assert_input_error("--blocks 2", "one block")
     assert not out.exists()
 
 
