@@ -66,12 +66,16 @@ def family_minutes(text: str) -> dict[str, float]:
     return out
 
 
+def _minute_entries(conf: dict) -> dict:
+    """conf's --family-minutes as {family or "*": minutes} (a plain number: {"*": it}; none: {})."""
+    given = conf.get("family_minutes")
+    return given if isinstance(given, dict) else {} if given is None else {"*": given}
+
+
 def minutes_of(conf: dict, family: str) -> float:
     """A family's training budget in minutes: its own entry of --family-minutes, else the entry
     for every family, else DEFAULT_FAMILY_MINUTES (a plain number: every family)."""
-    given = conf.get("family_minutes")
-    if not isinstance(given, dict):
-        return float(given or DEFAULT_FAMILY_MINUTES)
+    given = _minute_entries(conf)
     return float(given.get(family, given.get("*", DEFAULT_FAMILY_MINUTES)))
 
 
@@ -148,13 +152,13 @@ def check_conf(conf: dict) -> None:
         if f not in LOCAL_MODELS and f not in DENSE_MODELS and f not in BACKBONES:
             raise InputError(None, f"--families: unknown family {f!r} "
                                    f"(known: {', '.join([*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES])})")
-    minutes = conf.get("family_minutes")
-    for name, value in (minutes if isinstance(minutes, dict) else {}).items():
+    for name, value in _minute_entries(conf).items():
         if name != "*" and name not in families:
             raise InputError(None, f"--family-minutes: {name!r} is not one of the --families ({', '.join(families) or 'none'})")
         if not value > 0:
-            raise InputError(None, f"--family-minutes must be positive, got {name}={value:g}")
-    for name in ("family_steps", "loc_queries", "sweep_queries", "threads", *([] if isinstance(minutes, dict) else ["family_minutes"])):
+            raise InputError(None, f"--family-minutes must be positive, got {value:g}" if name == "*"
+                                   else f"--family-minutes must be positive, got {name}={value:g}")
+    for name in ("family_steps", "loc_queries", "sweep_queries", "threads"):
         value = conf.get(name)
         if value is not None and not value > 0:
             raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")

@@ -60,8 +60,10 @@ def _split(texture: Texture) -> tuple[list[str], np.ndarray, list[str], np.ndarr
     return fit, np.asarray(fit_p, np.float64).reshape(-1, 3, 3), val, np.asarray(val_p, np.float64).reshape(-1, 3, 3)
 
 
-def _texture_embeddings(texture: Texture, loaded: Any, batch: int) -> dict[str, Any]:
-    """Full embeddings of one texture: reference variants [(R, D), ...], fit images (n, D), held-out (m, D)."""
+def _texture_embeddings(texture: Texture, loaded: Any, batch: int, whole_fit: bool = True) -> dict[str, Any]:
+    """Full embeddings of one texture: reference variants [(R, D), ...], fit images (n, D), held-out (m, D).
+    ``whole_fit`` False (a region model, fitted on the fit images' region vectors instead): the
+    fit images' paths and poses only, their whole-image embeddings not computed ((0, D))."""
     from groundret.retrieval.embed import embed_texture
 
     fit, fit_p, val, val_p = _split(texture)
@@ -71,7 +73,8 @@ def _texture_embeddings(texture: Texture, loaded: Any, batch: int) -> dict[str, 
     sigmas = list(loaded.model.conf.reference_blur) if loaded.on_local_features else []
     variants = [embed_texture(texture, refs, loaded, batch)]
     variants += [embed_texture(texture, refs, loaded, batch, blur_sigma=s) for s in sigmas]
-    return {"refs": refs, "variants": variants, "fit_paths": fit, "fit": embed_texture(texture, fit, loaded, batch), "fit_poses": fit_p,
+    fit_emb = embed_texture(texture, fit if whole_fit else [], loaded, batch)
+    return {"refs": refs, "variants": variants, "fit_paths": fit, "fit": fit_emb, "fit_poses": fit_p,
             "val": embed_texture(texture, val, loaded, batch), "val_poses": val_p}
 
 
@@ -88,10 +91,10 @@ def _region_fit(texture: Texture, loaded: Any, paths: list[str], batch: int, sca
 
     if scale <= 1 or not paths:
         return {}
-    per_image = region_count(scale)
-    moments = MomentAccumulator(int(loaded.model.embedding_dim))
+    per_image, dim = region_count(scale), int(loaded.model.embedding_dim)
+    moments = MomentAccumulator(dim)
     chosen = np.asarray(_spaced(list(range(len(paths) * per_image)), CODEBOOK_ROWS), np.int64)
-    sample = np.empty((len(chosen), moments.total.shape[0]), np.float16)
+    sample = np.empty((len(chosen), dim), np.float16)
     for start, emb in region_batches(texture, paths, loaded, scale, batch):
         rows = emb.reshape(-1, emb.shape[-1])
         moments.add(rows)
@@ -100,18 +103,20 @@ def _region_fit(texture: Texture, loaded: Any, paths: list[str], batch: int, sca
     return {"moments": moments, "sample": sample}
 
 
-def _fit(x: np.ndarray | dict, dims: int, blocks: int, power: float, shrink: float, pq: int) -> Projection:
-    """The projection of fit set ``x`` (N, D), or of a region model's streamed fit set
-    (``_region_fit``: its moments, and its sample for the codebook); with ``pq`` > 0 sub-quantisers, its components rounded
-    to float16 (the checkpoint then keeps them in half the bytes; the codes' error is far larger)
-    and its product-quantiser codebook fitted on the projected fit set."""
+def _fit(x: np.ndarray, dims: int, blocks: int, power: float, shrink: float, pq: int) -> Projection:
+    """The projection of fit set ``x`` (N, D), quantised (``_quantised``) on it."""
+    return _quantised(fit_projection(x, dims, blocks, power, shrink), x, pq)
+
+
+def _quantised(proj: Projection, sample: np.ndarray, pq: int) -> Projection:
+    """With ``pq`` > 0 sub-quantisers: ``proj``'s components rounded to float16 (the checkpoint then
+    keeps them in half the bytes; the codes' error is far larger) and its product-quantiser
+    codebook fitted on ``sample`` (N, D) projected; ``proj`` as it is otherwise."""
     from groundret.retrieval.compact import fit_codebook
 
-    proj = fit_projection_from_moments(x["moments"], dims, power, shrink) if isinstance(x, dict) \
-        else fit_projection(x, dims, blocks, power, shrink)
     if pq:
         proj.components = proj.components.astype(np.float16).astype(np.float32)
-        proj.codebook = fit_codebook(proj.apply(x["sample"] if isinstance(x, dict) else x), pq)
+        proj.codebook = fit_codebook(proj.apply(sample), pq)
     return proj
 
 
@@ -217,12 +222,13 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
             loaded.model.head(texture.name, model_path)  # a texture without a head: one-line error
         # the cnn family: this texture's network (one without it: a one-line error)
         own = replace(loaded, model=loaded.model.for_texture(texture.name, model_path)) if per_texture else loaded
-        embs[texture.name] = _texture_embeddings(texture, own, batch)
-        if per_texture and scale > 1:
-            emb = embs[texture.name]
+        regions = per_texture and scale > 1
+        emb = embs[texture.name] = _texture_embeddings(texture, own, batch, whole_fit=not regions)
+        if regions:
             # fitted here, so one texture's moments (D x D) and codebook sample are held at a time
-            emb["region_projection"] = _fit(_region_fit(texture, own, [*emb["refs"], *emb["fit_paths"]], batch, scale),
-                                            dims, 1, power, shrink, pq)
+            fitted = _region_fit(texture, own, [*emb["refs"], *emb["fit_paths"]], batch, scale)
+            emb["region_projection"] = _quantised(fit_projection_from_moments(fitted["moments"], dims, power, shrink),
+                                                  fitted["sample"], pq)
             emb["region_count"] = region_count(scale)
     if not embs:
         raise InputError(data, "no texture to fit a projection on")
@@ -237,8 +243,9 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         scope = "texture"
     elif per_texture:
         for name, emb in embs.items():
-            proj = emb.get("region_projection") or _fit(np.concatenate([emb["fit"], *emb["variants"]]), dims,
-                                                        int(blocks), power, shrink, pq)
+            proj = emb.get("region_projection")
+            if proj is None:
+                proj = _fit(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink, pq)
             proj.info["validation"] = _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
             projections[name] = proj
         scope = "texture"
