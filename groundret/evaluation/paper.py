@@ -8,6 +8,10 @@ killed run resumes where it stopped and a changed input re-runs exactly what it 
 2. ``train-<family>``: every learned family of ``groundret train`` on the training sequences,
    each with its own time budget (``--family-minutes``) or step count -> ``models/<family>.pt``.
    A killed training stage continues from its own partial state (``--resume`` of ``train``);
+   ``project-<family>`` (the families of ``--compact``, by default the cnn family): ``groundret
+   project`` of that model, with the shipped default's settings, -> ``models/<family>_compact.pt``,
+   which that family's retrieval then searches (the full 4,096-d region vectors of the cnn family
+   cost about 100 TFLOP of best-pair search a texture at this scale; see the README);
 3. ``sweep-bow``: plain BoW tuned per texture on the training sequences -> ``sweep/sweep.json``;
    ``sweep-bow-geo``: the improved BoW (soft assignment x angle-vote weight) tuned the same way
    -> ``sweep_geo/sweep.json``;
@@ -50,6 +54,12 @@ DEFAULT_GEO_WEIGHTS = (0.0, 1.0, 4.0)
 # family's (the default DML model of `groundret retrieve`), BoW's
 DEFAULT_LOCALIZE = ("all", "dml", "dml-cnn", "bow")
 FIXED_RETRIEVALS = ("bow", "bow-geo", "random")
+# --compact: the families searched in their compact form, with the settings of the shipped default
+# (assets/models/dml_cnn_compact_demo.json: plain PCA to 320 dims, 160 one-byte codes a vector)
+DEFAULT_COMPACT = ("cnn",)
+DEFAULT_COMPACT_DIMS = 320
+DEFAULT_COMPACT_PQ = 160
+DEFAULT_COMPACT_POWER = 0.0
 
 
 def family_minutes(text: str) -> dict[str, float]:
@@ -158,6 +168,13 @@ def check_conf(conf: dict) -> None:
         if not value > 0:
             raise InputError(None, f"--family-minutes must be positive, got {value:g}" if name == "*"
                                    else f"--family-minutes must be positive, got {name}={value:g}")
+    for name in conf.get("compact") or []:
+        if name not in families:
+            raise InputError(None, f"--compact: {name!r} is not one of the --families ({', '.join(families) or 'none'})")
+    settings = compact_conf(conf, Path())
+    dims, pq = settings["dims"], settings["pq"]
+    if dims <= 0 or pq < 0 or (pq and dims % pq):
+        raise InputError(None, f"--compact-dims must be positive and a multiple of --compact-pq (0: no codes), got {dims} and {pq}")
     for name in ("family_steps", "loc_queries", "sweep_queries", "threads"):
         value = conf.get(name)
         if value is not None and not value > 0:
@@ -212,7 +229,10 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     k = int(conf.get("k") or DEFAULT_K)
     common = {"data": make_key(**{t.name: t.fingerprint() for t in tex_list}), "textures": list(dataset.textures)}
 
-    # 2. training, one stage per family
+    def digest(path: Path):
+        return lambda: file_digest(path) if Path(path).is_file() else None
+
+    # 2. training, one stage per family (then the compact form of those in --compact)
     models: dict[str, Path] = {}
     for family in conf.get("families") or []:
         path = out / "models" / f"{family}.pt"
@@ -225,6 +245,13 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         resume = runner.recorded_key(stage.name) == runner.key(stage)  # a killed run of these inputs: continue it
         stage.action = (lambda f=family, s=settings, p=path, c=tconf, r=resume: _train(f, s, data, p, c, r))
         run(stage)
+        models[family] = path
+    for family in compact_families(conf):
+        source, path = models[family], out / "models" / f"{family}_compact.pt"
+        pconf = compact_conf(conf, source)
+        run(Stage(f"project-{family}", [path], {**common, **{n: str(v) for n, v in pconf.items()},
+                                                  "source": digest(source)},
+                  lambda c=pconf, p=path: project_model(c, data, p)))
         models[family] = path
 
     # 3. BoW sweeps on the training sequences
@@ -240,9 +267,6 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
                   lambda f=folder, c=sconf: bow_sweep.main(c, data, f)))
 
     # 4. retrievals at k
-    def digest(path: Path):
-        return lambda: file_digest(path) if Path(path).is_file() else None
-
     files: dict[str, Path] = {}
     plans: list[tuple[str, str, dict, dict]] = []
     for family, path in models.items():
@@ -285,7 +309,31 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
                   lambda c=lconf, t=target, r=retrievals: _localize(c, data, t, r)))
         loc[mode] = target
     budgets = {f: minutes_of(conf, f) for f in conf.get("families") or []}  # each family's, for the report's cuts
-    return write_results(out, data, {**conf, "family_budgets": budgets}, k, tex_list, files, loc, runner, memory)
+    compact = {retrieval_name(f): compact_conf(conf, models[f]) for f in compact_families(conf)}
+    return write_results(out, data, {**conf, "family_budgets": budgets, "compact_forms": compact}, k, tex_list, files,
+                         loc, runner, memory)
+
+
+def compact_families(conf: dict) -> list[str]:
+    """The families searched in their compact form: --compact's, or by default those of
+    DEFAULT_COMPACT that are trained."""
+    given = conf.get("compact")
+    families = list(conf.get("families") or [])
+    return list(given) if given is not None else [f for f in DEFAULT_COMPACT if f in families]
+
+
+def compact_conf(conf: dict, source: Path) -> dict:
+    """``groundret project``'s conf for the compact form of the model ``source``."""
+    return {"model": source, "dims": int(DEFAULT_COMPACT_DIMS if conf.get("compact_dims") is None else conf["compact_dims"]),
+            "pq": int(DEFAULT_COMPACT_PQ if conf.get("compact_pq") is None else conf["compact_pq"]),
+            "power": float(DEFAULT_COMPACT_POWER if conf.get("compact_power") is None else conf["compact_power"]),
+            "textures": conf.get("textures")}
+
+
+def project_model(pconf: dict, data: Path, target: Path) -> None:
+    from groundret.retrieval import projection
+
+    projection.main(pconf, data, target, log=_say)
 
 
 def _localize(lconf: dict, data: Path, target: Path, retrievals: Path | None) -> None:
@@ -318,6 +366,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--geo-weights", type=float_list, default=list(DEFAULT_GEO_WEIGHTS), help="improved BoW: angle-vote weights to try")
     parser.add_argument("--localize", default=",".join(DEFAULT_LOCALIZE), help="localization modes: all, or a retrieval of this run: dml (sift_netvlad), dml-<family>, bow, bow-geo, random "
                              f"(default {','.join(DEFAULT_LOCALIZE)}; '' for none)")
+    parser.add_argument("--compact", default=None,
+                        help="families whose retrieval searches their compact form (groundret project) instead of the full "
+                             f"embedding (default: {','.join(DEFAULT_COMPACT)} where trained, the shipped default's kind; '' for none)")
+    parser.add_argument("--compact-dims", type=int, default=DEFAULT_COMPACT_DIMS,
+                        help=f"groundret project --dims of the compact forms (default {DEFAULT_COMPACT_DIMS})")
+    parser.add_argument("--compact-pq", type=int, default=DEFAULT_COMPACT_PQ,
+                        help=f"groundret project --pq of the compact forms (default {DEFAULT_COMPACT_PQ}; 0: float32 vectors)")
+    parser.add_argument("--compact-power", type=float, default=DEFAULT_COMPACT_POWER,
+                        help=f"groundret project --power of the compact forms (default {DEFAULT_COMPACT_POWER:g}: plain PCA)")
     parser.add_argument("--loc-queries", type=int, default=None, help="localize only the first N queries of each sequence (cut)")
     parser.add_argument("--loc-sequence", default=None, help="localize only this sequence (default: the evaluation sequences)")
     parser.add_argument("--seed", type=int, default=0, help="seed of data, training, k-means and the random baseline")
@@ -329,7 +386,9 @@ def run(args: argparse.Namespace) -> int:
             "family_minutes": args.family_minutes, "family_steps": args.family_steps, "threads": args.threads,
             "sweep_features": parse_name_list(args.sweep_features), "sweep_keypoints": args.sweep_keypoints,
             "sweep_queries": args.sweep_queries, "geo_soft": args.geo_soft, "geo_weights": args.geo_weights,
-            "localize": parse_name_list(args.localize) or [], "loc_queries": args.loc_queries,
+            "localize": parse_name_list(args.localize) or [],
+            "compact": None if args.compact is None else parse_name_list(args.compact) or [], "compact_dims": args.compact_dims, "compact_pq": args.compact_pq,
+            "compact_power": args.compact_power, "loc_queries": args.loc_queries,
             "loc_sequence": args.loc_sequence, "seed": args.seed, "argv": sys.argv[2:]}
     print(main(conf, args.data, args.out))
     return 0

@@ -28,8 +28,24 @@ def _read(path: Path) -> dict | None:
         return None
 
 
-def _label(name: str) -> str:
-    return LABELS.get(name, f"DML ({name[4:]}, trained here)" if name.startswith("dml-") else name)
+def _label(name: str, compact: Any = ()) -> str:
+    """A method's row label; ``compact``: the retrievals that searched their model's compact form."""
+    if name in LABELS and name not in compact:
+        return LABELS[name]
+    if not name.startswith("dml"):
+        return name
+    family = "NetVLAD over SIFT" if name == "dml" else name[4:]
+    return f"DML ({family}, trained here{', compact' if name in compact else ''})"
+
+
+def _compact_note(forms: dict) -> list[str]:
+    """Markdown lines that say which retrievals searched a compact form, and which one."""
+    if not forms:
+        return []
+    said = [f"`{name}` searched `groundret project {c['model']} DATA --dims {c['dims']} --pq {c['pq']} --power {c['power']:g}` "
+            f"(stage `project-`, written beside the model as `*_compact.pt`), not the full embedding" for name, c in forms.items()]
+    return ["Compact rows: " + "; ".join(said) + ". The shipped default of `groundret retrieve` is of this kind "
+            "(README, Compact embeddings).", ""]
 
 
 def cuts(conf: dict, k: int, textures: list) -> list[str]:
@@ -58,11 +74,11 @@ def cuts(conf: dict, k: int, textures: list) -> list[str]:
     return out
 
 
-def _retrieval_rows(reports: dict[str, dict], k: int) -> list[list[str]]:
+def _retrieval_rows(reports: dict[str, dict], k: int, compact: Any = ()) -> list[list[str]]:
     rows = []
     for name, rep in reports.items():
         m = rep["mean"]
-        rows.append([_label(name)] + [percent(m["recall"].get(str(x))) for x in THRESHOLDS] + [str(m["failures"])])
+        rows.append([_label(name, compact)] + [percent(m["recall"].get(str(x))) for x in THRESHOLDS] + [str(m["failures"])])
         paper = PAPER_RETRIEVAL.get(name)
         if paper is not None:
             rows.append([f"*paper, Micro-GPS, k = 100: {name.upper()}*"] + [percent(paper.get(str(x))) if str(x) in paper else MISSING for x in THRESHOLDS]
@@ -82,7 +98,7 @@ def _texture_rows(reports: dict[str, dict]) -> list[list[str]]:
     return rows
 
 
-def _loc_rows(loc: dict[str, Path], k: int, n_refs: str) -> tuple[list[list[str]], dict]:
+def _loc_rows(loc: dict[str, Path], k: int, n_refs: str, compact: Any = ()) -> tuple[list[list[str]], dict]:
     rows, summary = [], {}
     for mode, folder in loc.items():
         rep = _read(folder / "localization.json")
@@ -94,7 +110,7 @@ def _loc_rows(loc: dict[str, Path], k: int, n_refs: str) -> tuple[list[list[str]
                          "matching_ms_median": mean["time_ms_median"]["matching"], "total_ms_mean": mean["time_ms"]["total"],
                          "queries": queries}
         paper = PAPER_LOCALIZATION_MS.get("dml" if mode.startswith("dml") else mode)  # the paper's DML: any of ours
-        candidates = f"all ({n_refs})" if mode == "all" else f"{_label(mode)}: top {k}"
+        candidates = f"all ({n_refs})" if mode == "all" else f"{_label(mode, compact)}: top {k}"
         rows.append([candidates, percent(mean["success_rate"]), f"{mean['time_ms']['matching']:.1f}",
                      f"{mean['time_ms_median']['matching']:.1f}", f"{mean['time_ms']['total']:.1f}", str(queries),
                      f"{paper[0]} ({paper[1]})" if paper else MISSING])
@@ -107,7 +123,8 @@ def write_results(out: Path, data: Path, conf: dict, k: int, textures: list, fil
     reports = {name: rep for name in files if (rep := _read(out / "retrieval" / name / "report.json")) is not None}
     refs = [len(t.database) for t in textures]
     n_refs = (f"{min(refs):,}" if min(refs) == max(refs) else f"{min(refs):,}-{max(refs):,}") + " references" if refs else "?"
-    loc_rows, loc_summary = _loc_rows(loc, k, n_refs)
+    forms = conf.get("compact_forms") or {}
+    loc_rows, loc_summary = _loc_rows(loc, k, n_refs, forms)
     wall_s = float(sum(runner.times.values()))
     peak_mb = max(memory.values()) if memory else None
     cut = cuts(conf, k, textures)
@@ -119,7 +136,7 @@ def write_results(out: Path, data: Path, conf: dict, k: int, textures: list, fil
              f"{'x'.join(map(str, textures[0].image_size)) if textures else '?'}; k = {k}.", ""]
     lines += ["**Cut from the paper's scale:** " + "; ".join(cut) + "." if cut else "Nothing was cut from the paper's scale.", ""]
     lines += ["## Retrieval (as the paper's Table 3), mean over textures", "",
-              table(["method"] + thr + ["failures"], _retrieval_rows(reports, k)), "",
+              table(["method"] + thr + ["failures"], _retrieval_rows(reports, k, forms)), "", *_compact_note(forms),
               f"The rows in italics are the paper's Micro-GPS figures at k = 100 (R_0@100 and failures only; the other "
               f"thresholds are not quoted here: {MISSING}). They are not measured on the same floors.", "",
               "Per texture:", "", table(["texture", "method"] + thr + ["failures", "queries"], _texture_rows(reports)), "",
@@ -144,7 +161,8 @@ def write_results(out: Path, data: Path, conf: dict, k: int, textures: list, fil
         "command": command, "k": k, "textures": [t.name for t in textures], "references": refs,
         "image_size": list(textures[0].image_size) if textures else None, "cut": cut,
         "retrieval": {n: {"recall": r["mean"]["recall"], "failures": r["mean"]["failures"]} for n, r in reports.items()},
-        "localization": loc_summary, "paper": {"retrieval": PAPER_RETRIEVAL,
+        "localization": loc_summary,
+        "compact": {n: {o: str(v) for o, v in c.items()} for n, c in forms.items()}, "paper": {"retrieval": PAPER_RETRIEVAL,
                                                "localization_matching_ms": {m: v[0] for m, v in PAPER_LOCALIZATION_MS.items()}},
         "wall_s": wall_s, "peak_rss_mb": peak_mb, "stages": runner.times, "written": time.strftime("%Y-%m-%d %H:%M:%S")})
     return md

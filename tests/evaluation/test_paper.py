@@ -25,8 +25,14 @@ def _check_outputs(out: Path) -> None:
         assert (out / "evaluation" / png).stat().st_size > 0
     md = (out / "results.paper.md").read_text()
     for text in ("55.7", "22.7", "286.47", "15.25", "Cut from the paper's scale", "Peak memory", "improved BoW",
-                 "DML (cnn, trained here): top 5", "DML (NetVLAD over SIFT, trained here): top 5"):
+                 "DML (cnn, trained here, compact): top 5", "DML (NetVLAD over SIFT, trained here): top 5",
+                 "Compact rows: `dml-cnn` searched `groundret project"):
         assert text in md, text
+    from groundret.models.checkpoint import load_model
+
+    # the cnn family's retrieval searched its compact form (the default --compact), of the shipped default's kind
+    assert load_model(out / "models" / "cnn_compact.pt").projection.storage == "pq"
+    assert load_model(out / "models" / "cnn.pt").projection is None
     summary = json.loads((out / "paper.json").read_text())
     assert summary["wall_s"] > 0 and summary["peak_rss_mb"] > 0 and set(summary["retrieval"]) == set(METHODS)
 
@@ -56,6 +62,7 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, cap
     assert paper.run(parser.parse_args([str(tiny_data), "--out", str(out), *map(str, PAPER)])) == 0
     err = capsys.readouterr().err
     assert "train-cnn: up to date" not in err and "retrieve-dml-cnn: up to date" not in err
+    assert "project-cnn: up to date" not in err
     for kept in ("train-sift_netvlad", "train-smallcnn", "retrieve-bow", "localize-bow"):
         assert f"{kept}: up to date, reused" in err, kept
     from groundret.models.checkpoint import load_model
@@ -69,6 +76,8 @@ def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--family-minutes", "5,nonsense=3").assert_input_error("--family-minutes", "nonsense")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--family-minutes", "5,cnn=0").assert_input_error("--family-minutes", "cnn=0")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--localize", "all,dml-nonsense").assert_input_error("--localize", "dml-nonsense")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--families", "cnn", "--compact", "sift_netvlad").assert_input_error("--compact", "sift_netvlad")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--compact-dims", "320", "--compact-pq", "7").assert_input_error("--compact-pq")
     run_cli("groundret", "paper", tmp_path / "missing", "--out", tmp_path / "o").assert_input_error()
     assert not (tmp_path / "o" / "results.paper.md").exists()
 
