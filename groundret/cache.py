@@ -7,10 +7,17 @@ code that computed them (``code_digest``: the module of the ``compute`` function
 project module it imports, transitively). Files are written atomically and durably and carry
 their full key, which is checked on load, so a killed run, a changed input, an upgraded
 library or edited code never leaves anything trusted.
+
+The cache is bounded: after each write the least recently used entries (by modification time,
+which a hit refreshes) are deleted until all of them together are at most ``cache_limit_bytes``:
+``$GROUNDRET_CACHE_MAX_GB`` where set, else what leaves ``MIN_FREE_FRACTION`` of the cache's
+disk free (so the limit scales with the machine). The entry just written is kept whatever its
+size. A deleted entry only costs its recomputation.
 """
 from __future__ import annotations
 
 import ast
+import contextlib
 import functools
 import hashlib
 import json
@@ -30,12 +37,55 @@ LIBRARIES = ("numpy", "scipy", "torch", "torchvision", "opencv-contrib-python-he
 # Top-level packages of this project: their imports are followed by ``code_digest``.
 PROJECT_PACKAGES = ("groundret", "groundviz")
 _ROOT = Path(__file__).resolve().parent.parent
+MIN_FREE_FRACTION = 0.05  # of the cache's file system, kept free by pruning (no $GROUNDRET_CACHE_MAX_GB)
 
 
 def cache_root() -> Path:
     """``$GROUNDRET_CACHE`` or ``~/.cache/groundret``."""
     env = os.environ.get("GROUNDRET_CACHE")
     return Path(env) if env else Path.home() / ".cache" / "groundret"
+
+
+def cache_limit_bytes(root: Path, used: int) -> int:
+    """The most bytes the entries under ``root`` may take, ``used`` being what they take now:
+    ``$GROUNDRET_CACHE_MAX_GB`` (GB of 1e9 bytes) where it is a number >= 0, else ``used`` plus the
+    free space above MIN_FREE_FRACTION of the file system."""
+    import shutil
+
+    with contextlib.suppress(ValueError):
+        gb = float(os.environ.get("GROUNDRET_CACHE_MAX_GB", ""))
+        if gb >= 0:
+            return int(gb * 1e9)
+    disk = shutil.disk_usage(root)
+    return max(0, used + disk.free - int(MIN_FREE_FRACTION * disk.total))
+
+
+def prune(root: Path, keep: Path | None = None, limit: int | None = None) -> list[Path]:
+    """Delete the least recently used entries (``*.npz`` one folder below ``root``, oldest
+    modification time first) until the rest total at most ``limit`` bytes (None:
+    ``cache_limit_bytes``); ``keep`` is never deleted. Returns the deleted paths, oldest first."""
+    entries = []
+    for path in Path(root).glob("*/*.npz"):
+        try:
+            st = path.stat()
+        except OSError:  # deleted meanwhile by another process
+            continue
+        entries.append((st.st_mtime, st.st_size, path))
+    total = sum(size for _, size, _ in entries)
+    limit = cache_limit_bytes(Path(root), total) if limit is None else limit
+    deleted = []
+    for _, size, path in sorted(entries, key=lambda e: e[0]):
+        if total <= limit:
+            break
+        if keep is not None and path == keep:
+            continue
+        try:
+            path.unlink()
+        except OSError:
+            continue
+        total -= size
+        deleted.append(path)
+    return deleted
 
 
 def make_key(**parts: Any) -> str:
@@ -157,17 +207,24 @@ def cached_arrays(kind: str, key: str, compute: Callable[[], dict[str, np.ndarra
     ``key``: the caller's key of the inputs (``make_key``); the full key adds ``entry_key``'s parts.
     """
     full = entry_key(key, compute)
-    path = (root or cache_root()) / kind / f"{full}.npz"
+    base = root or cache_root()
+    path = base / kind / f"{full}.npz"
+    arrays: dict[str, np.ndarray] | None = None
     if path.exists():
         try:
             with np.load(path, allow_pickle=False) as data:
                 if str(data["__key__"]) == full:
-                    return {k: data[k] for k in data.files if k != "__key__"}
+                    arrays = {k: data[k] for k in data.files if k != "__key__"}
+            if arrays is not None:
+                with contextlib.suppress(OSError):
+                    os.utime(path)  # a hit: most recently used, the last to be pruned
+                return arrays
         except Exception:  # a corrupt or foreign file is never trusted: recompute
             pass
     arrays = compute()
     try:
         atomic_save_npz(path, __key__=np.array(full), **arrays)
+        prune(base, keep=path)
     except OSError:
         pass  # an unwritable cache only costs time
     return arrays

@@ -91,7 +91,8 @@ def _dispatch(prog: str, verbs: dict[str, tuple[str, str]], description: str, ar
 
 
 def guarded(prog: str, action: Callable[[], int | None], verb: str | None = None) -> int:
-    """Run ``action``: its exit status, 2 after an InputError, 130 after Ctrl-C (one line each)."""
+    """Run ``action``: its exit status, 2 after an InputError, 130 after Ctrl-C, 1 after an
+    OSError (a full disk: one line each, never a traceback)."""
     try:
         code = action()
     except InputError as exc:
@@ -102,6 +103,10 @@ def guarded(prog: str, action: Callable[[], int | None], verb: str | None = None
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as exc:  # the machine, not the input: a full disk, a vanished folder (nothing half-written)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"{prog}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1
     return int(code or 0)
 
 

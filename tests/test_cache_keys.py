@@ -69,3 +69,57 @@ def test_cached_arrays_trust_only_an_entry_of_the_same_full_key(tmp_path):
     assert path.stem == entry_key("in", compute)
     with np.load(path) as data:
         assert str(data["__key__"]) == path.stem
+
+
+def test_prune_deletes_the_least_recently_used_entries_down_to_the_limit(tmp_path):
+    import os
+
+    from groundret.cache import prune
+
+    sizes = {"a": 100, "b": 200, "c": 300, "d": 400}
+    paths = {}
+    for age, (name, size) in enumerate(sizes.items()):  # a oldest ... d newest
+        path = tmp_path / ("x" if name in "ab" else "y") / f"{name}.npz"
+        path.parent.mkdir(exist_ok=True)
+        path.write_bytes(b"\0" * size)
+        os.utime(path, (1000 + age, 1000 + age))
+        paths[name] = path
+    (tmp_path / "x" / "other.txt").write_bytes(b"\0" * 5000)  # not an entry: never counted nor deleted
+    assert prune(tmp_path, limit=10_000) == []
+    # 1,000 bytes over a 650 limit: a, b and c go (oldest first), the kept c is skipped
+    assert prune(tmp_path, keep=paths["b"], limit=650) == [paths["a"], paths["c"]]
+    assert sorted(p.name for p in tmp_path.glob("*/*")) == ["b.npz", "d.npz", "other.txt"]
+    assert prune(tmp_path, limit=0) == [paths["b"], paths["d"]]
+
+
+def test_a_cache_hit_is_the_last_entry_pruned_and_the_limit_is_read_from_the_environment(tmp_path, monkeypatch):
+    import os
+    import shutil
+
+    from groundret.cache import cache_limit_bytes, cached_arrays, entry_key
+
+    def compute() -> dict:
+        return {"v": np.zeros(1000)}
+
+    monkeypatch.setenv("GROUNDRET_CACHE_MAX_GB", "1")
+    for name in ("a", "b"):
+        cached_arrays("k", name, compute, root=tmp_path)
+    a, b = (tmp_path / "k" / f"{entry_key(name, compute)}.npz" for name in ("a", "b"))
+    size = a.stat().st_size
+    os.utime(a, (1000, 1000))  # a older than b
+    os.utime(b, (2000, 2000))
+    cached_arrays("k", "a", compute, root=tmp_path)  # a hit: a is now the most recently used
+    assert a.stat().st_mtime > 2000
+    monkeypatch.setenv("GROUNDRET_CACHE_MAX_GB", str(2.5 * size / 1e9))  # room for two entries
+    assert cache_limit_bytes(tmp_path, 0) == int(2.5 * size)
+    cached_arrays("k", "c", compute, root=tmp_path)  # written, then the least recently used (b) pruned
+    c = tmp_path / "k" / f"{entry_key('c', compute)}.npz"
+    assert a.exists() and c.exists() and not b.exists()
+    monkeypatch.setenv("GROUNDRET_CACHE_MAX_GB", "0")
+    cached_arrays("k", "d", compute, root=tmp_path)  # the entry just written is kept whatever the limit
+    assert [p.stem for p in (tmp_path / "k").glob("*.npz")] == [entry_key("d", compute)]
+
+    monkeypatch.delenv("GROUNDRET_CACHE_MAX_GB")
+    disk = shutil.disk_usage(tmp_path)  # the default: the limit that keeps 5 % of the disk free
+    expected = max(0, 10**9 + disk.free - int(0.05 * disk.total))
+    assert abs(cache_limit_bytes(tmp_path, 10**9) - expected) < 10**8  # the free space may move meanwhile

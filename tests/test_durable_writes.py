@@ -74,3 +74,20 @@ def test_recordings_and_synthetic_datasets_are_durable(tiny_data, run_cli, tmp_p
     assert_durable(lines, db)
     first_db = next(i for i, ln in enumerate(lines) if "rename" in ln and str(os.path.realpath(db)) in ln)
     assert any("syncfs(" in ln for ln in lines[:first_db]), "images not synced before the pose files"
+
+
+def test_a_checkpoint_written_to_a_full_device_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    """torch.save onto /dev/full (a real write failure, ENOSPC) -> one OSError naming the
+    checkpoint, no file or temporary left, and the command line's one line with exit status 1."""
+    import torch
+
+    from groundret.cli import guarded
+    from groundret.models.checkpoint import write_state
+
+    real_save = torch.save
+    monkeypatch.setattr(torch, "save", lambda obj, _target: real_save(obj, "/dev/full"))
+    target = tmp_path / "model.pt"
+    code = guarded("groundret", lambda: write_state(target, {"w": torch.zeros(100_000)}) and 0)
+    err = capsys.readouterr().err
+    assert code == 1 and len(err.strip().splitlines()) == 1 and str(target) in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []

@@ -24,11 +24,17 @@ CHECKPOINT_FORMAT = "groundret-dml-1"
 
 def write_state(path: Path, state: dict) -> Path:
     """``torch.save`` ``state`` to ``path`` atomically and durably (a temporary file, fsynced,
-    renamed, the folder fsynced: a power cut leaves the old file or the new one, whole)."""
+    renamed, the folder fsynced: a power cut leaves the old file or the new one, whole).
+    torch reports a failed write (a full disk) as a RuntimeError: raised as an OSError naming
+    ``path`` and torch's reason, which the command line prints as one line."""
     import torch
 
     with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+        try:
+            torch.save(state, tmp)
+        except RuntimeError as exc:
+            reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+            raise OSError(f"{path}: could not write the checkpoint (is the disk full?): {reason}") from None
     return path
 
 
