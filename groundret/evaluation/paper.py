@@ -11,7 +11,8 @@ killed run resumes where it stopped and a changed input re-runs exactly what it 
    ``project-<family>`` (the families of ``--compact``, by default the cnn family): ``groundret
    project`` of that model, with the shipped default's settings, -> ``models/<family>_compact.pt``,
    which that family's retrieval then searches (the full 4,096-d region vectors of the cnn family
-   cost about 100 TFLOP of best-pair search a texture at this scale; see the README);
+   cost 2 x 900 queries x 50 x N references x 50 x 4,096 = 37 to 75 TFLOP of best-pair search a
+   texture at the paper's N = 2,014-4,043; see the README);
 3. ``sweep-bow``: plain BoW tuned per texture on the training sequences -> ``sweep/sweep.json``;
    ``sweep-bow-geo``: the improved BoW (soft assignment x angle-vote weight) tuned the same way
    -> ``sweep_geo/sweep.json``;
@@ -246,9 +247,10 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         stage.action = (lambda f=family, s=settings, p=path, c=tconf, r=resume: _train(f, s, data, p, c, r))
         run(stage)
         models[family] = path
+    forms: dict[str, dict] = {}  # retrieval name -> the projection its model is (for the report)
     for family in compact_families(conf):
         source, path = models[family], out / "models" / f"{family}_compact.pt"
-        pconf = compact_conf(conf, source)
+        pconf = forms[retrieval_name(family)] = compact_conf(conf, source)
         run(Stage(f"project-{family}", [path], {**common, **{n: str(v) for n, v in pconf.items()},
                                                   "source": digest(source)},
                   lambda c=pconf, p=path: project_model(c, data, p)))
@@ -309,8 +311,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
                   lambda c=lconf, t=target, r=retrievals: _localize(c, data, t, r)))
         loc[mode] = target
     budgets = {f: minutes_of(conf, f) for f in conf.get("families") or []}  # each family's, for the report's cuts
-    compact = {retrieval_name(f): compact_conf(conf, models[f]) for f in compact_families(conf)}
-    return write_results(out, data, {**conf, "family_budgets": budgets, "compact_forms": compact}, k, tex_list, files,
+    return write_results(out, data, {**conf, "family_budgets": budgets, "compact_forms": forms}, k, tex_list, files,
                          loc, runner, memory)
 
 

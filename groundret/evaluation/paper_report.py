@@ -42,8 +42,9 @@ def _compact_note(forms: dict) -> list[str]:
     """Markdown lines that say which retrievals searched a compact form, and which one."""
     if not forms:
         return []
-    said = [f"`{name}` searched `groundret project {c['model']} DATA --dims {c['dims']} --pq {c['pq']} --power {c['power']:g}` "
-            f"(stage `project-`, written beside the model as `*_compact.pt`), not the full embedding" for name, c in forms.items()]
+    said = [f"`{name}` searched the output of `groundret project {c['model']} DATA --dims {c['dims']} --pq {c['pq']} "
+            f"--power {c['power']:g}` (its `project-` stage; `{Path(c['model']).stem}_compact.pt` beside the model), "
+            f"not the full embedding" for name, c in forms.items()]
     return ["Compact rows: " + "; ".join(said) + ". The shipped default of `groundret retrieve` is of this kind "
             "(README, Compact embeddings).", ""]
 

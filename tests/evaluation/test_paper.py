@@ -26,7 +26,7 @@ def _check_outputs(out: Path) -> None:
     md = (out / "results.paper.md").read_text()
     for text in ("55.7", "22.7", "286.47", "15.25", "Cut from the paper's scale", "Peak memory", "improved BoW",
                  "DML (cnn, trained here, compact): top 5", "DML (NetVLAD over SIFT, trained here): top 5",
-                 "Compact rows: `dml-cnn` searched `groundret project"):
+                 f"Compact rows: `dml-cnn` searched the output of `groundret project {out / 'models' / 'cnn.pt'} DATA --dims 320"):
         assert text in md, text
     from groundret.models.checkpoint import load_model
 
