@@ -147,7 +147,7 @@ def _train(family: str, settings: Any, data: Path, out: Path, conf: dict, resume
     from groundret.training import cnn
 
     cnn.main({**settings, "minutes": None if conf.get("steps") else minutes, "threads": conf.get("threads"),
-              "card": out.with_suffix(".json")}, data, out, resume=resume)
+              "card": out.with_suffix(".json"), "command": f"groundret paper (family {family})"}, data, out, resume=resume)
 
 
 def check_conf(conf: dict) -> None:

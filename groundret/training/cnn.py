@@ -84,7 +84,7 @@ DEFAULTS: dict[str, Any] = {
 }
 LOSSES = ("allpairs", "pairs")
 # May change on --resume: they do not alter what the next step computes.
-RUN_KEYS = ("steps", "minutes", "val_every", "checkpoint_every", "threads", "curve", "card")
+RUN_KEYS = ("steps", "minutes", "val_every", "checkpoint_every", "threads", "curve", "card", "command")
 DEFAULT_STEPS = 10_000
 
 
@@ -145,7 +145,8 @@ def main(conf: dict, data: Path, out: Path, resume: bool = False) -> Path:
     """Train (or continue training) and write the checkpoint ``out``.
 
     conf: the model/data keys of ``DEFAULTS`` (None = default) and the run keys ``steps``,
-    ``minutes``, ``val_every``, ``checkpoint_every``, ``threads``, ``curve``, ``card``.
+    ``minutes``, ``val_every``, ``checkpoint_every``, ``threads``, ``curve``, ``card``, ``command``
+    (the card's; default this process's argv).
     """
     import torch
 
@@ -302,7 +303,8 @@ def main(conf: dict, data: Path, out: Path, resume: bool = False) -> Path:
         if run["curve"]:
             write_curve(history, Path(run["curve"]), f"{mconf['backbone']} on {data.name}: {len(table)} pairs")
         if run["card"]:
-            write_card(Path(run["card"]), out, mconf, history, elapsed_before + time.perf_counter() - t_start, step, data)
+            write_card(Path(run["card"]), out, mconf, history, elapsed_before + time.perf_counter() - t_start, step, data,
+                       run.get("command"))
         print(f"groundret train: {step} steps, {(elapsed_before + time.perf_counter() - t_start) / 60:.1f} min -> {out}", file=sys.stderr)
     if world > 1:
         import torch.distributed as dist

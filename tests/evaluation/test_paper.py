@@ -33,6 +33,9 @@ def _check_outputs(out: Path) -> None:
     # the cnn family's retrieval searched its compact form (the default --compact), of the shipped default's kind
     assert load_model(out / "models" / "cnn_compact.pt").projection.storage == "pq"
     assert load_model(out / "models" / "cnn.pt").projection is None
+    for family in ("sift_netvlad", "cnn", "smallcnn"):  # every card names the command that trained it
+        card = json.loads((out / "models" / f"{family}.json").read_text())
+        assert card["command"] == f"groundret paper (family {family})", card["command"]
     summary = json.loads((out / "paper.json").read_text())
     assert summary["wall_s"] > 0 and summary["peak_rss_mb"] > 0 and set(summary["retrieval"]) == set(METHODS)
 
