@@ -9,9 +9,11 @@ import pytest
 
 @pytest.fixture(autouse=True)
 def _isolated_cache(tmp_path_factory, monkeypatch):
-    """Caches go to a per-session temporary folder, never to the user's home."""
+    """Caches go to a per-session temporary folder, never to the user's home, and are not pruned
+    by how full this machine's disk is (the tests of pruning set their own limit)."""
     root = tmp_path_factory.getbasetemp() / "cache"
     monkeypatch.setenv("GROUNDRET_CACHE", str(root))
+    monkeypatch.setenv("GROUNDRET_CACHE_MAX_GB", "1000")
     yield
 
 
