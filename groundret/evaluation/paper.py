@@ -38,6 +38,9 @@ from typing import Any
 from groundret.cache import file_digest, make_key
 from groundret.data.dataset import parse_name_list
 from groundret.errors import InputError
+from groundret.evaluation.paper_stages import (DEFAULT_COMPACT, DEFAULT_COMPACT_DIMS, DEFAULT_COMPACT_POWER,
+                                               DEFAULT_COMPACT_PQ, compact_conf, compact_families, localize_settings,
+                                               method_settings, project_model, run_localize)
 from groundret.io import atomic_write_json
 from groundret.retrieval.bow_sweep import float_list, int_list
 from groundret.stages import Runner, Stage
@@ -55,12 +58,6 @@ DEFAULT_GEO_WEIGHTS = (0.0, 1.0, 4.0)
 # family's (the default DML model of `groundret retrieve`), BoW's
 DEFAULT_LOCALIZE = ("all", "dml", "dml-cnn", "bow")
 FIXED_RETRIEVALS = ("bow", "bow-geo", "random")
-# --compact: the families searched in their compact form, with the settings of the shipped default
-# (assets/models/dml_cnn_compact_demo.json: plain PCA to 320 dims, 160 one-byte codes a vector)
-DEFAULT_COMPACT = ("cnn",)
-DEFAULT_COMPACT_DIMS = 320
-DEFAULT_COMPACT_PQ = 160
-DEFAULT_COMPACT_POWER = 0.0
 
 
 def family_minutes(text: str) -> dict[str, float]:
@@ -253,7 +250,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         pconf = forms[retrieval_name(family)] = compact_conf(conf, source)
         run(Stage(f"project-{family}", [path], {**common, **{n: str(v) for n, v in pconf.items()},
                                                   "source": digest(source)},
-                  lambda c=pconf, p=path: project_model(c, data, p)))
+                  lambda c=pconf, p=path: project_model(c, data, p, _say)))
         models[family] = path
 
     # 3. BoW sweeps on the training sequences
@@ -281,7 +278,8 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         path = out / "retrievals" / f"{name}.tsv"
         rconf = {"method": method, "k": k, "textures": textures, "sequence": None, "options": options}
         run(Stage(f"retrieve-{name}", [path], {**common, "method": method, "k": k, "seed": seed,
-                                               "options": {o: str(v) for o, v in options.items()}, **key},
+                                               "options": {o: str(v) for o, v in options.items()}, **key,
+                                               "settings": method_settings(method, options)},
                   lambda c=rconf, p=path: retrieve.main(c, data, p)))
         files[name] = path
 
@@ -307,40 +305,12 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
                  "sequence": conf.get("loc_sequence"), "max_queries": conf.get("loc_queries")}
         run(Stage(f"localize-{mode}", [target / "localization.json"],
                   {**common, **{n: v for n, v in lconf.items() if n != "textures"},
-                   "retrievals": digest(retrievals) if retrievals else None},
-                  lambda c=lconf, t=target, r=retrievals: _localize(c, data, t, r)))
+                   "retrievals": digest(retrievals) if retrievals else None, "settings": localize_settings(lconf)},
+                  lambda c=lconf, t=target, r=retrievals: run_localize(c, data, t, r)))
         loc[mode] = target
     budgets = {f: minutes_of(conf, f) for f in conf.get("families") or []}  # each family's, for the report's cuts
     return write_results(out, data, {**conf, "family_budgets": budgets, "compact_forms": forms}, k, tex_list, files,
                          loc, runner, memory)
-
-
-def compact_families(conf: dict) -> list[str]:
-    """The families searched in their compact form: --compact's, or by default those of
-    DEFAULT_COMPACT that are trained."""
-    given = conf.get("compact")
-    families = list(conf.get("families") or [])
-    return list(given) if given is not None else [f for f in DEFAULT_COMPACT if f in families]
-
-
-def compact_conf(conf: dict, source: Path) -> dict:
-    """``groundret project``'s conf for the compact form of the model ``source``."""
-    return {"model": source, "dims": int(DEFAULT_COMPACT_DIMS if conf.get("compact_dims") is None else conf["compact_dims"]),
-            "pq": int(DEFAULT_COMPACT_PQ if conf.get("compact_pq") is None else conf["compact_pq"]),
-            "power": float(DEFAULT_COMPACT_POWER if conf.get("compact_power") is None else conf["compact_power"]),
-            "textures": conf.get("textures")}
-
-
-def project_model(pconf: dict, data: Path, target: Path) -> None:
-    from groundret.retrieval import projection
-
-    projection.main(pconf, data, target, log=_say)
-
-
-def _localize(lconf: dict, data: Path, target: Path, retrievals: Path | None) -> None:
-    from groundret.localization import localize
-
-    localize.main({n: v for n, v in lconf.items() if v is not None}, data, target, retrievals)
 
 
 # ----------------------------------------------------------------------------- CLI

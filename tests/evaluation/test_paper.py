@@ -72,6 +72,20 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, cap
 
     assert load_model(out / "models" / "cnn.pt").config["dense"]["local_norm"] == 0.05  # retrained with it
 
+    # a changed localization default reruns the localization stages only: their key holds the
+    # pipeline's resolved settings, not only the options given
+    from groundret.localization import conf as localize_conf
+
+    real_make = localize_conf.make_conf
+    monkeypatch.setattr(localize_conf, "make_conf", lambda c: dataclasses.replace(real_make(c), expand_candidates=1))
+    capsys.readouterr()
+    assert paper.run(parser.parse_args([str(tiny_data), "--out", str(out), *map(str, PAPER)])) == 0
+    err = capsys.readouterr().err
+    for mode in LOCALIZED:
+        assert f"localize-{mode}: up to date" not in err, mode
+    for kept in ("train-cnn", "project-cnn", "retrieve-dml-cnn", "retrieve-bow", "evaluate-bow"):
+        assert f"{kept}: up to date, reused" in err, kept
+
 
 def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--families", "nonsense").assert_input_error("--families", "nonsense")
