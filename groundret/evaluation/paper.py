@@ -160,15 +160,18 @@ def check_conf(conf: dict) -> None:
         if f not in LOCAL_MODELS and f not in DENSE_MODELS and f not in BACKBONES:
             raise InputError(None, f"--families: unknown family {f!r} "
                                    f"(known: {', '.join([*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES])})")
+    def must_be_trained(option: str, name: str) -> None:
+        if name not in families:
+            raise InputError(None, f"{option}: {name!r} is not one of the --families ({', '.join(families) or 'none'})")
+
     for name, value in _minute_entries(conf).items():
-        if name != "*" and name not in families:
-            raise InputError(None, f"--family-minutes: {name!r} is not one of the --families ({', '.join(families) or 'none'})")
+        if name != "*":
+            must_be_trained("--family-minutes", name)
         if not value > 0:
             raise InputError(None, f"--family-minutes must be positive, got {value:g}" if name == "*"
                                    else f"--family-minutes must be positive, got {name}={value:g}")
     for name in conf.get("compact") or []:
-        if name not in families:
-            raise InputError(None, f"--compact: {name!r} is not one of the --families ({', '.join(families) or 'none'})")
+        must_be_trained("--compact", name)
     settings = compact_conf(conf, Path())
     dims, pq = settings["dims"], settings["pq"]
     if dims <= 0 or pq < 0 or (pq and dims % pq):

@@ -17,7 +17,7 @@ from groundret.evaluation.metrics import THRESHOLDS
 PAPER_RETRIEVAL = {"dml": {"0": 0.557, "failures": 18}, "bow": {"0": 0.227, "failures": 201}}
 PAPER_LOCALIZATION_MS = {"all": (286.47, "against all 2,014 references"), "dml": (15.25, "against the top 100")}
 PAPER_SCALE = {"textures": 6, "references": (2014, 4043), "resolution": (640, 480), "k": 100}
-LABELS = {"dml": "DML (NetVLAD over SIFT, trained here)", "bow": "BoW (tuned per texture)",
+LABELS = {"bow": "BoW (tuned per texture)",
           "bow-geo": "improved BoW (soft assignment + angle vote, tuned)", "random": "random"}
 
 
@@ -30,10 +30,8 @@ def _read(path: Path) -> dict | None:
 
 def _label(name: str, compact: Any = ()) -> str:
     """A method's row label; ``compact``: the retrievals that searched their model's compact form."""
-    if name in LABELS and name not in compact:
-        return LABELS[name]
     if not name.startswith("dml"):
-        return name
+        return LABELS.get(name, name)
     family = "NetVLAD over SIFT" if name == "dml" else name[4:]
     return f"DML ({family}, trained here{', compact' if name in compact else ''})"
 

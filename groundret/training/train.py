@@ -19,8 +19,6 @@ the chosen family is refused, never silently ignored.
 from __future__ import annotations
 
 import argparse
-import shlex
-import sys
 from pathlib import Path
 
 from groundret.data.dataset import parse_name_list
@@ -29,6 +27,7 @@ from groundret.models.dense_cnn import DENSE_MODELS, DenseConf, dense_conf
 from groundret.models.netvlad import LOCAL_MODELS, NetVladConf, conf_with
 from groundret.training.cnn import DEFAULT_STEPS, DEFAULTS, LOSSES
 from groundret.training.netvlad import DEFAULT_CHECKPOINT_EVERY
+from groundret.training.report import train_command
 
 # the family that won the measurements (README, retrieval): fewer retrieval failures and more
 # queries localized from its top k on the demo floors, ahead at every threshold on both real-photo sets
@@ -152,7 +151,7 @@ def run_netvlad(args: argparse.Namespace) -> int:
             raise InputError(None, f"--reference-blur must be comma-separated numbers or 'none', got {args.reference_blur!r}") from None
     conf = conf_with(reference_blur=blur, clusters=args.clusters, descriptors=args.descriptors, steps=args.steps,
                      batch_size=args.batch_size, lr=args.lr, seed=args.seed, val_fraction=args.val_fraction)
-    command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
+    command = train_command()
     netvlad.main(conf, args.data, args.out, parse_name_list(args.textures), args.minutes, args.threads, args.card, command,
                  resume=args.resume, checkpoint_every=args.checkpoint_every)
     print(args.out)
@@ -173,7 +172,7 @@ def run_dense(args: argparse.Namespace) -> int:
                       attention=args.attention, regions=args.regions)
     if args.no_augment:
         conf = dense_conf(**{**conf.__dict__, "rotate_deg": 0.0, "photometric": False})
-    command = "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
+    command = train_command()
     size = parse_size(args.input_size) if args.input_size else None
     dense.main(conf, args.data, args.out, parse_name_list(args.textures), args.minutes, args.threads, args.card, args.curve,
                command, size, resume=args.resume)
