@@ -105,14 +105,17 @@ def _loc_rows(loc: dict[str, Path], k: int, n_refs: str, compact: Any = ()) -> t
             continue
         mean = rep["mean"]
         queries = sum(int(t.get("queries", 0)) for t in rep["textures"].values())
+        # a top k's queries that found no pose among their candidates and fell back to the whole map
+        fallbacks = (None if mode == "all" or any("whole_map_queries" not in t for t in rep["textures"].values())
+                     else sum(int(t["whole_map_queries"]) for t in rep["textures"].values()))
         summary[mode] = {"success_rate": mean["success_rate"], "matching_ms_mean": mean["time_ms"]["matching"],
                          "matching_ms_median": mean["time_ms_median"]["matching"], "total_ms_mean": mean["time_ms"]["total"],
-                         "queries": queries}
+                         "queries": queries, "whole_map_queries": fallbacks}
         paper = PAPER_LOCALIZATION_MS.get("dml" if mode.startswith("dml") else mode)  # the paper's DML: any of ours
         candidates = f"all ({n_refs})" if mode == "all" else f"{_label(mode, compact)}: top {k}"
         rows.append([candidates, percent(mean["success_rate"]), f"{mean['time_ms']['matching']:.1f}",
                      f"{mean['time_ms_median']['matching']:.1f}", f"{mean['time_ms']['total']:.1f}", str(queries),
-                     f"{paper[0]} ({paper[1]})" if paper else MISSING])
+                     MISSING if fallbacks is None else str(fallbacks), f"{paper[0]} ({paper[1]})" if paper else MISSING])
     return rows, summary
 
 
@@ -144,7 +147,11 @@ def write_results(out: Path, data: Path, conf: dict, k: int, textures: list, fil
               "![correct vs available](evaluation/below_above_40.png)", ""]
     if loc_rows:
         lines += ["## Localization", "", table(["candidates", "success", "matching mean (ms)", "matching median (ms)",
-                                                 "total mean (ms)", "queries", "paper: matching (ms)"], loc_rows), ""]
+                                                 "total mean (ms)", "queries", "to the whole map",
+                                                 "paper: matching (ms)"], loc_rows),
+                  "", "*To the whole map*: a top k's queries with no pose among their candidates (and the rings of "
+                      "references around them), then tried against every reference (`--whole-map-fallback`, the default); "
+                      "their time is in the means.", ""]
     stage_rows = [[name, f"{seconds:.1f}", "reused" if name in runner.reused else "ran",
                    f"{memory[name]:.0f}" if name in memory else MISSING] for name, seconds in runner.times.items()]
     lines += ["## Cost", "",

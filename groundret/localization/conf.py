@@ -48,6 +48,13 @@ class LocalizeConf:
     # A query that finds no pose among its retrieved candidates is tried again against them and
     # every reference that overlaps them on the map, up to this many rings out (0: never).
     expand_candidates: int = 2
+    # Then, as the last resort, against the whole map (a retrieval that found the wrong place:
+    # the robot is still localized, at a whole-map search's cost). Its index is built once per
+    # texture, when a query first needs it. Where it follows, a ring holding more than
+    # ``max_ring_fraction`` of the map is not made: gathering that many references' rows
+    # costs more than searching the whole map's prebuilt index.
+    whole_map_fallback: bool = True
+    max_ring_fraction: float = 0.25
     # A first, coarse try: the query resized by this factor against the references' features at
     # the same scale (a quarter of the pixels: features and matching ~3x faster), with a budget
     # smaller by the same factor. Most queries find their pose there; the full-resolution tries
@@ -100,6 +107,8 @@ class LocalizeConf:
             raise InputError(None, f"unknown retry normalization {self.retry_normalize!r} (known: {', '.join(NORMALIZATIONS)})")
         if self.expand_candidates < 0:
             raise InputError(None, f"expand_candidates must be 0 or more, got {self.expand_candidates}")
+        if not 0 < self.max_ring_fraction <= 1:
+            raise InputError(None, f"max_ring_fraction must be in (0, 1], got {self.max_ring_fraction}")
         if self.ivf_probe < 1:
             raise InputError(None, f"--probe must be a positive integer, got {self.ivf_probe}")
         if self.map_keypoints is not None and self.map_keypoints < 1:

@@ -4,7 +4,7 @@ matches, the winning vote and the RANSAC inliers, recomputed in-process.
 It composes the public steps of ``pose_estimation`` (``match``, ``propose``, ``vote``,
 ``ransac_rigid``, ``refine``) in the order and with the tries of the ``localize`` stage (at
 the coarse scale, then at full resolution the query as detected, then with its illumination flattened, then against the candidates and
-the references that overlap them, ring after ring), with the same per-query RANSAC seed, so
+the references that overlap them, ring after ring, then against the whole map), with the same per-query RANSAC seed, so
 that the pose it finds is the one the stage wrote to details.tsv. It keeps what the stage
 throws away: which query keypoint matched which reference keypoint, and which survived.
 """
@@ -19,7 +19,7 @@ import numpy as np
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf, make_conf
 from groundret.localization.pose_estimation import match, propose, ransac_rigid, refine, vote
-from groundret.localization.query_tries import candidate_rings
+from groundret.localization.query_tries import candidate_sets, try_plan
 from groundret.localization.texture_map import Matcher, ReferenceMap, TextureMap, to_spec_pixels
 
 
@@ -117,10 +117,8 @@ class Inspector:
                 refmap.warm(stop)
 
     def candidate_sets(self, refs: np.ndarray | None) -> list[np.ndarray]:
-        """The candidates, then ring after ring of the references that overlap them (as the stage tries them)."""
-        if refs is None:
-            return [np.arange(len(self.texture.database), dtype=np.int64)]
-        return candidate_rings(refs, self.conf.expand_candidates, lambda: self.neighbours)
+        """The reference sets the stage's tries search (``query_tries.candidate_sets``)."""
+        return candidate_sets(refs, len(self.texture.database), self.conf, lambda: self.neighbours)
 
     def explain(self, image: np.ndarray, refs: np.ndarray | None, query: str = "") -> MatchExplanation:
         """The tries of the stage for ``image`` (named ``query`` for its RANSAC seed) against
@@ -130,27 +128,27 @@ class Inspector:
         out = None
         tries = 0
         sets = self.candidate_sets(refs)
-        for li, (conf, refmap, projected) in enumerate(self.levels):
-            coarse = li < len(self.levels) - 1  # one try only: the full resolution's tries follow
-            features: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-            for cands in sets[:1] if coarse else sets:
-                t0 = time.perf_counter()
-                tmap = refmap.subset(cands) if projected is None else projected[1].subset(cands)
-                times["map"] = times.get("map", 0.0) + (time.perf_counter() - t0) * 1e3
-                matcher = Matcher(tmap.descriptors, self.conf)
-                for e, extractor in enumerate(self.extractors(li)[:1] if coarse else self.extractors(li)):
-                    if e not in features:
-                        t0 = time.perf_counter()
-                        kps, desc = extractor(image)
-                        features[e] = (to_spec_pixels(kps, conf.feature), desc if projected is None else projected[0](desc))
-                        times["features"] = times.get("features", 0.0) + (time.perf_counter() - t0) * 1e3
-                    tries += 1
+        features: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        for si, li, coarse in try_plan(sets, len(self.levels), len(self.texture.database)):
+            conf, refmap, projected = self.levels[li]
+            cands = sets[si]
+            t0 = time.perf_counter()
+            tmap = refmap.subset(cands) if projected is None else projected[1].subset(cands)
+            times["map"] = times.get("map", 0.0) + (time.perf_counter() - t0) * 1e3
+            matcher = Matcher(tmap.descriptors, self.conf)
+            for e, extractor in enumerate(self.extractors(li)[:1] if coarse else self.extractors(li)):
+                if (li, e) not in features:
                     t0 = time.perf_counter()
-                    out = self.one_try(features[e][0], features[e][1], tmap, matcher, cands, query)
-                    times["matching"] = times.get("matching", 0.0) + (time.perf_counter() - t0) * 1e3
-                    if out.pose is not None:
-                        out.tries, out.times_ms = tries, times
-                        return out
+                    kps, desc = extractor(image)
+                    features[li, e] = (to_spec_pixels(kps, conf.feature), desc if projected is None else projected[0](desc))
+                    times["features"] = times.get("features", 0.0) + (time.perf_counter() - t0) * 1e3
+                tries += 1
+                t0 = time.perf_counter()
+                out = self.one_try(features[li, e][0], features[li, e][1], tmap, matcher, cands, query)
+                times["matching"] = times.get("matching", 0.0) + (time.perf_counter() - t0) * 1e3
+                if out.pose is not None:
+                    out.tries, out.times_ms = tries, times
+                    return out
         out.tries, out.times_ms = tries, times
         return out
 

@@ -240,7 +240,10 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | 
                 if not success:
                     res.reason = f"{WRONG_POSE} ({errors[0]:.1f} mm, {errors[1]:.1f} deg)"
             tally.add(seq.name, condition_of(seq.name), bool(success), res.pose is not None, seq.has_poses, errors,
-                      res.reason, res.candidates, res.times)
+                      res.reason, res.candidates, res.times, res.whole_map)
+            if pipeline != "opencv":
+                built = [lv["fallback_build_ms"] for lv in state["levels"] if "fallback_build_ms" in lv]
+                tally.whole_map_index_build_ms = sum(built) if built else None
             x = y = th = math.nan  # empty cells: no pose found
             if res.pose is not None:
                 cx, cy = g2.apply(res.pose, np.array([[tex.image_size[0] / 2.0, tex.image_size[1] / 2.0]]))[0]
@@ -314,6 +317,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--expand-rings", type=int, default=d.expand_candidates,
                         help="a query with no pose among its candidates is tried again against the references that overlap "
                              f"them, up to this many rings out (default {d.expand_candidates}; 0: never)")
+    parser.add_argument("--whole-map-fallback", action=argparse.BooleanOptionalAction, default=d.whole_map_fallback,
+                        help="a query with no pose among its candidates and their rings is tried against the whole map "
+                             f"last (default {'on' if d.whole_map_fallback else 'off'}; its index built on first need)")
     parser.add_argument("--coarse-scale", type=float, default=d.coarse_scale,
                         help=f"a first try on the query resized by this factor (default {d.coarse_scale:g}; 1: none); "
                              "the full-resolution tries run only where it finds no pose")
@@ -329,6 +335,7 @@ def run(args: argparse.Namespace) -> int:
             "keypoints": args.keypoints, "ratio": args.ratio, "matcher": args.matcher, "cell_px": args.cell_px,
             "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "ivf_probe": args.probe,
             "map_keypoints": args.map_keypoints, "expand_candidates": args.expand_rings,
+            "whole_map_fallback": args.whole_map_fallback,
             "coarse_scale": args.coarse_scale, "descriptor_dims": args.descriptor_dims,
             "rerank": args.rerank,
             "textures": parse_name_list(args.textures), "sequence": args.sequence, "max_queries": args.max_queries}

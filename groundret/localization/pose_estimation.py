@@ -33,6 +33,7 @@ class QueryOutcome:
     times: dict[str, float] = field(default_factory=dict)   # ms per stage
     ref_inliers: dict[int, int] = field(default_factory=dict)  # reference index -> inlier matches
     ref_matches: dict[int, int] = field(default_factory=dict)  # reference index -> ratio-test matches
+    whole_map: bool = False          # a top k's try that fell back to every reference
 
 
 def match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher, rows: np.ndarray | None,

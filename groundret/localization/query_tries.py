@@ -30,19 +30,55 @@ def map_neighbours(state: dict[str, Any], tex: Texture) -> Any:
     return state["neighbours"]
 
 
-def candidate_rings(refs: np.ndarray, rings: int, neighbours: Callable[[], Any]) -> list[np.ndarray]:
+def candidate_rings(refs: np.ndarray, rings: int, neighbours: Callable[[], Any],
+                    max_size: int | None = None) -> list[np.ndarray]:
     """The candidates, then ring after ring of the references that overlap them on the map (up
-    to ``rings``; fewer where a ring adds none). ``neighbours()``: the (R, R) CSR of reference
-    overlaps, asked for only when a ring is made."""
+    to ``rings``; fewer where a ring adds none or would hold more than ``max_size`` references).
+    ``neighbours()``: the (R, R) CSR of reference overlaps, asked for only when a ring is made."""
     sets = [np.asarray(refs, np.int64)]
     for _ in range(rings if len(refs) else 0):
         last = sets[-1]
         near = np.unique(neighbours()[last].indices)
         wider = np.concatenate([last, np.setdiff1d(near, last)])
-        if len(wider) == len(last):
+        if len(wider) == len(last) or (max_size is not None and len(wider) > max_size):
             break
         sets.append(wider)
     return sets
+
+
+def covers_map(refs: np.ndarray, n_refs: int) -> bool:
+    """Whether ``refs`` holds every one of the map's ``n_refs`` references."""
+    return len(refs) >= n_refs and len(np.unique(refs)) == n_refs
+
+
+def candidate_sets(refs: np.ndarray | None, n_refs: int, conf: LocalizeConf,
+                   neighbours: Callable[[], Any]) -> list[np.ndarray]:
+    """The reference sets a query's tries search, in order: every reference where ``refs`` is
+    None; else its candidates, their rings (``expand_candidates``) and, with
+    ``whole_map_fallback``, the whole map (rings then at most ``max_ring_fraction`` of it),
+    unless a set before already holds every reference."""
+    if refs is None:
+        return [np.arange(n_refs, dtype=np.int64)]
+    fallback = conf.whole_map_fallback
+    limit = int(conf.max_ring_fraction * n_refs) if fallback else None
+    sets = candidate_rings(refs, conf.expand_candidates, neighbours, limit)
+    if fallback and not covers_map(sets[-1], n_refs):
+        sets.append(np.arange(n_refs, dtype=np.int64))
+    return sets
+
+
+def try_plan(sets: list[np.ndarray], levels: int, n_refs: int) -> list[tuple[int, int, bool]]:
+    """(set index, level index, coarse) of each set-and-scale a query is tried at, in order:
+    the first set (the candidates) and the whole map at every scale, coarse first (one try
+    there, the query as detected); a ring at full resolution only."""
+    plan = []
+    for si, cands in enumerate(sets):
+        whole = si == 0 or covers_map(cands, n_refs)
+        for li in range(levels):
+            coarse = li < levels - 1
+            if whole or not coarse:
+                plan.append((si, li, coarse))
+    return plan
 
 
 def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None) -> dict[str, Any]:
@@ -75,47 +111,63 @@ def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None) -> d
             "projection": projection, "build_ms": build_ms}
 
 
+def whole_map_matcher(level: dict[str, Any]) -> Matcher:
+    """The scale's matcher of every reference: the all-references search's, or for a top k
+    built on the first query that falls back to it (its time added to ``fallback_build_ms``)."""
+    if level["matcher"] is None:
+        t0 = time.perf_counter()
+        level["matcher"] = Matcher(level["tmap"].descriptors, level["tconf"])
+        level["fallback_build_ms"] = level.get("fallback_build_ms", 0.0) + (time.perf_counter() - t0) * 1e3
+    return level["matcher"]
+
+
 def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.ndarray, refs: np.ndarray,
                   against_all: bool, seed: int) -> QueryOutcome:
     """This project's pipeline on one query image, in tries, each only where the ones before
-    found no pose: at the coarse scale (``coarse_scale``), the query as detected against the
-    candidates; then at full resolution, the candidates with the query as detected, with its
-    illumination flattened (``retry_normalize``), then both again against the candidates and
-    every reference that overlaps them (``expand_candidates`` rings: a retrieval that found the
-    right neighbourhood but few of its references), ring after ring. Times add up; the last
-    try's outcome is kept."""
-    candidate_sets = ([refs] if against_all else
-                      candidate_rings(refs, state["tconf"].expand_candidates, lambda: map_neighbours(state, tex)))
+    found no pose (``try_plan`` over ``candidate_sets``): at the coarse scale (``coarse_scale``),
+    the query as detected against the candidates; then at full resolution, the candidates with
+    the query as detected, with its illumination flattened (``retry_normalize``), then both again
+    against the candidates and every reference that overlaps them (``expand_candidates`` rings:
+    a retrieval that found the right neighbourhood but few of its references), ring after ring;
+    last, the whole map as the all-references search tries it (``whole_map_fallback``: a
+    retrieval that found the wrong place). Times add up; the last try's outcome is kept, with
+    ``whole_map`` set where it searched every reference."""
+    n_refs = len(tex.database)
+    tconf = state["tconf"]
+    sets = candidate_sets(None if against_all else refs, n_refs, tconf, lambda: map_neighbours(state, tex))
     spent: dict[str, float] = {}
     levels = state["levels"]
-    for li, level in enumerate(levels):
-        coarse = li < len(levels) - 1  # one try only: the full resolution's tries follow
+    features: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, float]] = {}
+    res = QueryOutcome(None, "no candidates")
+    for si, li, coarse in try_plan(sets, len(levels), n_refs):
+        level, cands = levels[li], sets[si]
         lconf, tmap = level["tconf"], level["tmap"]
-        features: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
-        for cands in candidate_sets[:1] if coarse else candidate_sets:
-            matcher, rows = level["matcher"], None
-            if not against_all:
-                t1 = time.perf_counter()
-                rows = tmap.rows(cands)
-                matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
-                                  torch_search=level["torch_search"])
-                spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
-            for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
-                if e not in features:
-                    t0 = time.perf_counter()
-                    qkps, qdesc = extractor(image)
-                    if level["projection"] is not None:
-                        qdesc = level["projection"](qdesc)
-                    features[e] = (to_spec_pixels(qkps, lconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
-                    spent["features"] = spent.get("features", 0.0) + features[e][2]
-                qkps, qdesc, _ = features[e]
-                # RANSAC seeded per query: a query's result does not depend on what else runs.
-                rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
-                res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands))
-                for step, ms in res.times.items():
-                    spent[step] = spent.get(step, 0.0) + ms
-                if res.pose is not None:
-                    res.times = spent
-                    return res
+        whole = covers_map(cands, n_refs)
+        t1 = time.perf_counter()
+        if whole:  # every reference: the prebuilt search, map rows as they are
+            matcher, rows = whole_map_matcher(level), None
+        else:
+            rows = tmap.rows(cands)
+            matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
+                              torch_search=level["torch_search"])
+        spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
+        for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
+            if (li, e) not in features:
+                t0 = time.perf_counter()
+                qkps, qdesc = extractor(image)
+                if level["projection"] is not None:
+                    qdesc = level["projection"](qdesc)
+                features[li, e] = (to_spec_pixels(qkps, lconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
+                spent["features"] = spent.get("features", 0.0) + features[li, e][2]
+            qkps, qdesc, _ = features[li, e]
+            # RANSAC seeded per query: a query's result does not depend on what else runs.
+            rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
+            res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands))
+            res.whole_map = whole and si > 0  # a fallback, not candidates that were every reference
+            for step, ms in res.times.items():
+                spent[step] = spent.get(step, 0.0) + ms
+            if res.pose is not None:
+                res.times = spent
+                return res
     res.times = spent
     return res

@@ -34,10 +34,14 @@ class TextureTally:
     failures: dict[str, int] = field(default_factory=dict)
     candidates: list[int] = field(default_factory=list)
     sequences: dict[str, dict[str, Any]] = field(default_factory=dict)
+    whole_map_queries: int = 0                 # a top k's queries that fell back to the whole map
+    whole_map_index_build_ms: float | None = None  # that fallback's index, built on first need
 
     def add(self, sequence: str, condition: str | None, success: bool, localized: bool, scored: bool,
-            errors: tuple[float, float] | None, reason: str, candidates: int, times: dict[str, float]) -> None:
+            errors: tuple[float, float] | None, reason: str, candidates: int, times: dict[str, float],
+            whole_map: bool = False) -> None:
         self.queries += 1
+        self.whole_map_queries += whole_map
         self.scored += scored
         self.localized += localized
         self.successes += success
@@ -72,6 +76,8 @@ class TextureTally:
             "failures": self.failures,
             "candidates_mean": float(np.mean(self.candidates)) if self.candidates else 0.0,
             "index_build_ms": self.index_build_ms if mode == "all" else None,
+            **({"whole_map_queries": self.whole_map_queries, "whole_map_index_build_ms": self.whole_map_index_build_ms}
+               if mode != "all" else {}),
             "sequences": {name: {**s, "success_rate": s["successes"] / s["queries"] if s["queries"] else None}
                           for name, s in self.sequences.items()},
         }

@@ -318,9 +318,70 @@ def test_known_pose_with_retrieved_candidates_and_far_query(hand_data, tmp_path)
     far_detail = read_details(out / "details.tsv")[("ground", "test", FAR)]
     assert far_detail.pose is None and far_detail.candidates > 6
     assert report["textures"]["ground"]["candidates_mean"] == (7 + far_detail.candidates) / 2
-    plain = loc.main({"mode": "retrievals", "k": 7, "expand_candidates": 0}, hand_data, tmp_path / "plain", rfile)
+    # ... and last against the whole map (the fallback), where it is not either
+    assert far_detail.candidates == len(tex.database)
+    assert report["textures"]["ground"]["whole_map_queries"] == 1
+    assert report["textures"]["ground"]["whole_map_index_build_ms"] > 0
+    plain = loc.main({"mode": "retrievals", "k": 7, "expand_candidates": 0, "whole_map_fallback": False},
+                     hand_data, tmp_path / "plain", rfile)
     report = json.loads((plain / "localization.json").read_text())
     assert report["textures"]["ground"]["candidates_mean"] == 6.5  # 7 and 6: no second try
+    assert report["textures"]["ground"]["whole_map_queries"] == 0
+    assert report["textures"]["ground"]["whole_map_index_build_ms"] is None
+
+
+def test_wrong_candidates_fall_back_to_the_whole_map_with_its_pose(hand_data, tmp_path):
+    """A query whose candidates are all elsewhere is localized by the whole-map fallback, to the
+    very pose the all-references search finds (the same tries, the same seeded RANSAC); without
+    the fallback it is not localized."""
+    q = "test/q0.png"
+    tex = load_dataset(hand_data).textures["ground"]
+    elsewhere = [r for r in tex.database.paths if r not in overlapping(hand_data, q, 1e-9)]
+    rfile = write_candidates(tmp_path / "r.tsv", hand_data, {q: elsewhere[:4], FAR: elsewhere[:4]})
+    no_rings = {"mode": "retrievals", "k": 4, "max_queries": 1, "expand_candidates": 0}  # the map is small: rings reach q0
+    fallback = loc.main(no_rings, hand_data, tmp_path / "fallback", rfile)
+    against_all = loc.main({"mode": "all", "max_queries": 1}, hand_data, tmp_path / "all")
+    without = loc.main({**no_rings, "whole_map_fallback": False}, hand_data, tmp_path / "without", rfile)
+    assert estimated_poses(against_all)[("test", q)] is not None
+    assert np.array_equal(estimated_poses(fallback)[("test", q)], estimated_poses(against_all)[("test", q)])
+    assert estimated_poses(without)[("test", q)] is None
+    detail = read_details(fallback / "details.tsv")[("ground", "test", q)]
+    assert detail.candidates == len(tex.database)
+    report = json.loads((fallback / "localization.json").read_text())["textures"]["ground"]
+    assert report["whole_map_queries"] == 1 and report["success_rate"] == 1.0
+    # groundviz's explanation makes the same tries: the whole map's pose too
+    from groundret.localization.inspect import Inspector
+
+    refs = np.array([tex.database.paths.index(r) for r in elsewhere[:4]])
+    explained = Inspector(tex, {"expand_candidates": 0}).explain(tex.load_image(q), refs, q)
+    assert np.allclose(explained.pose, estimated_poses(fallback)[("test", q)])
+    assert len(explained.candidates) == len(tex.database) and explained.tries >= 2
+
+
+def test_candidate_sets_and_the_try_plan():
+    """Rings stop at max_ring_fraction of the map where the whole map follows; the whole map
+    is added once, never where a set already holds every reference; every reference alone
+    where there are no candidates. The plan: the candidates and the whole map coarse first, a
+    ring at full resolution only."""
+    from scipy.sparse import csr_matrix
+
+    from groundret.localization.conf import LocalizeConf
+    from groundret.localization.query_tries import candidate_sets, try_plan
+
+    n = 20  # a line of references, each overlapping the next and the one before
+    pairs = [(i, j) for i in range(n) for j in (i - 1, i, i + 1) if 0 <= j < n]
+    near = csr_matrix((np.ones(len(pairs)), ([i for i, _ in pairs], [j for _, j in pairs])), shape=(n, n))
+    refs = np.array([9, 10])
+    conf = LocalizeConf(expand_candidates=5, max_ring_fraction=0.25)
+    sets = candidate_sets(refs, n, conf, lambda: near)
+    assert [sorted(s) for s in sets] == [[9, 10], list(range(8, 12)), list(range(n))]  # 6 of 20 > 0.25: no ring 2
+    no_fallback = candidate_sets(refs, n, LocalizeConf(expand_candidates=5, whole_map_fallback=False), lambda: near)
+    assert [len(s) for s in no_fallback] == [2, 4, 6, 8, 10, 12]  # no size limit without the whole map after
+    assert [len(s) for s in candidate_sets(np.arange(n)[::-1], n, conf, lambda: near)] == [n]
+    assert [s.tolist() for s in candidate_sets(None, 3, conf, lambda: near)] == [[0, 1, 2]]
+    assert try_plan(sets, 2, n) == [(0, 0, True), (0, 1, False), (1, 1, False), (2, 0, True), (2, 1, False)]
+    assert try_plan(sets[:1], 1, n) == [(0, 0, False)]
+    assert try_plan([], 2, n) == []
 
 
 def test_output_formats_and_empty_cells_without_ground_truth(hand_data, tmp_path):
