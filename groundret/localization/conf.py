@@ -22,6 +22,8 @@ from groundret.models.local_features import NORMALIZATIONS, FeatureConf, check_f
 # approximate kd-tree (float) or LSH (binary), as OpenCV's; ivf: approximate, faiss's inverted
 # file (maps of millions of descriptors: a paper-scale texture against all its references).
 MATCHERS = ("bf", "bf16", "torch", "faiss", "ivf", "flann")
+# Settings of a top k's wider tries (rings, the whole map): against all references they do nothing.
+TOP_K_ONLY = ("expand_candidates", "whole_map_fallback", "max_ring_fraction")
 DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01, select="scale")
 
 
@@ -51,10 +53,12 @@ class LocalizeConf:
     # Then, as the last resort, against the whole map (a retrieval that found the wrong place:
     # the robot is still localized, at a whole-map search's cost). Its index is built once per
     # texture, when a query first needs it. Where it follows, a ring holding more than
-    # ``max_ring_fraction`` of the map is not made: gathering that many references' rows
-    # costs more than searching the whole map's prebuilt index.
+    # ``max_ring_fraction`` of the map is not made: a ring is gathered and searched at full
+    # resolution, the whole map's prebuilt index coarse first, so a big ring costs more than the
+    # whole map (at paper scale a ring of 737 of 3,481 references took 742 ms of matching where
+    # the whole map took 175).
     whole_map_fallback: bool = True
-    max_ring_fraction: float = 0.25
+    max_ring_fraction: float = 0.1
     # A first, coarse try: the query resized by this factor against the references' features at
     # the same scale (a quarter of the pixels: features and matching ~3x faster), with a budget
     # smaller by the same factor. Most queries find their pose there; the full-resolution tries

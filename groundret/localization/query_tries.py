@@ -143,10 +143,10 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
         level, cands = levels[li], sets[si]
         lconf, tmap = level["tconf"], level["tmap"]
         whole = covers_map(cands, n_refs)
-        t1 = time.perf_counter()
-        if whole:  # every reference: the prebuilt search, map rows as they are
+        if whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
             matcher, rows = whole_map_matcher(level), None
-        else:
+        t1 = time.perf_counter()
+        if not whole:
             rows = tmap.rows(cands)
             matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
                               torch_search=level["torch_search"])

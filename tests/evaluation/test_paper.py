@@ -77,7 +77,7 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, cap
     from groundret.localization import conf as localize_conf
 
     real_make = localize_conf.make_conf
-    monkeypatch.setattr(localize_conf, "make_conf", lambda c: dataclasses.replace(real_make(c), expand_candidates=1))
+    monkeypatch.setattr(localize_conf, "make_conf", lambda c: dataclasses.replace(real_make(c), min_inliers=7))
     capsys.readouterr()
     assert paper.run(parser.parse_args([str(tiny_data), "--out", str(out), *map(str, PAPER)])) == 0
     err = capsys.readouterr().err
@@ -85,6 +85,15 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, cap
         assert f"localize-{mode}: up to date" not in err, mode
     for kept in ("train-cnn", "project-cnn", "retrieve-dml-cnn", "retrieve-bow", "evaluate-bow"):
         assert f"{kept}: up to date, reused" in err, kept
+
+    # a top k's setting reruns the top-k stages, not the one against all references
+    monkeypatch.setattr(localize_conf, "make_conf", lambda c: dataclasses.replace(real_make(c), min_inliers=7,
+                                                                                  expand_candidates=1))
+    capsys.readouterr()
+    assert paper.run(parser.parse_args([str(tiny_data), "--out", str(out), *map(str, PAPER)])) == 0
+    err = capsys.readouterr().err
+    for mode in LOCALIZED:
+        assert (f"localize-{mode}: up to date" in err) == (mode == "all"), mode
 
 
 def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
