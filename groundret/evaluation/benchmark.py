@@ -192,7 +192,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
 
     loc_runs: dict[str, LocRun] = {}
     if conf.get("localization", True):
-        from groundret.localization.conf import make_conf
+        from groundret.localization.conf import stage_conf
         from groundret.localization.opencv_baseline import BaselineConf
 
         loc_seq = conf.get("loc_sequence")
@@ -205,7 +205,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
             if matcher is not None:
                 lconf["matcher"] = matcher
             # The parameters in full: a changed default re-runs the stage.
-            described = BaselineConf().describe() if pipeline == "opencv" else make_conf(lconf).describe()
+            described = BaselineConf().describe() if pipeline == "opencv" else stage_conf(lconf).describe()
             outputs = [target / "localization.json"] + ([target / "reranked.tsv"] if rerank else [])
             stages.append(Stage(f"localize-{name}", outputs, {**common, "k": kk, "rerank": rerank, "sequence": loc_seq,
                                                                "retrievals": (lambda: _digest(retrievals)) if retrievals else None,

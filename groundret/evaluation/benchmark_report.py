@@ -58,7 +58,7 @@ def localization_table(runs: dict[str, dict], k: int, k_wide: int) -> str:
     """Success, median errors and per-query times of every run (a markdown table)."""
     head = ["mode", "candidates", "matcher", "success rate (%)", "median translation (mm)", "median rotation (deg)",
             "matching median (ms)", "matching mean (ms)", "total median (ms)", "total mean (ms)",
-            "first query (ms)", "queries"]
+            "first query (ms)", "queries", "to the whole map"]
     rows = []
     for name, rep in runs.items():
         n = sum(t["queries"] for t in rep["textures"].values())
@@ -72,8 +72,15 @@ def localization_table(runs: dict[str, dict], k: int, k_wide: int) -> str:
                      _num(_mean([t["median_rotation_deg"] for t in rep["textures"].values()])),
                      _num(_time(rep, "time_ms_median", "matching"), 1), _num(_time(rep, "time_ms", "matching"), 1),
                      _num(_time(rep, "time_ms_median", "total"), 1), _num(_time(rep, "time_ms", "total"), 1),
-                     _num(_time(rep, "time_ms_warmup", "total"), 1), str(n)])
+                     _num(_time(rep, "time_ms_warmup", "total"), 1), str(n), _whole_map(rep)])
     return table(head, rows)
+
+
+def _whole_map(rep: dict) -> str:
+    """A top k's queries that fell back to the whole map, over every texture ("–" against all
+    references, or for a file written before the count)."""
+    counts = [t.get("whole_map_queries") for t in rep["textures"].values()]
+    return MISSING if rep.get("mode") == "all" or not counts or None in counts else str(sum(counts))
 
 
 def localization_per_texture(runs: dict[str, dict], k_wide: int) -> str:
@@ -215,7 +222,9 @@ def write_report(out: Path, data: Path, k: int, k_wide: int, factor: int, sweep_
                   "Success: translation error < 4.8 mm and orientation error < 1.5 degrees (SPEC section 2). "
                   "Success rate: the mean over textures. Errors and times: the mean over textures of the per-texture "
                   "medians / means; times leave out each texture's first query (the warm-up: one-time kernel and cache "
-                  "work), whose total is the column \"first query\". Matcher `bf` is the fastest exact back end for the "
+                  "work), whose total is the column \"first query\". \"To the whole map\": a top k's queries with no pose "
+                  "among their candidates, then tried against every reference (the whole-map fallback); their time is "
+                  "in the means. Matcher `bf` is the fastest exact back end for the "
                   "number of descriptors; the `(faiss)` rows run the top-k and the all-references search on the same "
                   "back end. The OpenCV baseline is the plain pipeline (`groundret.localization.opencv_baseline`): SIFT "
                   "(contrast threshold 0.01) on the min-max normalised image, FLANN with a plain ratio test (0.85) "

@@ -49,9 +49,9 @@ def method_settings(method: str, options: dict) -> dict:
 def localize_settings(lconf: dict) -> dict:
     """The localization pipeline's settings, defaults resolved (its stage key, as ``method_settings``);
     against all references, without those of a top k's wider tries, which it never makes."""
-    from groundret.localization.conf import TOP_K_ONLY, make_conf
+    from groundret.localization.conf import TOP_K_ONLY, stage_conf
 
-    settings = asdict(make_conf({n: v for n, v in lconf.items() if v is not None}))
+    settings = asdict(stage_conf({n: v for n, v in lconf.items() if v is not None}))
     return {n: v for n, v in settings.items() if not (lconf.get("mode") == "all" and n in TOP_K_ONLY)}
 
 

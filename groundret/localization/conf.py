@@ -191,3 +191,14 @@ def make_conf(conf: dict) -> LocalizeConf:
         feat = replace(feat, max_keypoints=int(conf["keypoints"]))
     names = {f.name for f in fields(LocalizeConf)} - {"feature"}
     return LocalizeConf(feature=feat, **{k: conf[k] for k in names if conf.get(k) is not None}).check()
+
+
+def stage_conf(conf: dict) -> LocalizeConf:
+    """The LocalizeConf the localize stage runs with (``make_conf``), and with ``rerank`` no
+    coarse try unless ``coarse_scale`` is given: re-ranking orders the candidates by their
+    inliers, and the coarse try's half-resolution ones order them worse (demo, NetVLAD's top
+    33: R_0@11 62.7 % against 67.1 % at full resolution)."""
+    lconf = make_conf(conf)
+    if conf.get("rerank") and conf.get("coarse_scale") is None:
+        lconf = replace(lconf, coarse_scale=1.0)
+    return lconf

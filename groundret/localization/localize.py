@@ -51,7 +51,7 @@ from groundret.data.dataset import ImageSequence, Texture, load_dataset, parse_n
 from groundret.errors import InputError
 from groundret.formats import (DetailRow, PoseRow, Retrievals, check_against_dataset, read_retrievals,
                                write_details, write_localization_summary, write_poses, write_retrievals)
-from groundret.localization.conf import MATCHERS, LocalizeConf, make_conf
+from groundret.localization.conf import MATCHERS, LocalizeConf, stage_conf
 from groundret.localization.pose_estimation import WRONG_POSE
 from groundret.localization.summary import TextureTally, mean_report
 from groundret.localization.query_tries import level_state, localize_query
@@ -171,7 +171,7 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | 
 
     from groundret.models.local_features import image_contrast
 
-    lconf = make_conf(conf)
+    lconf = stage_conf(conf)
     pipeline = conf.get("pipeline") or "groundret"
     if pipeline not in PIPELINES:
         raise InputError(None, f"unknown pipeline {pipeline!r} (known: {', '.join(PIPELINES)})")
@@ -320,8 +320,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--whole-map-fallback", action=argparse.BooleanOptionalAction, default=d.whole_map_fallback,
                         help="a query with no pose among its candidates and their rings is tried against the whole map "
                              f"last (default {'on' if d.whole_map_fallback else 'off'}; its index built on first need)")
-    parser.add_argument("--coarse-scale", type=float, default=d.coarse_scale,
-                        help=f"a first try on the query resized by this factor (default {d.coarse_scale:g}; 1: none); "
+    parser.add_argument("--coarse-scale", type=float, default=None,
+                        help=f"a first try on the query resized by this factor (default {d.coarse_scale:g}, with --rerank 1; "
+                             "1: none); "
                              "the full-resolution tries run only where it finds no pose")
     parser.add_argument("--rerank", action="store_true", help="also write DIR/reranked.tsv (candidates by inlier count)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")

@@ -43,6 +43,11 @@ def test_benchmark_tiny_end_to_end_and_resume(tiny_data, tmp_path):
     assert bench["localization"]["bow"]["overlap_counts"]["hit"]["queries"] > 0
     assert "### Success rate per condition (%)" in text and "| OpenCV baseline, all references |" in text
     assert "total median (ms)" in text and "first query (ms)" in text and "Success given an overlapping candidate" in text
+    # the whole-map fallback's count: none against all references, a number for a top k
+    loc_table = text.split("## Localization\n\n", 1)[1].split("\n\n", 1)[0].splitlines()
+    rows = {line.split(" | ")[0]: line for line in loc_table}
+    assert loc_table[0].endswith("| queries | to the whole map |")
+    assert rows["| all references"].endswith("| – |") and rows["| random top-k"].split(" | ")[-1].rstrip(" |").isdigit()
     # BoW clearly beats random (tiny maps: 16 references, so the margin is modest).
     assert bench["retrieval"]["bow"]["recall"]["0"] > bench["retrieval"]["random"]["recall"]["0"]
     assert "| bow |" in text and "R_0@3" in text and "## Localization" in text and "extraction (ms/image)" in text

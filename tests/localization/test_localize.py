@@ -313,6 +313,7 @@ def test_known_pose_with_retrieved_candidates_and_far_query(hand_data, tmp_path)
     assert np.all(np.diff(d) >= 0)
     report = json.loads((out / "localization.json").read_text())
     assert report["mode"] == "retrievals" and report["k"] == 7
+    assert report["conf"]["coarse_scale"] == 1.0  # re-ranking by full-resolution inliers: no coarse try
     # q0 found its pose among its 7 candidates; the far query was tried again against the map
     # neighbours of its 6 (two rings out) and still, rightly, found none
     far_detail = read_details(out / "details.tsv")[("ground", "test", FAR)]
