@@ -18,6 +18,7 @@ from groundret.data.dataset import Dataset, load_dataset
 from groundret.formats import read_poses, read_retrievals
 from groundret.geometry.overlap import overlap_matrix
 from groundret.io import atomic_write_json, atomic_write_text
+from groundret.localization.summary import whole_map_queries
 from groundret.markdown import MISSING, percent, table
 from groundret.stages import Runner
 
@@ -72,15 +73,8 @@ def localization_table(runs: dict[str, dict], k: int, k_wide: int) -> str:
                      _num(_mean([t["median_rotation_deg"] for t in rep["textures"].values()])),
                      _num(_time(rep, "time_ms_median", "matching"), 1), _num(_time(rep, "time_ms", "matching"), 1),
                      _num(_time(rep, "time_ms_median", "total"), 1), _num(_time(rep, "time_ms", "total"), 1),
-                     _num(_time(rep, "time_ms_warmup", "total"), 1), str(n), _whole_map(rep)])
+                     _num(_time(rep, "time_ms_warmup", "total"), 1), str(n), _num(whole_map_queries(rep), 0)])
     return table(head, rows)
-
-
-def _whole_map(rep: dict) -> str:
-    """A top k's queries that fell back to the whole map, over every texture ("–" against all
-    references, or for a file written before the count)."""
-    counts = [t.get("whole_map_queries") for t in rep["textures"].values()]
-    return MISSING if rep.get("mode") == "all" or not counts or None in counts else str(sum(counts))
 
 
 def localization_per_texture(runs: dict[str, dict], k_wide: int) -> str:

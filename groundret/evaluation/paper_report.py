@@ -12,6 +12,7 @@ from typing import Any
 from groundret.io import atomic_write_json, atomic_write_text
 from groundret.markdown import MISSING, percent, table
 from groundret.evaluation.metrics import THRESHOLDS
+from groundret.localization.summary import whole_map_queries
 
 # The paper's figures (Micro-GPS, k = 100): only those it states are given, the rest is MISSING.
 PAPER_RETRIEVAL = {"dml": {"0": 0.557, "failures": 18}, "bow": {"0": 0.227, "failures": 201}}
@@ -105,9 +106,7 @@ def _loc_rows(loc: dict[str, Path], k: int, n_refs: str, compact: Any = ()) -> t
             continue
         mean = rep["mean"]
         queries = sum(int(t.get("queries", 0)) for t in rep["textures"].values())
-        # a top k's queries that found no pose among their candidates and fell back to the whole map
-        fallbacks = (None if mode == "all" or any("whole_map_queries" not in t for t in rep["textures"].values())
-                     else sum(int(t["whole_map_queries"]) for t in rep["textures"].values()))
+        fallbacks = whole_map_queries(rep)
         summary[mode] = {"success_rate": mean["success_rate"], "matching_ms_mean": mean["time_ms"]["matching"],
                          "matching_ms_median": mean["time_ms_median"]["matching"], "total_ms_mean": mean["time_ms"]["total"],
                          "queries": queries, "whole_map_queries": fallbacks}

@@ -241,9 +241,8 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | 
                     res.reason = f"{WRONG_POSE} ({errors[0]:.1f} mm, {errors[1]:.1f} deg)"
             tally.add(seq.name, condition_of(seq.name), bool(success), res.pose is not None, seq.has_poses, errors,
                       res.reason, res.candidates, res.times, res.whole_map)
-            if pipeline != "opencv":
-                built = [lv["fallback_build_ms"] for lv in state["levels"] if "fallback_build_ms" in lv]
-                tally.whole_map_index_build_ms = sum(built) if built else None
+            if res.whole_map:  # the query that built the whole map's index is one of these
+                tally.whole_map_index_build_ms = sum(lv.get("fallback_build_ms", 0.0) for lv in state["levels"])
             x = y = th = math.nan  # empty cells: no pose found
             if res.pose is not None:
                 cx, cy = g2.apply(res.pose, np.array([[tex.image_size[0] / 2.0, tex.image_size[1] / 2.0]]))[0]

@@ -73,10 +73,10 @@ def try_plan(sets: list[np.ndarray], levels: int, n_refs: int) -> list[tuple[int
     there, the query as detected); a ring at full resolution only."""
     plan = []
     for si, cands in enumerate(sets):
-        whole = si == 0 or covers_map(cands, n_refs)
+        every_scale = si == 0 or covers_map(cands, n_refs)
         for li in range(levels):
             coarse = li < levels - 1
-            if whole or not coarse:
+            if every_scale or not coarse:
                 plan.append((si, li, coarse))
     return plan
 
@@ -145,12 +145,12 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
         whole = covers_map(cands, n_refs)
         if whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
             matcher, rows = whole_map_matcher(level), None
-        t1 = time.perf_counter()
-        if not whole:
+        else:
+            t1 = time.perf_counter()
             rows = tmap.rows(cands)
             matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
                               torch_search=level["torch_search"])
-        spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
+            spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
         for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
             if (li, e) not in features:
                 t0 = time.perf_counter()

@@ -83,6 +83,13 @@ class TextureTally:
         }
 
 
+def whole_map_queries(report: dict[str, Any]) -> int | None:
+    """A top k's queries that fell back to the whole map, summed over a localization.json's
+    textures; None against all references, or for a file written before the count."""
+    counts = [t.get("whole_map_queries") for t in report["textures"].values()]
+    return None if report.get("mode") == "all" or not counts or None in counts else int(sum(counts))
+
+
 def mean_report(textures: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """The SPEC "mean" entry: plain average of the per-texture success rates and step times."""
     reports = list(textures.values())
