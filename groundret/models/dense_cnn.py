@@ -51,14 +51,20 @@ class DenseConf:
         clusters: NetVLAD centroids K (embedding K x D).
         alpha: starting assignment sharpness; 0: set from the k-means (see training).
         steps: optimisation steps per texture when no --minutes ends them first (on 2 cores about
-            5.5 minutes a 160x120 texture, estimated from step times; the shipped models were trained by --minutes instead).
+            4 minutes a 160x120 texture with the default warm-up alone, from the step times of the demo run
+            of the README; the shipped models were trained by --minutes instead).
         batch_size: training images per step; references: references per step (the batch's
             overlapping ones first, the rest at random).
         lr: Adam learning rate of the joint phase (trunk and head, both losses).
         warmup: share of the budget (of ``--minutes``, or of ``steps``) spent first on the
             InfoNCE alone, trunk only; at its end the head is fitted again to the trained
-            descriptors (k-means, sharpness, scale). 0: no warm-up.
+            descriptors (k-means, sharpness, scale). 0: no warm-up; 1 (the default): the
+            InfoNCE alone all the way, no joint phase. On every demo and paper texture the
+            joint phase lowered held-out recall at its first validation and never won it
+            back (README, *The CPU CNN family*); checkpoints before this default said 0.5.
         warmup_lr: Adam learning rate of the warm-up.
+        warmup_val_every: steps between validations during the warm-up; each fits the head
+            to the descriptors of that step first (the warm-up does not train it).
         positive_weight: overlap-loss weight of an overlapping pair relative to a disjoint one.
         nce_weight: weight of the InfoNCE loss over corresponding dense descriptors (0: off).
         nce_points: descriptor-grid points sampled per overlapping pair for it.
@@ -108,8 +114,9 @@ class DenseConf:
     batch_size: int = 4
     references: int = 12
     lr: float = 2e-4
-    warmup: float = 0.5
+    warmup: float = 1.0
     warmup_lr: float = 1e-3
+    warmup_val_every: int = 1_000
     positive_weight: float = 4.0
     nce_weight: float = 0.2
     nce_points: int = 256
@@ -129,13 +136,13 @@ class DenseConf:
     def check(self) -> "DenseConf":
         """Itself, or an InputError naming the first bad setting."""
         for name in ("width", "dim", "clusters", "steps", "batch_size", "references", "nce_points", "val_every",
-                     "kmeans_iters"):
+                     "warmup_val_every", "kmeans_iters"):
             if int(getattr(self, name)) <= 0:
                 raise InputError(None, f"cnn {name.replace('_', ' ')} must be positive, got {getattr(self, name)}")
         if not (self.lr > 0 and self.warmup_lr > 0 and self.positive_weight > 0 and self.temperature > 0):
             raise InputError(None, "cnn lr, warm-up lr, positive weight and temperature must be positive")
-        if not 0 <= self.warmup < 1:
-            raise InputError(None, f"cnn warm-up must be in [0, 1), got {self.warmup}")
+        if not 0 <= self.warmup <= 1:
+            raise InputError(None, f"cnn warm-up must be in [0, 1], got {self.warmup}")
         for name in ("alpha", "nce_weight", "rotate_deg", "local_norm", "attention"):
             if not getattr(self, name) >= 0:
                 raise InputError(None, f"cnn {name.replace('_', ' ')} must not be negative, got {getattr(self, name)}")

@@ -16,8 +16,11 @@ Per texture, from scratch:
    of overlapping pairs (the poses give those correspondences to the pixel).
    The first ``warmup`` share of the budget trains the trunk alone on the InfoNCE; then the
    head is fitted again to the trained descriptors (as in 1.) and both losses train both.
+   By default (``warmup`` 1) the InfoNCE trains alone for the whole budget: the joint phase
+   lowered held-out recall at its first validation on every demo and paper texture.
 3. **Kept model.** Held-out recall (R_0@k on the tail of each training sequence) is measured
-   at step 0, at the end of the warm-up and every ``val_every`` steps after it; the best
+   at step 0, every ``warmup_val_every`` steps of the warm-up (the head fitted to that step's
+   descriptors first), at its end and every ``val_every`` steps after it; the best
    validated weights are the ones kept, so training never ends worse than it started on
    validation. The card names the kept step.
 
@@ -47,6 +50,13 @@ from groundret.training.validation import val_k
 
 MIN_VAL_K = 5  # validation of a small map (30 references: benchmark k = 1) is not decided by rank 1 alone
 KMEANS_SAMPLE = 40_000  # descriptors drawn for the head's k-means
+# A head fit reads these many references' descriptors (evenly spaced; 1,200 descriptors an image
+# at 160x120, so 256 images hold several times KMEANS_SAMPLE) and fits its scale on these many
+# training images: at the paper's 2,025-4,096 references a fit over all of them (and validation
+# embedding the map again) took a large part of a texture's share of a 20-minute run on 2 cores.
+# Maps this small or smaller use every image, as before.
+FIT_REFERENCES = 256
+FIT_QUERIES = 1_024
 
 
 def _tensor(pixels: np.ndarray) -> Any:
@@ -71,27 +81,38 @@ def embed(net: Any, pixels: np.ndarray, batch: int = 32) -> np.ndarray:
 
 def initial_model(td: DenseData, conf: DenseConf, rng: np.random.Generator) -> Any:
     """The untrained model: seeded trunk, then ``fit_head``."""
+    return _initial_model_and_refs(td, conf, rng)[0]
+
+
+def _initial_model_and_refs(td: DenseData, conf: DenseConf, rng: np.random.Generator) -> tuple[Any, np.ndarray]:
     import torch
 
     torch.manual_seed(conf.seed)
     net = DenseNetVlad(conf)
-    fit_head(net, td, conf, rng)
-    return net
+    return net, fit_head(net, td, conf, rng)
 
 
-def fit_head(net: Any, td: DenseData, conf: DenseConf, rng: np.random.Generator) -> None:
+def _evenly(n: int, most: int) -> np.ndarray:
+    """At most ``most`` of the indices 0..n-1, evenly spaced (all of them when n <= most)."""
+    return np.arange(n) if n <= most else np.unique(np.linspace(0, n - 1, most).round().astype(int))
+
+
+def fit_head(net: Any, td: DenseData, conf: DenseConf, rng: np.random.Generator) -> np.ndarray:
     """Fit the head to the trunk's descriptors, in place: k-means centroids of the references'
     descriptors, the sharpness that makes the nearest centroid 100 times as likely as the second
-    on the median descriptor, and the least-squares scale of the distances to ``1 - o``."""
+    on the median descriptor, and the least-squares scale of the distances to ``1 - o``.
+    Returns the references' embeddings under the fitted head, (R, K * dim) float32, so that the
+    validation after it need not embed them again."""
     import math
 
     import torch
 
     was = net.training
     net.eval()
+    fit_refs = td.ref_rows[_evenly(len(td.ref_rows), FIT_REFERENCES)]
     with torch.inference_mode():
-        chunks = [net.dense(_tensor(td.pixels[td.ref_rows[s:s + 32]])).flatten(2).transpose(1, 2).reshape(-1, conf.dim)
-                  for s in range(0, len(td.ref_rows), 32)]
+        chunks = [net.dense(_tensor(td.pixels[fit_refs[s:s + 32]])).flatten(2).transpose(1, 2).reshape(-1, conf.dim)
+                  for s in range(0, len(fit_refs), 32)]
     desc = torch.cat(chunks).numpy()
     desc = desc[rng.choice(len(desc), min(len(desc), KMEANS_SAMPLE), replace=False)]
     cent = kmeans_centroids(desc[None], np.ones((1, len(desc)), bool), conf.clusters, conf.kmeans_iters, conf.seed)
@@ -104,14 +125,21 @@ def fit_head(net: Any, td: DenseData, conf: DenseConf, rng: np.random.Generator)
             two = d2.topk(2, dim=1, largest=False).values
             alpha = math.log(100.0) / max(float((two[:, 1] - two[:, 0]).median()), 1e-6)
         head.log_alpha.fill_(math.log(alpha))
-        d0 = torch.cdist(torch.from_numpy(embed(net, td.pixels[td.query_rows])), torch.from_numpy(embed(net, td.pixels[td.ref_rows])))
-        head.log_scale.fill_(least_squares_log_scale(d0, torch.from_numpy(td.overlap), conf.positive_weight))
+        queries = _evenly(len(td.query_rows), FIT_QUERIES)
+        ref_emb = embed(net, td.pixels[td.ref_rows])
+        d0 = torch.cdist(torch.from_numpy(embed(net, td.pixels[td.query_rows[queries]])), torch.from_numpy(ref_emb))
+        before = float(head.log_scale.detach())
+        head.log_scale.fill_(least_squares_log_scale(d0, torch.from_numpy(td.overlap[queries]), conf.positive_weight))
     net.train(was)
+    # the scale multiplies every embedding alike (the head's last factor): rescaled, not recomputed
+    return ref_emb * np.float32(math.exp(float(head.log_scale.detach()) - before))
 
 
-def validate(net: Any, td: DenseData, k: int) -> dict:
-    """R_0@k, R_20@k and failures of the held-out images against the references."""
-    return _recall0(embed(net, td.pixels[td.val_rows]), embed(net, td.pixels[td.ref_rows]), td.val_overlap, k)
+def validate(net: Any, td: DenseData, k: int, ref_emb: np.ndarray | None = None) -> dict:
+    """R_0@k, R_20@k and failures of the held-out images against the references (``ref_emb``:
+    their embeddings under the model as it is, if at hand)."""
+    refs = embed(net, td.pixels[td.ref_rows]) if ref_emb is None else ref_emb
+    return _recall0(embed(net, td.pixels[td.val_rows]), refs, td.val_overlap, k)
 
 
 def _augment(td: DenseData, conf: DenseConf, rows: np.ndarray,
@@ -208,15 +236,15 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
     if len(td.query_rows) == 0 or len(td.ref_rows) == 0:
         raise InputError(texture.root, "no references or posed training images to train on")
     rng = np.random.default_rng([conf.seed, 23])
-    net = initial_model(td, conf, rng)
+    net, fitted_refs = _initial_model_and_refs(td, conf, rng)
     k = max(val_k(None, len(td.ref_rows)), min(MIN_VAL_K, len(td.ref_rows)))
     history: dict = {"texture": texture.name, "training_images": td.training_images, "references": int(len(td.ref_rows)),
                      "validation_images": int(len(td.val_rows)), "input_size": list(size), "loss": [], "val": []}
     keeper = BestKeeper()
 
-    def check(step: int) -> None:
+    def check(step: int, ref_emb: np.ndarray | None = None) -> None:
         if len(td.val_rows):
-            v = {"step": step, **validate(net, td, k)}
+            v = {"step": step, **validate(net, td, k, ref_emb)}
             history["val"].append(v)
             kept = keeper.offer(step, v, net.state_dict())
             recent = np.array([l[1:] for l in history["loss"][-conf.val_every:]] or [[np.nan] * 3])
@@ -225,12 +253,14 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
             log(f"train: {texture.name}: step {step} loss {mean[0]} (overlap {mean[1]}, InfoNCE {mean[2]}) "
                 f"val R_0@{k} {v['R0']:.3f} failures {v['failures']}{' (best)' if kept else ''} {time.monotonic() - t0:.0f} s")
 
-    check(0)
+    check(0, fitted_refs)
+    del fitted_refs
     net.train()
     step = 0
     # The warm-up: the trunk learns local descriptors that the poses' correspondences tell
     # apart, the head left alone; then the head is fitted again to them. Without it the first
-    # joint steps pull the trunk away from the descriptors the k-means head was fitted to.
+    # joint steps pull the trunk away from the descriptors the k-means head was fitted to;
+    # with it they still lowered held-out recall, hence the default of no joint phase.
     warm_steps = int(conf.warmup * conf.steps)
     warm_until = None if deadline is None else t0 + conf.warmup * (deadline - t0)
     with deferred() as interrupt:
@@ -238,6 +268,7 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
             return step < last and not interrupt.pending and not (until is not None and time.monotonic() > until)
 
         if conf.warmup > 0:
+            head_fitted_at = 0
             opt = torch.optim.Adam(net.trunk.parameters(), lr=conf.warmup_lr)
             while go_on(warm_until, warm_steps):
                 step += 1
@@ -250,13 +281,17 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
                     opt.step()
                     value = float(loss.detach())
                 history["loss"].append([step, value, float("nan"), value])
+                if step % conf.warmup_val_every == 0 and go_on(warm_until, warm_steps):
+                    # its own generator: how often the warm-up validates leaves its batches as they are
+                    check(step, fit_head(net, td, conf, np.random.default_rng([conf.seed, 29, step])))
+                    head_fitted_at = step
             history["warmup_steps"] = step
-            if step and not interrupt.pending:
-                fit_head(net, td, conf, rng)
-                check(step)
+            # the head fits the last step's trunk (once: the time ran out right after a validation)
+            if step and not interrupt.pending and head_fitted_at != step:
+                check(step, fit_head(net, td, conf, rng))
         opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
         joint_start = step
-        while go_on(deadline, conf.steps):
+        while conf.warmup < 1 and go_on(deadline, conf.steps):
             step += 1
             rows = np.sort(rng.choice(len(td.query_rows), min(conf.batch_size, len(td.query_rows)), replace=False))
             cols = _pick_references(td.overlap, rows, conf.references, rng)

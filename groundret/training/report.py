@@ -1,6 +1,7 @@
 """What a training run leaves beside its checkpoint: the training curve (PNG) and the model card (JSON)."""
 from __future__ import annotations
 
+import math
 import shlex
 import sys
 from pathlib import Path
@@ -91,7 +92,8 @@ def write_texture_curves(histories: dict, png: Path, title: str = "") -> Path:
             win = max(1, min(20, len(loss) // 5))
             smooth = np.convolve(loss[:, 1], np.ones(win) / win, mode="valid")
             ax.plot(loss[win - 1:, 0], smooth, color=color, lw=1.2, label=name)
-        if h.get("warmup_steps"):  # the InfoNCE warm-up ends there; the joint loss is on another scale
+        if h.get("warmup_steps") and h["warmup_steps"] < h.get("steps", math.inf):
+            # the InfoNCE warm-up ends there and a joint phase follows: its loss is on another scale
             ax.axvline(h["warmup_steps"], color=color, lw=0.8, ls="--")
         val = h.get("val", [])
         if val:
@@ -100,7 +102,7 @@ def write_texture_curves(histories: dict, png: Path, title: str = "") -> Path:
         kept = h.get("kept")
         if kept and kept.get("step") is not None:
             ax2.plot([kept["step"]], [kept["R0"]], "*", ms=12, color=color, mec="k")
-    ax.set_ylabel("training loss\n(to the dashed line: InfoNCE warm-up;\nthen overlap + weighted InfoNCE)", fontsize=8)
+    ax.set_ylabel("training loss: InfoNCE\n(after a dashed line, the joint\nphase: overlap + weighted InfoNCE)", fontsize=8)
     ax.set_yscale("log")
     ax.legend(fontsize=7, ncol=3)
     ax2.set_ylabel("held-out R_0@k (star: kept)")

@@ -64,13 +64,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "93.1 against 69.4 %%)")
     parser.add_argument("--steps", type=int, help="optimisation steps ("
                         + _both(f"{DEFAULT_STEPS} unless --minutes", f"{nv.steps} per texture", f"{dc.steps:,} per texture, "
-                                "about 5.5 min a 160x120 texture on 2 cores, estimated from step times, unless --minutes ends them first") + ")")
+                                "about 4 min a 160x120 texture on 2 cores (the InfoNCE steps of the README's demo run: 1,613-1,867 in 3.3 min), unless --minutes ends them first") + ")")
     parser.add_argument("--minutes", type=float, help="time budget of this invocation, shared by the textures of the per-texture "
                                                       "families; stops cleanly and writes the checkpoint")
     parser.add_argument("--batch-size", type=int, help="per step: training images (sift_netvlad, cnn, allpairs) or pairs (pairs) "
                                                        f"({_both(DEFAULTS['batch_size'], nv.batch_size, dc.batch_size)}; "
                                                        f"sift_netvlad and cnn against {nv.references} and {dc.references} references)")
-    parser.add_argument("--lr", type=float, help=f"Adam learning rate ({_both(DEFAULTS['lr'], nv.lr, f'{dc.lr:g} (joint phase; warm-up {dc.warmup_lr:g})')})")
+    parser.add_argument("--lr", type=float, help=f"Adam learning rate ({_both(DEFAULTS['lr'], nv.lr, f'{dc.lr:g} (the joint phase, none with the default --warmup 1; the InfoNCE phase: {dc.warmup_lr:g})')})")
     parser.add_argument("--seed", type=int, help=f"seed of k-means / initial weights, batches and augmentation (default {DEFAULTS['seed']})")
     parser.add_argument("--textures", help="comma-separated texture names (default: all; sift_netvlad and cnn: one model each, "
                                            "image CNNs: one model for all)")
@@ -105,7 +105,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cnn.add_argument("--val-k", type=int, help="k of the validation recall (default: 100 per 2,014 references, as the benchmark)")
     cnn.add_argument("--warmup", type=float, help=f"cnn: share of the budget spent first on the InfoNCE alone, trunk only, "
                                                   f"before the head is fitted again and both losses train both (default "
-                                                  f"{dc.warmup:g}; 0: none)")
+                                                  f"{dc.warmup:g}: the InfoNCE alone, no joint phase; 0: no warm-up)")
     cnn.add_argument("--local-norm", type=float, help="cnn: standardise the input over a Gaussian window of sigma this share "
                                                       "of the image width, so that a smooth change of gain (an LED spot at "
                                                       f"night) leaves it as it was (default {dc.local_norm:g}, measured better "

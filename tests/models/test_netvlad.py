@@ -159,8 +159,8 @@ def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_
         "--warmup", "sift_netvlad")
     run_cli("groundret", "train", tiny_data, "--backbone", "smallcnn", "--out", out, "--warmup", "0.3").assert_input_error(
         "--warmup", "applies only to --backbone cnn")
-    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--warmup", "1").assert_input_error(
-        "warm-up must be in [0, 1)")
+    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--warmup", "1.5").assert_input_error(
+        "warm-up must be in [0, 1]")
     run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--local-norm", "0.1").assert_input_error(
         "--local-norm", "sift_netvlad")
     run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--local-norm", "-1").assert_input_error(

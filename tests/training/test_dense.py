@@ -106,14 +106,15 @@ def test_cnn_family_keeps_the_weights_of_its_best_validated_step(tmp_path):
 
 # ----------------------------------------------------------------------------- the cnn family learns
 def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_data, tmp_path, run_cli):
-    """Trained on two tiny textures, the cnn family beats its own untrained start on their test
-    sequences (never seen in training or validation), and retrieval reads its checkpoint.
+    """Trained on two tiny textures with the defaults (the InfoNCE alone, no joint phase), the
+    cnn family beats its own untrained start on their test sequences (never seen in training
+    or validation), keeps its best validated step, and retrieval reads its checkpoint.
 
-    Training on 2 CPU threads is not bit-reproducible from process to process (the joint
-    phase amplifies rounding differences), and a tiny texture has 16 test queries: so the
-    recall is pooled over two textures, and 30 % of the training sequence validates. 400
-    steps, not 200: with 200 (100 of them joint) the validation often stayed at or under its
-    start on one texture (4 of 5 runs failed), with 400 it rose on both in 6 of 6."""
+    Training on 2 CPU threads is not bit-reproducible from process to process, and a tiny
+    texture has 16 test queries: so the recall is pooled over two textures, and 30 % of the
+    training sequence validates. 400 steps: with the joint phase of the default before (200
+    of them joint) the validation rose on both textures in 6 of 6 runs at 400 steps, in 1
+    of 5 at 200."""
     import json
 
     from groundret.data.dataset import load_dataset
@@ -122,12 +123,14 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
     from groundret.models.checkpoint import load_model, read_checkpoint
     from groundret.models.dense_cnn import dense_conf
     from groundret.training import dense
+    from groundret.training.best import better_or_equal
     from groundret.training.dense_data import dense_data
     from groundret.training.netvlad import _recall0
 
     out, card = tmp_path / "cnn.pt", tmp_path / "cnn.json"
     size, names = (64, 48), ["coarse_asphalt", "wood"]
-    conf = dense_conf(steps=400, val_every=40, references=8, val_fraction=0.3)
+    conf = dense_conf(steps=400, warmup_val_every=100, references=8, val_fraction=0.3)
+    assert conf.warmup == 1.0
     dense.main(conf, tiny_data, out, names, threads=2, card=card, size=size)
     cards = json.loads(card.read_text())["validation"]
     model, history = load_model(out).model, read_checkpoint(out)["history"]
@@ -135,11 +138,19 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
     for name in names:
         hist = cards[name]
         assert hist["kept"]["step"] > 0 and hist["kept"]["R0"] > hist["start"]["R0"]  # validation rose, a trained step kept
-        assert hist["warmup_steps"] == history[name]["warmup_steps"] == 200  # half of the 400 steps
-        # the loss went down: over the warm-up, the InfoNCE of its last third below its first third
-        losses = np.array([l[3] for l in history[name]["loss"] if l[0] <= 200])
+        assert hist["warmup_steps"] == history[name]["warmup_steps"] == hist["steps"] == 400  # the InfoNCE all the way
+        # validated at the start, every 100 steps (the head fitted to that step first) and at the end;
+        # the kept step is the best of those validations
+        vals = history[name]["val"]
+        assert [v["step"] for v in vals] == [0, 100, 200, 300, 400]
+        best = vals[0]
+        for v in vals[1:]:
+            best = v if better_or_equal(v, best) else best
+        assert hist["kept"]["step"] == best["step"] and hist["kept"]["R0"] == best["R0"]
+        # the loss went down: the InfoNCE of the last third of the steps below the first third's
+        losses = np.array([l[3] for l in history[name]["loss"]])
         third = len(losses) // 3
-        assert losses[-third:].mean() < losses[:third].mean(), losses
+        assert np.nanmean(losses[-third:]) < np.nanmean(losses[:third]), losses
         texture = load_dataset(tiny_data, [name]).textures[name]
         td = dense_data(texture, size, conf.val_fraction)
         store = texture_images(texture, size)
@@ -162,6 +173,48 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
     bad = run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", out, "--textures", "carpet",
                   "--out", tmp_path / "w.tsv")
     bad.assert_input_error("cnn.pt", "no network for texture 'carpet'")
+
+
+def test_cnn_warmup_share_hands_over_to_the_joint_phase(tiny_data, tmp_path):
+    """``--warmup 0.5`` (the default before): half the steps on the InfoNCE alone (validated
+    every ``warmup_val_every`` steps), then both losses (validated every ``val_every``)."""
+    from groundret.models.checkpoint import read_checkpoint
+    from groundret.models.dense_cnn import dense_conf
+    from groundret.training import dense
+
+    conf = dense_conf(steps=40, warmup=0.5, val_every=10, warmup_val_every=15, references=8, val_fraction=0.3)
+    out = dense.main(conf, tiny_data, tmp_path / "cnn.pt", ["wood"], threads=2, size=(64, 48))
+    history = read_checkpoint(out)["history"]["wood"]
+    assert history["warmup_steps"] == 20 and history["steps"] == 40
+    assert [v["step"] for v in history["val"]] == [0, 15, 20, 30, 40]
+    overlap_terms = np.array([[step, ov] for step, _, ov, _ in history["loss"]])
+    assert np.isnan(overlap_terms[overlap_terms[:, 0] <= 20, 1]).all()     # the warm-up: the InfoNCE alone
+    assert np.isfinite(overlap_terms[overlap_terms[:, 0] > 20, 1]).all()   # then the overlap loss too
+
+
+def test_head_fit_hands_validation_the_fitted_models_reference_embeddings(tiny_data, monkeypatch):
+    """``fit_head`` returns the references' embeddings under the head it fitted (the validation
+    after it uses them instead of embedding the map again), also when it reads only a few
+    evenly spaced references and training images (``FIT_REFERENCES``, ``FIT_QUERIES``: big maps)."""
+    from groundret.data.dataset import load_dataset
+    from groundret.models.dense_cnn import dense_conf
+    from groundret.training import dense
+    from groundret.training.dense_data import dense_data
+
+    assert dense._evenly(5, 8).tolist() == [0, 1, 2, 3, 4] and dense._evenly(9, 3).tolist() == [0, 4, 8]
+    assert dense._evenly(0, 3).tolist() == []
+    texture = load_dataset(tiny_data, ["wood"]).textures["wood"]
+    conf = dense_conf(clusters=8)
+    td = dense_data(texture, (64, 48), 0.3)
+    for refs, queries in ((dense.FIT_REFERENCES, dense.FIT_QUERIES), (3, 4)):
+        monkeypatch.setattr(dense, "FIT_REFERENCES", refs)
+        monkeypatch.setattr(dense, "FIT_QUERIES", queries)
+        net = dense.initial_model(td, conf, np.random.default_rng(0))
+        got = dense.fit_head(net, td, conf, np.random.default_rng(1))
+        want = dense.embed(net, td.pixels[td.ref_rows])
+        assert got.shape == want.shape == (len(td.ref_rows), 8 * conf.dim)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+        assert dense.validate(net, td, 5, got) == dense.validate(net, td, 5)
 
 
 def test_local_standardisation_undoes_a_smooth_gain_and_an_offset():
