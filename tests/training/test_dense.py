@@ -122,7 +122,7 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
     from groundret.geometry.overlap import overlap_matrix
     from groundret.models.checkpoint import load_model, read_checkpoint
     from groundret.models.dense_cnn import dense_conf
-    from groundret.training import dense
+    from groundret.training import dense, dense_head
     from groundret.training.best import better_or_equal
     from groundret.training.dense_data import dense_data
     from groundret.training.netvlad import _recall0
@@ -158,8 +158,8 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
         truth = overlap_matrix(np.asarray(seq.poses), texture.database.poses, texture.image_size)
         for kind, net in (("untrained", dense.initial_model(td, conf, np.random.default_rng([conf.seed, 23]))),
                           ("trained", model.for_texture(name))):
-            recall[kind].append(_recall0(dense.embed(net, store.pixels[store.rows(seq.paths)]),
-                                         dense.embed(net, store.pixels[store.rows(texture.database.paths)]), truth, 5)["R0"])
+            recall[kind].append(_recall0(dense_head.embed(net, store.pixels[store.rows(seq.paths)]),
+                                         dense_head.embed(net, store.pixels[store.rows(texture.database.paths)]), truth, 5)["R0"])
     # held out twice over (the test sequences: neither trained on nor used to pick the kept step);
     # measured: 0.594 -> 0.769 in three runs with the C4 trunk (0.606 -> 0.69-0.76 with the radial one; 2 x 16 queries,
     # k = 5; concrete, not used here, did not gain on its 16 with the radial trunk)
@@ -198,7 +198,7 @@ def test_head_fit_hands_validation_the_fitted_models_reference_embeddings(tiny_d
     evenly spaced references and training images (``FIT_REFERENCES``, ``FIT_QUERIES``: big maps)."""
     from groundret.data.dataset import load_dataset
     from groundret.models.dense_cnn import dense_conf
-    from groundret.training import dense
+    from groundret.training import dense_head as dense
     from groundret.training.dense_data import dense_data
 
     assert dense._evenly(5, 8).tolist() == [0, 1, 2, 3, 4] and dense._evenly(9, 3).tolist() == [0, 4, 8]
