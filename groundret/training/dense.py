@@ -199,19 +199,20 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
             # the head fits the last step's trunk (once: the time ran out right after a validation)
             if step and not interrupt.pending and head_fitted_at != step:
                 check(step, fit_head(net, td, conf, rng))
-        opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
-        joint_start = step
-        while conf.warmup < 1 and go_on(deadline, conf.steps):
-            step += 1
-            rows = np.sort(rng.choice(len(td.query_rows), min(conf.batch_size, len(td.query_rows)), replace=False))
-            cols = _pick_references(td.overlap, rows, conf.references, rng)
-            loss, lov, lnce = step_loss(net, td, conf, rows, cols, rng)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            history["loss"].append([step, float(loss.detach()), lov, lnce])
-            if (step - joint_start) % conf.val_every == 0:
-                check(step)
+        if conf.warmup < 1:  # the joint phase
+            opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
+            joint_start = step
+            while go_on(deadline, conf.steps):
+                step += 1
+                rows = np.sort(rng.choice(len(td.query_rows), min(conf.batch_size, len(td.query_rows)), replace=False))
+                cols = _pick_references(td.overlap, rows, conf.references, rng)
+                loss, lov, lnce = step_loss(net, td, conf, rows, cols, rng)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                history["loss"].append([step, float(loss.detach()), lov, lnce])
+                if (step - joint_start) % conf.val_every == 0:
+                    check(step)
     if history["val"] and history["val"][-1]["step"] != step and not interrupt.pending:
         check(step)
     history["steps"] = step
