@@ -23,6 +23,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "train": ("groundret.training.train", "train the deep metric learning model (overlap loss)"),
     "retrieve": ("groundret.retrieval.retrieve", "retrieve the top-k references of each query -> RETRIEVALS.tsv"),
     "project": ("groundret.retrieval.projection", "fit a compact-embedding projection (PCA-whitening, float16) for a DML model"),
+    "map-rerank": ("groundret.retrieval.map_rerank", "re-rank a RETRIEVALS.tsv by where its candidates lie on the map"),
     "evaluate": ("groundret.evaluation.evaluate", "score RETRIEVALS.tsv files: R_x@k, failures, plots"),
     "sweep-bow": ("groundret.retrieval.bow_sweep", "sweep Bag-of-Words feature type and keypoint count per texture"),
     "localize": ("groundret.localization.localize", "initial localization by feature matching against candidates"),

@@ -17,7 +17,8 @@ killed run resumes where it stopped and a changed input re-runs exactly what it 
    ``sweep-bow-geo``: the improved BoW (soft assignment x angle-vote weight) tuned the same way
    -> ``sweep_geo/sweep.json``;
 4. ``retrieve-<method>`` at k = 100: ``dml`` (sift_netvlad), ``dml-<family>`` (the other
-   families), ``bow``, ``bow-geo`` and ``random`` -> ``retrievals/<method>.tsv``;
+   families), ``bow``, ``bow-geo`` and ``random`` -> ``retrievals/<method>.tsv``; ``rerank-<method>``
+   (``--map-rerank``, by default all but random): re-ranked on the map -> ``retrievals/<method>+map.tsv``;
 5. ``evaluate-<method>`` -> ``retrieval/<method>/report.json`` (SPEC section 4), and
    ``evaluate`` of all of them together -> ``evaluation/`` (R_0@k over k, correct against
    available below / at least 40 % overlap);
@@ -56,8 +57,16 @@ DEFAULT_GEO_SOFT = (1, 3)
 DEFAULT_GEO_WEIGHTS = (0.0, 1.0, 4.0)
 # "all" references, or the top k of one of this run's retrievals: NetVLAD's ("dml"), the cnn
 # family's (the default DML model of `groundret retrieve`), BoW's
-DEFAULT_LOCALIZE = ("all", "dml", "dml-cnn", "bow")
+DEFAULT_LOCALIZE = ("all", "dml", "dml-cnn", "dml-cnn+map", "bow")
 FIXED_RETRIEVALS = ("bow", "bow-geo", "random")
+MAP_SUFFIX = "+map"  # a retrieval re-ranked on the map (groundret map-rerank): "<name>+map"
+
+
+def map_reranked(conf: dict, files: dict) -> list[str]:
+    """The retrievals of this run that are re-ranked on the map: --map-rerank's, or by default
+    every one but random's."""
+    given = conf.get("map_rerank")
+    return [n for n in files if (n in given if given is not None else n != "random")]
 
 
 def family_minutes(text: str) -> dict[str, float]:
@@ -181,6 +190,10 @@ def check_conf(conf: dict) -> None:
         if value is not None and not value > 0:
             raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
     known = ["all", *(retrieval_name(f) for f in [*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES]), *FIXED_RETRIEVALS]
+    for name in conf.get("map_rerank") or []:
+        if name not in known[1:]:
+            raise InputError(None, f"--map-rerank: unknown retrieval {name!r} (known: {', '.join(dict.fromkeys(known[1:]))})")
+    known += [f"{n}{MAP_SUFFIX}" for n in known[1:]]
     for mode in conf.get("localize") or []:
         if mode not in known:
             raise InputError(None, f"--localize: unknown mode {mode!r} (known: {', '.join(dict.fromkeys(known))})")
@@ -286,6 +299,16 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
                   lambda c=rconf, p=path: retrieve.main(c, data, p)))
         files[name] = path
 
+    # 4b. map-consistent re-ranking (groundret map-rerank) of the retrievals of --map-rerank
+    from groundret.retrieval import map_rerank
+
+    for name in map_reranked(conf, files):
+        source, path = files[name], out / "retrievals" / f"{name}{MAP_SUFFIX}.tsv"
+        run(Stage(f"rerank-{name}", [path], {**common, "k": k, "file": digest(source),
+                                             "settings": asdict(map_rerank.MapRerankConf())},
+                  lambda s=source, p=path: map_rerank.main(map_rerank.MapRerankConf(), data, s, p, k)))
+        files[f"{name}{MAP_SUFFIX}"] = path
+
     # 5. evaluation: one report per method (SPEC section 4), then the comparison plots
     for name, path in files.items():
         target = out / "retrieval" / name
@@ -338,8 +361,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweep-queries", type=int, default=DEFAULT_SWEEP_QUERIES, help="training queries per texture in the sweeps")
     parser.add_argument("--geo-soft", type=int_list, default=list(DEFAULT_GEO_SOFT), help="improved BoW: soft-assignment widths to try")
     parser.add_argument("--geo-weights", type=float_list, default=list(DEFAULT_GEO_WEIGHTS), help="improved BoW: angle-vote weights to try")
-    parser.add_argument("--localize", default=",".join(DEFAULT_LOCALIZE), help="localization modes: all, or a retrieval of this run: dml (sift_netvlad), dml-<family>, bow, bow-geo, random "
+    parser.add_argument("--localize", default=",".join(DEFAULT_LOCALIZE), help="localization modes: all, or a retrieval of this run: dml (sift_netvlad), dml-<family>, bow, bow-geo, random, "
+                             "any of them re-ranked on the map (<name>+map) "
                              f"(default {','.join(DEFAULT_LOCALIZE)}; '' for none)")
+    parser.add_argument("--map-rerank", default=None,
+                        help="retrievals of this run also re-ranked on the map (groundret map-rerank) as <name>+map "
+                             "(default: every one but random; '' for none)")
     parser.add_argument("--compact", default=None,
                         help="families whose retrieval searches their compact form (groundret project) instead of the full "
                              f"embedding (default: {','.join(DEFAULT_COMPACT)} where trained, the shipped default's kind; '' for none)")
@@ -361,6 +388,7 @@ def run(args: argparse.Namespace) -> int:
             "sweep_features": parse_name_list(args.sweep_features), "sweep_keypoints": args.sweep_keypoints,
             "sweep_queries": args.sweep_queries, "geo_soft": args.geo_soft, "geo_weights": args.geo_weights,
             "localize": parse_name_list(args.localize) or [],
+            "map_rerank": None if args.map_rerank is None else parse_name_list(args.map_rerank) or [],
             "compact": None if args.compact is None else parse_name_list(args.compact) or [], "compact_dims": args.compact_dims, "compact_pq": args.compact_pq,
             "compact_power": args.compact_power, "loc_queries": args.loc_queries,
             "loc_sequence": args.loc_sequence, "seed": args.seed, "argv": sys.argv[2:]}

@@ -31,6 +31,8 @@ def _read(path: Path) -> dict | None:
 
 def _label(name: str, compact: Any = ()) -> str:
     """A method's row label; ``compact``: the retrievals that searched their model's compact form."""
+    if name.endswith("+map"):
+        return f"{_label(name[:-4], compact)}, re-ranked on the map"
     if not name.startswith("dml"):
         return LABELS.get(name, name)
     family = "NetVLAD over SIFT" if name == "dml" else name[4:]

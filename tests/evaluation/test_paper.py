@@ -9,8 +9,11 @@ import pytest
 PAPER = ["--textures", "carpet", "--k", "5", "--families", "sift_netvlad,cnn,smallcnn", "--family-steps", "1",
          "--sweep-features", "sift", "--sweep-keypoints", "150", "--sweep-queries", "6", "--geo-soft", "1,2",
          "--geo-weights", "0,1", "--loc-queries", "2"]
-METHODS = ("dml", "dml-cnn", "dml-smallcnn", "bow", "bow-geo", "random")
-LOCALIZED = ("all", "dml", "dml-cnn", "bow")  # the default --localize: NetVLAD's and the cnn family's top k both
+BASE_METHODS = ("dml", "dml-cnn", "dml-smallcnn", "bow", "bow-geo", "random")
+# every retrieval but random's is also re-ranked on the map (the default --map-rerank)
+METHODS = (*BASE_METHODS, *(f"{m}+map" for m in BASE_METHODS if m != "random"))
+# the default --localize: NetVLAD's and the cnn family's top k both, the cnn's re-ranked on the map too
+LOCALIZED = ("all", "dml", "dml-cnn", "dml-cnn+map", "bow")
 
 
 def _check_outputs(out: Path) -> None:
@@ -26,6 +29,8 @@ def _check_outputs(out: Path) -> None:
     md = (out / "results.paper.md").read_text()
     for text in ("55.7", "22.7", "286.47", "15.25", "Cut from the paper's scale", "Peak memory", "improved BoW",
                  "DML (cnn, trained here, compact): top 5", "DML (NetVLAD over SIFT, trained here): top 5",
+                 "DML (cnn, trained here, compact), re-ranked on the map: top 5",
+                 "improved BoW (soft assignment + angle vote, tuned), re-ranked on the map |",
                  f"Compact rows: `dml-cnn` searched the output of `groundret project {out / 'models' / 'cnn.pt'} DATA --dims 320"):
         assert text in md, text
     from groundret.models.checkpoint import load_model
@@ -102,6 +107,7 @@ def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--family-minutes", "5,nonsense=3").assert_input_error("--family-minutes", "nonsense")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--family-minutes", "5,cnn=0").assert_input_error("--family-minutes", "cnn=0")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--localize", "all,dml-nonsense").assert_input_error("--localize", "dml-nonsense")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--map-rerank", "bow,nonsense").assert_input_error("--map-rerank", "nonsense")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--families", "cnn", "--compact", "sift_netvlad").assert_input_error("--compact", "sift_netvlad")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--compact-dims", "320", "--compact-pq", "7").assert_input_error("--compact-pq")
     run_cli("groundret", "paper", tmp_path / "missing", "--out", tmp_path / "o").assert_input_error()
