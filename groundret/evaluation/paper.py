@@ -44,6 +44,7 @@ from groundret.evaluation.paper_stages import (DEFAULT_COMPACT, DEFAULT_COMPACT_
                                                method_settings, project_model, run_localize)
 from groundret.io import atomic_write_json
 from groundret.retrieval.bow_sweep import float_list, int_list
+from groundret.retrieval.map_rerank import SUFFIX as MAP_SUFFIX
 from groundret.stages import Runner, Stage
 
 DEFAULT_K = 100
@@ -59,7 +60,6 @@ DEFAULT_GEO_WEIGHTS = (0.0, 1.0, 4.0)
 # family's (the default DML model of `groundret retrieve`), BoW's
 DEFAULT_LOCALIZE = ("all", "dml", "dml-cnn", "dml-cnn+map", "bow")
 FIXED_RETRIEVALS = ("bow", "bow-geo", "random")
-MAP_SUFFIX = "+map"  # a retrieval re-ranked on the map (groundret map-rerank): "<name>+map"
 
 
 def map_reranked(conf: dict, files: dict) -> list[str]:
@@ -302,11 +302,11 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     # 4b. map-consistent re-ranking (groundret map-rerank) of the retrievals of --map-rerank
     from groundret.retrieval import map_rerank
 
+    rerank_conf = map_rerank.MapRerankConf()
     for name in map_reranked(conf, files):
         source, path = files[name], out / "retrievals" / f"{name}{MAP_SUFFIX}.tsv"
-        run(Stage(f"rerank-{name}", [path], {**common, "k": k, "file": digest(source),
-                                             "settings": asdict(map_rerank.MapRerankConf())},
-                  lambda s=source, p=path: map_rerank.main(map_rerank.MapRerankConf(), data, s, p, k)))
+        run(Stage(f"rerank-{name}", [path], {**common, "k": k, "file": digest(source), "settings": asdict(rerank_conf)},
+                  lambda s=source, p=path: map_rerank.main(rerank_conf, data, s, p, k)))
         files[f"{name}{MAP_SUFFIX}"] = path
 
     # 5. evaluation: one report per method (SPEC section 4), then the comparison plots

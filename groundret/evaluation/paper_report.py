@@ -13,6 +13,7 @@ from groundret.io import atomic_write_json, atomic_write_text
 from groundret.markdown import MISSING, percent, table
 from groundret.evaluation.metrics import THRESHOLDS
 from groundret.localization.summary import whole_map_queries
+from groundret.retrieval.map_rerank import SUFFIX as MAP_SUFFIX
 
 # The paper's figures (Micro-GPS, k = 100): only those it states are given, the rest is MISSING.
 PAPER_RETRIEVAL = {"dml": {"0": 0.557, "failures": 18}, "bow": {"0": 0.227, "failures": 201}}
@@ -31,8 +32,8 @@ def _read(path: Path) -> dict | None:
 
 def _label(name: str, compact: Any = ()) -> str:
     """A method's row label; ``compact``: the retrievals that searched their model's compact form."""
-    if name.endswith("+map"):
-        return f"{_label(name[:-4], compact)}, re-ranked on the map"
+    if name.endswith(MAP_SUFFIX):
+        return f"{_label(name[: -len(MAP_SUFFIX)], compact)}, re-ranked on the map"
     if not name.startswith("dml"):
         return LABELS.get(name, name)
     family = "NetVLAD over SIFT" if name == "dml" else name[4:]

@@ -25,7 +25,6 @@ the map adds has no distance of the method's own.
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -34,6 +33,8 @@ import numpy as np
 
 from groundret.errors import InputError
 from groundret.formats import Retrievals, check_against_dataset, read_retrievals, write_retrievals
+
+SUFFIX = "+map"  # a re-ranked retrieval's method (and, in groundret paper, its name): "<method>+map"
 
 
 @dataclass(frozen=True)
@@ -176,17 +177,18 @@ def rerank(retrievals: Retrievals, dataset, k: int | None, conf: MapRerankConf) 
         raise InputError(retrievals.path, "has no retrieved references (k = 0)" if not retrievals.k
                          else f"--k must be a positive integer, got {k}")
     label = retrievals.meta.get("label")
-    out = Retrievals(method=f"{retrievals.method}+map",
+    out = Retrievals(method=f"{retrievals.method}{SUFFIX}",
                      meta={"k": k, "reranked_from": str(retrievals.path), "map_rerank": asdict(conf),
                            **({"label": f"{label} + map"} if label else {})})
-    geometries: dict[str, MapGeometry] = {}
+    maps: dict[str, tuple[MapGeometry, dict[str, int]]] = {}  # per texture: its geometry, path -> index
     for (texture, sequence), block in retrievals.blocks.items():
         tex = dataset.textures[texture]
-        if texture not in geometries:
-            geometries[texture] = MapGeometry.of_texture(tex.database.poses, tex.image_size)
-        index = {p: i for i, p in enumerate(tex.database.paths)}
+        if texture not in maps:
+            maps[texture] = (MapGeometry.of_texture(tex.database.poses, tex.image_size),
+                             {p: i for i, p in enumerate(tex.database.paths)})
+        geometry, index = maps[texture]
         for query, result in block.items():
-            refs = rerank_query([index[r] for r in result.references], geometries[texture], k, conf)[:k]
+            refs = rerank_query([index[r] for r in result.references], geometry, k, conf)[:k]
             out.add(texture, sequence, query, [tex.database.paths[r] for r in refs], [float(i + 1) for i in range(len(refs))])
     return out
 
@@ -224,5 +226,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     path = main(MapRerankConf(args.anchors, args.keep, args.reach, args.agree), args.data, args.retrievals, args.out, args.k)
-    print(path, file=sys.stdout)
+    print(path)
     return 0
