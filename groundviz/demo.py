@@ -10,9 +10,11 @@ it finished; a ``DIR/data`` that no run of the demo started is refused, never de
 1. ``data``: the synthetic demo dataset, ``groundret.data.synth.generate(DIR/data, preset='demo')``;
 2. ``retrieve-M`` for M in the methods (default DML with the shipped model, and BoW):
    ``DIR/retrievals/M.tsv`` via ``groundret.retrieval.retrieve.main``;
-3. ``localize-M``: ``DIR/localization/M/`` via ``groundret.localization.localize.main`` (DML by default);
-4. ``record``: ``DIR/demo.rrd`` via ``groundviz.recording.main``;
-5. unless ``--no-serve``: the web viewer on 127.0.0.1 with the URL printed.
+3. ``rerank-M`` for M in ``map_rerank`` (default DML where it retrieves): ``DIR/retrievals/M+map.tsv``, the retrieval
+   re-ranked on the map via ``groundret.retrieval.map_rerank.main`` (its defaults);
+4. ``localize-M``: ``DIR/localization/M/`` via ``groundret.localization.localize.main`` (DML by default);
+5. ``record``: ``DIR/demo.rrd`` via ``groundviz.recording.main``;
+6. unless ``--no-serve``: the web viewer on 127.0.0.1 with the URL printed.
 
 Nothing comes from the network.
 """
@@ -22,6 +24,7 @@ import argparse
 import shutil
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 from groundret.cache import code_digest, file_digest
@@ -35,6 +38,7 @@ DEFAULTS = {
     "textures": ["concrete", "wood", "carpet"],
     "seed": 0,
     "methods": ["dml", "bow"],
+    "map_rerank": None,          # methods also shown re-ranked on the map (as M+map); None: dml where retrieved
     "localize": ["dml"],         # methods whose retrievals are localized
     "k": 20,                     # references retrieved per query
     "localize_k": 10,            # candidates matched per query
@@ -74,6 +78,11 @@ def main(conf: dict, out: Path) -> dict:
     conf = {**DEFAULTS, **{k: v for k, v in conf.items() if v is not None}}
     if conf["textures"] == "all":
         conf["textures"] = None  # the preset's own list
+    if conf["map_rerank"] is None:
+        conf["map_rerank"] = [m for m in ("dml",) if m in conf["methods"]]
+    unknown = [m for m in conf["map_rerank"] if m not in conf["methods"]]
+    if unknown:
+        raise InputError(None, f"--map-rerank: {unknown[0]!r} is not among the retrieval methods ({', '.join(conf['methods'])})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stages = Runner(out, _say, MESSAGES, legacy=out / "stages.json")
@@ -99,6 +108,9 @@ def main(conf: dict, out: Path) -> dict:
     methods = available_methods(list(conf["methods"]))
     if not methods:
         raise InputError(None, "no retrieval method available for the demo")
+    from groundret.retrieval import map_rerank
+
+    rerank_conf = map_rerank.MapRerankConf()
     retrievals: dict[str, Path] = {}
     for m in methods:
         path = out / "retrievals" / f"{m}.tsv"
@@ -118,6 +130,12 @@ def main(conf: dict, out: Path) -> dict:
                                                    "code": code_digest("groundret.retrieval.retrieve")}, make,
                          key_name="retrieve"))
         retrievals[m] = path
+        if m in conf["map_rerank"]:  # right after its source, so the viewer lists the two together
+            source, path = path, out / "retrievals" / f"{m}{map_rerank.SUFFIX}.tsv"
+            stages.run(Stage(f"rerank-{m}", [path], {"retrievals": file_digest(source), "conf": asdict(rerank_conf),
+                                                     "data": prints, "code": code_digest("groundret.retrieval.map_rerank")},
+                             lambda s=source, p=path: map_rerank.main(rerank_conf, data, s, p), key_name="rerank"))
+            retrievals[f"{m}{map_rerank.SUFFIX}"] = path
 
     localizations: dict[str, Path] = {}
     wanted = [m for m in conf["localize"] if m in retrievals]
@@ -160,7 +178,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated textures of the preset, or 'all' (default: concrete,wood,carpet)")
     parser.add_argument("--methods", default=",".join(DEFAULTS["methods"]),
                         help="retrieval methods (default dml,bow; dml needs the shipped assets/models/dml_cnn_compact_demo.pt)")
-    parser.add_argument("--localize", default=",".join(DEFAULTS["localize"]), help="methods whose retrievals are localized (default dml; '' for none)")
+    parser.add_argument("--map-rerank", default=None,
+                        help="methods whose retrievals are also re-ranked on the map, shown as M+map (default dml; '' for none)")
+    parser.add_argument("--localize", default=",".join(DEFAULTS["localize"]),
+                        help="methods whose retrievals are localized, M+map among them (default dml; '' for none)")
     parser.add_argument("--preset", default=DEFAULTS["preset"], help="synthetic preset (default demo)")
     parser.add_argument("--k", type=int, default=DEFAULTS["k"], help="references retrieved per query (default 20)")
 
@@ -170,6 +191,7 @@ def run(args: argparse.Namespace) -> int:
 
     textures = parse_name_list(args.textures)
     conf = {"textures": "all" if textures == ["all"] else textures, "methods": parse_name_list(args.methods),
+            "map_rerank": None if args.map_rerank is None else parse_name_list(args.map_rerank) or [],
             "localize": parse_name_list(args.localize) or [], "preset": args.preset, "k": args.k}
     t0 = time.perf_counter()
     made = main(conf, args.out)

@@ -12,6 +12,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from groundret.geometry import rigid as g2
 from groundret.geometry.overlap import overlap_matrix
 from groundret.localization.inspect import MatchExplanation
 from groundret.localization.localize import SUCCESS_DEG, SUCCESS_MM
-from groundret.retrieval.single_query import SingleQuery, options_from_meta
+from groundret.retrieval.single_query import for_retrievals
 
 from groundviz.data import QueryView, TextureView, ViewData
 from groundviz.matches import MatchCache
@@ -39,21 +40,24 @@ class LiveResult:
 
 
 class Retrievers:
-    """``SingleQuery`` objects per (method, texture), each built on first use and kept."""
+    """One-image retrievals per (method, texture) (``single_query.for_retrievals``: a ``SingleQuery``,
+    or one re-ranked on the map), each built on first use and kept."""
 
     def __init__(self) -> None:
-        self.built: dict[tuple[str, str], SingleQuery] = {}
+        self.built: dict[tuple[str, str], Any] = {}
         self.lock = threading.Lock()
 
-    def get(self, view: ViewData, method: str, texture: str) -> SingleQuery:
+    def get(self, view: ViewData, method: str, texture: str) -> Any:
         key = (method, texture)
         with self.lock:
             if key not in self.built:
                 r = view.methods[method].retrievals
-                base = str(r.meta.get("method") or r.method)
-                if base not in ("dml", "bow"):
-                    raise InputError(r.path, f"live queries need a dml or bow RETRIEVALS file; {method!r} is {base!r}")
-                self.built[key] = SingleQuery(view.texture(texture).texture, base, options_from_meta(base, r.meta))
+                try:
+                    self.built[key] = for_retrievals(view.texture(texture).texture, r.method, r.meta)
+                except InputError as e:
+                    if e.path is not None:
+                        raise
+                    raise InputError(r.path, e.message) from None  # the file whose retrieval cannot be redone
             return self.built[key]
 
 

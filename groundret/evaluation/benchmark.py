@@ -6,14 +6,15 @@ Stages, in order (each writes files under ``OUT``):
    (skipped with ``--bow-tuned FILE``) -> ``sweep/sweep.json``;
 2. ``retrieve-*``: dml (the default model or ``--model``), bow (tuned), cnn, random on the
    evaluation sequences, and dml with ``rerank_factor x k`` candidates for re-ranking
-   -> ``retrievals/<method>.tsv``;
+   -> ``retrievals/<method>.tsv``; ``rerank-*``: dml and bow re-ranked on the map
+   (``groundret map-rerank``) -> ``retrievals/<method>+map.tsv``;
 3. ``bow-timing``: BoW extraction and query time per image, uncached -> ``bow_timing.json``;
 4. ``localize-*``: localization against all references, the plain OpenCV baseline against all
    references (``opencv``), BoW / DML / random top-k, DML top-(factor x k) with ``rerank``,
    and all references and DML top-k (BoW top-k without a DML model) on the faiss matcher
    (``all-faiss``, ``dml-faiss``), the others on the default ``bf`` (the fastest exact back
    end for the size) -> ``localization/<mode>/localization.json``;
-5. ``evaluate``: R_x@k of every retrieval file, the re-ranked one included -> ``evaluation/``;
+5. ``evaluate``: R_x@k of every retrieval file, the re-ranked ones included -> ``evaluation/``;
 6. ``OUT/report.md`` and ``OUT/benchmark.json`` (``benchmark_report``): the comparison tables,
    plots and timings.
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 from groundret.retrieval.bow_sweep import int_list
@@ -167,6 +169,16 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         files["cnn"] = retrieval_stage("cnn", "cnn", k, cnn_options, cnn_flags,
                                        {"weights": _digest(cnn_weights) if cnn_weights else None})
     files["random"] = retrieval_stage("random", "random", k, {"seed": seed}, [], {})
+    # dml and bow re-ranked on the map (groundret map-rerank, its defaults) -> retrievals/<method>+map.tsv
+    from groundret.retrieval import map_rerank
+
+    rerank_conf = map_rerank.MapRerankConf()
+    for name in [n for n in ("dml", "bow") if n in files]:
+        source, path = files[name], rdir / f"{name}{map_rerank.SUFFIX}.tsv"
+        stages.append(Stage(f"rerank-{name}", [path], {**common, "retrievals": (lambda s=source: _digest(s)),
+                                                        "conf": asdict(rerank_conf)},
+                            lambda s=source, p=path: map_rerank.main(rerank_conf, data, s, p)))
+        files[f"{name}{map_rerank.SUFFIX}"] = path
 
     timing_path = out / "bow_timing.json"
     timing_queries = int(conf.get("timing_queries") or DEFAULT_TIMING_QUERIES)
@@ -225,7 +237,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         if have_dml:
             loc_stage("dml-rerank", files["dml-wide"], k_wide, rerank=True)
 
-    eval_files = [files[n] for n in ("dml", "bow", "cnn", "random") if n in files]
+    eval_files = [files[n] for n in ("dml", "dml+map", "bow", "bow+map", "cnn", "random") if n in files]
     if "dml-rerank" in loc_runs:
         eval_files.append(loc_runs["dml-rerank"].folder / "reranked.tsv")
     stages.append(Stage("evaluate", [edir / "comparison.json"],

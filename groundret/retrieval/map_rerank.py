@@ -177,8 +177,10 @@ def rerank(retrievals: Retrievals, dataset, k: int | None, conf: MapRerankConf) 
         raise InputError(retrievals.path, "has no retrieved references (k = 0)" if not retrievals.k
                          else f"--k must be a positive integer, got {k}")
     label = retrievals.meta.get("label")
+    # "source": the input's sidecar, so a one-image retrieval can redo both steps (MapReranked)
+    source = {**retrievals.meta, "method": retrievals.method, "k": retrievals.k}
     out = Retrievals(method=f"{retrievals.method}{SUFFIX}",
-                     meta={"k": k, "reranked_from": str(retrievals.path), "map_rerank": asdict(conf),
+                     meta={"k": k, "reranked_from": str(retrievals.path), "map_rerank": asdict(conf), "source": source,
                            **({"label": f"{label} + map"} if label else {})})
     maps: dict[str, tuple[MapGeometry, dict[str, int]]] = {}  # per texture: its geometry, path -> index
     for (texture, sequence), block in retrievals.blocks.items():
@@ -191,6 +193,33 @@ def rerank(retrievals: Retrievals, dataset, k: int | None, conf: MapRerankConf) 
             refs = rerank_query([index[r] for r in result.references], geometry, k, conf)[:k]
             out.add(texture, sequence, query, [tex.database.paths[r] for r in refs], [float(i + 1) for i in range(len(refs))])
     return out
+
+
+class MapReranked:
+    """A one-image retrieval re-ranked on the map as this stage re-ranks a file: the inner
+    retrieval's top ``candidates`` (the input file's k), re-ranked, cut to k. The distances are
+    the new ranks, as in the file. ``inner`` is a ``single_query.SingleQuery`` (or another
+    ``MapReranked``) of one texture."""
+
+    def __init__(self, inner, conf: MapRerankConf, candidates: int) -> None:
+        self.inner, self.conf, self.candidates = inner, conf.check(), int(candidates)
+        self.texture = inner.texture
+        self.geometry = MapGeometry.of_texture(self.texture.database.poses, self.texture.image_size)
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def retrieve(self, image: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(ranks (k,) float64: 1, 2, ..., indices (k,) int64 into ``texture.database``), best first."""
+        if int(k) <= 0:
+            raise InputError(None, f"k must be positive, got {k}")
+        _, ranked = self.inner.retrieve(image, max(self.candidates, 1))
+        refs = np.asarray(rerank_query(ranked, self.geometry, int(k), self.conf)[:int(k)], np.int64)
+        return np.arange(1, len(refs) + 1, dtype=np.float64), refs
+
+    def reference_distances(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The inner method's distances (a re-ranking has no distance of its own between two references)."""
+        return self.inner.reference_distances(a, b)
 
 
 # ----------------------------------------------------------------------------- stage

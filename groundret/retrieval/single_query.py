@@ -12,8 +12,9 @@ method modules (``groundret.retrieval.embed``, ``groundret.models.netvlad``,
 ``a`` taken as the query): the embedding distance for DML, 1 - cosine for BoW.
 ``options_from_meta`` rebuilds the options that made a RETRIEVALS file from its sidecar.
 
-Supported: DML (pixel backbones, the cnn family's per-texture networks, NetVLAD) and plain
-BoW. Compact-embedding models and the improved (soft / angle-vote) BoW raise ``InputError``.
+Supported: DML (pixel backbones, the cnn family's per-texture networks and their compact form with
+region vectors, NetVLAD) and plain BoW; ``for_retrievals`` adds a file's map re-ranking on top.
+Other compact-embedding models and the improved (soft / angle-vote) BoW raise ``InputError``.
 """
 from __future__ import annotations
 
@@ -52,6 +53,25 @@ def options_from_meta(method: str, meta: dict) -> Any:
             if key in improved:
                 given[field_name] = improved[key]
     return module.Options(**given)
+
+
+def for_retrievals(texture: Texture, method: str, meta: dict) -> Any:
+    """The one-image retrieval that made a RETRIEVALS file of ``method`` with sidecar ``meta``:
+    a ``SingleQuery`` of dml or bow, or, for a file of ``groundret map-rerank``, its source's
+    retrieval re-ranked on the map (``map_rerank.MapReranked``)."""
+    if meta.get("map_rerank") is not None:
+        from groundret.retrieval.map_rerank import MapRerankConf, MapReranked
+
+        source = dict(meta.get("source") or {})
+        if not source.get("method"):
+            raise InputError(None, f"{method!r} is a map re-ranking written before its sidecar kept its source's; "
+                                   "run groundret map-rerank again")
+        inner = for_retrievals(texture, str(source["method"]), source)
+        return MapReranked(inner, MapRerankConf(**meta["map_rerank"]), int(source.get("k") or meta.get("k") or 1))
+    base = str(meta.get("method") or method)
+    if base not in METHODS:
+        raise InputError(None, f"live queries need a dml or bow RETRIEVALS file (or its map re-ranking); {method!r} is {base!r}")
+    return SingleQuery(texture, base, options_from_meta(base, meta))
 
 
 class SingleQuery:

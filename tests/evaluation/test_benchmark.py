@@ -27,7 +27,14 @@ def test_benchmark_tiny_end_to_end_and_resume(tiny_data, tmp_path):
     text = report.read_text()
     bench = json.loads((out / "benchmark.json").read_text())
     assert bench["k"] == 3
-    assert {"bow", "random"} <= set(bench["retrieval"])
+    assert {"bow", "bow+map", "random"} <= set(bench["retrieval"])
+    # the re-ranked row is groundret map-rerank's re-ranking of the bow row
+    from groundret.formats import read_retrievals
+    from groundret.retrieval import map_rerank
+
+    again = map_rerank.main(map_rerank.MapRerankConf(), tiny_data, out / "retrievals" / "bow.tsv", tmp_path / "again.tsv")
+    assert (out / "retrievals" / "bow+map.tsv").read_bytes() == again.read_bytes()
+    assert read_retrievals(again).method == "bow+map"
     assert any(label.startswith("cnn (untrained") for label in bench["retrieval"])
     for name in ("all", "opencv", "all-faiss", "bow", "bow-faiss", "random"):  # no dml: bow takes its faiss row
         assert name in bench["localization"]

@@ -64,6 +64,36 @@ def test_reference_distances_are_those_of_a_reference_retrieved_as_a_query(tiny,
         np.testing.assert_allclose(sq.reference_distances(np.full(len(idx), a), idx), dist, atol=1e-4)
 
 
+@pytest.mark.parametrize("method", ["dml", "bow"])
+def test_a_map_re_ranked_file_is_redone_for_one_image(tiny, method, tmp_path):
+    """for_retrievals of a `groundret map-rerank` file: its source's retrieval, then the same
+    re-ranking, gives the file's lists (which differ from the source's, or the test shows nothing)."""
+    from groundret.data.dataset import load_dataset
+    from groundret.formats import read_retrievals
+    from groundret.retrieval import map_rerank
+    from groundret.retrieval.single_query import for_retrievals
+
+    path = map_rerank.main(map_rerank.MapRerankConf(), tiny["data"], tiny[method], tmp_path / "map.tsv")
+    source, reranked = read_retrievals(tiny[method]), read_retrievals(path)
+    tex = load_dataset(tiny["data"])["wood"]
+    live = for_retrievals(tex, reranked.method, reranked.meta)
+    assert isinstance(live, map_rerank.MapReranked)
+    changed = 0
+    for (_, seq), block in reranked.blocks.items():
+        for query, res in block.items():
+            dist, idx = live.retrieve(tex.load_image(query), 5)
+            assert [tex.database.paths[i] for i in idx] == list(res.references), query
+            assert dist.tolist() == list(res.distances)  # the ranks, as the file writes them
+            changed += list(res.references) != list(source.blocks[("wood", seq)][query].references)
+    assert changed > 0
+    # a re-ranking written before its sidecar kept the source's options cannot be redone: one clear error
+    from groundret.errors import InputError
+
+    old = {k: v for k, v in reranked.meta.items() if k != "source"}
+    with pytest.raises(InputError, match="map-rerank again"):
+        for_retrievals(tex, reranked.method, old)
+
+
 def test_single_query_refuses_what_it_cannot_do(tiny):
     from groundret.data.dataset import load_dataset
     from groundret.errors import InputError

@@ -286,25 +286,49 @@ def test_demo_no_serve_writes_everything_and_resumes(tmp_path, capsys):
 
     out = tmp_path / "demo"
     argv = ["demo", "--no-serve", "--out", str(out), "--preset", "tiny", "--textures", "concrete,wood",
-            "--methods", "random", "--localize", "random", "--k", "5"]
+            "--methods", "random", "--map-rerank", "random", "--localize", "random", "--k", "5"]
     assert run_verbs("groundviz", VERBS, "", argv) == 0
     err = capsys.readouterr().err
-    for stage in ("data", "retrieve-random", "localize-random", "record"):
+    for stage in ("data", "retrieve-random", "rerank-random", "localize-random", "record"):
         assert f"{stage}: done" in err, stage
     rrd = out / "demo.rrd"
     assert (out / "retrievals" / "random.tsv").is_file() and (out / "localization" / "random" / "poses.tsv").is_file()
+    # the re-ranked retrieval is groundret map-rerank's of the demo's own
+    from groundret.formats import read_retrievals
+    from groundret.retrieval import map_rerank
+
+    reranked = read_retrievals(out / "retrievals" / "random+map.tsv")
+    redone = read_retrievals(map_rerank.main(map_rerank.MapRerankConf(), out / "data", out / "retrievals" / "random.tsv",
+                                             tmp_path / "again.tsv"))
+    def lists(r):
+        return {(key, q): list(res.references) for key, block in r.blocks.items() for q, res in block.items()}
+
+    assert reranked.method == "random+map" and lists(reranked) == lists(redone) and lists(reranked)
     paths = {c.entity_path for c in RrdReader(rrd).stream()}
-    assert {"/concrete/map/references", "/wood/map/random/candidates", "/wood/map/random/estimate"} <= paths
+    assert {"/concrete/map/references", "/wood/map/random/candidates", "/wood/map/random/estimate",
+            "/wood/map/random_map/candidates"} <= paths
     before = {p: p.stat().st_mtime_ns for p in (rrd, out / "retrievals" / "random.tsv")}
     # Unchanged inputs: every stage is reused, nothing rewritten.
     assert run_verbs("groundviz", VERBS, "", argv) == 0
     err = capsys.readouterr().err
-    assert err.count("reusing") == 4 and "done in" not in err.replace("all stages done in", "")
+    assert err.count("reusing") == 5 and "done in" not in err.replace("all stages done in", "")
     assert {p: p.stat().st_mtime_ns for p in before} == before
     # A changed parameter reruns that stage and everything downstream, not the data.
     assert run_verbs("groundviz", VERBS, "", argv[:-1] + ["4"]) == 0
     err = capsys.readouterr().err
     assert "data: reusing" in err and "retrieve-random: done" in err and "localize-random: done" in err and "record: done" in err
+    assert "rerank-random: done" in err  # its source changed
+
+
+def test_demo_refuses_a_re_ranking_of_a_method_it_does_not_retrieve(tmp_path, capsys):
+    from groundret.cli import run_verbs
+    from groundviz.cli import VERBS
+
+    code = run_verbs("groundviz", VERBS, "", ["demo", "--no-serve", "--out", str(tmp_path / "d"), "--methods", "random",
+                                              "--map-rerank", "bow"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--map-rerank: 'bow'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "d").exists()
 
 
 def test_demo_refuses_a_data_folder_it_did_not_make(tmp_path, capsys):
