@@ -29,6 +29,7 @@ import numpy as np
 from groundret.data.dataset import Texture, load_dataset, parse_name_list
 from groundret.errors import InputError
 from groundret.retrieval.compact import SHARED, ModelProjection, Projection, fit_projection, fit_projection_from_moments
+from groundret.retrieval.compact_refine import RefineConf, refine
 
 DEFAULT_DIMS = 4096
 DEFAULT_POWER = 0.5
@@ -140,7 +141,23 @@ def _val_recall(queries: np.ndarray, variants: list[np.ndarray], penalty: np.nda
         return {"R0": None, "failures": 0, "queries": 0, "k": int(k)}
     idx = rank_with_penalties([squared_distances(queries, v) for v in variants], penalty, k)
     rec, fail = recall_at_k(overlap, idx)
-    return {"R0": float(np.nan_to_num(rec[0])), "failures": int(fail), "queries": int(len(queries)), "k": int(k)}
+    return {"R0": float(np.nan_to_num(rec[0])), "R20": float(np.nan_to_num(rec[20])), "failures": int(fail),
+            "queries": int(len(queries)), "k": int(k)}
+
+
+def _refined(texture: Texture, emb: dict, proj: Projection, penalty: np.ndarray, conf: RefineConf, log) -> Projection:
+    """``proj`` refined by distillation (``compact_refine``), the best held-out step kept."""
+    from groundret.training.validation import val_k
+
+    k = val_k(None, len(emb["refs"]))
+    ov = _overlap(texture, emb["val_poses"], emb["refs"]).tocsr() if len(emb["val"]) else None
+
+    def validate(p: Projection) -> dict:
+        return _val_recall(p.apply(emb["val"]), [p.apply(v) for v in emb["variants"]], penalty, ov, k)
+    refined, info = refine(proj, emb["fit"], emb["variants"], penalty, k, conf, validate if ov is not None else None, log)
+    refined.info = {**proj.info, "refine": {"steps": info["steps"], "kept_step": info["kept_step"], "tau": info.get("tau"),
+                                            "validation": [[s, v] for s, v in info["validation"]]}}
+    return refined
 
 
 def _r0(value: float | None) -> str:
@@ -203,6 +220,9 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     if pq and dims % pq:
         raise InputError(None, f"--pq {pq} must divide --dims {dims}")
     local = loaded.on_local_features
+    refine_conf = RefineConf(steps=int(conf.get("refine") or 0)).check()
+    if refine_conf.steps and not local:
+        raise InputError(model_path, "--refine is for NetVLAD models (its fit set is held per texture); this one is not")
     per_texture = hasattr(loaded.model, "for_texture")  # the cnn family: one network per texture
     if per_texture:
         from groundret.models.dense_cnn import region_count
@@ -235,8 +255,11 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     projections: dict[str, Projection] = {}
     if local:
         for name, emb in embs.items():
-            proj = _fit(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink, pq)
             head = loaded.model.head(name, model_path)
+            fitted = fit_projection(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink)
+            if refine_conf.steps:
+                fitted = _refined(dataset.textures[name], emb, fitted, head.variant_penalty.numpy(), refine_conf, log)
+            proj = _quantised(fitted, np.concatenate([emb["fit"], *emb["variants"]]), pq)
             done = _finish(dataset.textures[name], emb, proj, head.variant_penalty.numpy(), True, log)
             proj.penalty, proj.info["validation"] = done["penalty"], done["validation"]
             projections[name] = proj
@@ -284,11 +307,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"added to each eigenvalue before whitening, times their mean (default {DEFAULT_SHRINKAGE})")
     parser.add_argument("--blocks", type=int, default=None,
                         help="independent blocks of the embedding (default: one per NetVLAD cluster; 1 for a CNN)")
+    parser.add_argument("--refine", type=int, default=0, metavar="STEPS",
+                        help="NetVLAD: train the projection so many steps to keep the full embedding's ranking of the "
+                             "references (listwise distillation from the PCA; the best held-out step kept; default 0: the PCA)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
 
 
 def run(args: argparse.Namespace) -> int:
     conf = {"model": args.model, "dims": args.dims, "float16": args.float16, "pq": args.pq, "power": args.power,
-            "shrinkage": args.shrinkage, "blocks": args.blocks, "textures": parse_name_list(args.textures)}
+            "shrinkage": args.shrinkage, "blocks": args.blocks, "textures": parse_name_list(args.textures),
+            "refine": args.refine}
     print(main(conf, args.data, args.out))
     return 0

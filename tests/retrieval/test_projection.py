@@ -343,6 +343,6 @@ def test_validation_counts_only_queries_that_overlap_a_sampled_reference():
     overlap = sparse.csr_matrix(np.array([[0.5, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0.3]]))
     got = _val_recall(queries, [refs], np.zeros(1, np.float32), overlap, 1)
     # query 0 finds its reference, query 2 (nearest to reference 2) misses reference 3, query 1 overlaps none
-    assert got == {"R0": 0.5, "failures": 1, "queries": 2, "k": 1}
+    assert got == {"R0": 0.5, "R20": 0.5, "failures": 1, "queries": 2, "k": 1}
     none = _val_recall(queries[1:2], [refs], np.zeros(1, np.float32), overlap[1:2], 1)
     assert none["R0"] is None and none["queries"] == 0 and none["failures"] == 0

@@ -1,0 +1,133 @@
+"""The projection's refinement by distillation (groundret/retrieval/compact_refine.py): its
+distances against a literal loop, that it recovers a ranking the PCA loses, that it keeps the
+best validated step, and that no step is no change."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from groundret.retrieval.compact import fit_projection
+from groundret.retrieval.compact_refine import RefineConf, full_squared_distances, refine, temperature
+
+
+def _nuisance_problem(seed: int = 0):
+    """16-d embeddings in 2 blocks of 8: the queries vary a lot in dims 0-3, where every reference
+    is the same, so those dims shift all of a query's distances alike and the ranking is set by
+    dims 4-7 (each query is a reference plus a little noise there). A 4-d PCA of queries and
+    references keeps dims 0-3: the ranking is lost."""
+    rng = np.random.default_rng(seed)
+    refs = np.zeros((60, 16))
+    refs[:, 4:8] = rng.normal(size=(60, 4))
+    refs[:, 8:] = 0.05 * rng.normal(size=(60, 8))
+    owner = rng.integers(0, 60, 200)
+    queries = refs[owner] + np.concatenate([10.0 * rng.normal(size=(200, 4)), 0.1 * rng.normal(size=(200, 12))], 1)
+    return queries.astype(np.float32), refs.astype(np.float32), owner
+
+
+def _top_agreement(proj, queries, refs, k=5) -> float:
+    full = np.argsort(((queries[:, None] - refs[None]) ** 2).sum(-1), 1)[:, :k]
+    pq, pr = proj.apply(queries), proj.apply(refs)
+    projected = np.argsort(((pq[:, None] - pr[None]) ** 2).sum(-1), 1)[:, :k]
+    return float(np.mean([len(set(a) & set(b)) / k for a, b in zip(full, projected)]))
+
+
+def test_full_distances_and_temperature_against_literal_loops():
+    rng = np.random.default_rng(1)
+    q, v1, v2 = rng.normal(size=(5, 6)), rng.normal(size=(7, 6)), rng.normal(size=(7, 6))
+    pen = np.array([0.0, 0.3])
+    got = full_squared_distances(q, [v1, v2], pen).numpy()
+    for i in range(5):
+        for j in range(7):
+            want = min(sum((q[i, d] - v1[j, d]) ** 2 for d in range(6)) + 0.0,
+                       sum((q[i, d] - v2[j, d]) ** 2 for d in range(6)) + 0.3)
+            assert got[i, j] == pytest.approx(want, rel=1e-4, abs=1e-4)
+    spreads = sorted(sorted(row)[2] - sorted(row)[0] for row in got.tolist())
+    # the median of the 5 queries' spreads of their 3 nearest, times the fraction
+    assert temperature(full_squared_distances(q, [v1, v2], pen), 3, 0.5) == pytest.approx(0.5 * spreads[2], rel=1e-5)
+
+
+def test_refinement_recovers_the_ranking_the_pca_loses():
+    queries, refs, _ = _nuisance_problem()
+    pca = fit_projection(np.concatenate([queries, refs]), 4, blocks=2, power=0.0)
+    assert set(pca.block_of.tolist()) == {0}  # the nuisance dims' block takes every output
+    before = _top_agreement(pca, queries, refs)
+    refined, info = refine(pca, queries, [refs], np.zeros(1), 5, RefineConf(steps=300, lr=3e-2, batch=32, tau_fraction=1.0), None, log=lambda s: None)
+    after = _top_agreement(refined, queries, refs)
+    assert before < 0.3 and after > 0.8, (before, after)
+    assert info["kept_step"] == 300 and info["tau"] > 0
+    # the outputs still read the blocks the PCA gave them, and the mean is the PCA's
+    np.testing.assert_array_equal(refined.block_of, pca.block_of)
+    np.testing.assert_array_equal(refined.mean, pca.mean)
+    assert refined.components.shape == pca.components.shape
+
+
+def test_the_best_validated_step_is_kept():
+    queries, refs, _ = _nuisance_problem()
+    pca = fit_projection(np.concatenate([queries, refs]), 4, blocks=2, power=0.0)
+    seen = []
+
+    def validate(p):  # a validation that likes the start best: step 0 must be what comes back
+        seen.append(p.components.copy())
+        return {"R0": 1.0 if len(seen) == 1 else 0.5, "R20": 0.0, "failures": 0}
+
+    refined, info = refine(pca, queries, [refs], np.zeros(1), 5, RefineConf(steps=100, lr=3e-2, validate_every=25), validate,
+                           log=lambda s: None)
+    assert info["kept_step"] == 0 and [s for s, _ in info["validation"]] == [0, 25, 50, 75, 100]
+    np.testing.assert_allclose(refined.components, pca.components)
+    assert not np.allclose(seen[-1], pca.components)  # training did move the components
+
+    def later_better(p, state={"n": 0}):
+        state["n"] += 1
+        return {"R0": min(state["n"], 3) / 3, "R20": 0.0, "failures": 0}  # best from the third check on: a tie goes later
+
+    refined, info = refine(pca, queries, [refs], np.zeros(1), 5, RefineConf(steps=100, lr=3e-2, validate_every=25), later_better,
+                           log=lambda s: None)
+    assert info["kept_step"] == 100
+
+
+def test_no_steps_and_empty_input_change_nothing():
+    queries, refs, _ = _nuisance_problem()
+    pca = fit_projection(np.concatenate([queries, refs]), 4, blocks=2, power=0.0)
+    same, info = refine(pca, queries, [refs], np.zeros(1), 5, RefineConf(steps=0))
+    assert same is pca and info["kept_step"] == 0
+    same, _ = refine(pca, queries[:0], [refs], np.zeros(1), 5, RefineConf(steps=10))
+    assert same is pca
+    from groundret.errors import InputError
+
+    with pytest.raises(InputError):
+        RefineConf(steps=-1).check()
+
+
+def test_project_refine_on_tiny_keeps_a_validated_step_and_retrieves(run_cli, tiny_data, tmp_path):
+    """`groundret project NETVLAD --refine N` end to end: the card of each texture's projection names
+    the steps, the kept step and the held-out validations it chose among; the checkpoint retrieves."""
+    import json
+
+    import torch
+
+    from tests.retrieval.test_projection import NETVLAD
+
+    out = tmp_path / "r.pt"
+    res = run_cli("groundret", "project", NETVLAD, tiny_data, "--dims", "64", "--power", "0", "--refine", "20",
+                  "--textures", "concrete", "--out", out, timeout=600)
+    assert res.code == 0, res.stderr
+    assert "refined 20 steps" in res.stderr + res.stdout
+    conf = json.loads(torch.load(out, weights_only=True)["projection_config"])
+    refined = conf["entries"]["concrete"]["fit"]["refine"]
+    assert refined["steps"] == 20 and refined["tau"] > 0
+    steps = [s for s, _ in refined["validation"]]
+    assert steps == [0, 20] and refined["kept_step"] in steps
+    best = max(refined["validation"], key=lambda sv: (sv[1]["R0"], sv[1]["R20"], -sv[1]["failures"], sv[0]))
+    assert refined["kept_step"] == best[0]
+    res = run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", out, "--k", 3, "--textures", "concrete",
+                  "--out", tmp_path / "r.tsv")
+    assert res.code == 0, res.stderr
+
+
+def test_project_refine_bad_input(run_cli, tiny_data, tmp_path):
+    from tests.retrieval.test_projection import DENSE, NETVLAD
+
+    out = tmp_path / "x.pt"
+    run_cli("groundret", "project", DENSE, tiny_data, "--refine", "5", "--out", out).assert_input_error("--refine", "NetVLAD")
+    run_cli("groundret", "project", NETVLAD, tiny_data, "--refine", "-1", "--out", out).assert_input_error("--refine")
+    assert not out.exists()
