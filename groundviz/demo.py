@@ -24,7 +24,6 @@ import argparse
 import shutil
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 from groundret.cache import code_digest, file_digest
@@ -110,7 +109,6 @@ def main(conf: dict, out: Path) -> dict:
         raise InputError(None, "no retrieval method available for the demo")
     from groundret.retrieval import map_rerank
 
-    rerank_conf = map_rerank.MapRerankConf()
     retrievals: dict[str, Path] = {}
     for m in methods:
         path = out / "retrievals" / f"{m}.tsv"
@@ -131,10 +129,9 @@ def main(conf: dict, out: Path) -> dict:
                          key_name="retrieve"))
         retrievals[m] = path
         if m in conf["map_rerank"]:  # right after its source, so the viewer lists the two together
-            source, path = path, out / "retrievals" / f"{m}{map_rerank.SUFFIX}.tsv"
-            stages.run(Stage(f"rerank-{m}", [path], {"retrievals": file_digest(source), "conf": asdict(rerank_conf),
-                                                     "data": prints, "code": code_digest("groundret.retrieval.map_rerank")},
-                             lambda s=source, p=path: map_rerank.main(rerank_conf, data, s, p), key_name="rerank"))
+            path = out / "retrievals" / f"{m}{map_rerank.SUFFIX}.tsv"
+            stages.run(map_rerank.stage(m, data, retrievals[m], path, {"data": prints,
+                                        "code": code_digest("groundret.retrieval.map_rerank")}, key_name="rerank"))
             retrievals[f"{m}{map_rerank.SUFFIX}"] = path
 
     localizations: dict[str, Path] = {}

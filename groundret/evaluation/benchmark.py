@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 from groundret.retrieval.bow_sweep import int_list
@@ -172,12 +171,9 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     # dml and bow re-ranked on the map (groundret map-rerank, its defaults) -> retrievals/<method>+map.tsv
     from groundret.retrieval import map_rerank
 
-    rerank_conf = map_rerank.MapRerankConf()
     for name in [n for n in ("dml", "bow") if n in files]:
-        source, path = files[name], rdir / f"{name}{map_rerank.SUFFIX}.tsv"
-        stages.append(Stage(f"rerank-{name}", [path], {**common, "retrievals": (lambda s=source: _digest(s)),
-                                                        "conf": asdict(rerank_conf)},
-                            lambda s=source, p=path: map_rerank.main(rerank_conf, data, s, p)))
+        path = rdir / f"{name}{map_rerank.SUFFIX}.tsv"
+        stages.append(map_rerank.stage(name, data, files[name], path, common))
         files[f"{name}{map_rerank.SUFFIX}"] = path
 
     timing_path = out / "bow_timing.json"

@@ -302,11 +302,9 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     # 4b. map-consistent re-ranking (groundret map-rerank) of the retrievals of --map-rerank
     from groundret.retrieval import map_rerank
 
-    rerank_conf = map_rerank.MapRerankConf()
     for name in map_reranked(conf, files):
-        source, path = files[name], out / "retrievals" / f"{name}{MAP_SUFFIX}.tsv"
-        run(Stage(f"rerank-{name}", [path], {**common, "k": k, "file": digest(source), "settings": asdict(rerank_conf)},
-                  lambda s=source, p=path: map_rerank.main(rerank_conf, data, s, p, k)))
+        path = out / "retrievals" / f"{name}{MAP_SUFFIX}.tsv"
+        run(map_rerank.stage(name, data, files[name], path, common, k))
         files[f"{name}{MAP_SUFFIX}"] = path
 
     # 5. evaluation: one report per method (SPEC section 4), then the comparison plots

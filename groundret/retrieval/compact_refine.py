@@ -68,17 +68,26 @@ def _unpadded(comp: np.ndarray, cuts: np.ndarray) -> np.ndarray:
     return np.concatenate([comp[b, :per[b]] for b in range(len(per)) if per[b]]).astype(np.float32)
 
 
+def _nearest_variant(q: Any, variants: list[Any], penalty: np.ndarray) -> Any:
+    """(Q, D) and [(R, D), ...] torch tensors -> (Q, R): min over v of ||q - r_v||^2 + penalty[v]
+    (differentiable: the training step's projected distances and the full target alike)."""
+    import torch
+
+    out = None
+    for r, p in zip(variants, penalty):
+        d = ((q * q).sum(1)[:, None] + (r * r).sum(1)[None] - 2.0 * q @ r.T).clamp_min(0) + float(p)
+        out = d if out is None else torch.minimum(out, d)
+    return out
+
+
 def full_squared_distances(queries: np.ndarray, variants: list[np.ndarray], penalty: np.ndarray):
     """(Q, R) float32 torch tensor: min over the variants v of ||q - r_v||^2 + penalty[v]."""
     import torch
 
-    q = torch.from_numpy(np.ascontiguousarray(queries, np.float32))
-    out = None
-    for v, p in zip(variants, penalty):
-        r = torch.from_numpy(np.ascontiguousarray(v, np.float32))
-        d = ((q * q).sum(1)[:, None] + (r * r).sum(1)[None] - 2.0 * q @ r.T).clamp_min_(0) + float(p)
-        out = d if out is None else torch.minimum(out, d)
-    return out
+    def tensor(x: np.ndarray) -> Any:
+        return torch.from_numpy(np.ascontiguousarray(x, np.float32))
+
+    return _nearest_variant(tensor(queries), [tensor(v) for v in variants], penalty)
 
 
 def temperature(full: Any, k: int, fraction: float) -> float:
@@ -151,12 +160,7 @@ def refine(proj: Projection, queries: np.ndarray, variants: list[np.ndarray], pe
         else:  # each query's nearest, then random others up to max_refs
             near = torch.topk(full[qi], min(conf.nearest, n_refs), dim=1, largest=False).indices.reshape(-1)
             ri = torch.unique(torch.cat([near, torch.from_numpy(rng.choice(n_refs, conf.max_refs, replace=False))]))
-        pq = project(q_c[qi])
-        dist = None
-        for v, p in zip(v_c, penalty):
-            pr = project(v[ri])
-            d = ((pq * pq).sum(1)[:, None] + (pr * pr).sum(1)[None] - 2.0 * pq @ pr.T).clamp_min(0) + float(p)
-            dist = d if dist is None else torch.minimum(dist, d)
+        dist = _nearest_variant(project(q_c[qi]), [project(v[ri]) for v in v_c], penalty)
         target = torch.softmax(-full[qi][:, ri] / tau, dim=1)
         loss = -(target * torch.log_softmax(-dist / tau, dim=1)).sum(1).mean()
         opt.zero_grad()

@@ -223,6 +223,20 @@ class MapReranked:
 
 
 # ----------------------------------------------------------------------------- stage
+def stage(name: str, data: Path, source: Path, out: Path, inputs: dict, k: int | None = None, key_name: str | None = None):
+    """The resumable stage ``rerank-<name>`` (``groundret.stages``) of the pipelines that re-rank
+    their retrievals (``groundret paper``, ``groundret benchmark``, ``groundviz demo``): ``source``
+    re-ranked with the default settings into ``out``, keyed by the caller's ``inputs`` (dataset
+    fingerprint, ...), ``k``, the source's digest (taken when the stage comes up: an earlier stage
+    writes the file) and the settings."""
+    from groundret.cache import file_digest
+    from groundret.stages import Stage
+
+    conf = MapRerankConf()
+    key = {**inputs, "k": k, "file": lambda: file_digest(source) if Path(source).is_file() else None, "settings": asdict(conf)}
+    return Stage(f"rerank-{name}", [out], key, lambda: main(conf, data, source, out, k), key_name)
+
+
 def main(conf: MapRerankConf, data: Path, retrievals: Path, out: Path, k: int | None = None) -> Path:
     """Re-rank ``retrievals`` on the maps of ``data`` and write ``out`` (RETRIEVALS.tsv and its
     sidecar, atomically). Returns ``out``."""

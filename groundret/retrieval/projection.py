@@ -255,12 +255,13 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     projections: dict[str, Projection] = {}
     if local:
         for name, emb in embs.items():
-            head = loaded.model.head(name, model_path)
-            fitted = fit_projection(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink)
+            penalty = loaded.model.head(name, model_path).variant_penalty.numpy()
+            fit_set = np.concatenate([emb["fit"], *emb["variants"]])
+            fitted = fit_projection(fit_set, dims, int(blocks), power, shrink)
             if refine_conf.steps:
-                fitted = _refined(dataset.textures[name], emb, fitted, head.variant_penalty.numpy(), refine_conf, log)
-            proj = _quantised(fitted, np.concatenate([emb["fit"], *emb["variants"]]), pq)
-            done = _finish(dataset.textures[name], emb, proj, head.variant_penalty.numpy(), True, log)
+                fitted = _refined(dataset.textures[name], emb, fitted, penalty, refine_conf, log)
+            proj = _quantised(fitted, fit_set, pq)
+            done = _finish(dataset.textures[name], emb, proj, penalty, True, log)
             proj.penalty, proj.info["validation"] = done["penalty"], done["validation"]
             projections[name] = proj
         scope = "texture"
