@@ -1,14 +1,20 @@
-"""Refining a block PCA projection by distilling the full embedding's ranking (``project --refine``).
+"""Refining a block PCA projection on the full embedding's ranking and the true overlaps (``project --refine``).
 
 A PCA keeps the directions of most variance, while retrieval needs the full embedding's order
 of the nearest references, which lives partly in directions of little variance. Starting from
 the PCA, the projection's components (each output reads one block, ``compact.Projection``) are
 trained so that, for the fit set's training images q, the softmax over references r of
 ``-(||P q - P r||^2 + penalty_v) / tau`` (the nearest of r's variants) matches the same softmax of
-the full squared distances: a cross-entropy over the references (listwise distillation). The
-target needs no pose, so it is the full embedding's own ranking that is kept, near neighbours
-first. ``tau`` is ``tau_fraction`` x the median over the fit queries of ``d_k - d_1``, the spread
+the full squared distances: a cross-entropy over the references (listwise distillation), the
+full embedding's own ranking kept, near neighbours first. ``tau`` is ``tau_fraction`` x the median over the fit queries of ``d_k - d_1``, the spread
 of their k nearest full distances, so it follows the embedding's scale on every texture.
+
+With ``overlap_weight`` w > 0 and the fit images' overlaps with the references (their poses are
+known: they are training images), the target is (1 - w) x that softmax + w x the query's overlaps
+normalized to sum 1 (the ground truth of SPEC section 2: references that overlap more come
+first), for a query that overlaps one reference; the full ranking alone for one that overlaps
+none. The full ranking is a teacher with its own errors; the overlaps correct them, and the
+share left to the teacher keeps what it knows of conditions the training images do not show.
 
 Training never ends worse than it began: the held-out recall (``validate``) is measured at step
 0 (the PCA itself) and every ``validate_every`` steps, and the best is kept
@@ -30,7 +36,9 @@ from groundret.retrieval.compact import Projection
 class RefineConf:
     """steps: optimiser steps (0: the PCA as fitted). batch: fit queries a step. max_refs:
     references a step (all on a map this small or smaller; else each query's nearest and random
-    others). tau_fraction: the softmax temperature over the spread of the k nearest distances."""
+    others, and with the overlap target the references it overlaps). tau_fraction: the softmax
+    temperature over the spread of the k nearest distances. overlap_weight: the share of the
+    target that is the fit images' true overlaps (0: the full embedding's ranking alone)."""
 
     steps: int = 0
     lr: float = 1e-3
@@ -38,6 +46,7 @@ class RefineConf:
     max_refs: int = 512
     nearest: int = 16
     tau_fraction: float = 0.1
+    overlap_weight: float = 0.25
     validate_every: int = 250
     seed: int = 0
 
@@ -46,6 +55,8 @@ class RefineConf:
             raise InputError(None, f"--refine must be 0 or more steps, got {self.steps}")
         if not (self.lr > 0 and self.batch > 0 and self.max_refs > 0 and self.tau_fraction > 0 and self.validate_every > 0):
             raise InputError(None, "the refinement's rate, batch, reference count, temperature and validation interval must be positive")
+        if not 0.0 <= self.overlap_weight <= 1.0:
+            raise InputError(None, f"--refine-overlap must be in [0, 1], got {self.overlap_weight}")
         return self
 
 
@@ -100,8 +111,22 @@ def temperature(full: Any, k: int, fraction: float) -> float:
     return fraction * spread if spread > 0 else fraction
 
 
+def distillation_target(full: Any, tau: float, overlap: Any | None, weight: float) -> Any:
+    """(Q, R) target distributions: softmax(-full / tau) per row, blended with the row's overlaps
+    normalized to sum 1 (``weight`` of it) where ``overlap`` (Q, R) has a positive entry in the row."""
+    import torch
+
+    target = torch.softmax(-full / tau, dim=1)
+    if overlap is None or weight <= 0:
+        return target
+    total = overlap.sum(1, keepdim=True)
+    truth = overlap / total.clamp_min(1e-12)
+    return torch.where(total > 0, (1.0 - weight) * target + weight * truth, target)
+
+
 def refine(proj: Projection, queries: np.ndarray, variants: list[np.ndarray], penalty: np.ndarray, k: int,
-           conf: RefineConf, validate: Callable[[Projection], dict] | None = None, log=print) -> tuple[Projection, dict]:
+           conf: RefineConf, validate: Callable[[Projection], dict] | None = None, log=print,
+           overlap: np.ndarray | None = None) -> tuple[Projection, dict]:
     """The refined projection and what the refinement did.
 
     Args:
@@ -111,6 +136,7 @@ def refine(proj: Projection, queries: np.ndarray, variants: list[np.ndarray], pe
         penalty: (V,) the variants' squared-distance penalties in the full space.
         k: the validation k (and the temperature's spread).
         validate: held-out validation of a projection -> {"R0", "R20", "failures"}; None: the last step is kept.
+        overlap: (Q, R) the queries' overlaps with the references (used where ``conf.overlap_weight`` > 0).
     Returns:
         (projection, {"steps", "kept_step", "tau", "validation": [(step, val)], "loss": [(step, loss)]}).
     """
@@ -132,6 +158,8 @@ def refine(proj: Projection, queries: np.ndarray, variants: list[np.ndarray], pe
     q_c, v_c = centred(queries), [centred(v) for v in variants]
     full = full_squared_distances(queries, variants, penalty)
     tau = temperature(full, k, conf.tau_fraction)
+    truth = (torch.from_numpy(np.asarray(overlap, np.float32)) if overlap is not None and conf.overlap_weight > 0
+             else None)
     info["tau"] = tau
     weights = torch.nn.Parameter(torch.from_numpy(comp))
     mask_t = torch.from_numpy(mask)[:, :, None]
@@ -159,9 +187,12 @@ def refine(proj: Projection, queries: np.ndarray, variants: list[np.ndarray], pe
             ri = torch.arange(n_refs)
         else:  # each query's nearest, then random others up to max_refs
             near = torch.topk(full[qi], min(conf.nearest, n_refs), dim=1, largest=False).indices.reshape(-1)
-            ri = torch.unique(torch.cat([near, torch.from_numpy(rng.choice(n_refs, conf.max_refs, replace=False))]))
+            picks = [near, torch.from_numpy(rng.choice(n_refs, conf.max_refs, replace=False))]
+            if truth is not None:  # the references the queries overlap, so the target's truth is in the step
+                picks.append(torch.nonzero(truth[qi] > 0)[:, 1])
+            ri = torch.unique(torch.cat(picks))
         dist = _nearest_variant(project(q_c[qi]), [project(v[ri]) for v in v_c], penalty)
-        target = torch.softmax(-full[qi][:, ri] / tau, dim=1)
+        target = distillation_target(full[qi][:, ri], tau, None if truth is None else truth[qi][:, ri], conf.overlap_weight)
         loss = -(target * torch.log_softmax(-dist / tau, dim=1)).sum(1).mean()
         opt.zero_grad()
         loss.backward()

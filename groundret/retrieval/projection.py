@@ -154,8 +154,12 @@ def _refined(texture: Texture, emb: dict, proj: Projection, penalty: np.ndarray,
 
     def validate(p: Projection) -> dict:
         return _val_recall(p.apply(emb["val"]), [p.apply(v) for v in emb["variants"]], penalty, ov, k)
-    refined, info = refine(proj, emb["fit"], emb["variants"], penalty, k, conf, validate if ov is not None else None, log)
+    truth = (_overlap(texture, emb["fit_poses"], emb["refs"]).toarray() if conf.overlap_weight > 0 and len(emb["fit"])
+             else None)
+    refined, info = refine(proj, emb["fit"], emb["variants"], penalty, k, conf, validate if ov is not None else None, log,
+                           overlap=truth)
     refined.info = {**proj.info, "refine": {"steps": info["steps"], "kept_step": info["kept_step"], "tau": info.get("tau"),
+                                            "overlap_weight": conf.overlap_weight,
                                             "validation": [[s, v] for s, v in info["validation"]]}}
     return refined
 
@@ -220,7 +224,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     if pq and dims % pq:
         raise InputError(None, f"--pq {pq} must divide --dims {dims}")
     local = loaded.on_local_features
-    refine_conf = RefineConf(steps=int(conf.get("refine") or 0)).check()
+    refine_conf = RefineConf(steps=int(conf.get("refine") or 0),
+                             overlap_weight=float(conf.get("refine_overlap", RefineConf.overlap_weight))).check()
     if refine_conf.steps and not local:
         raise InputError(model_path, "--refine is for NetVLAD models (its fit set is held per texture); this one is not")
     per_texture = hasattr(loaded.model, "for_texture")  # the cnn family: one network per texture
@@ -310,13 +315,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="independent blocks of the embedding (default: one per NetVLAD cluster; 1 for a CNN)")
     parser.add_argument("--refine", type=int, default=0, metavar="STEPS",
                         help="NetVLAD: train the projection so many steps to keep the full embedding's ranking of the "
-                             "references (listwise distillation from the PCA; the best held-out step kept; default 0: the PCA)")
+                             "references and their true overlaps (listwise, from the PCA; the best held-out step kept; default 0: the PCA)")
+    parser.add_argument("--refine-overlap", type=float, default=RefineConf.overlap_weight, metavar="W",
+                        help="with --refine: the share of the target that is the training images' true overlaps with the "
+                             "references, the rest the full embedding's ranking (0 to 1; 0: distillation alone; "
+                             f"default {RefineConf.overlap_weight:g})")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
 
 
 def run(args: argparse.Namespace) -> int:
     conf = {"model": args.model, "dims": args.dims, "float16": args.float16, "pq": args.pq, "power": args.power,
             "shrinkage": args.shrinkage, "blocks": args.blocks, "textures": parse_name_list(args.textures),
-            "refine": args.refine}
+            "refine": args.refine, "refine_overlap": args.refine_overlap}
     print(main(conf, args.data, args.out))
     return 0

@@ -1,13 +1,14 @@
 """The projection's refinement by distillation (groundret/retrieval/compact_refine.py): its
-distances against a literal loop, that it recovers a ranking the PCA loses, that it keeps the
-best validated step, and that no step is no change."""
+distances and targets against literal loops, that it recovers a ranking the PCA loses, that the
+overlap target corrects a ranking the full embedding gets wrong, that it keeps the best
+validated step, and that no step is no change."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from groundret.retrieval.compact import fit_projection
-from groundret.retrieval.compact_refine import RefineConf, full_squared_distances, refine, temperature
+from groundret.retrieval.compact_refine import RefineConf, distillation_target, full_squared_distances, refine, temperature
 
 
 def _nuisance_problem(seed: int = 0):
@@ -44,6 +45,64 @@ def test_full_distances_and_temperature_against_literal_loops():
     spreads = sorted(sorted(row)[2] - sorted(row)[0] for row in got.tolist())
     # the median of the 5 queries' spreads of their 3 nearest, times the fraction
     assert temperature(full_squared_distances(q, [v1, v2], pen), 3, 0.5) == pytest.approx(0.5 * spreads[2], rel=1e-5)
+
+
+def test_distillation_target_against_a_literal_loop():
+    import math
+
+    import torch
+
+    rng = np.random.default_rng(2)
+    full = rng.uniform(0, 4, size=(4, 5))
+    overlap = rng.uniform(0, 1, size=(4, 5)) * (rng.uniform(size=(4, 5)) > 0.5)
+    overlap[1] = 0.0  # a query that overlaps no reference: the full ranking alone
+    tau, w = 0.7, 0.3
+    got = distillation_target(torch.tensor(full), tau, torch.tensor(overlap), w).numpy()
+    for i in range(4):
+        z = sum(math.exp(-full[i, j] / tau) for j in range(5))
+        total = sum(overlap[i])
+        for j in range(5):
+            soft = math.exp(-full[i, j] / tau) / z
+            want = soft if total == 0 else (1 - w) * soft + w * overlap[i, j] / total
+            assert got[i, j] == pytest.approx(want, rel=1e-6, abs=1e-9)
+    np.testing.assert_allclose(got.sum(1), 1.0, rtol=1e-6)
+    plain = distillation_target(torch.tensor(full), tau, None, w).numpy()
+    np.testing.assert_allclose(plain, torch.softmax(-torch.tensor(full) / tau, 1).numpy())
+    with pytest.raises(Exception):
+        RefineConf(steps=1, overlap_weight=1.5).check()
+
+
+def test_the_overlap_target_corrects_what_the_full_ranking_gets_wrong():
+    """16-d embeddings in 2 blocks of 8: in dims 0-7 each query is its true reference (``owner``,
+    given by the overlaps), in dims 8-15, of larger spread, it is another reference (a decoy), so
+    the full ranking puts the decoy first. Distilling the full ranking keeps the decoy; with the
+    overlaps as the target the projection learns to lean on its outputs that read dims 0-7."""
+    rng = np.random.default_rng(3)
+    refs = np.concatenate([rng.normal(size=(60, 8)), 3.0 * rng.normal(size=(60, 8))], 1).astype(np.float32)
+    owner = rng.integers(0, 60, 200)
+    decoy = (owner + 1 + rng.integers(0, 59, 200)) % 60
+    queries = np.concatenate([refs[owner, :8], refs[decoy, 8:]], 1) + 0.05 * rng.normal(size=(200, 16))
+    queries = queries.astype(np.float32)
+    overlap = np.zeros((len(queries), len(refs)), np.float32)
+    overlap[np.arange(len(queries)), owner] = 0.8
+    # 12 outputs: the 8 of most variance read dims 8-15, 4 dims 0-7
+    pca = fit_projection(np.concatenate([queries, refs]), 12, blocks=2, power=0.0)
+    assert sorted(pca.block_of.tolist()) == [0] * 4 + [1] * 8
+
+    def hits(p) -> float:
+        pq, pr = p.apply(queries), p.apply(refs)
+        return float(np.mean(np.argmin(((pq[:, None] - pr[None]) ** 2).sum(-1), 1) == owner))
+
+    conf = dict(steps=300, lr=3e-2, batch=32, tau_fraction=1.0)
+    distilled, _ = refine(pca, queries, [refs], np.zeros(1), 5, RefineConf(**conf, overlap_weight=0.0), None, log=lambda s: None,
+                          overlap=overlap)
+    supervised, _ = refine(pca, queries, [refs], np.zeros(1), 5, RefineConf(**conf, overlap_weight=1.0), None,
+                           log=lambda s: None, overlap=overlap)
+    assert hits(pca) < 0.2 and hits(distilled) < 0.2 and hits(supervised) > 0.8, (hits(pca), hits(distilled), hits(supervised))
+    # a step that samples 10 of the 60 references still holds the ones the queries overlap
+    sampled, _ = refine(pca, queries, [refs], np.zeros(1), 5, RefineConf(**conf, overlap_weight=1.0, max_refs=10, nearest=2),
+                        None, log=lambda s: None, overlap=overlap)
+    assert hits(sampled) > 0.8, hits(sampled)
 
 
 def test_refinement_recovers_the_ranking_the_pca_loses():
@@ -109,12 +168,12 @@ def test_project_refine_on_tiny_keeps_a_validated_step_and_retrieves(run_cli, ti
 
     out = tmp_path / "r.pt"
     res = run_cli("groundret", "project", NETVLAD, tiny_data, "--dims", "64", "--power", "0", "--refine", "20",
-                  "--textures", "concrete", "--out", out, timeout=600)
+                  "--refine-overlap", "0.25", "--textures", "concrete", "--out", out, timeout=600)
     assert res.code == 0, res.stderr
     assert "refined 20 steps" in res.stderr + res.stdout
     conf = json.loads(torch.load(out, weights_only=True)["projection_config"])
     refined = conf["entries"]["concrete"]["fit"]["refine"]
-    assert refined["steps"] == 20 and refined["tau"] > 0
+    assert refined["steps"] == 20 and refined["tau"] > 0 and refined["overlap_weight"] == 0.25
     steps = [s for s, _ in refined["validation"]]
     assert steps == [0, 20] and refined["kept_step"] in steps
     best = max(refined["validation"], key=lambda sv: (sv[1]["R0"], sv[1]["R20"], -sv[1]["failures"], sv[0]))
@@ -130,4 +189,6 @@ def test_project_refine_bad_input(run_cli, tiny_data, tmp_path):
     out = tmp_path / "x.pt"
     run_cli("groundret", "project", DENSE, tiny_data, "--refine", "5", "--out", out).assert_input_error("--refine", "NetVLAD")
     run_cli("groundret", "project", NETVLAD, tiny_data, "--refine", "-1", "--out", out).assert_input_error("--refine")
+    run_cli("groundret", "project", NETVLAD, tiny_data, "--refine", "5", "--refine-overlap", "1.5",
+            "--out", out).assert_input_error("--refine-overlap")
     assert not out.exists()
