@@ -6,8 +6,9 @@ the PCA, the projection's components (each output reads one block, ``compact.Pro
 trained so that, for the fit set's training images q, the softmax over references r of
 ``-(||P q - P r||^2 + penalty_v) / tau`` (the nearest of r's variants) matches the same softmax of
 the full squared distances: a cross-entropy over the references (listwise distillation), the
-full embedding's own ranking kept, near neighbours first. ``tau`` is ``tau_fraction`` x the median over the fit queries of ``d_k - d_1``, the spread
-of their k nearest full distances, so it follows the embedding's scale on every texture.
+full embedding's own ranking kept, near neighbours first. ``tau`` is ``tau_fraction`` x the
+median over the fit queries of ``d_k - d_1``, the spread of their k nearest full distances, so
+it follows the embedding's scale on every texture.
 
 With ``overlap_weight`` w > 0 and the fit images' overlaps with the references (their poses are
 known: they are training images), the target is (1 - w) x that softmax + w x the query's overlaps

@@ -129,6 +129,15 @@ def _overlap(texture: Texture, poses: np.ndarray, refs: list[str]) -> Any:
     return overlap_matrix(poses, ref_poses, texture.image_size)
 
 
+def _overlaps_of(texture: Texture, emb: dict, side: str) -> Any:
+    """(n, R) CSR overlaps of ``emb``'s ``side`` images ("fit" or "val") with its sampled
+    references, computed once per texture (the refinement and the penalty refit both read them)."""
+    key = f"{side}_overlap"
+    if key not in emb:
+        emb[key] = _overlap(texture, emb[f"{side}_poses"], emb["refs"]).tocsr()
+    return emb[key]
+
+
 def _val_recall(queries: np.ndarray, variants: list[np.ndarray], penalty: np.ndarray, overlap: Any, k: int) -> dict:
     from groundret.evaluation.metrics import recall_at_k
     from groundret.models.netvlad import rank_with_penalties, squared_distances
@@ -150,12 +159,11 @@ def _refined(texture: Texture, emb: dict, proj: Projection, penalty: np.ndarray,
     from groundret.training.validation import val_k
 
     k = val_k(None, len(emb["refs"]))
-    ov = _overlap(texture, emb["val_poses"], emb["refs"]).tocsr() if len(emb["val"]) else None
+    ov = _overlaps_of(texture, emb, "val") if len(emb["val"]) else None
 
     def validate(p: Projection) -> dict:
         return _val_recall(p.apply(emb["val"]), [p.apply(v) for v in emb["variants"]], penalty, ov, k)
-    truth = (_overlap(texture, emb["fit_poses"], emb["refs"]).toarray() if conf.overlap_weight > 0 and len(emb["fit"])
-             else None)
+    truth = _overlaps_of(texture, emb, "fit").toarray() if conf.overlap_weight > 0 and len(emb["fit"]) else None
     refined, info = refine(proj, emb["fit"], emb["variants"], penalty, k, conf, validate if ov is not None else None, log,
                            overlap=truth)
     refined.info = {**proj.info, "refine": {"steps": info["steps"], "kept_step": info["kept_step"], "tau": info.get("tau"),
@@ -177,10 +185,10 @@ def _finish(texture: Texture, emb: dict, proj: Projection, base_penalty: np.ndar
     pv = [proj.stored(proj.apply(v)) for v in emb["variants"]]
     penalty = base_penalty
     if refit and len(pv) > 1 and len(emb["fit"]):
-        penalty, _ = fit_variant_penalties(pv, proj.apply(emb["fit"]), _overlap(texture, emb["fit_poses"], emb["refs"]).tocsr(), k)
+        penalty, _ = fit_variant_penalties(pv, proj.apply(emb["fit"]), _overlaps_of(texture, emb, "fit"), k)
     report: dict = {}
     if len(emb["val"]):
-        ov = _overlap(texture, emb["val_poses"], emb["refs"]).tocsr()
+        ov = _overlaps_of(texture, emb, "val")
         report = {"full": _val_recall(emb["val"], emb["variants"], base_penalty, ov, k),
                   "projected": _val_recall(proj.apply(emb["val"]), pv, penalty, ov, k)}
         # a region model's references have 1 + windows vectors; its validation is of the whole image

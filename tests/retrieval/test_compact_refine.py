@@ -68,7 +68,9 @@ def test_distillation_target_against_a_literal_loop():
     np.testing.assert_allclose(got.sum(1), 1.0, rtol=1e-6)
     plain = distillation_target(torch.tensor(full), tau, None, w).numpy()
     np.testing.assert_allclose(plain, torch.softmax(-torch.tensor(full) / tau, 1).numpy())
-    with pytest.raises(Exception):
+    from groundret.errors import InputError
+
+    with pytest.raises(InputError, match="--refine-overlap"):
         RefineConf(steps=1, overlap_weight=1.5).check()
 
 
