@@ -21,7 +21,7 @@ from groundret.formats import PoseRow
 from groundret.geometry import rigid as g2
 from groundret.geometry.overlap import overlap_matrix
 from groundret.localization.inspect import MatchExplanation
-from groundret.localization.localize import SUCCESS_DEG, SUCCESS_MM
+from groundret.localization.localize import SUCCESS_DEG, SUCCESS_MM, deeper_ranking
 from groundret.retrieval.single_query import for_retrievals
 
 from groundviz.data import QueryView, TextureView, ViewData
@@ -126,7 +126,10 @@ def live_query(view: ViewData, retrievers: Retrievers, matches: MatchCache, meth
     t2 = time.perf_counter()
     summary = m.localization.summary if m.localization is not None else {}
     refs = None if summary.get("mode") == "all" else ranked[:int(summary["k"])] if summary.get("k") else ranked
-    expl = matches.inspector(tv, summary.get("conf")).explain(image, refs, name)
+    inspector = matches.inspector(tv, summary.get("conf"))
+    deeper = None if refs is None else deeper_ranking(ranked, int(summary["k"]) if summary.get("k") else None,
+                                                      inspector.conf.retrieval_depth)
+    expl = inspector.explain(image, refs, name, None if deeper is None else np.asarray(deeper, np.int64))
     t3 = time.perf_counter()
     truth = truth_of(tv, true_pose, ranked)
     row = pose_row(tv, expl.pose, true_pose)

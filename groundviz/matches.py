@@ -17,6 +17,7 @@ from typing import Iterator
 import numpy as np
 
 from groundret.localization.inspect import Inspector, MatchExplanation
+from groundret.localization.localize import deeper_ranking
 
 from groundviz.data import QueryView, TextureView, ViewData
 
@@ -57,7 +58,8 @@ class MatchCache:
         tv = view.texture(qv.texture)
         loc = view.methods[method].localization
         ins = self.inspector(tv, loc.summary.get("conf") if loc is not None else None)
-        expl = ins.explain(tv.texture.load_image(qv.query), candidates_of(view, method, qv), qv.query)
+        expl = ins.explain(tv.texture.load_image(qv.query), candidates_of(view, method, qv), qv.query,
+                           deeper_of(view, method, qv, ins.conf.retrieval_depth))
         with self.lock:
             if len(self.explained) >= self.keep:
                 self.explained.pop(next(iter(self.explained)))
@@ -119,6 +121,17 @@ def candidates_of(view: ViewData, method: str, qv: QueryView) -> np.ndarray | No
         return None
     k = summary.get("k")
     return qv.ranked[:int(k)] if k else qv.ranked
+
+
+def deeper_of(view: ViewData, method: str, qv: QueryView, depth: int) -> np.ndarray | None:
+    """The retrieval's ranking past the top k that the stage tried ``qv`` against next
+    (``localize.deeper_ranking``: its top ``depth`` x k; None: none)."""
+    loc = view.methods[method].localization
+    summary = loc.summary if loc is not None else {}
+    if summary.get("mode") == "all" or not summary.get("k"):
+        return None
+    deeper = deeper_ranking(qv.ranked, int(summary["k"]), depth)
+    return None if deeper is None else np.asarray(deeper, np.int64)
 
 
 def wants_matches(mode: str, qv: QueryView) -> bool:

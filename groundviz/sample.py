@@ -128,8 +128,8 @@ def make_sample(root: Path) -> dict[str, Path]:
 def make_pipeline_sample(root: Path) -> dict[str, Path]:
     """The inspection tests' sample: the ``tiny`` preset (concrete, wood; 16 test queries along a
     path each), random and BoW retrievals (k = 5), and the real localization of the random ones
-    against their top 2 without ring expansion or the whole-map fallback (so that some fail, each
-    for its reason)."""
+    against their top 2 without ring expansion, the deeper ranking or the whole-map fallback (so
+    that some fail, each for its reason)."""
     from groundret.data.synth import generate
     from groundret.localization import localize
     from groundret.retrieval import retrieve
@@ -138,6 +138,6 @@ def make_pipeline_sample(root: Path) -> dict[str, Path]:
     out = {"root": root, "data": data}
     for m in ("random", "bow"):
         out[m] = retrieve.main({"method": m, "k": 5, "textures": None, "sequence": None}, data, root / f"{m}.tsv")
-    out["loc"] = localize.main({"k": 2, "expand_candidates": 0, "whole_map_fallback": False}, data, root / "loc",
-                               out["random"])
+    out["loc"] = localize.main({"k": 2, "expand_candidates": 0, "retrieval_depth": 1, "whole_map_fallback": False},
+                               data, root / "loc", out["random"])
     return out

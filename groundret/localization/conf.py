@@ -23,7 +23,7 @@ from groundret.models.local_features import NORMALIZATIONS, FeatureConf, check_f
 # file (maps of millions of descriptors: a paper-scale texture against all its references).
 MATCHERS = ("bf", "bf16", "torch", "faiss", "ivf", "flann")
 # Settings of a top k's wider tries (rings, the whole map): against all references they do nothing.
-TOP_K_ONLY = ("expand_candidates", "whole_map_fallback", "max_ring_fraction")
+TOP_K_ONLY = ("expand_candidates", "retrieval_depth", "whole_map_fallback", "max_ring_fraction")
 DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01, select="scale")
 
 
@@ -50,6 +50,11 @@ class LocalizeConf:
     # A query that finds no pose among its retrieved candidates is tried again against them and
     # every reference that overlaps them on the map, up to this many rings out (0: never).
     expand_candidates: int = 2
+    # Then, where the retrievals file ranks more than k references, against its top
+    # ``retrieval_depth`` x k (a retrieval that put the right place a little past k). 1 (the
+    # default): never. At paper scale on wood, depth 5 took 3 of the 6 whole-map fallbacks of a
+    # top 100 and cost the rest its own search: the same successes and mean time (README).
+    retrieval_depth: int = 1
     # Then, as the last resort, against the whole map (a retrieval that found the wrong place:
     # the robot is still localized, at a whole-map search's cost). Its index is built once per
     # texture, when a query first needs it. Where it follows, a ring holding more than
@@ -111,6 +116,8 @@ class LocalizeConf:
             raise InputError(None, f"unknown retry normalization {self.retry_normalize!r} (known: {', '.join(NORMALIZATIONS)})")
         if self.expand_candidates < 0:
             raise InputError(None, f"expand_candidates must be 0 or more, got {self.expand_candidates}")
+        if self.retrieval_depth < 1:
+            raise InputError(None, f"--retrieval-depth must be a positive integer (1: never), got {self.retrieval_depth}")
         if not 0 < self.max_ring_fraction <= 1:
             raise InputError(None, f"max_ring_fraction must be in (0, 1], got {self.max_ring_fraction}")
         if self.ivf_probe < 1:

@@ -19,7 +19,7 @@ import numpy as np
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf, make_conf
 from groundret.localization.pose_estimation import match, propose, ransac_rigid, refine, vote
-from groundret.localization.query_tries import candidate_sets, try_plan
+from groundret.localization.query_tries import CandidateSet, candidate_sets, try_plan
 from groundret.localization.texture_map import Matcher, ReferenceMap, TextureMap, to_spec_pixels
 
 
@@ -116,22 +116,24 @@ class Inspector:
             if not (stop is not None and stop.is_set()):
                 refmap.warm(stop)
 
-    def candidate_sets(self, refs: np.ndarray | None) -> list[np.ndarray]:
+    def candidate_sets(self, refs: np.ndarray | None, deeper: np.ndarray | None = None) -> list[CandidateSet]:
         """The reference sets the stage's tries search (``query_tries.candidate_sets``)."""
-        return candidate_sets(refs, len(self.texture.database), self.conf, lambda: self.neighbours)
+        return candidate_sets(refs, len(self.texture.database), self.conf, lambda: self.neighbours, deeper)
 
-    def explain(self, image: np.ndarray, refs: np.ndarray | None, query: str = "") -> MatchExplanation:
+    def explain(self, image: np.ndarray, refs: np.ndarray | None, query: str = "",
+                deeper: np.ndarray | None = None) -> MatchExplanation:
         """The tries of the stage for ``image`` (named ``query`` for its RANSAC seed) against
-        ``refs`` (None: every reference), in the stage's order (``query_tries.localize_query``):
-        the first try that finds a pose, else the last."""
+        ``refs`` (None: every reference; ``deeper``: the retrieval's ranking past them, as the
+        stage cuts it), in the stage's order (``query_tries.localize_query``): the first try
+        that finds a pose, else the last."""
         times: dict[str, float] = {}
         out = None
         tries = 0
-        sets = self.candidate_sets(refs)
+        sets = self.candidate_sets(refs, deeper)
         features: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-        for si, li, coarse in try_plan(sets, len(self.levels), len(self.texture.database)):
+        for si, li, coarse in try_plan(sets, len(self.levels)):
             conf, refmap, projected = self.levels[li]
-            cands = sets[si]
+            cands = sets[si].refs
             t0 = time.perf_counter()
             tmap = refmap.subset(cands) if projected is None else projected[1].subset(cands)
             times["map"] = times.get("map", 0.0) + (time.perf_counter() - t0) * 1e3

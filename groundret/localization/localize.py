@@ -72,6 +72,16 @@ class Job:
     sequence: ImageSequence
     queries: list[str]
     candidates: list[list[int]] | None  # per query reference indices (best first); None = all
+    # per query, the retrieval's whole ranking where it runs past k (best first); None: none past k
+    ranked: list[list[int]] | None = None
+
+
+def deeper_ranking(ranked: Sequence[Any] | None, k: int | None, depth: int) -> Sequence[Any] | None:
+    """The deeper try's references (``LocalizeConf.retrieval_depth``): the top ``depth`` x k of a
+    retrieval's ranking ``ranked``, where it holds more than k; else None."""
+    if ranked is None or k is None or depth <= 1 or len(ranked) <= k:
+        return None
+    return ranked[:depth * k]
 
 
 def _plan(conf: dict, data: Path, retrievals: list[Path] | None) -> tuple[list[Job], Retrievals | None, int | None]:
@@ -124,14 +134,16 @@ def _plan(conf: dict, data: Path, retrievals: list[Path] | None) -> tuple[list[J
             continue
         tex = dataset.textures[tname]
         index = {p: i for i, p in enumerate(tex.database.paths)}
-        cands = []
+        cands, ranked = [], []
         queries = list(block)[:limit]
         for query in queries:
             res = block[query]
             if len(res.references) < k and len(rets) == 1:  # fused lists are short where the methods agree
                 short.add(tname)
-            cands.append([index[r] for r in res.references[:k]])
-        jobs.append(Job(tex, tex.sequences[sname], queries, cands))
+            ranked.append([index[r] for r in res.references])
+            cands.append(ranked[-1][:k])
+        # a fused list past k is the union, not a ranking: no deeper try there
+        jobs.append(Job(tex, tex.sequences[sname], queries, cands, ranked if len(rets) == 1 else None))
     if sequence is not None and not jobs:
         raise InputError(retrievals, f"has no rows for sequence {sequence!r}")
     for tname in sorted(short):
@@ -224,7 +236,9 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | 
             if pipeline == "opencv":
                 res = state["baseline"].localize(image, None if job.candidates is None else refs)
             else:
-                res = localize_query(state, tex, query, image, refs, job.candidates is None, lconf.seed)
+                deeper = deeper_ranking(None if job.ranked is None else job.ranked[qi], k, lconf.retrieval_depth)
+                res = localize_query(state, tex, query, image, refs, job.candidates is None, lconf.seed,
+                                     None if deeper is None else np.asarray(deeper, np.int64))
             n_keypoints = res.keypoints
             for s in ("features", "matching", "voting", "ransac"):
                 res.times.setdefault(s, 0.0)
@@ -240,7 +254,7 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | 
                 if not success:
                     res.reason = f"{WRONG_POSE} ({errors[0]:.1f} mm, {errors[1]:.1f} deg)"
             tally.add(seq.name, condition_of(seq.name), bool(success), res.pose is not None, seq.has_poses, errors,
-                      res.reason, res.candidates, res.times, res.whole_map)
+                      res.reason, res.candidates, res.times, res.whole_map, res.deeper)
             if res.whole_map:  # the query that built the whole map's index is one of these
                 tally.whole_map_index_build_ms = sum(lv.get("fallback_build_ms", 0.0) for lv in state["levels"])
             x = y = th = math.nan  # empty cells: no pose found
@@ -316,6 +330,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--expand-rings", type=int, default=d.expand_candidates,
                         help="a query with no pose among its candidates is tried again against the references that overlap "
                              f"them, up to this many rings out (default {d.expand_candidates}; 0: never)")
+    parser.add_argument("--retrieval-depth", type=int, default=d.retrieval_depth,
+                        help="then, where the retrievals file ranks more than k references, its top N x k "
+                             f"(default {d.retrieval_depth}; 1: never; retrieve with --k N x k to give it them)")
     parser.add_argument("--whole-map-fallback", action=argparse.BooleanOptionalAction, default=d.whole_map_fallback,
                         help="a query with no pose among its candidates and their rings is tried against the whole map "
                              f"last (default {'on' if d.whole_map_fallback else 'off'}; its index built on first need)")
@@ -335,6 +352,7 @@ def run(args: argparse.Namespace) -> int:
             "keypoints": args.keypoints, "ratio": args.ratio, "matcher": args.matcher, "cell_px": args.cell_px,
             "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "ivf_probe": args.probe,
             "map_keypoints": args.map_keypoints, "expand_candidates": args.expand_rings,
+            "retrieval_depth": args.retrieval_depth,
             "whole_map_fallback": args.whole_map_fallback,
             "coarse_scale": args.coarse_scale, "descriptor_dims": args.descriptor_dims,
             "rerank": args.rerank,

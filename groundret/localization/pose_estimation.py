@@ -34,6 +34,7 @@ class QueryOutcome:
     ref_inliers: dict[int, int] = field(default_factory=dict)  # reference index -> inlier matches
     ref_matches: dict[int, int] = field(default_factory=dict)  # reference index -> ratio-test matches
     whole_map: bool = False          # a top k's try that fell back to every reference
+    deeper: bool = False             # a top k's query that was tried against the retrieval's deeper ranking
 
 
 def match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher, rows: np.ndarray | None,

@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import replace
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -51,32 +51,48 @@ def covers_map(refs: np.ndarray, n_refs: int) -> bool:
     return len(refs) >= n_refs and len(np.unique(refs)) == n_refs
 
 
+class CandidateSet(NamedTuple):
+    """One reference set a query's tries search: its references (R,) and what made it:
+    ``candidates`` (the top k), ``ring`` (they and the references overlapping them),
+    ``deeper`` (the retrieval's ranks past k) or ``map`` (every reference)."""
+
+    refs: np.ndarray
+    kind: str
+
+
 def candidate_sets(refs: np.ndarray | None, n_refs: int, conf: LocalizeConf,
-                   neighbours: Callable[[], Any]) -> list[np.ndarray]:
+                   neighbours: Callable[[], Any], deeper: np.ndarray | None = None) -> list[CandidateSet]:
     """The reference sets a query's tries search, in order: every reference where ``refs`` is
-    None; else its candidates, their rings (``expand_candidates``) and, with
-    ``whole_map_fallback``, the whole map (rings then at most ``max_ring_fraction`` of it),
-    unless a set before already holds every reference."""
+    None; else its candidates, their rings (``expand_candidates``), the retrieval's deeper
+    ranking ``deeper`` (its top ``retrieval_depth`` x k, where it adds a reference the sets
+    before lack) and, with ``whole_map_fallback``, the whole map (rings then at most
+    ``max_ring_fraction`` of it), unless a set before already holds every reference."""
     if refs is None:
-        return [np.arange(n_refs, dtype=np.int64)]
+        return [CandidateSet(np.arange(n_refs, dtype=np.int64), "map")]
     fallback = conf.whole_map_fallback
     limit = int(conf.max_ring_fraction * n_refs) if fallback else None
-    sets = candidate_rings(refs, conf.expand_candidates, neighbours, limit)
-    if fallback and not covers_map(sets[-1], n_refs):
-        sets.append(np.arange(n_refs, dtype=np.int64))
+    rings = candidate_rings(refs, conf.expand_candidates, neighbours, limit)
+    sets = [CandidateSet(r, "candidates" if i == 0 else "ring") for i, r in enumerate(rings)]
+    if deeper is not None and conf.retrieval_depth > 1 and not covers_map(sets[-1].refs, n_refs):
+        deeper = np.asarray(deeper, np.int64)
+        # where the ranking holds every reference and the whole map follows, the whole map's
+        # prebuilt search is the cheaper way to try them
+        if len(np.setdiff1d(deeper, sets[-1].refs)) and not (fallback and covers_map(deeper, n_refs)):
+            sets.append(CandidateSet(deeper, "deeper"))
+    if fallback and not covers_map(sets[-1].refs, n_refs):
+        sets.append(CandidateSet(np.arange(n_refs, dtype=np.int64), "map"))
     return sets
 
 
-def try_plan(sets: list[np.ndarray], levels: int, n_refs: int) -> list[tuple[int, int, bool]]:
+def try_plan(sets: list[CandidateSet], levels: int) -> list[tuple[int, int, bool]]:
     """(set index, level index, coarse) of each set-and-scale a query is tried at, in order:
-    the first set (the candidates) and the whole map at every scale, coarse first (one try
+    the candidates, the deeper ranking and the whole map at every scale, coarse first (one try
     there, the query as detected); a ring at full resolution only."""
     plan = []
     for si, cands in enumerate(sets):
-        every_scale = si == 0 or covers_map(cands, n_refs)
         for li in range(levels):
             coarse = li < levels - 1
-            if every_scale or not coarse:
+            if cands.kind != "ring" or not coarse:
                 plan.append((si, li, coarse))
     return plan
 
@@ -122,25 +138,28 @@ def whole_map_matcher(level: dict[str, Any]) -> Matcher:
 
 
 def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.ndarray, refs: np.ndarray,
-                  against_all: bool, seed: int) -> QueryOutcome:
+                  against_all: bool, seed: int, deeper: np.ndarray | None = None) -> QueryOutcome:
     """This project's pipeline on one query image, in tries, each only where the ones before
     found no pose (``try_plan`` over ``candidate_sets``): at the coarse scale (``coarse_scale``),
     the query as detected against the candidates; then at full resolution, the candidates with
     the query as detected, with its illumination flattened (``retry_normalize``), then both again
     against the candidates and every reference that overlaps them (``expand_candidates`` rings:
     a retrieval that found the right neighbourhood but few of its references), ring after ring;
-    last, the whole map as the all-references search tries it (``whole_map_fallback``: a
-    retrieval that found the wrong place). Times add up; the last try's outcome is kept, with
-    ``whole_map`` set where it searched every reference."""
+    then against the retrieval's ranking ``deeper`` (its top ``retrieval_depth`` x k, every
+    scale: a retrieval that ranked the right place a little past k); last, the whole map as the
+    all-references search tries it (``whole_map_fallback``: a retrieval that found the wrong
+    place). Times add up; the last try's outcome is kept, with ``whole_map`` set where it
+    searched every reference and ``deeper`` where the deeper ranking was searched."""
     n_refs = len(tex.database)
     tconf = state["tconf"]
-    sets = candidate_sets(None if against_all else refs, n_refs, tconf, lambda: map_neighbours(state, tex))
+    sets = candidate_sets(None if against_all else refs, n_refs, tconf, lambda: map_neighbours(state, tex),
+                          None if against_all else deeper)
     spent: dict[str, float] = {}
     levels = state["levels"]
     features: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, float]] = {}
     res = QueryOutcome(None, "no candidates")
-    for si, li, coarse in try_plan(sets, len(levels), n_refs):
-        level, cands = levels[li], sets[si]
+    for si, li, coarse in try_plan(sets, len(levels)):
+        level, cands = levels[li], sets[si].refs
         lconf, tmap = level["tconf"], level["tmap"]
         whole = covers_map(cands, n_refs)
         if whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
@@ -164,6 +183,7 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
             rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
             res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands))
             res.whole_map = whole and si > 0  # a fallback, not candidates that were every reference
+            res.deeper = any(s.kind == "deeper" for s in sets[:si + 1])
             for step, ms in res.times.items():
                 spent[step] = spent.get(step, 0.0) + ms
             if res.pose is not None:

@@ -35,13 +35,17 @@ class TextureTally:
     candidates: list[int] = field(default_factory=list)
     sequences: dict[str, dict[str, Any]] = field(default_factory=dict)
     whole_map_queries: int = 0                 # a top k's queries that fell back to the whole map
+    deeper_queries: int = 0                    # a top k's queries tried against the retrieval's deeper ranking
+    deeper_localized: int = 0                  # ... and localized there
     whole_map_index_build_ms: float | None = None  # that fallback's index, built on first need
 
     def add(self, sequence: str, condition: str | None, success: bool, localized: bool, scored: bool,
             errors: tuple[float, float] | None, reason: str, candidates: int, times: dict[str, float],
-            whole_map: bool = False) -> None:
+            whole_map: bool = False, deeper: bool = False) -> None:
         self.queries += 1
         self.whole_map_queries += whole_map
+        self.deeper_queries += deeper
+        self.deeper_localized += deeper and localized and not whole_map
         self.scored += scored
         self.localized += localized
         self.successes += success
@@ -76,18 +80,25 @@ class TextureTally:
             "failures": self.failures,
             "candidates_mean": float(np.mean(self.candidates)) if self.candidates else 0.0,
             "index_build_ms": self.index_build_ms if mode == "all" else None,
-            **({"whole_map_queries": self.whole_map_queries, "whole_map_index_build_ms": self.whole_map_index_build_ms}
+            **({"whole_map_queries": self.whole_map_queries, "whole_map_index_build_ms": self.whole_map_index_build_ms,
+                "deeper_queries": self.deeper_queries, "deeper_localized": self.deeper_localized}
                if mode != "all" else {}),
             "sequences": {name: {**s, "success_rate": s["successes"] / s["queries"] if s["queries"] else None}
                           for name, s in self.sequences.items()},
         }
 
 
-def whole_map_queries(report: dict[str, Any]) -> int | None:
-    """A top k's queries that fell back to the whole map, summed over a localization.json's
-    textures; None against all references, or for a file written before the count."""
-    counts = [t.get("whole_map_queries") for t in report["textures"].values()]
+def top_k_count(report: dict[str, Any], key: str) -> int | None:
+    """A top k's per-texture count ``key`` (``whole_map_queries``, ``deeper_queries``, ...)
+    summed over a localization.json's textures; None against all references, or for a file
+    written before the count."""
+    counts = [t.get(key) for t in report["textures"].values()]
     return None if report.get("mode") == "all" or not counts or None in counts else int(sum(counts))
+
+
+def whole_map_queries(report: dict[str, Any]) -> int | None:
+    """A top k's queries that fell back to the whole map (``top_k_count``)."""
+    return top_k_count(report, "whole_map_queries")
 
 
 def mean_report(textures: dict[str, dict[str, Any]]) -> dict[str, Any]:

@@ -375,14 +375,15 @@ def test_candidate_sets_and_the_try_plan():
     refs = np.array([9, 10])
     conf = LocalizeConf(expand_candidates=5, max_ring_fraction=0.25)
     sets = candidate_sets(refs, n, conf, lambda: near)
-    assert [sorted(s) for s in sets] == [[9, 10], list(range(8, 12)), list(range(n))]  # 6 of 20 > 0.25: no ring 2
+    assert [sorted(s.refs) for s in sets] == [[9, 10], list(range(8, 12)), list(range(n))]  # 6 of 20 > 0.25: no ring 2
+    assert [s.kind for s in sets] == ["candidates", "ring", "map"]
     no_fallback = candidate_sets(refs, n, LocalizeConf(expand_candidates=5, whole_map_fallback=False), lambda: near)
-    assert [len(s) for s in no_fallback] == [2, 4, 6, 8, 10, 12]  # no size limit without the whole map after
-    assert [len(s) for s in candidate_sets(np.arange(n)[::-1], n, conf, lambda: near)] == [n]
-    assert [s.tolist() for s in candidate_sets(None, 3, conf, lambda: near)] == [[0, 1, 2]]
-    assert try_plan(sets, 2, n) == [(0, 0, True), (0, 1, False), (1, 1, False), (2, 0, True), (2, 1, False)]
-    assert try_plan(sets[:1], 1, n) == [(0, 0, False)]
-    assert try_plan([], 2, n) == []
+    assert [len(s.refs) for s in no_fallback] == [2, 4, 6, 8, 10, 12]  # no size limit without the whole map after
+    assert [len(s.refs) for s in candidate_sets(np.arange(n)[::-1], n, conf, lambda: near)] == [n]
+    assert [s.refs.tolist() for s in candidate_sets(None, 3, conf, lambda: near)] == [[0, 1, 2]]
+    assert try_plan(sets, 2) == [(0, 0, True), (0, 1, False), (1, 1, False), (2, 0, True), (2, 1, False)]
+    assert try_plan(sets[:1], 1) == [(0, 0, False)]
+    assert try_plan([], 2) == []
 
 
 def test_output_formats_and_empty_cells_without_ground_truth(hand_data, tmp_path):
