@@ -8,9 +8,11 @@ means, and the .rrd file as its sorted entity-path list.
 
 ``same(got, expected)`` compares them as a machine other than the one that wrote the
 expectation computes them: numbers (in JSON, and the numeric fields of TSV rows) to a relative
-1e-4, image block means to half a gray level, everything else exactly. Another CPU's vector
+1e-3, image block means to half a gray level, everything else exactly. Another CPU's vector
 units round floats differently (seen: a few rendered pixels one gray level off, distances off
-in their sixth digit), so byte digests failed on a correct run.
+in their sixth digit; the default model's, through its float16 components and product-quantised
+codes, up to 7.8e-4 relative on an Intel Xeon against the AMD EPYC that wrote the expectation,
+every ranking the same), so byte digests failed on a correct run.
 
 The expectation lives in ``tests/golden/tiny.json``. When a change means to change outputs,
 regenerate it with::
@@ -40,7 +42,7 @@ TIMING = re.compile(r"(^|_)(time|times|seconds|ms|elapsed|duration)(_|$)|time_ms
 # CPU): the results are the same on every back end, these names are not.
 MACHINE = {"backends"}
 IMAGE_SUFFIXES = {".png", ".pgm", ".jpg", ".jpeg", ".tif", ".tiff"}
-REL_TOL, ABS_TOL = 1e-4, 1e-6  # numbers
+REL_TOL, ABS_TOL = 1e-3, 1e-6  # numbers
 GRAY_TOL = 0.5                 # image block means, gray levels
 BLOCKS = 8
 
