@@ -129,7 +129,7 @@ def live_query(view: ViewData, retrievers: Retrievers, matches: MatchCache, meth
     inspector = matches.inspector(tv, summary.get("conf"))
     deeper = None if refs is None else deeper_ranking(ranked, int(summary["k"]) if summary.get("k") else None,
                                                       inspector.conf.retrieval_depth)
-    expl = inspector.explain(image, refs, name, None if deeper is None else np.asarray(deeper, np.int64))
+    expl = inspector.explain(image, refs, name, deeper)
     t3 = time.perf_counter()
     truth = truth_of(tv, true_pose, ranked)
     row = pose_row(tv, expl.pose, true_pose)

@@ -130,8 +130,7 @@ def deeper_of(view: ViewData, method: str, qv: QueryView, depth: int) -> np.ndar
     summary = loc.summary if loc is not None else {}
     if summary.get("mode") == "all" or not summary.get("k"):
         return None
-    deeper = deeper_ranking(qv.ranked, int(summary["k"]), depth)
-    return None if deeper is None else np.asarray(deeper, np.int64)
+    return deeper_ranking(qv.ranked, int(summary["k"]), depth)
 
 
 def wants_matches(mode: str, qv: QueryView) -> bool:

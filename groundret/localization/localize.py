@@ -76,12 +76,12 @@ class Job:
     ranked: list[list[int]] | None = None
 
 
-def deeper_ranking(ranked: Sequence[Any] | None, k: int | None, depth: int) -> Sequence[Any] | None:
-    """The deeper try's references (``LocalizeConf.retrieval_depth``): the top ``depth`` x k of a
-    retrieval's ranking ``ranked``, where it holds more than k; else None."""
+def deeper_ranking(ranked: Sequence[int] | None, k: int | None, depth: int) -> np.ndarray | None:
+    """The deeper try's reference indices (``LocalizeConf.retrieval_depth``): the top ``depth`` x k
+    of a retrieval's ranking ``ranked`` (best first), where it holds more than k; else None."""
     if ranked is None or k is None or depth <= 1 or len(ranked) <= k:
         return None
-    return ranked[:depth * k]
+    return np.asarray(ranked[:depth * k], np.int64)
 
 
 def _plan(conf: dict, data: Path, retrievals: list[Path] | None) -> tuple[list[Job], Retrievals | None, int | None]:
@@ -237,8 +237,7 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | 
                 res = state["baseline"].localize(image, None if job.candidates is None else refs)
             else:
                 deeper = deeper_ranking(None if job.ranked is None else job.ranked[qi], k, lconf.retrieval_depth)
-                res = localize_query(state, tex, query, image, refs, job.candidates is None, lconf.seed,
-                                     None if deeper is None else np.asarray(deeper, np.int64))
+                res = localize_query(state, tex, query, image, refs, job.candidates is None, lconf.seed, deeper)
             n_keypoints = res.keypoints
             for s in ("features", "matching", "voting", "ransac"):
                 res.times.setdefault(s, 0.0)

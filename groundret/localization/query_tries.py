@@ -72,9 +72,11 @@ def candidate_sets(refs: np.ndarray | None, n_refs: int, conf: LocalizeConf,
     fallback = conf.whole_map_fallback
     limit = int(conf.max_ring_fraction * n_refs) if fallback else None
     rings = candidate_rings(refs, conf.expand_candidates, neighbours, limit)
-    sets = [CandidateSet(r, "candidates" if i == 0 else "ring") for i, r in enumerate(rings)]
+    # a ring that grew to every reference (no size limit without the whole map after) is the map,
+    # tried as the map is: coarse first
+    sets = [CandidateSet(r, "candidates" if i == 0 else "map" if covers_map(r, n_refs) else "ring")
+            for i, r in enumerate(rings)]
     if deeper is not None and conf.retrieval_depth > 1 and not covers_map(sets[-1].refs, n_refs):
-        deeper = np.asarray(deeper, np.int64)
         # where the ranking holds every reference and the whole map follows, the whole map's
         # prebuilt search is the cheaper way to try them
         if len(np.setdiff1d(deeper, sets[-1].refs)) and not (fallback and covers_map(deeper, n_refs)):

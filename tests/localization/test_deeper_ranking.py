@@ -59,7 +59,7 @@ def test_the_deeper_ranking_comes_after_the_rings_and_before_the_map_at_every_sc
 
 def test_deeper_ranking_cuts_at_depth_times_k():
     ranked = list(range(30))
-    assert loc.deeper_ranking(ranked, 4, 5) == list(range(20))
+    assert loc.deeper_ranking(ranked, 4, 5).tolist() == list(range(20))
     assert loc.deeper_ranking(ranked[:4], 4, 5) is None  # nothing past k
     assert loc.deeper_ranking(ranked, 4, 1) is None
     assert loc.deeper_ranking(None, 4, 5) is None and loc.deeper_ranking(ranked, None, 5) is None

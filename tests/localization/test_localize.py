@@ -379,6 +379,10 @@ def test_candidate_sets_and_the_try_plan():
     assert [s.kind for s in sets] == ["candidates", "ring", "map"]
     no_fallback = candidate_sets(refs, n, LocalizeConf(expand_candidates=5, whole_map_fallback=False), lambda: near)
     assert [len(s.refs) for s in no_fallback] == [2, 4, 6, 8, 10, 12]  # no size limit without the whole map after
+    # rings that grow to every reference are the map, tried coarse first as the map is
+    to_all = candidate_sets(refs, n, LocalizeConf(expand_candidates=10, whole_map_fallback=False), lambda: near)
+    assert [s.kind for s in to_all][-2:] == ["ring", "map"] and len(to_all[-1].refs) == n
+    assert try_plan(to_all, 2)[-2:] == [(len(to_all) - 1, 0, True), (len(to_all) - 1, 1, False)]
     assert [len(s.refs) for s in candidate_sets(np.arange(n)[::-1], n, conf, lambda: near)] == [n]
     assert [s.refs.tolist() for s in candidate_sets(None, 3, conf, lambda: near)] == [[0, 1, 2]]
     assert try_plan(sets, 2) == [(0, 0, True), (0, 1, False), (1, 1, False), (2, 0, True), (2, 1, False)]
