@@ -23,7 +23,7 @@ from groundret.models.local_features import NORMALIZATIONS, FeatureConf, check_f
 # file (maps of millions of descriptors: a paper-scale texture against all its references).
 MATCHERS = ("bf", "bf16", "torch", "faiss", "ivf", "flann")
 # Settings of a top k's wider tries (rings, the whole map): against all references they do nothing.
-TOP_K_ONLY = ("expand_candidates", "retrieval_depth", "whole_map_fallback", "max_ring_fraction")
+TOP_K_ONLY = ("first_candidates", "expand_candidates", "retrieval_depth", "whole_map_fallback", "max_ring_fraction")
 DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01, select="scale")
 
 
@@ -47,6 +47,11 @@ class LocalizeConf:
     # A query that finds no pose is tried once more with its illumination flattened (an LED's
     # spot, a vignette at night): "none" turns the second try off.
     retry_normalize: str = "flatten"
+    # A top k's first this many candidates (the retrieval's best) are tried alone first, at
+    # every scale as the candidates are: where the retrieval ranks the place near the top, as
+    # it does for most queries, the pose is found against a fraction of the rows; the others
+    # go on to all k as before. 0: off; nothing where k is not more than it.
+    first_candidates: int = 0
     # A query that finds no pose among its retrieved candidates is tried again against them and
     # every reference that overlaps them on the map, up to this many rings out (0: never).
     expand_candidates: int = 2
@@ -114,6 +119,8 @@ class LocalizeConf:
                 raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
         if self.retry_normalize not in NORMALIZATIONS:
             raise InputError(None, f"unknown retry normalization {self.retry_normalize!r} (known: {', '.join(NORMALIZATIONS)})")
+        if self.first_candidates < 0:
+            raise InputError(None, f"--first-candidates must be 0 (off) or more, got {self.first_candidates}")
         if self.expand_candidates < 0:
             raise InputError(None, f"expand_candidates must be 0 or more, got {self.expand_candidates}")
         if self.retrieval_depth < 1:
@@ -204,8 +211,11 @@ def stage_conf(conf: dict) -> LocalizeConf:
     """The LocalizeConf the localize stage runs with (``make_conf``), and with ``rerank`` no
     coarse try unless ``coarse_scale`` is given: re-ranking orders the candidates by their
     inliers, and the coarse try's half-resolution ones order them worse (demo, NetVLAD's top
-    33: R_0@11 62.7 % against 67.1 % at full resolution)."""
+    33: R_0@11 62.7 % against 67.1 % at full resolution), and no first try of the first
+    candidates alone (``first_candidates``: the others would have no inliers to order by)."""
     lconf = make_conf(conf)
     if conf.get("rerank") and conf.get("coarse_scale") is None:
         lconf = replace(lconf, coarse_scale=1.0)
+    if conf.get("rerank"):  # every candidate's inliers are wanted, not the first pose
+        lconf = replace(lconf, first_candidates=0)
     return lconf

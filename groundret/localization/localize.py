@@ -326,6 +326,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="project float descriptors onto this many principal components of the map's before "
                              "matching (default: as extracted; Micro-GPS uses 8), with --map-keypoints for big maps")
     parser.add_argument("--min-inliers", type=int, default=d.min_inliers, help=f"fewer inliers is a failure (default {d.min_inliers})")
+    parser.add_argument("--first-candidates", type=int, default=d.first_candidates,
+                        help="try a top k's first N candidates alone first, at every scale (default "
+                             f"{d.first_candidates}; 0: off; not with --rerank); all k only where they find no pose")
     parser.add_argument("--expand-rings", type=int, default=d.expand_candidates,
                         help="a query with no pose among its candidates is tried again against the references that overlap "
                              f"them, up to this many rings out (default {d.expand_candidates}; 0: never)")
@@ -350,7 +353,8 @@ def run(args: argparse.Namespace) -> int:
     conf = {"mode": "all" if args.all else "retrievals", "k": args.k, "pipeline": args.pipeline, "feature": args.feature,
             "keypoints": args.keypoints, "ratio": args.ratio, "matcher": args.matcher, "cell_px": args.cell_px,
             "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "ivf_probe": args.probe,
-            "map_keypoints": args.map_keypoints, "expand_candidates": args.expand_rings,
+            "map_keypoints": args.map_keypoints, "first_candidates": args.first_candidates,
+            "expand_candidates": args.expand_rings,
             "retrieval_depth": args.retrieval_depth,
             "whole_map_fallback": args.whole_map_fallback,
             "coarse_scale": args.coarse_scale, "descriptor_dims": args.descriptor_dims,

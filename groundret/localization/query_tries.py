@@ -53,7 +53,7 @@ def covers_map(refs: np.ndarray, n_refs: int) -> bool:
 
 class CandidateSet(NamedTuple):
     """One reference set a query's tries search: its references (R,) and what made it:
-    ``candidates`` (the top k), ``ring`` (they and the references overlapping them),
+    ``first`` (the top k's first ``first_candidates``), ``candidates`` (the top k), ``ring`` (they and the references overlapping them),
     ``deeper`` (the retrieval's ranks past k) or ``map`` (every reference)."""
 
     refs: np.ndarray
@@ -63,7 +63,8 @@ class CandidateSet(NamedTuple):
 def candidate_sets(refs: np.ndarray | None, n_refs: int, conf: LocalizeConf,
                    neighbours: Callable[[], Any], deeper: np.ndarray | None = None) -> list[CandidateSet]:
     """The reference sets a query's tries search, in order: every reference where ``refs`` is
-    None; else its candidates, their rings (``expand_candidates``), the retrieval's deeper
+    None; else the first ``first_candidates`` of them where it is fewer than all, its
+    candidates, their rings (``expand_candidates``), the retrieval's deeper
     ranking ``deeper`` (its top ``retrieval_depth`` x k, where it adds a reference the sets
     before lack) and, with ``whole_map_fallback``, the whole map (rings then at most
     ``max_ring_fraction`` of it), unless a set before already holds every reference."""
@@ -76,6 +77,8 @@ def candidate_sets(refs: np.ndarray | None, n_refs: int, conf: LocalizeConf,
     # tried as the map is: coarse first
     sets = [CandidateSet(r, "candidates" if i == 0 else "map" if covers_map(r, n_refs) else "ring")
             for i, r in enumerate(rings)]
+    if 0 < conf.first_candidates < len(refs):
+        sets.insert(0, CandidateSet(np.asarray(refs[:conf.first_candidates], np.int64), "first"))
     if deeper is not None and conf.retrieval_depth > 1 and not covers_map(sets[-1].refs, n_refs):
         # where the ranking holds every reference and the whole map follows, the whole map's
         # prebuilt search is the cheaper way to try them
@@ -88,8 +91,8 @@ def candidate_sets(refs: np.ndarray | None, n_refs: int, conf: LocalizeConf,
 
 def try_plan(sets: list[CandidateSet], levels: int) -> list[tuple[int, int, bool]]:
     """(set index, level index, coarse) of each set-and-scale a query is tried at, in order:
-    the candidates, the deeper ranking and the whole map at every scale, coarse first (one try
-    there, the query as detected); a ring at full resolution only."""
+    the first candidates, the candidates, the deeper ranking and the whole map at every scale,
+    coarse first (one try there, the query as detected); a ring at full resolution only."""
     plan = []
     for si, cands in enumerate(sets):
         for li in range(levels):
@@ -184,7 +187,8 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
             # RANSAC seeded per query: a query's result does not depend on what else runs.
             rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
             res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands))
-            res.whole_map = whole and si > 0  # a fallback, not candidates that were every reference
+            # a fallback, not candidates that were every reference
+            res.whole_map = whole and si > 0 and sets[si].kind != "candidates"
             res.deeper = any(s.kind == "deeper" for s in sets[:si + 1])
             for step, ms in res.times.items():
                 spent[step] = spent.get(step, 0.0) + ms

@@ -100,6 +100,15 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, cap
     for mode in LOCALIZED:
         assert (f"localize-{mode}: up to date" in err) == (mode == "all"), mode
 
+    # so does --first-candidates, which reaches the stages' localization.json
+    capsys.readouterr()
+    assert paper.run(parser.parse_args([str(tiny_data), "--out", str(out), *map(str, PAPER), "--first-candidates", "1"])) == 0
+    err = capsys.readouterr().err
+    for mode in LOCALIZED:
+        assert (f"localize-{mode}: up to date" in err) == (mode == "all"), mode
+        recorded = json.loads((out / "localization" / mode / "localization.json").read_text())["conf"]["first_candidates"]
+        assert recorded == (0 if mode == "all" else 1), mode
+
 
 def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--families", "nonsense").assert_input_error("--families", "nonsense")
@@ -110,6 +119,7 @@ def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--map-rerank", "bow,nonsense").assert_input_error("--map-rerank", "nonsense")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--families", "cnn", "--compact", "sift_netvlad").assert_input_error("--compact", "sift_netvlad")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--compact-dims", "320", "--compact-pq", "7").assert_input_error("--compact-pq")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--first-candidates", "-1").assert_input_error("--first-candidates")
     run_cli("groundret", "paper", tmp_path / "missing", "--out", tmp_path / "o").assert_input_error()
     assert not (tmp_path / "o" / "results.paper.md").exists()
 
