@@ -185,12 +185,10 @@ def check_conf(conf: dict) -> None:
     dims, pq = settings["dims"], settings["pq"]
     if dims <= 0 or pq < 0 or (pq and dims % pq):
         raise InputError(None, f"--compact-dims must be positive and a multiple of --compact-pq (0: no codes), got {dims} and {pq}")
-    for name in ("family_steps", "loc_queries", "sweep_queries", "threads"):
+    for name in ("family_steps", "loc_queries", "sweep_queries", "threads", "first_candidates"):
         value = conf.get(name)
-        if value is not None and not value > 0:
-            raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
-    if conf.get("first_candidates") is not None and conf["first_candidates"] < 0:
-        raise InputError(None, f"--first-candidates must be 0 (off) or more, got {conf['first_candidates']}")
+        if value is not None and not (value >= 0 if name == "first_candidates" else value > 0):
+            raise InputError(None, f"--{name.replace('_', '-')} must be {'0 (off) or more' if name == 'first_candidates' else 'positive'}, got {value}")
     known = ["all", *(retrieval_name(f) for f in [*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES]), *FIXED_RETRIEVALS]
     for name in conf.get("map_rerank") or []:
         if name not in known[1:]:
@@ -329,10 +327,9 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         target = out / "localization" / mode
         lconf = {"mode": "all" if retrievals is None else "retrievals", "k": k, "textures": textures,
                  "sequence": conf.get("loc_sequence"), "max_queries": conf.get("loc_queries")}
-        # given only (a run without them keeps the stage keys it had); against all references
-        # there are no first candidates, so the option does not rerun that stage
-        lconf.update({n: conf[n] for n in ("matcher", "first_candidates") if conf.get(n) is not None
-                      and not (n == "first_candidates" and retrievals is None)})
+        # given only (a run without them keeps its stage keys); all references have no first candidates
+        lconf.update({n: conf[n] for n in ("matcher", "first_candidates")
+                      if conf.get(n) is not None and not (n == "first_candidates" and retrievals is None)})
         run(Stage(f"localize-{mode}", [target / "localization.json"],
                   {**common, **{n: v for n, v in lconf.items() if n != "textures"},
                    "retrievals": digest(retrievals) if retrievals else None, "settings": localize_settings(lconf)},
@@ -346,7 +343,6 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
 # ----------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from groundret.localization.conf import MATCHERS
-
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout); made by --synth if given")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/paper"), help="output folder (default benchmarks/paper; rerun to resume)")
     parser.add_argument("--synth", choices=["tiny", "demo", "microgps", "warehouse"], default=None,
@@ -384,10 +380,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"groundret project --power of the compact forms (default {DEFAULT_COMPACT_POWER:g}: plain PCA)")
     parser.add_argument("--loc-queries", type=int, default=None, help="localize only the first N queries of each sequence (cut)")
     parser.add_argument("--loc-sequence", default=None, help="localize only this sequence (default: the evaluation sequences)")
-    parser.add_argument("--loc-matcher", choices=MATCHERS, default=None,
-                        help="groundret localize --matcher of every localization (default: its default, bf)")
-    parser.add_argument("--first-candidates", type=int, default=None,
-                        help="groundret localize --first-candidates of the top-k localizations (default: its default, off)")
+    parser.add_argument("--loc-matcher", choices=MATCHERS, default=None, help="groundret localize --matcher (default bf)")
+    parser.add_argument("--first-candidates", type=int, help="groundret localize --first-candidates of a top k (default off)")
     parser.add_argument("--seed", type=int, default=0, help="seed of data, training, k-means and the random baseline")
 
 
@@ -400,8 +394,7 @@ def run(args: argparse.Namespace) -> int:
             "localize": parse_name_list(args.localize) or [],
             "map_rerank": None if args.map_rerank is None else parse_name_list(args.map_rerank) or [],
             "compact": None if args.compact is None else parse_name_list(args.compact) or [], "compact_dims": args.compact_dims, "compact_pq": args.compact_pq,
-            "compact_power": args.compact_power, "loc_queries": args.loc_queries,
-            "loc_sequence": args.loc_sequence, "matcher": args.loc_matcher, "first_candidates": args.first_candidates,
-            "seed": args.seed, "argv": sys.argv[2:]}
+            "compact_power": args.compact_power, "loc_queries": args.loc_queries, "loc_sequence": args.loc_sequence,
+            "matcher": args.loc_matcher, "first_candidates": args.first_candidates, "seed": args.seed, "argv": sys.argv[2:]}
     print(main(conf, args.data, args.out))
     return 0
