@@ -21,11 +21,11 @@ from groundret.formats import PoseRow
 from groundret.geometry import rigid as g2
 from groundret.geometry.overlap import overlap_matrix
 from groundret.localization.inspect import MatchExplanation
-from groundret.localization.localize import SUCCESS_DEG, SUCCESS_MM, deeper_ranking
+from groundret.localization.localize import SUCCESS_DEG, SUCCESS_MM
 from groundret.retrieval.single_query import for_retrievals
 
 from groundviz.data import QueryView, TextureView, ViewData
-from groundviz.matches import MatchCache
+from groundviz.matches import MatchCache, candidates_of, deeper_of
 
 LIVE_INDEX = -1      # QueryView.index of a live query (matches are cached under it)
 PAIR_INDEX = -2      # QueryView.index of a reference shown as the query
@@ -125,11 +125,9 @@ def live_query(view: ViewData, retrievers: Retrievers, matches: MatchCache, meth
     dist, ranked = retriever.retrieve(image, k)
     t2 = time.perf_counter()
     summary = m.localization.summary if m.localization is not None else {}
-    refs = None if summary.get("mode") == "all" else ranked[:int(summary["k"])] if summary.get("k") else ranked
     inspector = matches.inspector(tv, summary.get("conf"))
-    deeper = None if refs is None else deeper_ranking(ranked, int(summary["k"]) if summary.get("k") else None,
-                                                      inspector.conf.retrieval_depth)
-    expl = inspector.explain(image, refs, name, deeper)
+    expl = inspector.explain(image, candidates_of(summary, ranked), name,
+                             deeper_of(summary, ranked, inspector.conf.retrieval_depth))
     t3 = time.perf_counter()
     truth = truth_of(tv, true_pose, ranked)
     row = pose_row(tv, expl.pose, true_pose)

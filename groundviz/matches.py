@@ -57,9 +57,10 @@ class MatchCache:
             return hit
         tv = view.texture(qv.texture)
         loc = view.methods[method].localization
-        ins = self.inspector(tv, loc.summary.get("conf") if loc is not None else None)
-        expl = ins.explain(tv.texture.load_image(qv.query), candidates_of(view, method, qv), qv.query,
-                           deeper_of(view, method, qv, ins.conf.retrieval_depth))
+        summary = loc.summary if loc is not None else {}
+        ins = self.inspector(tv, summary.get("conf"))
+        expl = ins.explain(tv.texture.load_image(qv.query), candidates_of(summary, qv.ranked), qv.query,
+                           deeper_of(summary, qv.ranked, ins.conf.retrieval_depth))
         with self.lock:
             if len(self.explained) >= self.keep:
                 self.explained.pop(next(iter(self.explained)))
@@ -113,24 +114,21 @@ class MatchCache:
                 yield
 
 
-def candidates_of(view: ViewData, method: str, qv: QueryView) -> np.ndarray | None:
-    """The references the stage matched ``qv`` against first: its top k (None: every reference)."""
-    loc = view.methods[method].localization
-    summary = loc.summary if loc is not None else {}
+def candidates_of(summary: dict, ranked: np.ndarray) -> np.ndarray | None:
+    """The references the stage matched a query of retrieval ranking ``ranked`` against first,
+    by its localization.json ``summary``: the top k (None: every reference; no k: all of ``ranked``)."""
     if summary.get("mode") == "all":
         return None
     k = summary.get("k")
-    return qv.ranked[:int(k)] if k else qv.ranked
+    return ranked[:int(k)] if k else ranked
 
 
-def deeper_of(view: ViewData, method: str, qv: QueryView, depth: int) -> np.ndarray | None:
-    """The retrieval's ranking past the top k that the stage tried ``qv`` against next
+def deeper_of(summary: dict, ranked: np.ndarray, depth: int) -> np.ndarray | None:
+    """The retrieval's ranking past the top k that the stage tried the query against next
     (``localize.deeper_ranking``: its top ``depth`` x k; None: none)."""
-    loc = view.methods[method].localization
-    summary = loc.summary if loc is not None else {}
     if summary.get("mode") == "all" or not summary.get("k"):
         return None
-    return deeper_ranking(qv.ranked, int(summary["k"]), depth)
+    return deeper_ranking(ranked, int(summary["k"]), depth)
 
 
 def wants_matches(mode: str, qv: QueryView) -> bool:
