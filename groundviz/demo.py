@@ -174,7 +174,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--textures", default=",".join(DEFAULTS["textures"]),
                         help="comma-separated textures of the preset, or 'all' (default: concrete,wood,carpet)")
     parser.add_argument("--methods", default=",".join(DEFAULTS["methods"]),
-                        help="retrieval methods (default dml,bow; dml needs the shipped assets/models/dml_cnn_compact_demo.pt)")
+                        help="retrieval methods (default dml,bow; dml needs the shipped assets/models/dml_general_compact.pt)")
     parser.add_argument("--map-rerank", default=None,
                         help="methods whose retrievals are also re-ranked on the map, shown as M+map (default dml; '' for none)")
     parser.add_argument("--localize", default=",".join(DEFAULTS["localize"]),

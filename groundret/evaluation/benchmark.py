@@ -64,13 +64,15 @@ def dml_missing_heads(model_path: Path, textures: list[str]) -> list[str]:
     texture it was trained on, the cnn family one network per texture (both listed in the
     config's ``heads``); the image CNNs embed any texture."""
     from groundret.models.checkpoint import read_checkpoint
-    from groundret.models.dense_cnn import DENSE_MODELS
+    from groundret.models.dense_cnn import DENSE_MODELS, SHARED
     from groundret.models.netvlad import LOCAL_MODELS
 
     config = read_checkpoint(model_path)["config"]
     if config.get("backbone") not in (*LOCAL_MODELS, *DENSE_MODELS):
         return []
     heads = set(config.get("heads") or [])
+    if SHARED in heads and config.get("backbone") in DENSE_MODELS:  # a cnn model for every floor
+        return []
     return [t for t in textures if t not in heads]
 
 
@@ -262,7 +264,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--methods", default=",".join(METHODS),
                         help="retrieval methods to run (default: all four; bow and random always run, the others may be left out)")
-    parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_cnn_compact_demo.pt)")
+    parser.add_argument("--model", type=Path, default=None, help="DML checkpoint (default: the shipped assets/models/dml_general_compact.pt)")
     parser.add_argument("--bow-tuned", type=Path, default=None, help="sweep.json with BoW settings (default: run a sweep)")
     parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the sweep tries")
     parser.add_argument("--sweep-keypoints", type=int_list, default=list(DEFAULT_SWEEP_KEYPOINTS), help="keypoint counts the sweep tries")
@@ -274,9 +276,71 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rerank-factor", type=int, default=DEFAULT_RERANK_FACTOR, help="re-rank DML top (factor x k) by inliers (default 3)")
     parser.add_argument("--timing-queries", type=int, default=DEFAULT_TIMING_QUERIES, help="images per texture for the BoW timing")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline, the CNN init and k-means")
+    unseen = parser.add_argument_group("--unseen: the model for every floor on floors it never saw "
+                                       "(groundret.evaluation.unseen; DATA: the procedural floors, left out one at a time)")
+    unseen.add_argument("--unseen", action="store_true", help="run the unseen-floor benchmark instead (writes OUT/unseen.md)")
+    unseen.add_argument("--extra", type=_paths, default=(), help="comma-separated procedural folders trained on besides "
+                                                                 "DATA (other seeds, resolutions), the held-out family left out of them too")
+    unseen.add_argument("--check", type=Path, help="the check photo set (groundret photos): trained on, and one row unseen")
+    unseen.add_argument("--ground", type=Path, help="the ground photo set (groundret photos --set ground): never trained on")
+    unseen.add_argument("--general", type=Path, help="the model for every floor for the ground rows (default: trained "
+                                                     "here on DATA, --extra and --check)")
+    unseen.add_argument("--train-minutes", type=float, default=6.0, help="minutes of each model trained here (default 6)")
+    unseen.add_argument("--from-map-minutes", type=_minutes, default=(1.0, 3.0, 5.0),
+                        help="marks of the --from-map adaptation, minutes (default 1,3,5)")
+    unseen.add_argument("--per-floor", type=_sets, default={}, metavar="SET=CKPT,...",
+                        help="per-floor models to compare with (sets: data, check, ground; default: trained here on each "
+                             "floor's own sequences)")
+    unseen.add_argument("--per-floor-minutes", type=float, default=3.3, help="minutes a floor of a per-floor model trained here (default 3.3)")
+    unseen.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+
+
+def _paths(text: str) -> tuple[Path, ...]:
+    return tuple(Path(p) for p in text.split(",") if p.strip())
+
+
+def _minutes(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated minutes, got {text!r}") from None
+
+
+def _sets(text: str) -> dict:
+    out = {}
+    for part in (p for p in text.split(",") if p.strip()):
+        name, _, path = part.partition("=")
+        if name not in ("data", "check", "ground") or not path:
+            raise argparse.ArgumentTypeError(f"expected SET=CKPT with SET data, check or ground, got {part!r}")
+        out[name] = Path(path)
+    return out
+
+
+def run_unseen(args: argparse.Namespace) -> int:
+    from groundret.evaluation import unseen
+
+    conf = unseen.UnseenConf(data=args.data, extra=tuple(args.extra), check=args.check, ground=args.ground,
+                             general=args.general, train_minutes=args.train_minutes,
+                             from_map_minutes=tuple(args.from_map_minutes), per_floor=dict(args.per_floor),
+                             per_floor_minutes=args.per_floor_minutes,
+                             bow_tuned={"data": args.bow_tuned} if args.bow_tuned else {},
+                             k={"data": args.k} if args.k else {}, threads=args.threads, seed=args.seed)
+    import shlex
+
+    from groundret.io import atomic_write_text
+
+    conf.check_inputs()
+    atomic_write_text(Path(args.out) / "command.txt", "groundret " + " ".join(shlex.quote(a) for a in sys.argv[1:]) + "\n")
+    print(unseen.main(conf, args.out))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.unseen:
+        return run_unseen(args)
+    for name in ("extra", "check", "ground", "general", "threads"):
+        if getattr(args, name):
+            raise InputError(None, f"--{name} goes with --unseen")
     conf = {"k": args.k, "textures": parse_name_list(args.textures), "methods": parse_name_list(args.methods), "model": args.model, "bow_tuned": args.bow_tuned,
             "sweep_features": parse_name_list(args.sweep_features), "sweep_keypoints": args.sweep_keypoints,
             "sweep_queries": args.sweep_queries, "cnn_backbone": args.cnn_backbone, "cnn_weights": args.cnn_weights,

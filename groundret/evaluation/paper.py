@@ -148,7 +148,7 @@ def _train(family: str, settings: Any, data: Path, out: Path, conf: dict, resume
         from groundret.training import dense
 
         dense.main(settings, data, out, conf.get("textures"), None if conf.get("steps") else minutes, conf.get("threads"),
-                   out.with_suffix(".json"), command=f"groundret paper (family {family})", resume=resume)
+                   out.with_suffix(".json"), command=f"groundret paper (family {family})", resume=resume, per_floor=True)
         return
     from groundret.training import cnn
 

@@ -74,8 +74,22 @@ class LoadedModel:
 
     @property
     def input_size(self) -> tuple[int, int]:
+        if self.config.get("input_size") is None:
+            raise ValueError("a model for every floor has no input size of its own: call for_texture(texture) first")
         w, h = self.config["input_size"]
         return int(w), int(h)
+
+    def for_texture(self, texture: Any) -> "LoadedModel":
+        """The model as it embeds ``texture`` (a ``groundret.data.dataset.Texture``): for the cnn
+        family, that floor's network (its own, else the one for every floor) at the input size
+        it reads that floor's images at; any other family, itself."""
+        from dataclasses import replace
+
+        if not hasattr(self.model, "for_texture"):
+            return self
+        net = self.model.for_texture(texture.name, self.path)
+        size = self.model.input_size_for(texture.image_size)
+        return replace(self, model=net, config={**self.config, "input_size": list(size)})
 
 
 def read_checkpoint(path: str | Path) -> dict:

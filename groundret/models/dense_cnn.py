@@ -18,10 +18,11 @@ here over ``dim``-dimensional descriptors) aggregates them:
   assignments weighted by its trunk output's length (squared, over the image's mean:
   ``attention``), intra-normalised residual sums, signed square root, L2 normalisation, a learned scale: K x dim numbers.
 
-One model (trunk and head) per texture, as the SIFT family has one head per texture and BoW
-one vocabulary per texture: a map is site-specific. The embedding is K x dim = 128 x 32 =
-4,096 floats by default (many centroids over short descriptors measured better than 32 x 64
-on the demo floors, README).
+A checkpoint holds either one network for every floor (``SHARED``, the default of ``groundret
+train``: trained on many floors at once, it embeds any floor, whatever its name, each at the
+input size that ``input_size`` gives its images) or one network per floor (``--per-floor``,
+served only for the floors it names, at one fixed input size). The embedding is K x dim = 128 x
+32 = 4,096 floats by default.
 """
 from __future__ import annotations
 
@@ -35,6 +36,16 @@ from groundret.models.netvlad import NetVladHead
 
 DENSE_MODELS = ("cnn",)
 STRIDE = 4  # image pixels per descriptor-grid step
+SHARED = "*"  # the network key of a model for every floor
+MAX_INPUT_WIDTH = 192  # px: the CPU budget; 128x96 photos stay whole, 320x240 floors are halved
+
+
+def input_size(image_size: tuple[int, int], max_width: int = MAX_INPUT_WIDTH) -> tuple[int, int]:
+    """(W, H) of the model input for images of ``image_size``: divided by the smallest integer
+    factor that makes the width at most ``max_width`` (aspect kept, so rotations stay rotations)."""
+    w, h = int(image_size[0]), int(image_size[1])
+    f = max(1, math.ceil(w / max_width))
+    return max(16, w // f), max(16, h // f)
 # The trunk's convolutions, shared by the radial and the C4 trunk: input and output channels in
 # units of the first layer's width (0: the one gray channel), kernel, stride, padding, dilation.
 # A receptive field of 33 px; two stride-2 layers make STRIDE.
@@ -74,6 +85,8 @@ class DenseConf:
         kmeans_iters: k-means iterations of the head's start.
         rotate_deg: rotation augmentation of the training images, +- degrees (0: off).
         photometric: blur, gain, gamma, LED-spot and noise augmentation of the training images.
+        wide_augment: also contrast, dim frames, motion blur and JPEG (``augment.photometric``'s
+            ``wide``); the generalized model's training sets it.
         isotropic: (without ``c4``) every convolution kernel is radially symmetric (a learned profile over the
             distinct radii of its grid), so the descriptors do not change when the image turns
             (exactly for quarter turns, up to resampling otherwise): queries come at any heading.
@@ -126,6 +139,7 @@ class DenseConf:
     kmeans_iters: int = 20
     rotate_deg: float = 45.0
     photometric: bool = True
+    wide_augment: bool = False
     isotropic: bool = True
     c4: bool = True
     local_norm: float = 0.1
@@ -350,23 +364,41 @@ def DenseNetVlad(conf: DenseConf):  # noqa: N802 (factory named as the class: to
 
 
 class DenseModel:
-    """The per-texture models of a ``cnn`` checkpoint, with their configuration."""
+    """The networks of a ``cnn`` checkpoint, with their configuration: ``nets`` maps a floor's
+    name, or ``SHARED``, to its network.
 
-    def __init__(self, nets: dict[str, Any], conf: DenseConf, input_size: tuple[int, int]) -> None:
+    ``input_size``: the fixed input (W, H) of a per-floor model; a shared model (``SHARED`` in
+    ``nets``) takes each floor at ``input_size(image size)`` instead (None). ``trained_on``:
+    the floors its training saw (the card's list; a per-floor model: its nets)."""
+
+    def __init__(self, nets: dict[str, Any], conf: DenseConf, input_size: tuple[int, int] | None,
+                 trained_on: list[str] | None = None) -> None:
         self.nets = nets
         self.conf = conf
-        self.input_size = (int(input_size[0]), int(input_size[1]))
+        self.input_size = None if input_size is None else (int(input_size[0]), int(input_size[1]))
+        self.trained_on = list(trained_on if trained_on is not None else [n for n in nets if n != SHARED])
 
     @property
     def embedding_dim(self) -> int:
         return self.conf.embedding_dim
 
+    @property
+    def shared(self) -> bool:
+        return SHARED in self.nets
+
     def for_texture(self, texture: str, path: Path | None = None) -> Any:
-        """That texture's network: forward (B, 1, H, W) in [0, 1] -> (B, K * dim)."""
-        if texture not in self.nets:
-            raise InputError(path, f"this cnn model has no network for texture {texture!r} (trained on: "
-                                   f"{', '.join(sorted(self.nets))}); train one with groundret train --backbone cnn")
-        return self.nets[texture]
+        """That floor's network (its own, else the shared one): forward (B, 1, H, W) in [0, 1] -> (B, K * dim)."""
+        if texture in self.nets:
+            return self.nets[texture]
+        if SHARED in self.nets:
+            return self.nets[SHARED]
+        raise InputError(path, f"this per-floor cnn model has no network for texture {texture!r} (trained on: "
+                               f"{', '.join(sorted(self.nets))}); use a model for every floor (the shipped default), "
+                               "or adapt one with groundret train DATA --from-map")
+
+    def input_size_for(self, image_size: tuple[int, int]) -> tuple[int, int]:
+        """The input (W, H) at which this model reads images of ``image_size``."""
+        return self.input_size if self.input_size is not None else input_size(image_size)
 
     def eval(self) -> "DenseModel":
         for net in self.nets.values():
@@ -375,8 +407,9 @@ class DenseModel:
 
     def config(self) -> dict:
         """The checkpoint's ``config``."""
-        return {"backbone": "cnn", "embedding_dim": self.embedding_dim, "input_size": list(self.input_size),
-                "dense": asdict(self.conf), "heads": list(self.nets)}
+        return {"backbone": "cnn", "embedding_dim": self.embedding_dim,
+                "input_size": None if self.input_size is None else list(self.input_size),
+                "dense": asdict(self.conf), "heads": list(self.nets), "trained_on": self.trained_on}
 
     def state_dict(self) -> dict:
         return {f"{name}/{key}": value for name, net in self.nets.items() for key, value in net.state_dict().items()}
@@ -393,6 +426,8 @@ class DenseModel:
                 net.load_state_dict({k.split("/", 1)[1]: v for k, v in state.items() if k.split("/", 1)[0] == name})
                 nets[name] = net
             size = config["input_size"]
+            if SHARED not in nets and size is None:
+                raise ValueError("a per-floor model needs its input size")
         except (KeyError, TypeError, RuntimeError, IndexError, ValueError) as exc:
             raise InputError(path, f"cnn checkpoint does not fit its configuration ({type(exc).__name__})") from None
-        return cls(nets, conf, size).eval()
+        return cls(nets, conf, size, config.get("trained_on")).eval()

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +78,8 @@ def _texture_embeddings(texture: Texture, loaded: Any, batch: int, whole_fit: bo
             "val": embed_texture(texture, val, loaded, batch), "val_poses": val_p}
 
 
-def _region_fit(texture: Texture, loaded: Any, paths: list[str], batch: int, scale: int) -> dict[str, Any]:
+def _region_fit(texture: Texture, loaded: Any, paths: list[str], batch: int, scale: int,
+                moments: Any = None) -> dict[str, Any]:
     """The cnn family with region vectors (``DenseConf.regions`` > 1): the fit set is every
     region vector (whole image and windows) of ``paths`` (the sampled references and training
     images), since every one of them is projected and searched. Streamed a batch of images at a
@@ -93,7 +93,7 @@ def _region_fit(texture: Texture, loaded: Any, paths: list[str], batch: int, sca
     if scale <= 1 or not paths:
         return {}
     per_image, dim = region_count(scale), int(loaded.model.embedding_dim)
-    moments = MomentAccumulator(dim)
+    moments = MomentAccumulator(dim) if moments is None else moments  # given: one fit over several floors
     chosen = np.asarray(_spaced(list(range(len(paths) * per_image)), CODEBOOK_ROWS), np.int64)
     sample = np.empty((len(chosen), dim), np.float16)
     for start, emb in region_batches(texture, paths, loaded, scale, batch):
@@ -236,7 +236,7 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
                              overlap_weight=float(conf.get("refine_overlap", RefineConf.overlap_weight))).check()
     if refine_conf.steps and not local:
         raise InputError(model_path, "--refine is for NetVLAD models (its fit set is held per texture); this one is not")
-    per_texture = hasattr(loaded.model, "for_texture")  # the cnn family: one network per texture
+    per_texture = hasattr(loaded.model, "for_texture")  # the cnn family (groundret.models.dense_cnn)
     if per_texture:
         from groundret.models.dense_cnn import region_count
         from groundret.retrieval.methods.dml_regions import region_scale
@@ -247,34 +247,59 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
         raise InputError(None, f"--blocks {blocks} does not divide the embedding ({dim} dimensions)")
     if per_texture and scale > 1 and int(blocks) != 1:
         raise InputError(None, f"--blocks {blocks}: a region-vector model's projection has one block")
-    dataset = load_dataset(data, conf.get("textures"))
+    folders = [Path(d) for d in (data if isinstance(data, (list, tuple)) else [data])]
+    floors = {}  # name (FOLDER/texture where several folders are given) -> texture
+    for folder in folders:
+        for name, texture in load_dataset(folder, conf.get("textures")).textures.items():
+            floors[name if len(folders) == 1 else f"{folder.name}/{name}"] = texture
     batch = int(conf.get("batch_size", 256))
+    # a cnn model for every floor gets one projection for every floor, fitted on all of them
+    shared_dense = per_texture and getattr(loaded.model, "shared", False)
+    shared_fit: dict[str, Any] = {"moments": None, "samples": []}
     embs = {}
-    for texture in dataset.textures.values():
+    for key, texture in floors.items():
         if local:
             loaded.model.head(texture.name, model_path)  # a texture without a head: one-line error
         # the cnn family: this texture's network (one without it: a one-line error)
-        own = replace(loaded, model=loaded.model.for_texture(texture.name, model_path)) if per_texture else loaded
+        own = loaded.for_texture(texture)
         regions = per_texture and scale > 1
-        emb = embs[texture.name] = _texture_embeddings(texture, own, batch, whole_fit=not regions)
+        emb = embs[key] = _texture_embeddings(texture, own, batch, whole_fit=not regions)
         if regions:
+            emb["region_count"] = region_count(scale)
+            if shared_dense:  # one accumulator over every floor, a codebook sample of each
+                if shared_fit["moments"] is None:
+                    from groundret.retrieval.compact import MomentAccumulator
+
+                    shared_fit["moments"] = MomentAccumulator(dim)
+                fitted = _region_fit(texture, own, [*emb["refs"], *emb["fit_paths"]], batch, scale, shared_fit["moments"])
+                shared_fit["samples"].append(fitted["sample"])
+                continue
             # fitted here, so one texture's moments (D x D) and codebook sample are held at a time
             fitted = _region_fit(texture, own, [*emb["refs"], *emb["fit_paths"]], batch, scale)
             emb["region_projection"] = _quantised(fit_projection_from_moments(fitted["moments"], dims, power, shrink),
                                                   fitted["sample"], pq)
-            emb["region_count"] = region_count(scale)
     if not embs:
-        raise InputError(data, "no texture to fit a projection on")
+        raise InputError(folders[0], "no texture to fit a projection on")
+    if shared_fit["moments"] is not None:
+        sample = np.concatenate(shared_fit["samples"])
+        sample = sample[np.asarray(_spaced(list(range(len(sample))), CODEBOOK_ROWS), np.int64)]
+        proj = _quantised(fit_projection_from_moments(shared_fit["moments"], dims, power, shrink), sample, pq)
+        proj.info["validation"] = {name: _finish(floors[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
+                                   for name, emb in embs.items()}
+        embs = {}  # fitted: not again below
     projections: dict[str, Projection] = {}
-    if local:
+    if shared_fit["moments"] is not None:
+        projections[SHARED] = proj
+        scope = "shared"
+    elif local:
         for name, emb in embs.items():
             penalty = loaded.model.head(name, model_path).variant_penalty.numpy()
             fit_set = np.concatenate([emb["fit"], *emb["variants"]])
             fitted = fit_projection(fit_set, dims, int(blocks), power, shrink)
             if refine_conf.steps:
-                fitted = _refined(dataset.textures[name], emb, fitted, penalty, refine_conf, log)
+                fitted = _refined(floors[name], emb, fitted, penalty, refine_conf, log)
             proj = _quantised(fitted, fit_set, pq)
-            done = _finish(dataset.textures[name], emb, proj, penalty, True, log)
+            done = _finish(floors[name], emb, proj, penalty, True, log)
             proj.penalty, proj.info["validation"] = done["penalty"], done["validation"]
             projections[name] = proj
         scope = "texture"
@@ -283,19 +308,20 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
             proj = emb.get("region_projection")
             if proj is None:
                 proj = _fit(np.concatenate([emb["fit"], *emb["variants"]]), dims, int(blocks), power, shrink, pq)
-            proj.info["validation"] = _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
+            proj.info["validation"] = _finish(floors[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
             projections[name] = proj
         scope = "texture"
     else:
         pooled = np.concatenate([x for emb in embs.values() for x in (emb["fit"], *emb["variants"])])
         proj = _fit(pooled, dims, int(blocks), power, shrink, pq)
-        proj.info["validation"] = {name: _finish(dataset.textures[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
+        proj.info["validation"] = {name: _finish(floors[name], emb, proj, np.zeros(1, np.float32), False, log)["validation"]
                                    for name, emb in embs.items()}
         projections[SHARED] = proj
         scope = "shared"
     storage = "pq" if pq else "float16" if conf.get("float16") else "float32"
     model_proj = ModelProjection(projections, storage, scope,
-                                 {"source": str(model_path), "source_sha256": file_digest(model_path), "data": str(data),
+                                 {"source": str(model_path), "source_sha256": file_digest(model_path),
+                                  "data": str(folders[0]) if len(folders) == 1 else [str(f) for f in folders],
                                   "requested_dims": dims})
     tensors, pconf = model_proj.state()
     state = {key: value for key, value in raw.items() if key not in ("optimizer", "rng_torch")}
@@ -307,7 +333,8 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", type=Path, help="full-embedding DML checkpoint (e.g. assets/models/dml_netvlad_demo.pt)")
-    parser.add_argument("data", type=Path, help="dataset whose training sequences and references fit the projection")
+    parser.add_argument("data", type=Path, nargs="+", help="dataset folder(s) whose training sequences and references fit "
+                                                           "the projection")
     parser.add_argument("--dims", type=int, default=DEFAULT_DIMS,
                         help=f"dimensions of each projected vector (default {DEFAULT_DIMS}; fewer where the fit set has fewer directions)")
     parser.add_argument("--out", type=Path, required=True, help="projected checkpoint to write")

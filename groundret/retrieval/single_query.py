@@ -18,7 +18,7 @@ Other compact-embedding models and the improved (soft / angle-vote) BoW raise ``
 """
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -97,11 +97,11 @@ class SingleQuery:
             raise InputError(path, "DML model not found")
         loaded = load_model(path)
         self.regions = 0
-        if hasattr(loaded.model, "for_texture"):  # the cnn family: one network per texture
+        if hasattr(loaded.model, "for_texture"):  # the cnn family (groundret.models.dense_cnn)
             from groundret.retrieval.methods.dml_regions import region_scale
 
             self.regions = max(0, region_scale(loaded, self.options.regions))
-            loaded = replace(loaded, model=loaded.model.for_texture(self.texture.name, loaded.path))
+            loaded = loaded.for_texture(self.texture)
         if loaded.projection is not None and self.regions <= 1:
             raise InputError(path, "compact-embedding models are supported by one-image retrieval for the cnn family "
                                    "with region vectors only")

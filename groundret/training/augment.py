@@ -135,12 +135,15 @@ def make_batch(store: "Any", table: PairTable, ids: np.ndarray, params: AugmentP
 
 
 
-def photometric(x: "Any", rng: np.random.Generator, scale: float = 1.0) -> "Any":
+def photometric(x: "Any", rng: np.random.Generator, scale: float = 1.0, wide: bool = False) -> "Any":
     """Condition augmentation of (B, 1, h, w) images in [0, 1] (a new tensor): per image, each with
     its own probability, Gaussian blur (sigma 0.5-2 px x ``scale``: motion blur, defocus), gamma
     0.6-1.6, an LED spot (radial falloff about a random centre: night), a flat occluding
     rectangle, and sensor noise. ``scale``: the images' width / 160, so the blur is the same
-    share of the picture at any resolution. Geometry is untouched: overlaps stay true.
+    share of the picture at any resolution. ``wide`` (the generalized model's training) adds,
+    after those: a contrast change (x 0.4-1.4 about the mean), a dim frame (gain 0.15-0.5 with shot
+    noise and 8-bit quantisation), a straight motion blur (3-9 px x ``scale``, any direction) and
+    JPEG compression (quality 15-90). Geometry is untouched: overlaps stay true.
     """
     import torch
 
@@ -166,5 +169,33 @@ def photometric(x: "Any", rng: np.random.Generator, scale: float = 1.0) -> "Any"
             img[..., y0:y0 + rh, x0:x0 + rw] = float(rng.uniform(0, 1))
         if rng.random() < 0.5:
             img = img + torch.from_numpy(rng.normal(0, rng.uniform(0.005, 0.04), img.shape).astype(np.float32)).to(x.dtype)
+        if wide:
+            img = _wide_conditions(img, rng, scale)
         out[i:i + 1] = img
     return out
+
+
+def _wide_conditions(img: "Any", rng: np.random.Generator, scale: float) -> "Any":
+    """The extra conditions of ``photometric(wide=True)`` on one (1, 1, h, w) image."""
+    import cv2
+    import torch
+
+    a = img.clamp(0, 1)[0, 0].numpy().astype(np.float32)
+    if rng.random() < 0.4:
+        a = (a - a.mean()) * float(rng.uniform(0.4, 1.4)) + a.mean()
+    if rng.random() < 0.25:
+        gain = float(rng.uniform(0.15, 0.5))
+        photons = 255.0 * gain * np.clip(a, 0, 1)
+        a = np.round(rng.poisson(photons * 4.0) / 4.0) / (255.0 * gain)
+    if rng.random() < 0.25:
+        length = max(3, int(round(rng.uniform(3, 9) * scale)))
+        kernel = np.zeros((length, length), np.float32)
+        kernel[length // 2] = 1.0 / length
+        turn = cv2.getRotationMatrix2D(((length - 1) / 2, (length - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+        kernel = cv2.warpAffine(kernel, turn, (length, length))
+        a = cv2.filter2D(a, -1, kernel / max(kernel.sum(), 1e-6), borderType=cv2.BORDER_REPLICATE)
+    if rng.random() < 0.3:
+        ok, buf = cv2.imencode(".jpg", np.clip(a * 255 + 0.5, 0, 255).astype(np.uint8),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(15, 91))])
+        a = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+    return torch.from_numpy(np.clip(a, 0, 1).astype(np.float32))[None, None].to(img.dtype)

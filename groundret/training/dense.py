@@ -1,33 +1,40 @@
 """Training of the CPU CNN family (``--backbone cnn``, ``groundret.models.dense_cnn``).
 
-Per texture, from scratch:
+By default **one network for every floor**: all the floors given (one dataset folder or
+several) train one trunk and head together, each step's batch drawn across them (the paper's
+setup: one generalized model), and the model embeds any floor afterwards, whatever its name.
+``per_floor``: one network per floor, each trained on its own. ``from_map``: the floors'
+maps alone (``dense_data_from_map``: references and views composed from them), no training
+sequence read, from the model given by ``init`` (``groundret train DATA --from-map``).
 
-1. **Start.** Random trunk weights (seeded); the head's centroids are k-means of the
-   untrained dense descriptors of the references, its sharpness ``alpha`` makes the nearest
-   centroid 100 times as likely as the second on the median descriptor, and its scale is
-   the least-squares fit of the starting distances to ``1 - o`` (as the SIFT NetVLAD
-   family, ``groundret.training.netvlad``).
-2. **Steps.** ``batch_size`` loss queries (training images and references) against
-   ``references`` references (the overlapping ones first). The queries are augmented:
+1. **Start.** Random trunk weights (seeded), or ``init``'s network; the head's centroids are
+   k-means of the dense descriptors of the references (pooled over the floors), its sharpness
+   ``alpha`` makes the nearest centroid 100 times as likely as the second on the median
+   descriptor, and its scale is the least-squares fit of the starting distances to ``1 - o``
+   (as the SIFT NetVLAD family, ``groundret.training.netvlad``).
+2. **Steps.** ``batch_size`` loss queries (training images and references, or map views)
+   against ``references`` references (the overlapping ones first). The queries are augmented:
    rotation (the overlap and the correspondences follow the rotated pose exactly,
-   ``groundret.training.augment``) and blur, gamma, LED spot, occlusion and noise. The loss
-   is the overlap loss of SPEC section 2 over every (query, reference) pair, plus
-   ``nce_weight`` times an InfoNCE over the dense descriptors of corresponding ground points
-   of overlapping pairs (the poses give those correspondences to the pixel).
-   The first ``warmup`` share of the budget trains the trunk alone on the InfoNCE; then the
-   head is fitted again to the trained descriptors (as in 1.) and both losses train both.
-   By default (``warmup`` 1) the InfoNCE trains alone for the whole budget: the joint phase
-   lowered held-out recall at its first validation on every demo and paper texture.
-3. **Kept model.** Held-out recall (R_0@k on the tail of each training sequence) is measured
-   at step 0, every ``warmup_val_every`` steps of the warm-up (the head fitted to that step's
-   descriptors first), at its end and every ``val_every`` steps after it; the best
-   validated weights are the ones kept, so training never ends worse than it started on
-   validation. The card names the kept step.
+   ``groundret.training.augment``) and blur, gamma, LED spot, occlusion and noise (a model for
+   every floor: also contrast, dim frames, motion blur and JPEG). The loss is the overlap loss
+   of SPEC section 2 over every (query, reference) pair, plus ``nce_weight`` times an InfoNCE
+   over the dense descriptors of corresponding ground points of overlapping pairs (the poses
+   give those correspondences to the pixel). The first ``warmup`` share of the budget trains
+   the trunk alone on the InfoNCE; then the head is fitted again to the trained descriptors (as
+   in 1.) and both losses train both. By default (``warmup`` 1) the InfoNCE trains alone for
+   the whole budget.
+3. **Kept model.** Held-out recall (R_0@k on the tail of each training sequence, or on held-out
+   map views; the mean over the floors) is measured at step 0, every ``warmup_val_every`` steps
+   of the warm-up (the head fitted to that step's descriptors first), at its end and every
+   ``val_every`` steps after it; the best validated weights are the ones kept, so training
+   never ends worse than it started on validation. The card names the kept step and the floors.
 
-``--minutes`` is shared by the textures (each gets its share of what is left).
+``--minutes`` is the budget of this invocation (per floor: shared among the floors). The run's
+state is saved to ``OUT.partial`` every minute and at Ctrl-C; ``--resume`` continues from it.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import sys
@@ -44,11 +51,16 @@ from groundret.interrupts import deferred
 from groundret.models.dense_cnn import DenseConf, DenseModel, DenseNetVlad
 from groundret.training.augment import AugmentParams, augmented_overlap, augmented_pose, photometric, warp_images
 from groundret.training.best import BestKeeper
-from groundret.training.dense_data import DenseData, correspondences, dense_data, input_size, sample_grid
-from groundret.training.dense_head import _initial_model_and_refs, _tensor, fit_head, initial_model, validate
+from groundret.models.dense_cnn import dense_conf
+from groundret.training.dense_data import (DenseData, correspondences, dense_data, dense_data_from_map, input_size,
+                                           sample_grid)
+from groundret.training.dense_head import _tensor, fit_head, initial_model, validate_floors
 from groundret.training.netvlad import _pick_references
 from groundret.training.validation import val_k
 
+# the settings of a run that --init takes from this run rather than from the model it starts from
+INIT_TRAINING_FIELDS = ("steps", "batch_size", "references", "lr", "warmup", "warmup_lr", "warmup_val_every",
+                        "val_fraction", "val_every", "rotate_deg", "photometric", "wide_augment", "seed")
 MIN_VAL_K = 5  # validation of a small map (30 references: benchmark k = 1) is not decided by rank 1 alone
 
 
@@ -65,7 +77,7 @@ def _augment(td: DenseData, conf: DenseConf, rows: np.ndarray,
     _, rotated = augmented_pose(poses, wh, np.zeros(b, bool), angle)
     frames = np.linalg.solve(poses, rotated)
     if conf.photometric:
-        x = photometric(x, rng, x.shape[-1] / 160.0)
+        x = photometric(x, rng, x.shape[-1] / 160.0, conf.wide_augment)
     return x, rotated, frames, angle
 
 
@@ -136,54 +148,182 @@ def step_loss(net: Any, td: DenseData, conf: DenseConf, rows: np.ndarray, cols: 
     return loss_ov + conf.nce_weight * nce, float(loss_ov.detach()), float(nce.detach())
 
 
-def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], deadline: float | None = None,
-                  log: Callable[[str], None] = print) -> tuple[Any, dict]:
-    """Initialise and train one texture's model; returns (the kept model, history)."""
+class Clock:
+    """Training time of one run: seconds spent before (a resumed run) plus those since, less the
+    pauses (``pause``: a milestone's evaluation does not eat the budget)."""
+
+    def __init__(self, before: float = 0.0) -> None:
+        self.t0, self.before, self.paused = time.monotonic(), float(before), 0.0
+
+    def spent(self) -> float:
+        return self.before + time.monotonic() - self.t0 - self.paused
+
+    @contextlib.contextmanager
+    def pause(self):
+        t = time.monotonic()
+        try:
+            yield
+        finally:
+            self.paused += time.monotonic() - t
+
+
+def _draw(tds: list[DenseData], batch: int, rng: np.random.Generator) -> list[tuple[int, np.ndarray]]:
+    """One step's loss queries: (floor, sorted rows) groups. One floor: ``batch`` of its rows; several:
+    each of the ``batch`` images from a floor drawn uniformly, so a batch mixes floors."""
+    if len(tds) == 1:
+        n = len(tds[0].query_rows)
+        return [(0, np.sort(rng.choice(n, min(batch, n), replace=False)))]
+    which = rng.integers(0, len(tds), batch)
+    out = []
+    for f in np.unique(which):
+        n = len(tds[f].query_rows)
+        out.append((int(f), np.sort(rng.choice(n, min(int((which == f).sum()), n), replace=False))))
+    return out
+
+
+def _mixed(terms: list[tuple[Any, int]]) -> Any:
+    """The mean of per-group losses weighted by their group sizes; the groups without pairs
+    (a loss that needs no gradient) count as zero."""
+    import torch
+
+    total = sum(n for _, n in terms)
+    live = [(loss, n) for loss, n in terms if loss.requires_grad]
+    if not live:
+        return torch.zeros(())
+    return sum(loss * (n / total) for loss, n in live)
+
+
+def _rng_state(rng: np.random.Generator) -> dict:
+    return json.loads(json.dumps(rng.bit_generator.state))
+
+
+def _rng_from(state: dict) -> np.random.Generator:
+    rng = np.random.default_rng()
+    rng.bit_generator.state = state
+    return rng
+
+
+def train_floors(tds: list[DenseData], names: list[str], conf: DenseConf, budget_s: float | None = None,
+                 log: Callable[[str], None] = print, net: Any = None, max_steps: int | None = None,
+                 progress: dict | None = None, save: Callable[[dict], None] | None = None, save_every_s: float = 60.0,
+                 milestones: tuple[float, ...] = (), at_milestone: Callable[[float, Any], None] | None = None,
+                 fit_start: bool = True) -> tuple[Any, dict]:
+    """Train one network on the floors ``tds`` (named ``names``) together; returns (the kept network, history).
+
+    Args:
+        tds: each floor's inputs (``dense_data`` or ``dense_data_from_map``); a step's batch mixes them.
+        budget_s: training seconds of this call (None: ``max_steps`` alone ends it).
+        net: the network to start from (``--init``), else a seeded new one with its head fitted.
+        max_steps: steps at most (default ``conf.steps``).
+        progress: the state ``save`` stored last (a resumed run continues from it).
+        save: stores the run's state (a dict of tensors and plain types) every ``save_every_s``
+            seconds and when the run is interrupted.
+        milestones, at_milestone: at each of these training seconds the network is validated
+            (the head fitted to its trunk) and ``at_milestone(seconds, kept network)`` is called,
+            its time not counted.
+        fit_start: with ``net`` given, also validate it with its head fitted to these floors at
+            step 0 (else as it is only).
+    """
     import torch
 
     t0 = time.monotonic()
-    td = dense_data(texture, size, conf.val_fraction)
-    if len(td.query_rows) == 0 or len(td.ref_rows) == 0:
-        raise InputError(texture.root, "no references or posed training images to train on")
     rng = np.random.default_rng([conf.seed, 23])
-    net, fitted_refs = _initial_model_and_refs(td, conf, rng)
-    k = max(val_k(None, len(td.ref_rows)), min(MIN_VAL_K, len(td.ref_rows)))
-    history: dict = {"texture": texture.name, "training_images": td.training_images, "references": int(len(td.ref_rows)),
-                     "validation_images": int(len(td.val_rows)), "input_size": list(size), "loss": [], "val": []}
+    max_steps = int(conf.steps if max_steps is None else max_steps)
+    ks = [max(val_k(None, len(td.ref_rows)), min(MIN_VAL_K, len(td.ref_rows))) for td in tds]
+    label = names[0] if len(names) == 1 else f"{len(names)} floors"
+    history: dict = {"training_images": int(sum(td.training_images for td in tds)),
+                     "references": int(sum(len(td.ref_rows) for td in tds)),
+                     "validation_images": int(sum(len(td.val_rows) for td in tds)), "loss": [], "val": []}
+    if len(names) == 1:
+        history = {"texture": names[0], **history, "input_size": [int(tds[0].pixels.shape[2]), int(tds[0].pixels.shape[1])]}
+    else:
+        history["floors"] = list(names)
     keeper = BestKeeper()
+    step, phase, head_fitted_at = 0, "warmup" if conf.warmup > 0 else "joint", 0
+    opt_state = None
+    one = tds if len(tds) > 1 else tds[0]
+    if progress is not None:  # a resumed run: where the last save left it
+        net = DenseNetVlad(conf)
+        net.load_state_dict(progress["net"])
+        rng = _rng_from(json.loads(progress["rng"]))
+        history = json.loads(progress["history"])
+        keeper = BestKeeper.from_dict(progress["keeper"])
+        step, phase, head_fitted_at = int(progress["step"]), str(progress["phase"]), int(progress["head_fitted_at"])
+        opt_state = progress["optimizer"]
+        clock = Clock(float(progress["spent_s"]))
+        log(f"train: {label}: resuming at step {step} ({phase}, {clock.spent():.0f} s trained)")
+    else:
+        clock = Clock()
 
-    def check(step: int, ref_emb: np.ndarray | None = None) -> None:
-        if len(td.val_rows):
-            v = {"step": step, **validate(net, td, k, ref_emb)}
-            history["val"].append(v)
-            kept = keeper.offer(step, v, net.state_dict())
-            recent = np.array([l[1:] for l in history["loss"][-conf.val_every:]] or [[np.nan] * 3])
-            # a term not computed yet (before the first step; the overlap loss during the warm-up) shows "-"
-            mean = [f"{np.nanmean(c):.{places}f}" if np.isfinite(c).any() else "-" for c, places in zip(recent.T, (4, 4, 3))]
-            log(f"train: {texture.name}: step {step} loss {mean[0]} (overlap {mean[1]}, InfoNCE {mean[2]}) "
-                f"val R_0@{k} {v['R0']:.3f} failures {v['failures']}{' (best)' if kept else ''} {time.monotonic() - t0:.0f} s")
+    def check(ref_embs: Any = None) -> None:
+        if not any(len(td.val_rows) for td in tds):
+            return
+        embs = None if ref_embs is None else (ref_embs if isinstance(ref_embs, list) else [ref_embs])
+        v = {"step": step, **validate_floors(net, tds, names, ks, embs)}
+        history["val"].append(v)
+        kept = keeper.offer(step, v, net.state_dict())
+        recent = np.array([l[1:] for l in history["loss"][-conf.val_every:]] or [[np.nan] * 3])
+        # a term not computed yet (before the first step; the overlap loss during the warm-up) shows "-"
+        mean = [f"{np.nanmean(c):.{places}f}" if np.isfinite(c).any() else "-" for c, places in zip(recent.T, (4, 4, 3))]
+        k = ks[0] if len(ks) == 1 else "k"
+        log(f"train: {label}: step {step} loss {mean[0]} (overlap {mean[1]}, InfoNCE {mean[2]}) "
+            f"val R_0@{k} {v['R0']:.3f} failures {v['failures']}{' (best)' if kept else ''} {time.monotonic() - t0:.0f} s")
 
-    check(0, fitted_refs)
-    del fitted_refs
+    if progress is None:
+        if net is None:
+            torch.manual_seed(conf.seed)
+            net = DenseNetVlad(conf)
+            check(fit_head(net, one, conf, rng))
+        else:
+            net = copy.deepcopy(net)
+            check()  # the model it starts from, as it is
+            if fit_start:  # and with its head fitted to these floors' references
+                check(fit_head(net, one, conf, np.random.default_rng([conf.seed, 29, 0])))
     net.train()
-    step = 0
-    # The warm-up: the trunk learns local descriptors that the poses' correspondences tell
-    # apart, the head left alone; then the head is fitted again to them. Without it the first
-    # joint steps pull the trunk away from the descriptors the k-means head was fitted to;
-    # with it they still lowered held-out recall, hence the default of no joint phase.
-    warm_steps = int(conf.warmup * conf.steps)
-    warm_until = None if deadline is None else t0 + conf.warmup * (deadline - t0)
+    warm_steps = int(conf.warmup * max_steps)
+    warm_budget = None if budget_s is None else conf.warmup * budget_s
+    pending = sorted(m for m in milestones if m > clock.spent())
+    last_save = time.monotonic()
+
+    def snapshot(opt: Any) -> dict:
+        return {"net": copy.deepcopy(net.state_dict()), "optimizer": copy.deepcopy(opt.state_dict()), "rng": json.dumps(_rng_state(rng)),
+                "history": json.dumps(history), "keeper": keeper.to_dict(), "step": step, "phase": phase,
+                "head_fitted_at": head_fitted_at, "spent_s": clock.spent()}
+
+    def kept_net() -> Any:
+        kept = DenseNetVlad(conf)
+        kept.load_state_dict(keeper.state if keeper.state is not None else net.state_dict())
+        return kept.eval()
+
+    def bookkeeping(opt: Any) -> None:
+        """The milestones passed (validated first), and the periodic save."""
+        nonlocal last_save, head_fitted_at
+        while pending and clock.spent() >= pending[0]:
+            mark = pending.pop(0)
+            with clock.pause():
+                if phase == "warmup":
+                    check(fit_head(net, one, conf, np.random.default_rng([conf.seed, 29, step])))
+                    head_fitted_at = step
+                else:
+                    check()
+                if at_milestone is not None:
+                    at_milestone(mark, kept_net())
+        if save is not None and time.monotonic() - last_save >= save_every_s:
+            save(snapshot(opt))
+            last_save = time.monotonic()
+
     with deferred() as interrupt:
         def go_on(until: float | None, last: int) -> bool:
-            return step < last and not interrupt.pending and not (until is not None and time.monotonic() > until)
+            return step < last and not interrupt.pending and not (until is not None and clock.spent() >= until)
 
-        if conf.warmup > 0:
-            head_fitted_at = 0
+        opt = None
+        if phase == "warmup":
             opt = torch.optim.Adam(net.trunk.parameters(), lr=conf.warmup_lr)
-            while go_on(warm_until, warm_steps):
+            if opt_state is not None:
+                opt.load_state_dict(opt_state)
+            while go_on(warm_budget, warm_steps):
                 step += 1
-                rows = rng.choice(len(td.query_rows), min(conf.batch_size, len(td.query_rows)), replace=False)
-                loss = warmup_loss(net, td, conf, np.sort(rows), rng)
+                loss = _mixed([(warmup_loss(net, tds[f], conf, rows, rng), len(rows)) for f, rows in _draw(tds, conf.batch_size, rng)])
                 value = float("nan")  # no pair of the batch had enough corresponding points
                 if loss.requires_grad:
                     opt.zero_grad(set_to_none=True)
@@ -191,92 +331,207 @@ def train_texture(texture: Texture, conf: DenseConf, size: tuple[int, int], dead
                     opt.step()
                     value = float(loss.detach())
                 history["loss"].append([step, value, float("nan"), value])
-                if step % conf.warmup_val_every == 0 and go_on(warm_until, warm_steps):
+                if step % conf.warmup_val_every == 0 and go_on(warm_budget, warm_steps):
                     # its own generator: how often the warm-up validates leaves its batches as they are
-                    check(step, fit_head(net, td, conf, np.random.default_rng([conf.seed, 29, step])))
+                    check(fit_head(net, one, conf, np.random.default_rng([conf.seed, 29, step])))
                     head_fitted_at = step
+                bookkeeping(opt)
             history["warmup_steps"] = step
             # the head fits the last step's trunk (once: the time ran out right after a validation)
             if step and not interrupt.pending and head_fitted_at != step:
-                check(step, fit_head(net, td, conf, rng))
-        if conf.warmup < 1:  # the joint phase
+                check(fit_head(net, one, conf, rng))
+                head_fitted_at = step
+            if not interrupt.pending and conf.warmup < 1:
+                phase, opt_state = "joint", None
+        if phase == "joint" and not interrupt.pending:  # the joint phase
             opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
-            joint_start = step
-            while go_on(deadline, conf.steps):
+            if opt_state is not None:
+                opt.load_state_dict(opt_state)
+            joint_start = int(history.get("warmup_steps", 0))
+            while go_on(budget_s, max_steps):
                 step += 1
-                rows = np.sort(rng.choice(len(td.query_rows), min(conf.batch_size, len(td.query_rows)), replace=False))
-                cols = _pick_references(td.overlap, rows, conf.references, rng)
-                loss, lov, lnce = step_loss(net, td, conf, rows, cols, rng)
+                terms, lov, lnce = [], 0.0, 0.0
+                for f, rows in _draw(tds, conf.batch_size, rng):
+                    cols = _pick_references(tds[f].overlap, rows, conf.references, rng)
+                    loss_f, ov_f, nce_f = step_loss(net, tds[f], conf, rows, cols, rng)
+                    terms.append((loss_f, len(rows)))
+                    share = len(rows) / conf.batch_size
+                    lov, lnce = lov + ov_f * share, lnce + nce_f * share
+                loss = _mixed(terms)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
                 history["loss"].append([step, float(loss.detach()), lov, lnce])
                 if (step - joint_start) % conf.val_every == 0:
-                    check(step)
+                    check()
+                bookkeeping(opt)
+        if interrupt.pending and save is not None and opt is not None:
+            save(snapshot(opt))  # a stopped run keeps its progress and can --resume
     if history["val"] and history["val"][-1]["step"] != step and not interrupt.pending:
-        check(step)
+        check()
+    if at_milestone is not None and not interrupt.pending:
+        for mark in pending:  # the run ended before these (its steps or its budget ran out): they get its end
+            at_milestone(mark, kept_net())
     history["steps"] = step
-    history["seconds"] = round(time.monotonic() - t0, 1)
+    history["seconds"] = round(clock.spent(), 1)
     if keeper.state is not None:
         net.load_state_dict(keeper.state)
         history["kept"] = keeper.summary()
         history["val_start"] = history["val"][0]
-        log(f"train: {texture.name}: {step} steps, kept step {keeper.step}: validation R_0@{k} "
+        log(f"train: {label}: {step} steps, kept step {keeper.step}: validation R_0 "
             f"{history['val_start']['R0']:.3f} at the start -> {keeper.val['R0']:.3f}")
     return net.eval(), history
 
 
-def main(conf: DenseConf, data: Path, out: Path, textures: list[str] | None = None, minutes: float | None = None,
-         threads: int | None = None, card: Path | None = None, curve: Path | None = None, command: str = "",
-         size: tuple[int, int] | None = None, resume: bool = False) -> Path:
-    """Train one model per texture of ``data`` and write the checkpoint ``out`` (atomically).
+def floor_data(texture: Texture, conf: DenseConf, size: tuple[int, int], from_map: bool) -> DenseData:
+    """One floor's training inputs: its posed sequences (and map), or with ``from_map`` its map alone."""
+    if from_map:
+        return dense_data_from_map(texture, size, conf.seed)
+    td = dense_data(texture, size, conf.val_fraction)
+    if len(td.ref_rows) == 0:
+        raise InputError(texture.root, "no references to train on")
+    return td
 
-    Every finished texture is kept in ``OUT.partial``; ``resume`` starts again after the last
-    finished texture (an interrupted texture is trained again from its start).
+
+def load_floors(data: list[Path], textures: list[str] | None, threads: int | None) -> tuple[dict[str, Texture], dict]:
+    """The floors of one or more dataset folders by name (``FOLDER/texture`` where several folders
+    are given) and their part of the run's identity."""
+    from groundret.training.netvlad_state import training_data
+
+    floors: dict[str, Texture] = {}
+    identity: dict = {"textures": [], "data": {}}
+    wanted = set(textures or [])
+    if len(data) > 1 and textures:  # several folders: each gives the named floors it has
+        from groundret.data.dataset import load_dataset
+
+        present = {f: [n for n in textures if n in load_dataset(f, check_images=False).textures] for f in data}
+        missing = sorted(wanted - {n for names in present.values() for n in names})
+        if missing:
+            raise InputError(data[0], f"--textures: no folder has texture {missing[0]!r}")
+    for folder in data:
+        chosen = present[folder] if len(data) > 1 and textures else textures
+        if chosen is not None and not chosen:
+            continue
+        dataset, names, ident = training_data(folder, chosen, threads)
+        for name in names:
+            key = name if len(data) == 1 else f"{Path(folder).name}/{name}"
+            if key in floors:
+                raise InputError(folder, f"floor {key!r} is given twice (name the dataset folders apart)")
+            floors[key] = dataset.textures[name]
+            identity["textures"].append(key)
+            identity["data"][key] = ident["data"][name]
+    return floors, identity
+
+
+def main(conf: DenseConf, data: Path | list[Path], out: Path, textures: list[str] | None = None, minutes: float | None = None,
+         threads: int | None = None, card: Path | None = None, curve: Path | None = None, command: str = "",
+         size: tuple[int, int] | None = None, resume: bool = False, per_floor: bool = False, from_map: bool = False,
+         init: Path | None = None, max_steps: int | None = None, milestones: tuple[float, ...] = (),
+         at_milestone: Callable[[float, Any], None] | None = None) -> Path:
+    """Train the cnn family on the floors of ``data`` (one folder or several) and write the checkpoint ``out`` (atomically).
+
+    By default one network for every floor (``SHARED``): a step's batch mixes the floors, and the
+    model embeds any floor at ``input_size`` of its images (``size``: one fixed input size
+    instead). ``per_floor``: one network per floor, each trained on its own (``minutes`` shared
+    among them). ``from_map``: the floors' maps alone (their references, and views composed from
+    them), no training sequence read. ``init``: a shared cnn checkpoint to start from (its
+    architecture kept; this run's training settings used). ``max_steps``: steps of a shared run
+    (default ``conf.steps`` a floor, unbounded under ``minutes``).
+
+    The run's state is kept in ``OUT.partial`` (each finished per-floor network, and the network
+    in training every minute and at Ctrl-C); ``resume`` continues from it.
     """
     from groundret.io import atomic_write_json
-    from groundret.models.checkpoint import CHECKPOINT_FORMAT, write_state
-    from groundret.training.netvlad_state import (RunState, drop_partial, partial_path, read_partial, training_data,
-                                                  write_partial)
+    from groundret.models.checkpoint import CHECKPOINT_FORMAT, load_model, write_state
+    from groundret.models.dense_cnn import SHARED, input_size as floor_input_size
+    from groundret.training.netvlad_state import RunState, drop_partial, partial_path, read_partial, write_partial
     from groundret.training.report import write_texture_curves
 
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
+    folders = [Path(d) for d in (data if isinstance(data, (list, tuple)) else [data])]
+    start_net, init_digest = None, None
+    if init is not None:
+        loaded = load_model(init)
+        if not getattr(loaded.model, "shared", False):
+            raise InputError(init, "--init needs a cnn model for every floor (groundret train without --per-floor)")
+        if per_floor:
+            raise InputError(init, "--init starts one model for every floor; it does not go with --per-floor")
+        conf = dense_conf(**{**asdict(loaded.model.conf), **{k: v for k, v in asdict(conf).items()
+                                                             if k in INIT_TRAINING_FIELDS}})
+        start_net, init_digest = loaded.model.nets[SHARED], loaded.digest
     conf = conf.check()
-    dataset, names, data_identity = training_data(data, textures, threads)
-    size = tuple(size) if size else input_size(next(iter(dataset.textures.values())).image_size)
-    identity = json.loads(json.dumps({"dense": asdict(conf), "input_size": list(size), **data_identity}))
+    floors, data_identity = load_floors(folders, textures, threads)
+    names = list(floors)
+    identity = json.loads(json.dumps({"dense": asdict(conf), "input_size": None if size is None else list(size),
+                                      "per_floor": per_floor, "from_map": from_map, "init": init_digest, **data_identity}))
+    sizes = {n: tuple(size) if size else floor_input_size(t.image_size) for n, t in floors.items()}
+    if per_floor and not size:  # one input size for every network of a per-floor model
+        first = sizes[names[0]]
+        sizes = {n: first for n in names}
+    tds = {n: floor_data(floors[n], conf, sizes[n], from_map) for n in names}  # bad input: one line, before any work
+    for n in names:
+        if len(tds[n].query_rows) == 0:
+            raise InputError(floors[n].root, "no references or posed training images to train on")
     partial = partial_path(out)
     state = RunState(identity)
     if resume and partial.exists():
         state = read_partial(partial, identity)
-        log(f"train: resuming {partial}: {len(state.finished)} of {len(names)} textures trained")
+        log(f"train: resuming {partial}")
     start, before, cpu0 = time.monotonic(), state.elapsed_s, time.process_time()
+
+    def save_current(unit: str) -> Callable[[dict], None]:
+        def save(progress: dict) -> None:
+            state.current = {"unit": unit, **progress, "history": json.loads(progress["history"]),
+                             "rng": json.loads(progress["rng"])}
+            state.elapsed_s = before + time.monotonic() - start
+            write_partial(partial, state)
+        return save
+
+    def progress_of(unit: str) -> dict | None:
+        cur = state.current
+        if cur is None or cur.get("unit") != unit:
+            return None
+        return {**cur, "history": json.dumps(cur["history"]), "rng": json.dumps(cur["rng"])}
+
     nets, histories = {}, {}
-    todo = [n for n in names if n not in state.finished]
-    for name in names:
-        net = DenseNetVlad(conf)
-        if name in state.finished:
-            net.load_state_dict(state.finished[name]["head"])
-            nets[name], histories[name] = net.eval(), state.finished[name]["history"]
-            continue
-        deadline = None if minutes is None else start + 60.0 * minutes * (todo.index(name) + 1) / len(todo)
-        nets[name], histories[name] = train_texture(dataset.textures[name], conf, size, deadline, log)
-        state.finished[name] = {"head": copy.deepcopy(nets[name].state_dict()), "history": histories[name]}
-        state.elapsed_s = before + time.monotonic() - start
-        write_partial(partial, state)
-    model = DenseModel(nets, conf, size)
+    if per_floor:
+        todo = [n for n in names if n not in state.finished]
+        for name in names:
+            net = DenseNetVlad(conf)
+            if name in state.finished:
+                net.load_state_dict(state.finished[name]["head"])
+                nets[name], histories[name] = net.eval(), state.finished[name]["history"]
+                continue
+            budget = None if minutes is None else start + 60.0 * minutes * (todo.index(name) + 1) / len(todo) - time.monotonic()
+            nets[name], histories[name] = train_floors([tds[name]], [name], conf, budget, log, progress=progress_of(name),
+                                                       save=save_current(name))
+            state.finished[name] = {"head": copy.deepcopy(nets[name].state_dict()), "history": histories[name]}
+            state.current = None
+            state.elapsed_s = before + time.monotonic() - start
+            write_partial(partial, state)
+        model = DenseModel(nets, conf, sizes[names[0]])
+    else:
+        steps = max_steps if max_steps is not None else (10 ** 9 if minutes is not None else conf.steps * len(names))
+        net, hist = train_floors([tds[n] for n in names], names, conf, None if minutes is None else 60.0 * minutes, log,
+                                 net=start_net, max_steps=steps, progress=progress_of(SHARED), save=save_current(SHARED),
+                                 milestones=milestones, at_milestone=at_milestone)
+        nets[SHARED], histories[SHARED] = net, hist
+        model = DenseModel(nets, conf, tuple(size) if size else None, names)
     write_state(out, {"format": CHECKPOINT_FORMAT, "config": json.dumps(model.config()), "model": model.state_dict(),
                       "history": json.dumps(histories)})
     seconds = before + time.monotonic() - start
     if curve is not None:
-        write_texture_curves(histories, curve, f"cnn on {Path(data).name}: {len(names)} textures, {seconds / 60:.1f} min")
+        write_texture_curves(histories, curve, f"cnn on {', '.join(f.name for f in folders)}: {len(names)} floors, "
+                                               f"{seconds / 60:.1f} min")
     if card is not None:
         atomic_write_json(card, {"checkpoint": out.name, "command": command, "training_minutes": round(seconds / 60.0, 2),
                                  # CPU time this process got (wall time x cores where the machine is not shared)
                                  "cpu_minutes_this_invocation": round((time.process_time() - cpu0) / 60.0, 2),
-                                 "data": {"folder": str(data), "textures": names}, "config": model.config(),
+                                 "data": {"folders": [str(f) for f in folders], "textures": names,
+                                          "from_map": from_map, "init": None if init is None else str(init)},
+                                 "trained_on": names, "config": model.config(),
                                  "validation": {n: {"start": h.get("val_start"), "kept": h.get("kept"),
                                                     "last": h["val"][-1] if h.get("val") else None, "steps": h["steps"],
                                                     "warmup_steps": h.get("warmup_steps"),
@@ -284,7 +539,8 @@ def main(conf: DenseConf, data: Path, out: Path, textures: list[str] | None = No
                                                 for n, h in histories.items()},
                                  "size_bytes": out.stat().st_size})
     drop_partial(partial)
-    log(f"train: {len(names)} cnn models, {seconds / 60:.1f} min -> {out}")
+    log(f"train: {'one cnn model per floor' if per_floor else 'one cnn model'} for {len(names)} floor(s), "
+        f"{seconds / 60:.1f} min -> {out}")
     return out
 
 

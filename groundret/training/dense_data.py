@@ -9,26 +9,14 @@ image store at the model's input size, which is the images' own size unless it i
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from groundret.data.dataset import Texture
-from groundret.models.dense_cnn import STRIDE
+from groundret.models.dense_cnn import MAX_INPUT_WIDTH, STRIDE, input_size  # noqa: F401 (input_size: re-exported)
 from groundret.training.validation import split_validation
-
-MAX_INPUT_WIDTH = 192  # px: the CPU budget; 128x96 photos stay whole, 320x240 floors are halved
-
-
-def input_size(image_size: tuple[int, int], max_width: int = MAX_INPUT_WIDTH) -> tuple[int, int]:
-    """(W, H) of the model input for images of ``image_size``: divided by the smallest integer
-    factor that makes the width at most ``max_width`` (aspect kept, so rotations stay rotations)."""
-    w, h = int(image_size[0]), int(image_size[1])
-    f = max(1, math.ceil(w / max_width))
-    return max(16, w // f), max(16, h // f)
-
 
 @dataclass
 class DenseData:
@@ -89,6 +77,54 @@ def dense_data(texture: Texture, size: tuple[int, int], val_fraction: float) -> 
                      np.concatenate([ov_train, ov_refs]).astype(np.float32),
                      overlap_matrix(poses(val[1]), ref_poses, wh), (int(wh[0]), int(wh[1])),
                      float(wh[0]) / float(size[0]), len(train[0]))
+
+
+MAP_VIEWS_PER_REFERENCE = 2  # training views composed per reference (--from-map)
+MAP_VIEWS_MAX = 2_000
+MAP_VAL_VIEWS = (8, 100)  # held-out views: a quarter of the references, within these bounds
+
+
+def dense_data_from_map(texture: Texture, size: tuple[int, int], seed: int) -> DenseData:
+    """The training inputs of ``texture`` from its map alone (``groundret train --from-map``): the
+    references, and views composed from them at new poses (``groundret.training.map_views``) in
+    place of training images; held-out views, with one fixed draw of the query conditions, in
+    place of the held-out tail. Training sequences, if any, are not read. An InputError where no
+    two references overlap."""
+    import torch
+
+    from groundret.data.images import texture_images
+    from groundret.geometry.overlap import overlap_matrix
+    from groundret.training.augment import photometric
+    from groundret.training.map_views import check_map, map_views
+
+    refs = texture.database
+    wh = (int(texture.image_size[0]), int(texture.image_size[1]))
+    ref_poses = np.asarray(refs.poses, np.float64).reshape(-1, 3, 3)
+    check_map(ref_poses, wh, texture.root / "database.txt")
+    store = texture_images(texture, size)
+    ref_pixels = store.pixels[store.rows(refs.paths)]
+    scale = float(wh[0]) / float(size[0])
+    rng = np.random.default_rng([seed, 31])
+    n_train = min(MAP_VIEWS_MAX, MAP_VIEWS_PER_REFERENCE * len(ref_poses))
+    n_val = int(np.clip(len(ref_poses) // 4, *MAP_VAL_VIEWS))
+    views, poses = map_views(ref_pixels, ref_poses, wh, scale, n_train + n_val, rng)
+    n_val = min(n_val, len(views) // 2)
+    val_pix = views[len(views) - n_val:]
+    if n_val:  # validation sees the query conditions too, one fixed draw
+        x = torch.from_numpy(val_pix.astype(np.float32) / 255.0).unsqueeze(1)
+        val_pix = (photometric(x, np.random.default_rng([seed, 37]), size[0] / 160.0)[:, 0].clamp(0, 1).numpy() * 255
+                   ).round().astype(np.uint8)
+    train_pix, train_poses, val_poses = views[: len(views) - n_val], poses[: len(views) - n_val], poses[len(views) - n_val:]
+    r = len(ref_pixels)
+    pixels = np.concatenate([ref_pixels, train_pix, val_pix])
+    ref_rows = np.arange(r)
+    train_rows = r + np.arange(len(train_pix))
+    val_rows = r + len(train_pix) + np.arange(n_val)
+    ov_train = overlap_matrix(train_poses, ref_poses, wh).toarray()
+    ov_refs = overlap_matrix(ref_poses, ref_poses, wh).toarray()
+    return DenseData(pixels, ref_rows, np.concatenate([train_rows, ref_rows]), val_rows, ref_poses,
+                     np.concatenate([train_poses, ref_poses]), np.concatenate([ov_train, ov_refs]).astype(np.float32),
+                     overlap_matrix(val_poses, ref_poses, wh), wh, scale, len(train_pix))
 
 
 def correspondences(pose_q: np.ndarray, pose_r: np.ndarray, grid_hw: tuple[int, int], scale: float,

@@ -84,8 +84,10 @@ def write_texture_curves(histories: dict, png: Path, title: str = "") -> Path:
     import matplotlib.pyplot as plt
 
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 6), dpi=110, sharex=True)
-    for i, (name, h) in enumerate(histories.items()):
+    for i, (key, h) in enumerate(histories.items()):
         color = f"C{i % 10}"
+        # a model for every floor has one history, its validation the mean over its floors
+        name = f"{len(h['floors'])} floors, mean" if h.get("floors") else key
         loss = np.array([row[:2] for row in h.get("loss", [])], dtype=float).reshape(-1, 2)
         loss = loss[np.isfinite(loss[:, 1])]  # steps without a loss (no corresponding points) are left out
         if len(loss):
@@ -97,8 +99,9 @@ def write_texture_curves(histories: dict, png: Path, title: str = "") -> Path:
             ax.axvline(h["warmup_steps"], color=color, lw=0.8, ls="--")
         val = h.get("val", [])
         if val:
+            k = val[0].get("k")
             ax2.plot([v["step"] for v in val], [v["R0"] for v in val], "o-", ms=3, color=color, lw=1,
-                     label=f"{name} (k={val[0].get('k')})")
+                     label=f"{name} (k={k})" if k is not None and k > 0 else f"{name} (each floor's k)")
         kept = h.get("kept")
         if kept and kept.get("step") is not None:
             ax2.plot([kept["step"]], [kept["R0"]], "*", ms=12, color=color, mec="k")
@@ -106,7 +109,7 @@ def write_texture_curves(histories: dict, png: Path, title: str = "") -> Path:
     ax.set_yscale("log")
     ax.legend(fontsize=7, ncol=3)
     ax2.set_ylabel("held-out R_0@k (star: kept)")
-    ax2.set_xlabel("step (per texture)")
+    ax2.set_xlabel("step" if any(h.get("floors") for h in histories.values()) else "step (per texture)")
     ax2.set_ylim(0, 1)
     ax2.legend(fontsize=7, ncol=3)
     ax.set_title(title or "cnn training", fontsize=10)

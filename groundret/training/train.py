@@ -51,7 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     nv = NetVladConf()
     dc = DenseConf()
-    parser.add_argument("data", type=Path, help="dataset folder (SPEC layout)")
+    parser.add_argument("data", type=Path, nargs="+", help="dataset folder (SPEC layout); the cnn family takes several, "
+                                                           "their floors named FOLDER/texture")
     parser.add_argument("--out", type=Path, required=True, help="checkpoint file to write (and to continue with --resume)")
     parser.add_argument("--backbone", choices=list(LOCAL_MODELS) + list(DENSE_MODELS) + list(BACKBONES), default=DEFAULT_BACKBONE,
                         help=f"model family (default {DEFAULT_BACKBONE}). cnn: the CPU CNN family, pixels in, dense "
@@ -101,7 +102,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                                  "gamma, LED-spot, occlusion or noise)")
     cnn.add_argument("--rotate-deg", type=float, help=f"rotation augmentation range +-degrees (default {DEFAULTS['rotate_deg']:g}, "
                                                       f"cnn {dc.rotate_deg:g})")
-    cnn.add_argument("--val-every", type=int, help=f"validate every N steps (default 200, cnn {dc.val_every}; also at step 0)")
+    cnn.add_argument("--val-every", type=int, help=f"validate every N steps (default 200; cnn {dc.warmup_val_every} during the InfoNCE "
+                                                     f"phase, {dc.val_every} in the joint phase; also at step 0)")
     cnn.add_argument("--val-k", type=int, help="k of the validation recall (default: 100 per 2,014 references, as the benchmark)")
     cnn.add_argument("--warmup", type=float, help=f"cnn: share of the budget spent first on the InfoNCE alone, trunk only, "
                                                   f"before the head is fitted again and both losses train both (default "
@@ -133,6 +135,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                                  f"best pair of vectors (default {dc.regions}: measured on the "
                                                                  "demo floors, README; 0: the whole image only; groundret "
                                                                  "retrieve --regions overrides it)")
+    cnn.add_argument("--per-floor", action="store_true", help="cnn: one network per floor, each trained on its own "
+                                                              "posed sequences and served only for that floor's name "
+                                                              "(default: one network for every floor, batches mixing them)")
+    cnn.add_argument("--from-map", action="store_true", help="cnn: adapt a model to DATA's floors from their maps alone "
+                                                             "(references, their poses, and views composed from them); "
+                                                             "no training sequence is read")
+    cnn.add_argument("--init", type=Path, help="cnn: the model for every floor to start from (default with --from-map: "
+                                               "the shipped default model's network; otherwise a new network)")
     cnn.add_argument("--curve", type=Path, help="write the training curve (loss, validation recall) to this PNG")
 
 
@@ -162,11 +172,20 @@ def run_dense(args: argparse.Namespace) -> int:
     from groundret.models.backbones import parse_size
     from groundret.training import dense
 
+    init = args.init
+    if args.from_map and init is None:
+        from groundret.retrieval.methods.dml import default_model
+
+        init = default_model()
+    if args.from_map and args.per_floor:
+        raise InputError(None, "--from-map adapts one model for every floor; it does not go with --per-floor")
+
     for name in CNN_ONLY + NETVLAD_ONLY + ("checkpoint_every",):
         if name not in DENSE_OPTIONS and getattr(args, name) not in (None, False):
             raise InputError(None, f"--{name.replace('_', '-')} does not apply to --backbone {args.backbone}")
     conf = dense_conf(clusters=args.clusters, steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                      val_fraction=args.val_fraction, val_every=args.val_every, rotate_deg=args.rotate_deg,
+                      val_fraction=args.val_fraction, val_every=args.val_every, warmup_val_every=args.val_every,
+                      rotate_deg=args.rotate_deg,
                       warmup=args.warmup, local_norm=args.local_norm,
                       c4=None if args.kernels is None else args.kernels == "c4", dim=args.descriptor_dim,
                       attention=args.attention, regions=args.regions)
@@ -174,8 +193,15 @@ def run_dense(args: argparse.Namespace) -> int:
         conf = dense_conf(**{**conf.__dict__, "rotate_deg": 0.0, "photometric": False})
     command = train_command()
     size = parse_size(args.input_size) if args.input_size else None
+    if init is not None:  # the model's own architecture, this run's training settings
+        for name in ("clusters", "descriptor_dim", "kernels", "local_norm", "attention", "regions", "input_size"):
+            if getattr(args, name) is not None:
+                raise InputError(None, f"--{name.replace('_', '-')} is the --init model's own; it does not go with --init")
+    if not args.per_floor:
+        conf = dense_conf(**{**conf.__dict__, "wide_augment": True})  # a model for every floor: conditions drawn widely
     dense.main(conf, args.data, args.out, parse_name_list(args.textures), args.minutes, args.threads, args.card, args.curve,
-               command, size, resume=args.resume)
+               command, size, resume=args.resume, per_floor=args.per_floor, from_map=args.from_map, init=init,
+               max_steps=None if args.per_floor else args.steps)
     print(args.out)
     return 0
 
@@ -191,10 +217,16 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
     if args.minutes is not None and not args.minutes > 0:
         raise InputError(None, f"--minutes must be positive, got {args.minutes}")
-    if args.backbone in LOCAL_MODELS:
-        return run_netvlad(args)
     if args.backbone in DENSE_MODELS:
         return run_dense(args)
+    for name in ("per_floor", "from_map", "init"):
+        if getattr(args, name) not in (None, False):
+            raise InputError(None, f"--{name.replace('_', '-')} applies only to --backbone cnn")
+    if len(args.data) > 1:
+        raise InputError(args.data[1], f"--backbone {args.backbone} trains on one dataset folder")
+    args.data = args.data[0]
+    if args.backbone in LOCAL_MODELS:
+        return run_netvlad(args)
     for only, family in ((NETVLAD_ONLY, LOCAL_MODELS), (DENSE_ONLY, DENSE_MODELS)):
         for name in only:
             if getattr(args, name) is not None:

@@ -97,7 +97,7 @@ def test_default_model_location_and_missing_default(monkeypatch, tiny_data, tmp_
     import groundret.retrieval.methods.dml as dml
     from groundret.cli import VERBS, run_verbs
 
-    assert dml.default_model() == Path(dml.__file__).resolve().parents[3] / "assets" / "models" / "dml_cnn_compact_demo.pt"
+    assert dml.default_model() == Path(dml.__file__).resolve().parents[3] / "assets" / "models" / "dml_general_compact.pt"
     monkeypatch.setattr(dml, "default_model", lambda: tmp_path / "absent.pt")
     out = tmp_path / "r.tsv"
     assert run_verbs("groundret", VERBS, "", ["retrieve", str(tiny_data), "--method", "dml", "--out", str(out)]) == 2

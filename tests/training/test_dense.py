@@ -131,7 +131,7 @@ def test_cnn_training_on_tiny_lowers_the_loss_and_raises_held_out_recall(tiny_da
     size, names = (64, 48), ["coarse_asphalt", "wood"]
     conf = dense_conf(steps=400, warmup_val_every=100, references=8, val_fraction=0.3)
     assert conf.warmup == 1.0
-    dense.main(conf, tiny_data, out, names, threads=2, card=card, size=size)
+    dense.main(conf, tiny_data, out, names, threads=2, card=card, size=size, per_floor=True)
     cards = json.loads(card.read_text())["validation"]
     model, history = load_model(out).model, read_checkpoint(out)["history"]
     recall = {"untrained": [], "trained": []}
@@ -187,7 +187,7 @@ def test_cnn_warmup_share_hands_over_to_the_joint_phase(tiny_data, tmp_path):
     from groundret.training import dense
 
     conf = dense_conf(steps=40, warmup=0.5, val_every=10, warmup_val_every=15, references=8, val_fraction=0.3)
-    out = dense.main(conf, tiny_data, tmp_path / "cnn.pt", ["wood"], threads=2, size=(64, 48))
+    out = dense.main(conf, tiny_data, tmp_path / "cnn.pt", ["wood"], threads=2, size=(64, 48), per_floor=True)
     history = read_checkpoint(out)["history"]["wood"]
     assert history["warmup_steps"] == 20 and history["steps"] == 40
     assert [v["step"] for v in history["val"]] == [0, 15, 20, 30, 40]

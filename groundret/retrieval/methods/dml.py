@@ -1,15 +1,17 @@
 """Deep metric learning retrieval: embed references and queries, k nearest by L2 distance.
 
-The default model is the shipped one, ``assets/models/dml_cnn_compact_demo.pt`` (the cnn family
-with region vectors, projected and product-quantised to 8,000 bytes a reference by ``groundret
-project``), found at ``Path(__file__).resolve().parents[3] / "assets/models/"``: the repository
-root of a source checkout or an editable install (``pip install -e .``). A wheel install does
-not carry ``assets/``; pass ``--model`` there.
+The default model is the shipped one, ``assets/models/dml_general_compact.pt``: the cnn family,
+one network for every floor (trained on the procedural floors at several seeds and
+resolutions and on the real-photo check set; its card lists them), with region vectors
+projected and product-quantised to 8,000 bytes a reference by ``groundret project``. It embeds
+any floor, whatever its name. It is found at ``Path(__file__).resolve().parents[3] /
+"assets/models/"``: the repository root of a source checkout or an editable install (``pip
+install -e .``). A wheel install does not carry ``assets/``; pass ``--model`` there.
 """
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +20,7 @@ from groundret.data.dataset import ImageSequence, Texture
 from groundret.errors import InputError
 
 DEFAULT_INDEX = "brute"
-DEFAULT_MODEL = "dml_cnn_compact_demo.pt"  # in assets/models/; its card: dml_cnn_compact_demo.json
+DEFAULT_MODEL = "dml_general_compact.pt"  # in assets/models/; its card: dml_general_compact.json
 
 
 @dataclass(frozen=True)
@@ -35,9 +37,8 @@ def default_model() -> Path:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=None,
-                        help=f"DML checkpoint (default: the shipped assets/models/{DEFAULT_MODEL}, the cnn family trained on the "
-                             "demo preset, region vectors in 8,000 bytes a reference; the NetVLAD model over SIFT: "
-                             "assets/models/dml_netvlad_demo.pt)")
+                        help=f"DML checkpoint (default: the shipped assets/models/{DEFAULT_MODEL}, the cnn family, one "
+                             "network for every floor, region vectors in 8,000 bytes a reference)")
     parser.add_argument("--index", choices=["kdtree", "brute", "brute-bf16", "faiss", "faiss-hnsw"], default=DEFAULT_INDEX,
                         help="nearest-neighbour index (exact: kdtree = brute = brute-bf16 = faiss; faiss-hnsw "
                              "approximate; default brute; brute-bf16 is fastest for big maps on CPUs with bfloat16 units)")
@@ -82,13 +83,13 @@ def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, o
         raise InputError(None, f"--batch-size must be positive, got {batch}")
     loaded = load_model(_model_path(options))
     scale = 0
-    if hasattr(loaded.model, "for_texture"):  # the cnn family: one network per texture (groundret.models.dense_cnn)
+    if hasattr(loaded.model, "for_texture"):  # the cnn family (groundret.models.dense_cnn)
         from groundret.retrieval.methods.dml_regions import region_scale
 
         scale = region_scale(loaded, options.regions)
         if scale < 0:
             raise InputError(None, f"--regions must not be negative, got {scale}")
-        loaded = replace(loaded, model=loaded.model.for_texture(texture.name, loaded.path))
+        loaded = loaded.for_texture(texture)
     elif options.regions is not None:
         raise InputError(loaded.path, "--regions applies to cnn-family models (groundret train --backbone cnn) only")
     index_name = options.index
