@@ -17,12 +17,44 @@ from .bench_index import unit_random
 from .common import Row, latencies
 
 REFERENCES, REGIONS, DIM = 225, 50, 4096  # the demo map: 225 references, scale 4, the cnn's 4,096-d head
-CODED_DIMS, CODES = 320, 160  # the default model's projection (dml_cnn_compact_demo)
+CODED_DIMS, CODES = 320, 160  # the default model's projection (dml_general_compact)
 
 
 def run(quick: bool = False) -> list[Row]:
     n = 8 if quick else 30
-    return measure(REFERENCES, REGIONS, DIM, n) + measure_coded(REFERENCES, REGIONS, CODED_DIMS, CODES, n)
+    return (measure(REFERENCES, REGIONS, DIM, n) + measure_coded(REFERENCES, REGIONS, CODED_DIMS, CODES, n)
+            + measure_embedding(4 if quick else 12))
+
+
+def measure_embedding(n_batches: int, batch: int = 16) -> list[Row]:
+    """Embedding cost per image of the default model (one network for every floor) and of the
+    per-floor compact model it replaced, on a demo floor's input (160x120): the region vectors
+    and their projection, on the same back end (this CPU, torch's threads), the first batch a warm-up."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from groundret.models.checkpoint import load_model
+    from groundret.retrieval.methods.dml import default_model
+
+    floor = SimpleNamespace(name="concrete", image_size=(320, 240))  # a demo floor: the input is 160x120
+    x = torch.rand(batch, 1, 120, 160, generator=torch.Generator().manual_seed(0))
+    rows: list[Row] = []
+    for label, path in (("the default model for every floor (dml_general_compact)", default_model()),
+                        ("the per-floor compact model (dml_cnn_compact_demo)", default_model().parent / "dml_cnn_compact_demo.pt")):
+        loaded = load_model(path).for_texture(floor)
+        proj = loaded.projection.for_texture(floor.name)
+
+        def one(i: int) -> object:
+            with torch.inference_mode():
+                emb = loaded.model.region_embeddings(x, 4).numpy()
+            return proj.apply(emb.reshape(-1, emb.shape[-1]))
+
+        one(0)
+        t = latencies(one, n_batches) * 1e3 / batch
+        rows.append(Row("regions", f"embedding with {label}, 160x120, 50 region vectors projected, median", float(np.median(t)),
+                        "ms/image", f"mean {t.mean():.2f} ms, {n_batches} batches of {batch} after one warm-up"))
+    return rows
 
 
 def measure_coded(references: int, regions: int, dims: int, codes: int, n_queries: int, k: int = 11) -> list[Row]:

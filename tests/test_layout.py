@@ -1,4 +1,4 @@
-"""The package layout: modules stay small and no two modules import each other in a loop.
+"""The package layout: no two modules import each other in a loop (modules split where the design splits, not at a line count).
 
 Every import counts, module-level or inside a function (only ``if TYPE_CHECKING:`` blocks,
 which never run, are left out). A loop is a strongly connected set of modules in that graph.
@@ -8,11 +8,9 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("groundret", "groundviz")
-MAX_LINES = 400
 
 
 def _modules() -> dict[str, Path]:
@@ -114,12 +112,6 @@ def test_import_graph_sees_imports_inside_functions():
 def test_no_import_loops():
     loops = strongly_connected(import_graph())
     assert not loops, f"import loops: {loops}"
-
-
-@pytest.mark.parametrize("name", sorted(_modules()))
-def test_no_module_over_400_lines(name):
-    lines = len(_modules()[name].read_text(encoding="utf-8").splitlines())
-    assert lines <= MAX_LINES, f"{name}: {lines} lines"
 
 
 def test_groundviz_uses_no_private_groundret_names():

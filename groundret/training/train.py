@@ -57,30 +57,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backbone", choices=list(LOCAL_MODELS) + list(DENSE_MODELS) + list(BACKBONES), default=DEFAULT_BACKBONE,
                         help=f"model family (default {DEFAULT_BACKBONE}). cnn: the CPU CNN family, pixels in, dense "
                              "descriptors of a small fully-convolutional net of C4 group convolutions with a NetVLAD "
-                             "head per texture, groundret.models.dense_cnn; sift_netvlad: a NetVLAD head per texture "
-                             "over SIFT descriptors, groundret.models.netvlad; the others are image CNNs with one "
-                             "pooled embedding. Measured (README, retrieval; cnn with its default region vectors): on the "
-                             "320x240 demo floors cnn has 4 failures of 720 against sift_netvlad's 32, R_0@11 57.9 "
-                             "against 57.5 %%, and is ahead at R_20..R_80; on the real-photo check set (128x96) R_0@5 "
-                             "93.1 against 69.4 %%)")
-    parser.add_argument("--steps", type=int, help="optimisation steps ("
-                        + _both(f"{DEFAULT_STEPS} unless --minutes", f"{nv.steps} per texture", f"{dc.steps:,} per texture, "
-                                "about 4 min a 160x120 texture on 2 cores (the InfoNCE steps of the README's demo run: 1,613-1,867 in 3.3 min), unless --minutes ends them first") + ")")
-    parser.add_argument("--minutes", type=float, help="time budget of this invocation, shared by the textures of the per-texture "
-                                                      "families; stops cleanly and writes the checkpoint")
+                             "head, one network for every floor (or --per-floor), groundret.models.dense_cnn; "
+                             "sift_netvlad: a NetVLAD head per texture over SIFT descriptors, groundret.models.netvlad; "
+                             "the others are image CNNs with one pooled embedding")
+    parser.add_argument("--steps", type=int, help="optimisation steps (default: sift_netvlad "
+                        f"{nv.steps} per texture; cnn {dc.steps:,} per floor, all of them for one model for every floor, "
+                        f"unbounded under --minutes; image CNNs {DEFAULT_STEPS} unless --minutes)")
+    parser.add_argument("--minutes", type=float, help="time budget of this invocation (cnn --per-floor and sift_netvlad: "
+                                                      "shared by the floors); stops cleanly and writes the checkpoint")
     parser.add_argument("--batch-size", type=int, help="per step: training images (sift_netvlad, cnn, allpairs) or pairs (pairs) "
                                                        f"({_both(DEFAULTS['batch_size'], nv.batch_size, dc.batch_size)}; "
                                                        f"sift_netvlad and cnn against {nv.references} and {dc.references} references)")
     parser.add_argument("--lr", type=float, help=f"Adam learning rate ({_both(DEFAULTS['lr'], nv.lr, f'{dc.lr:g} (the joint phase, none with the default --warmup 1; the InfoNCE phase: {dc.warmup_lr:g})')})")
     parser.add_argument("--seed", type=int, help=f"seed of k-means / initial weights, batches and augmentation (default {DEFAULTS['seed']})")
-    parser.add_argument("--textures", help="comma-separated texture names (default: all; sift_netvlad and cnn: one model each, "
-                                           "image CNNs: one model for all)")
+    parser.add_argument("--textures", help="comma-separated texture names, looked up in every DATA folder (default: all; "
+                                           "sift_netvlad and cnn --per-floor: one model each, cnn and image CNNs: one model "
+                                           "for all)")
     parser.add_argument("--val-fraction", type=float, help="held-out tail of each training sequence; the best validated model "
                                                            f"is kept ({_both(DEFAULTS['val_fraction'], nv.val_fraction, dc.val_fraction)})")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     parser.add_argument("--card", type=Path, help="write a model card JSON (command, time, data, validation recall)")
     parser.add_argument("--resume", action="store_true", help="continue the interrupted run of --out exactly where it stopped "
-                                                              "(sift_netvlad: from OUT.partial; CNNs: from the checkpoint OUT)")
+                                                              "(sift_netvlad and cnn: from OUT.partial; image CNNs: from the checkpoint OUT)")
     parser.add_argument("--checkpoint-every", type=int, help="save the run's state every N steps "
                                                              f"({_both('--val-every', DEFAULT_CHECKPOINT_EVERY)}; also at Ctrl-C)")
     nvg = parser.add_argument_group("sift_netvlad options")

@@ -115,7 +115,7 @@ def test_a_resumed_shared_run_continues_as_the_uninterrupted_one(tiny_data):
 
     from groundret.data.dataset import load_dataset
     from groundret.models.dense_cnn import dense_conf
-    from groundret.training.dense import train_floors
+    from groundret.training.dense_loop import train_floors
     from groundret.training.dense_data import dense_data
 
     torch.set_num_threads(1)
