@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+ROOT = Path(__file__).resolve().parents[2]
+
 
 def _new_floor(tiny_data: Path, root: Path, source: str, name: str, keep_training: bool = True) -> Path:
     """A dataset holding one copy of ``source`` under a name no model has seen; without its
@@ -215,3 +217,22 @@ def test_from_map_stopped_by_ctrl_c_resumes_where_it_stopped(tiny_data, tmp_path
     history = read_checkpoint(out)["history"]["*"]
     assert history["steps"] == 300 and [v["step"] for v in history["val"]][-3:] == [100, 200, 300]
     assert not partial.exists()
+
+
+def test_several_folders_name_their_floors_and_init_must_be_a_model_for_every_floor(tiny_data, tmp_path, run_cli):
+    from groundret.models.checkpoint import load_model
+
+    other = tmp_path / "site_b"
+    other.mkdir()
+    shutil.copytree(tiny_data / "wood", other / "wood")
+    out = tmp_path / "two.pt"
+    res = run_cli("groundret", "train", tiny_data, other, "--textures", "wood", "--steps", "4", "--val-every", "2",
+                  "--threads", "2", "--out", out)
+    assert res.code == 0, res.stderr
+    assert load_model(out).model.trained_on == [f"{tiny_data.name}/wood", "site_b/wood"]
+    res = run_cli("groundret", "train", tiny_data, "--textures", "nowhere", "--steps", "4", "--out", tmp_path / "x.pt")
+    res.assert_input_error("nowhere")
+    per_floor = ROOT / "assets" / "models" / "dml_cnn_demo.pt"
+    res = run_cli("groundret", "train", tiny_data, "--from-map", "--init", per_floor, "--out", tmp_path / "y.pt")
+    res.assert_input_error("dml_cnn_demo.pt", "--init needs a cnn model for every floor")
+    assert not (tmp_path / "y.pt").exists()
