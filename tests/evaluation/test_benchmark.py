@@ -100,9 +100,10 @@ def test_condition_table_sums_over_textures():
 def test_dml_heads_decide_whether_dml_runs():
     if not default_model().is_file():
         pytest.skip("no shipped DML model in this checkout")
-    assert dml_missing_heads(default_model(), ["carpet", "moon", "ihc"]) == ["moon", "ihc"]
-    assert dml_missing_heads(default_model(), ["carpet", "wood"]) == []
+    # the default is one model for every floor: it embeds any floor, whatever its name
+    assert dml_missing_heads(default_model(), ["carpet", "moon", "ihc", "dock_3"]) == []
     models = default_model().parent
+    assert dml_missing_heads(models / "dml_cnn_compact_demo.pt", ["carpet", "moon", "ihc"]) == ["moon", "ihc"]
     for per_texture in ("dml_netvlad_demo.pt", "dml_cnn_demo.pt", "dml_cnn_photos.pt"):  # a head / network a texture
         assert dml_missing_heads(models / per_texture, ["carpet", "moon"]) == (["carpet"] if "photos" in per_texture else ["moon"])
     assert dml_missing_heads(models / "dml_smallcnn_demo.pt", ["moon"]) == []  # an image CNN embeds any texture
@@ -110,17 +111,24 @@ def test_dml_heads_decide_whether_dml_runs():
 
 @pytest.mark.slow
 def test_benchmark_skips_dml_on_textures_without_heads(tiny_copy, tmp_path, run_cli):
-    if not default_model().is_file():
-        pytest.skip("no shipped DML model in this checkout")
+    """A per-floor model without a network for a floor: the benchmark warns and skips dml there;
+    the default, a model for every floor, runs dml on it."""
+    per_floor = default_model().parent / "dml_cnn_compact_demo.pt"
+    if not per_floor.is_file() or not default_model().is_file():
+        pytest.skip("no shipped DML models in this checkout")
     (tiny_copy / "carpet").rename(tiny_copy / "moon")
-    res = run_cli("groundret", "benchmark", tiny_copy, "--out", tmp_path / "b", "--textures", "moon", "--methods",
-                  "dml,bow,random", "--k", "3", "--sweep-features", "orb", "--sweep-keypoints", "100",
-                  "--sweep-queries", "5", "--timing-queries", "1", "--no-localization", timeout=600)
+    common = ["--textures", "moon", "--methods", "dml,bow,random", "--k", "3", "--sweep-features", "orb",
+              "--sweep-keypoints", "100", "--sweep-queries", "5", "--timing-queries", "1", "--no-localization"]
+    res = run_cli("groundret", "benchmark", tiny_copy, "--out", tmp_path / "b", *common, "--model", per_floor, timeout=600)
     assert res.code == 0, res.stderr
     warnings = [ln for ln in res.stderr.splitlines() if "warning" in ln and "DML" in ln]
     assert len(warnings) == 1 and "moon" in warnings[0] and "--model" in warnings[0]
     bench = json.loads((tmp_path / "b" / "benchmark.json").read_text())
     assert "dml" not in bench["retrieval"] and "bow" in bench["retrieval"]
+    res = run_cli("groundret", "benchmark", tiny_copy, "--out", tmp_path / "d", *common, timeout=600)
+    assert res.code == 0, res.stderr
+    assert not [ln for ln in res.stderr.splitlines() if "warning" in ln and "DML" in ln]
+    assert "dml" in json.loads((tmp_path / "d" / "benchmark.json").read_text())["retrieval"]
 
 
 @pytest.mark.slow
