@@ -4,11 +4,12 @@ If a model retrieved well on its training images and badly on new ones, it would
 over-fitted (more data, more augmentation). If it retrieves as badly on its training images
 as on held-out ones, it under-fits: the training did not find location-specific features at
 all (more capacity, more steps, pretrained weights). Each shipped model is compared with
-its untrained start, and both with random retrieval, on the demo preset's concrete texture:
-R_0@11 of the training sequence ``train_a``, of the held-out ``test`` sequence, and of every
-reference against the other references. The CNN (``dml_smallcnn_demo.pt``) starts from
-random weights; the NetVLAD model (``dml_netvlad_demo.pt``) from k-means
-centroids of the references with the least-squares scale (``groundret.training.netvlad.initial_head``).
+its untrained start where it has one, and both with random retrieval, on the demo preset's
+concrete texture: R_0@11 of the training sequence ``train_a``, of the held-out ``test`` sequence,
+and of every reference against the other references. The shipped default (the cnn family, one
+network for every floor, compact) is measured as it is; the NetVLAD model
+(``dml_netvlad_demo.pt``) also from its start, k-means centroids of the references with the
+least-squares scale (``groundret.training.netvlad.initial_head``).
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ K = 11
 
 
 def _recall(overlap, idx: np.ndarray) -> float:
-    from groundret.evaluation.metrics import score_texture
+    from groundret.metrics import score_texture
 
     return float(score_texture(overlap, idx, K)["recall"]["0"])
 
@@ -36,9 +37,8 @@ def run(quick: bool = False) -> list[Row]:
     from groundret.models.netvlad import NetVladModel
     from groundret.retrieval.embed import embed_texture
     from groundret.training.netvlad import initial_head, training_data
-    from groundret.retrieval.index import build_index
+    from groundret.nn.index import build_index
     from groundret.retrieval.methods.dml import default_model
-    from groundret.models.backbones import build_model
     from groundret.geometry.overlap import overlap_matrix
 
     def weights_digest(state: dict) -> str:
@@ -47,14 +47,10 @@ def run(quick: bool = False) -> list[Row]:
 
     data = bench_dataset("demo", "concrete")
     tex = load_dataset(data).textures["concrete"]
-    cnn = load_model(default_model().parent / "dml_smallcnn_demo.pt")
-    torch.manual_seed(0)
-    untrained = build_model(cnn.config["backbone"], cnn.config["embedding_dim"]).eval()
     nv = load_model(default_model().parent / "dml_netvlad_demo.pt")
     start = NetVladModel({"concrete": initial_head(training_data(tex, nv.model.conf), nv.model.conf)},
                                  nv.model.conf)
-    models = {"smallcnn model": cnn,
-              "smallcnn, untrained": LoadedModel(untrained, dict(cnn.config), cnn.path, weights_digest(untrained.state_dict())),
+    models = {"the default model (cnn family, every floor; whole-image embedding)": load_model(default_model()),
               "netvlad model": nv,
               "netvlad, untrained (k-means start)": LoadedModel(start, dict(nv.config), nv.path, weights_digest(start.state_dict()))}
     refs_overlap = overlap_matrix(tex.database.poses, tex.database.poses, tex.image_size).tolil()

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from groundret.retrieval.index import build_index, recall_against
+from groundret.nn.index import build_index, recall_against
 
 from .common import Row, growth_exponent, peak_rss_mib
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from groundret.retrieval.index import build_index
+from groundret.nn.index import build_index
 from groundret.retrieval.methods.dml_regions import best_pair_search, rank_by_best_pair
 
 from .bench_index import unit_random
@@ -59,7 +59,7 @@ def measure_embedding(n_batches: int, batch: int = 16) -> list[Row]:
 
 def measure_coded(references: int, regions: int, dims: int, codes: int, n_queries: int, k: int = 11) -> list[Row]:
     """Rows of the blocked search over codes and over their decoded vectors (a random codebook)."""
-    from groundret.retrieval.compact import CodedVectors, Projection
+    from groundret.models.compact import CodedVectors, Projection
 
     rng = np.random.default_rng(2)
     proj = Projection(np.zeros(dims, np.float32), np.eye(dims, dtype=np.float32), np.zeros(dims, np.int64), 1,

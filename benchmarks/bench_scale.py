@@ -44,7 +44,7 @@ CNN_PROJECTION = {"dims": 320, "power": 0.0, "pq": 160}
 
 
 def step_generate(data: Path, area: str) -> dict:
-    from groundret.data.synth import generate
+    from groundret.data.synth.generate import generate
 
     generate(data, preset="warehouse", area_m2=float(area), progress=False)
     return {}
@@ -79,8 +79,8 @@ def step_embed(data: Path) -> dict:
 
 def step_index(data: Path) -> dict:
     """A sharded exact index over the memory-mapped embeddings; top-100 of every test query."""
-    from groundret.retrieval.index import build_index, recall_against
-    from groundret.retrieval.index_shards import build_sharded
+    from groundret.nn.index import build_index, recall_against
+    from groundret.nn.index_shards import build_sharded
 
     refs = np.load(data.parent / "refs.npy", mmap_mode="r")
     queries = np.load(data.parent / "queries.npy")
@@ -103,7 +103,7 @@ def step_index(data: Path) -> dict:
 def step_project(data: Path) -> dict:
     """The shipped NetVLAD model + a projection fitted on this floor -> DATA/../compact.pt."""
     from groundret.retrieval.methods.dml import default_model
-    from groundret.retrieval.projection import main as project
+    from groundret.training.projection import main as project
 
     out = project({"model": default_model().parent / "dml_netvlad_demo.pt", "dims": COMPACT_DIMS, "float16": True}, data, data.parent / "compact.pt",
                   log=lambda m: print(m, file=sys.stderr))
@@ -116,7 +116,7 @@ def step_project(data: Path) -> dict:
 def step_project_cnn(data: Path) -> dict:
     """The shipped cnn-family model + the default's projection recipe fitted on this floor -> DATA/../compact_cnn.pt."""
     from groundret.retrieval.methods.dml import default_model
-    from groundret.retrieval.projection import main as project
+    from groundret.training.projection import main as project
 
     out = project({"model": default_model().parent / "dml_cnn_demo.pt", **CNN_PROJECTION}, data,
                   data.parent / "compact_cnn.pt", log=lambda m: print(m, file=sys.stderr))

@@ -94,7 +94,7 @@ def bench_dataset(preset: str, textures: str, seed: int = 0, **overrides) -> "Pa
     from pathlib import Path
 
     from groundret.cache import cache_root, make_key
-    from groundret.data.synth import generate, generator_digest
+    from groundret.data.synth.generate import generate, generator_digest
 
     key = make_key(kind="bench-data", preset=preset, textures=textures, seed=seed, overrides=overrides,
                    generator=generator_digest())

@@ -19,10 +19,10 @@ from groundret.interrupts import terminate_interrupts
 VERBS: dict[str, tuple[str, str]] = {
     "synth": ("groundret.data.synth.cli", "generate a procedural ground-texture dataset (SPEC layout)"),
     "photos": ("groundret.data.photos", "build the real-photo check set (maps cut from real photographs)"),
-    "pairs": ("groundret.data.pairs", "count and write the balanced training pairs of a dataset"),
+    "pairs": ("groundret.training.pairs", "count and write the balanced training pairs of a dataset"),
     "train": ("groundret.training.train", "train the deep metric learning model (overlap loss)"),
     "retrieve": ("groundret.retrieval.retrieve", "retrieve the top-k references of each query -> RETRIEVALS.tsv"),
-    "project": ("groundret.retrieval.projection", "fit a compact-embedding projection (PCA-whitening, float16) for a DML model"),
+    "project": ("groundret.training.projection", "fit a compact-embedding projection (PCA-whitening, float16) for a DML model"),
     "map-rerank": ("groundret.retrieval.map_rerank", "re-rank a RETRIEVALS.tsv by where its candidates lie on the map"),
     "evaluate": ("groundret.evaluation.evaluate", "score RETRIEVALS.tsv files: R_x@k, failures, plots"),
     "sweep-bow": ("groundret.retrieval.bow_sweep", "sweep Bag-of-Words feature type and keypoint count per texture"),
@@ -41,22 +41,16 @@ def _top_parser(prog: str, verbs: dict[str, tuple[str, str]], description: str) 
     return parser
 
 
-# What a rerun does after Ctrl-C, per "prog verb" (README: "Interrupted work").
-ON_INTERRUPT: dict[str, str] = {
-    "groundret synth": "rerun the same command to finish: the images already written are kept",
-    "groundret train": "rerun the same command with --resume to continue from the last checkpoint",
-    "groundret benchmark": "rerun the same command to resume: finished stages are reused",
-    "groundret paper": "rerun the same command to resume: finished stages are reused",
-    "groundviz demo": "rerun the same command to resume: finished stages are reused",
-    "groundviz serve": "the viewer stopped",
-}
+# What a rerun does after Ctrl-C: a verb module's own ``ON_INTERRUPT`` line, else this one.
 DEFAULT_ON_INTERRUPT = "no output was left half-written; rerun the same command to redo it"
 
 
-def interrupted_message(prog: str, verb: str | None) -> str:
-    """The one line a command prints when Ctrl-C (or SIGTERM) stops it."""
+def interrupted_message(prog: str, verb: str | None, verbs: dict[str, tuple[str, str]] | None = None) -> str:
+    """The one line a command prints when Ctrl-C (or SIGTERM) stops it: the verb module's
+    ``ON_INTERRUPT`` (what a rerun does) where it has one."""
+    module = sys.modules.get(verbs[verb][0]) if verbs and verb in verbs else None
     what = f"{prog} {verb}" if verb else prog
-    return f"{what}: interrupted; {ON_INTERRUPT.get(what, DEFAULT_ON_INTERRUPT)}"
+    return f"{what}: interrupted; {getattr(module, 'ON_INTERRUPT', DEFAULT_ON_INTERRUPT)}"
 
 
 def run_verbs(prog: str, verbs: dict[str, tuple[str, str]], description: str, argv: Sequence[str] | None = None) -> int:
@@ -65,7 +59,7 @@ def run_verbs(prog: str, verbs: dict[str, tuple[str, str]], description: str, ar
     argv = list(sys.argv[1:] if argv is None else argv)
     verb = argv[0] if argv and argv[0] in verbs else None
     with terminate_interrupts():
-        return guarded(prog, lambda: _dispatch(prog, verbs, description, argv), verb)
+        return guarded(prog, lambda: _dispatch(prog, verbs, description, argv), verb, verbs)
 
 
 def _dispatch(prog: str, verbs: dict[str, tuple[str, str]], description: str, argv: list[str]) -> int | None:
@@ -91,7 +85,8 @@ def _dispatch(prog: str, verbs: dict[str, tuple[str, str]], description: str, ar
     return module.run(args)
 
 
-def guarded(prog: str, action: Callable[[], int | None], verb: str | None = None) -> int:
+def guarded(prog: str, action: Callable[[], int | None], verb: str | None = None,
+            verbs: dict[str, tuple[str, str]] | None = None) -> int:
     """Run ``action``: its exit status, 2 after an InputError, 130 after Ctrl-C, 1 after an
     OSError (a full disk: one line each, never a traceback)."""
     try:
@@ -100,7 +95,7 @@ def guarded(prog: str, action: Callable[[], int | None], verb: str | None = None
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(interrupted_message(prog, verb), file=sys.stderr, flush=True)
+        print(interrupted_message(prog, verb, verbs), file=sys.stderr, flush=True)
         return 130
     except BrokenPipeError:
         return 0

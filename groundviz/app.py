@@ -13,6 +13,9 @@ import numpy as np
 from groundviz.data import load_view_data, split_paths
 from groundviz.viewer import Viewer, ViewerConf
 
+# what a rerun does after Ctrl-C (groundret.cli.interrupted_message)
+ON_INTERRUPT = "the viewer stopped"
+
 
 def benchmark_query_change(viewer: Viewer, n: int = 20) -> dict:
     """Median, mean and worst time (ms) of a change of query, measured in-process."""

@@ -7,7 +7,7 @@ the generator's for the data). A run stopped at any moment (Ctrl-C, SIGKILL) res
 run again: finished stages are reused, and an interrupted ``data`` stage keeps the images
 it finished; a ``DIR/data`` that no run of the demo started is refused, never deleted:
 
-1. ``data``: the synthetic demo dataset, ``groundret.data.synth.generate(DIR/data, preset='demo')``;
+1. ``data``: the synthetic demo dataset, ``groundret.data.synth.generate.generate(DIR/data, preset='demo')``;
 2. ``retrieve-M`` for M in the methods (default DML with the shipped model, and BoW):
    ``DIR/retrievals/M.tsv`` via ``groundret.retrieval.retrieve.main``;
 3. ``rerank-M`` for M in ``map_rerank`` (default DML where it retrieves): ``DIR/retrievals/M+map.tsv``, the retrieval
@@ -29,6 +29,9 @@ from pathlib import Path
 from groundret.cache import code_digest, file_digest
 from groundret.errors import InputError
 from groundret.stages import Messages, Runner, Stage
+
+# what a rerun does after Ctrl-C (groundret.cli.interrupted_message)
+ON_INTERRUPT = "rerun the same command to resume: finished stages are reused"
 
 DEFAULTS = {
     "preset": "demo",
@@ -89,7 +92,7 @@ def main(conf: dict, out: Path) -> dict:
 
     if data.exists() and not stages.has_record("data") and any(data.iterdir()):
         raise InputError(data, "exists and was not made by groundviz demo; choose another --out")
-    from groundret.data.synth import generate, generator_digest
+    from groundret.data.synth.generate import generate, generator_digest
 
     def make_data() -> None:
         if data.exists() and not resuming:

@@ -130,7 +130,7 @@ def make_pipeline_sample(root: Path) -> dict[str, Path]:
     path each), random and BoW retrievals (k = 5), and the real localization of the random ones
     against their top 2 without ring expansion, the deeper ranking or the whole-map fallback (so
     that some fail, each for its reason)."""
-    from groundret.data.synth import generate
+    from groundret.data.synth.generate import generate
     from groundret.localization import localize
     from groundret.retrieval import retrieve
 

@@ -20,10 +20,22 @@ def _isolated_cache(tmp_path_factory, monkeypatch):
 @pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory) -> Path:
     """A `tiny` preset dataset with all six textures (read-only by convention: copy to modify)."""
-    from groundret.data.synth import generate
+    from groundret.data.synth.generate import generate
 
     out = tmp_path_factory.mktemp("tiny") / "data"
     generate(out, preset="tiny", seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def smallcnn_model(tiny_data, tmp_path_factory) -> Path:
+    """An image-CNN checkpoint (the small test backbone) trained briefly on ``tiny``'s concrete
+    and wood: the kind of model a user's ``--backbone resnet50`` run gives, in seconds."""
+    from groundret.training.cnn import main
+
+    out = tmp_path_factory.mktemp("smallcnn") / "smallcnn.pt"
+    main({"backbone": "smallcnn", "textures": ["concrete", "wood"], "input_size": [64, 48], "batch_size": 16,
+          "steps": 30, "val_every": 10, "threads": 1}, tiny_data, out)
     return out
 
 

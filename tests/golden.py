@@ -50,9 +50,8 @@ BLOCKS = 8
 RETRIEVALS = (
     ("dml", "dml", []),  # the default: the compact cnn-family model
     ("dml_netvlad", "dml", ["--model", str(ROOT / "assets" / "models" / "dml_netvlad_demo.pt")]),
-    ("dml_smallcnn", "dml", ["--model", str(ROOT / "assets" / "models" / "dml_smallcnn_demo.pt")]),
     ("bow", "bow", []),
-    ("cnn", "cnn", ["--cnn-backbone", "smallcnn"]),
+    ("imagenet", "imagenet", ["--imagenet-backbone", "smallcnn"]),
     ("random", "random", ["--seed", "3"]),
 )
 

@@ -16,7 +16,8 @@ TEX = "carpet"
 
 
 def _retrieve(run_cli, data: Path, out: Path, *extra: str):
-    return run_cli("groundret", "retrieve", data, "--method", "random", "--textures", TEX, "--out", out, *extra)
+    method = [] if "--method" in extra else ["--method", "random"]
+    return run_cli("groundret", "retrieve", data, *method, "--textures", TEX, "--out", out, *extra)
 
 
 def _set(path: Path, content: bytes | str) -> None:
@@ -74,11 +75,25 @@ def test_bad_dataset_input(run_cli, tiny_copy, tmp_path, case, damage, fragments
     assert not out.parent.exists() or not any(out.parent.iterdir())  # no temporary file left either
 
 
-def test_color_images_are_read_as_gray(run_cli, tiny_copy, tmp_path):
-    img = cv2.imread(str(_first_ref(tiny_copy)), cv2.IMREAD_GRAYSCALE)
-    cv2.imwrite(str(_first_ref(tiny_copy)), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
-    result = _retrieve(run_cli, tiny_copy, tmp_path / "r.tsv")
-    assert result.code == 0, result.stderr
+def test_color_images_are_read_as_gray(run_cli, tiny_data, tiny_copy, tmp_path):
+    """A reference and a query stored as 3-channel colour images are read as the gray images they
+    were made from: the reader gives the same pixels, and a method that reads pixels (BoW)
+    retrieves exactly as on the gray original."""
+    from groundret.data.dataset import load_gray
+    from groundret.formats import read_retrievals
+
+    for path in (_first_ref(tiny_copy), _first_query(tiny_copy)):
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+        assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED).ndim == 3  # really colour on disk
+        assert np.array_equal(load_gray(path), img)
+    runs = {}
+    for name, data in (("gray", tiny_data), ("colour", tiny_copy)):
+        res = _retrieve(run_cli, data, tmp_path / f"{name}.tsv", "--method", "bow")
+        assert res.code == 0, res.stderr
+        runs[name] = {(t, s, q): (r.references, r.distances.tolist())
+                      for (t, s), block in read_retrievals(tmp_path / f"{name}.tsv").blocks.items() for q, r in block.items()}
+    assert runs["colour"] == runs["gray"] and runs["gray"]
 
 
 @pytest.mark.parametrize("args,fragments", [

@@ -55,9 +55,9 @@ def test_the_recording_holds_the_contract_entities(golden):
 
 # Each shipped model must beat random ranking on its own texture names by this margin of
 # R_40@5 (tiny: 16 references, random ranking gives about 5/16). A corrupted or shuffled
-# checkpoint falls to random; the smallcnn model is the weak one (see its card). "dml" is the
+# checkpoint falls to random. "dml" is the
 # default (the compact cnn-family model), "dml_netvlad" the NetVLAD model over SIFT.
-SHIPPED_MARGIN = {"dml": 0.40, "dml_netvlad": 0.40, "dml_smallcnn": 0.08}
+SHIPPED_MARGIN = {"dml": 0.40, "dml_netvlad": 0.40}
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_MARGIN))

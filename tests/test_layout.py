@@ -1,7 +1,9 @@
-"""The package layout: no two modules import each other in a loop (modules split where the design splits, not at a line count).
+"""The package layout: layers import downward only, and no two modules import each other in a
+loop (modules split where the design splits, not at a line count).
 
-Every import counts, module-level or inside a function (only ``if TYPE_CHECKING:`` blocks,
-which never run, are left out). A loop is a strongly connected set of modules in that graph.
+Every import counts, module-level or inside a function. The loop test leaves out ``if
+TYPE_CHECKING:`` blocks, which never run; the layer test counts them too. A loop is a strongly
+connected set of modules in that graph.
 """
 from __future__ import annotations
 
@@ -23,8 +25,28 @@ def _modules() -> dict[str, Path]:
     return out
 
 
-def _runtime_nodes(tree: ast.AST):
-    """Every node except those under ``if TYPE_CHECKING:``."""
+# groundret's layers, lowest first: a module may import its own layer's and lower layers' modules.
+# The top-level modules (errors, io, cache, formats, metrics, ranking, settings, stages, ...) are
+# below them all; groundviz is above groundret.
+LAYERS = ("data", "geometry", "models", "nn", "retrieval", "training", "localization", "evaluation", "cli")
+
+
+def layer_of(module: str) -> int:
+    """A module's layer: -1 for groundret's top-level shared modules, len(LAYERS) for groundviz."""
+    parts = module.split(".")
+    if parts[0] == "groundviz":
+        return len(LAYERS)
+    if len(parts) == 1:
+        return -1
+    name = parts[1]
+    return LAYERS.index(name) if name in LAYERS else -1
+
+
+def _runtime_nodes(tree: ast.AST, type_checking: bool = False):
+    """Every node except those under ``if TYPE_CHECKING:`` (with ``type_checking``: every node)."""
+    if type_checking:
+        yield from ast.walk(tree)
+        return
     stack = [tree]
     while stack:
         node = stack.pop()
@@ -36,14 +58,15 @@ def _runtime_nodes(tree: ast.AST):
             stack.append(child)
 
 
-def import_graph() -> dict[str, set[str]]:
-    """module -> the project modules it imports (resolved to modules, not packages, where they are)."""
+def import_graph(type_checking: bool = False) -> dict[str, set[str]]:
+    """module -> the project modules it imports (resolved to modules, not packages, where they are);
+    with ``type_checking`` the imports under ``if TYPE_CHECKING:`` too."""
     modules = _modules()
     graph: dict[str, set[str]] = {m: set() for m in modules}
     for name, path in modules.items():
         is_pkg = path.name == "__init__.py"
         package = name if is_pkg else name.rpartition(".")[0]
-        for node in _runtime_nodes(ast.parse(path.read_text(encoding="utf-8"))):
+        for node in _runtime_nodes(ast.parse(path.read_text(encoding="utf-8")), type_checking):
             targets: list[str] = []
             if isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
@@ -122,3 +145,18 @@ def test_groundviz_uses_no_private_groundret_names():
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("groundret"):
                 private = [a.name for a in node.names if a.name.startswith("_") and not a.name.endswith("__")]
                 assert not private, f"{name} imports private {private} from {node.module}"
+
+
+def test_layers_import_downward_only():
+    """data < geometry < models < nn < retrieval < training < localization < evaluation < cli, the
+    shared top-level modules below them all, groundviz above: no module imports a higher layer,
+    not even under TYPE_CHECKING (``groundret.__main__`` only runs the command line)."""
+    upward = [f"{m} -> {t}" for m, targets in import_graph(type_checking=True).items() if m != "groundret.__main__"
+              for t in sorted(targets) if layer_of(t) > layer_of(m)]
+    assert not upward, f"imports up the layers: {upward}"
+
+
+def test_the_layer_order_is_what_the_check_reads():
+    assert layer_of("groundret.io") == -1 and layer_of("groundret.data.dataset") == 0
+    assert layer_of("groundret.retrieval.methods.dml") < layer_of("groundret.training.dense") < layer_of("groundret.cli")
+    assert layer_of("groundviz.viewer") > layer_of("groundret.cli")

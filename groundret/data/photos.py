@@ -212,7 +212,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     which.add_argument("--set", dest="photo_set", choices=sorted(SKIMAGE_SETS), default="check",
                        help="scikit-image's photographs to cut maps from: " + "; ".join(
                            f"{name}: {', '.join(files)}" for name, files in SKIMAGE_SETS.items())
-                       + " (default check; ground was added after the project was tuned: held out)")
+                       + " (default check; ground is for held-out evaluation only)")
     which.add_argument("--images", help="comma-separated NAME=FILE photographs to cut maps from, instead of a --set")
     parser.add_argument("--seed", type=int, default=0, help="path and noise seed (default 0)")
 

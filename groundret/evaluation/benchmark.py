@@ -4,7 +4,7 @@ Stages, in order (each writes files under ``OUT``):
 
 1. ``sweep-bow``: tune BoW feature type and n per texture on the training sequences
    (skipped with ``--bow-tuned FILE``) -> ``sweep/sweep.json``;
-2. ``retrieve-*``: dml (the default model or ``--model``), bow (tuned), cnn, random on the
+2. ``retrieve-*``: dml (the default model or ``--model``), bow (tuned), imagenet, random on the
    evaluation sequences, and dml with ``rerank_factor x k`` candidates for re-ranking
    -> ``retrievals/<method>.tsv``; ``rerank-*``: dml and bow re-ranked on the map
    (``groundret map-rerank``) -> ``retrievals/<method>+map.tsv``;
@@ -43,7 +43,10 @@ from groundret.evaluation.benchmark_report import LocRun, write_report
 from groundret.io import atomic_write_json
 from groundret.stages import Runner, Stage
 
-METHODS = ("dml", "bow", "cnn", "random")
+# what a rerun does after Ctrl-C (groundret.cli.interrupted_message)
+ON_INTERRUPT = "rerun the same command to resume: finished stages are reused"
+
+METHODS = ("dml", "bow", "imagenet", "random")
 DEFAULT_RERANK_FACTOR = 3
 DEFAULT_SWEEP_FEATURES = ("sift", "orb")  # the full six-feature sweep is `groundret sweep-bow` (minutes per texture)
 DEFAULT_SWEEP_KEYPOINTS = (250, 500, 1000)
@@ -82,7 +85,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     conf keys: ``k`` (None: scaled), ``textures``, ``model`` (DML checkpoint or None: the
     shipped default; a missing default, or a model without a head for every texture, skips
     dml), ``bow_tuned`` (sweep.json or None: run the sweep), ``sweep_features``,
-    ``sweep_keypoints``, ``sweep_queries``, ``cnn_weights``, ``cnn_backbone``, ``seed``,
+    ``sweep_keypoints``, ``sweep_queries``, ``imagenet_weights``, ``imagenet_backbone``, ``seed``,
     ``localization`` (bool), ``loc_sequence`` (None: the evaluation sequences),
     ``rerank_factor``, ``timing_queries``.
     """
@@ -117,9 +120,9 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         from groundret.retrieval.methods.bow import read_tuned
 
         read_tuned(Path(bow_tuned))  # a missing or malformed file fails before any work
-    cnn_weights = conf.get("cnn_weights")
-    if cnn_weights is not None and not Path(cnn_weights).is_file():
-        raise InputError(cnn_weights, "weights file not found")
+    imagenet_weights = conf.get("imagenet_weights")
+    if imagenet_weights is not None and not Path(imagenet_weights).is_file():
+        raise InputError(imagenet_weights, "weights file not found")
     methods = list(conf.get("methods") or METHODS)
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -163,12 +166,12 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         files["dml-wide"] = retrieval_stage("dml-wide", "dml", k_wide, dml_options, ["--model", str(model_path)], dml_key)
     files["bow"] = retrieval_stage("bow", "bow", k, {"tuned": sweep_json, "seed": seed}, ["--bow-tuned", str(sweep_json)],
                                    {"tuned": (lambda: _digest(sweep_json))})
-    if "cnn" in methods:
-        backbone = conf.get("cnn_backbone") or "resnet18"
-        cnn_options = {"backbone": backbone, "weights": Path(cnn_weights) if cnn_weights else None, "seed": seed}
-        cnn_flags = ["--cnn-backbone", backbone] + (["--cnn-weights", str(cnn_weights)] if cnn_weights else [])
-        files["cnn"] = retrieval_stage("cnn", "cnn", k, cnn_options, cnn_flags,
-                                       {"weights": _digest(cnn_weights) if cnn_weights else None})
+    if "imagenet" in methods:
+        backbone = conf.get("imagenet_backbone") or "resnet18"
+        cnn_options = {"backbone": backbone, "weights": Path(imagenet_weights) if imagenet_weights else None, "seed": seed}
+        cnn_flags = ["--imagenet-backbone", backbone] + (["--imagenet-weights", str(imagenet_weights)] if imagenet_weights else [])
+        files["imagenet"] = retrieval_stage("imagenet", "imagenet", k, cnn_options, cnn_flags,
+                                       {"weights": _digest(imagenet_weights) if imagenet_weights else None})
     files["random"] = retrieval_stage("random", "random", k, {"seed": seed}, [], {})
     # dml and bow re-ranked on the map (groundret map-rerank, its defaults) -> retrievals/<method>+map.tsv
     from groundret.retrieval import map_rerank
@@ -235,7 +238,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         if have_dml:
             loc_stage("dml-rerank", files["dml-wide"], k_wide, rerank=True)
 
-    eval_files = [files[n] for n in ("dml", "dml+map", "bow", "bow+map", "cnn", "random") if n in files]
+    eval_files = [files[n] for n in ("dml", "dml+map", "bow", "bow+map", "imagenet", "random") if n in files]
     if "dml-rerank" in loc_runs:
         eval_files.append(loc_runs["dml-rerank"].folder / "reranked.tsv")
     stages.append(Stage("evaluate", [edir / "comparison.json"],
@@ -269,8 +272,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the sweep tries")
     parser.add_argument("--sweep-keypoints", type=int_list, default=list(DEFAULT_SWEEP_KEYPOINTS), help="keypoint counts the sweep tries")
     parser.add_argument("--sweep-queries", type=int, default=DEFAULT_SWEEP_QUERIES, help="training queries per texture in the sweep")
-    parser.add_argument("--cnn-backbone", default="resnet18", help="plain-CNN baseline backbone (default resnet18)")
-    parser.add_argument("--cnn-weights", type=Path, default=None, help="local ImageNet weights for the CNN baseline (default: untrained)")
+    parser.add_argument("--imagenet-backbone", default="resnet18", help="plain-CNN baseline backbone (default resnet18)")
+    parser.add_argument("--imagenet-weights", type=Path, default=None, help="local ImageNet weights for the CNN baseline (default: untrained)")
     parser.add_argument("--no-localization", action="store_true", help="skip the localization stages")
     parser.add_argument("--loc-sequence", default=None, help="localize only this sequence (default: the evaluation sequences)")
     parser.add_argument("--rerank-factor", type=int, default=DEFAULT_RERANK_FACTOR, help="re-rank DML top (factor x k) by inliers (default 3)")
@@ -343,7 +346,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(None, f"--{name} goes with --unseen")
     conf = {"k": args.k, "textures": parse_name_list(args.textures), "methods": parse_name_list(args.methods), "model": args.model, "bow_tuned": args.bow_tuned,
             "sweep_features": parse_name_list(args.sweep_features), "sweep_keypoints": args.sweep_keypoints,
-            "sweep_queries": args.sweep_queries, "cnn_backbone": args.cnn_backbone, "cnn_weights": args.cnn_weights,
+            "sweep_queries": args.sweep_queries, "imagenet_backbone": args.imagenet_backbone, "imagenet_weights": args.imagenet_weights,
             "localization": not args.no_localization, "loc_sequence": args.loc_sequence,
             "rerank_factor": args.rerank_factor, "timing_queries": args.timing_queries, "seed": args.seed}
     print(main(conf, args.data, args.out))

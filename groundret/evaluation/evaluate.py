@@ -26,7 +26,7 @@ from groundret.data.dataset import Dataset, Texture, load_dataset
 from groundret.errors import InputError
 from groundret.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from groundret.markdown import percent, table
-from groundret.evaluation.metrics import THRESHOLDS, mean_scores, recall_curve, score_texture
+from groundret.metrics import THRESHOLDS, mean_scores, recall_curve, score_texture
 from groundret.formats import Retrievals, check_against_dataset, read_retrievals
 
 if TYPE_CHECKING:
@@ -158,7 +158,7 @@ def score_files(data: Dataset, files: list[Path], k: int | None = None, curves: 
         if r.k < k:
             _warn(f"{r.path} holds only {r.k} ranks; ranks {r.k + 1}..{k} count as misses")
     overlaps = OverlapCache()
-    # A sidecar "label" (e.g. "cnn (untrained resnet18)") names the method in tables and plots.
+    # A sidecar "label" (e.g. "imagenet (untrained resnet18)") names the method in tables and plots.
     labels = unique_labels([(str(r.meta.get("label") or r.method), r.path) for r in parsed])
     out = []
     for label, r in zip(labels, parsed):

@@ -47,9 +47,12 @@ from groundret.retrieval.bow_sweep import float_list, int_list
 from groundret.retrieval.map_rerank import SUFFIX as MAP_SUFFIX
 from groundret.stages import Runner, Stage
 
+# what a rerun does after Ctrl-C (groundret.cli.interrupted_message)
+ON_INTERRUPT = "rerun the same command to resume: finished stages are reused"
+
 DEFAULT_K = 100
-# NetVLAD over SIFT, the pixels-in CPU CNN family, and an image CNN (the paper's kind)
-DEFAULT_FAMILIES = ("sift_netvlad", "cnn", "smallcnn_wide_gem")
+# NetVLAD over SIFT and the pixels-in CPU CNN family (one network for every texture, as the paper)
+DEFAULT_FAMILIES = ("sift_netvlad", "cnn")
 DEFAULT_FAMILY_MINUTES = 20.0
 DEFAULT_SWEEP_FEATURES = ("sift", "orb")
 DEFAULT_SWEEP_KEYPOINTS = (500, 1000)
@@ -60,6 +63,8 @@ DEFAULT_GEO_WEIGHTS = (0.0, 1.0, 4.0)
 # family's (the default DML model of `groundret retrieve`), BoW's
 DEFAULT_LOCALIZE = ("all", "dml", "dml-cnn", "dml-cnn+map", "bow")
 FIXED_RETRIEVALS = ("bow", "bow-geo", "random")
+# the families trained as one network for all textures, as the paper trains its DML
+DENSE_MODELS_OF_PAPER = ("cnn",)
 
 
 def map_reranked(conf: dict, files: dict) -> list[str]:
@@ -94,6 +99,20 @@ def minutes_of(conf: dict, family: str) -> float:
     for every family, else DEFAULT_FAMILY_MINUTES (a plain number: every family)."""
     given = _minute_entries(conf)
     return float(given.get(family, given.get("*", DEFAULT_FAMILY_MINUTES)))
+
+
+def given_models(text: str) -> dict[str, Path]:
+    """argparse type of --models: ``"general=assets/models/dml_general_compact.pt"`` (comma-separated
+    NAME=FILE entries) -> {"general": Path(...)}."""
+    out: dict[str, Path] = {}
+    for part in (t.strip() for t in text.split(",")):
+        name, sep, path = part.partition("=")
+        if not part:
+            continue
+        if not sep or not name.strip() or not path.strip():
+            raise argparse.ArgumentTypeError(f"{part!r} is not NAME=MODEL_FILE")
+        out[name.strip()] = Path(path.strip())
+    return out
 
 
 def retrieval_name(family: str) -> str:
@@ -148,7 +167,7 @@ def _train(family: str, settings: Any, data: Path, out: Path, conf: dict, resume
         from groundret.training import dense
 
         dense.main(settings, data, out, conf.get("textures"), None if conf.get("steps") else minutes, conf.get("threads"),
-                   out.with_suffix(".json"), command=f"groundret paper (family {family})", resume=resume, per_floor=True)
+                   out.with_suffix(".json"), command=f"groundret paper (family {family})", resume=resume)
         return
     from groundret.training import cnn
 
@@ -189,7 +208,13 @@ def check_conf(conf: dict) -> None:
         value = conf.get(name)
         if value is not None and not (value >= 0 if name == "first_candidates" else value > 0):
             raise InputError(None, f"--{name.replace('_', '-')} must be {'0 (off) or more' if name == 'first_candidates' else 'positive'}, got {value}")
-    known = ["all", *(retrieval_name(f) for f in [*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES]), *FIXED_RETRIEVALS]
+    for name, path in (conf.get("models") or {}).items():
+        if retrieval_name(name) in [retrieval_name(f) for f in families] or name in FIXED_RETRIEVALS:
+            raise InputError(None, f"--models: {name!r} is the name of a retrieval this run makes; choose another")
+        if not Path(path).is_file():
+            raise InputError(path, "--models: no such model file")
+    known = ["all", *(retrieval_name(f) for f in [*LOCAL_MODELS, *DENSE_MODELS, *BACKBONES, *(conf.get("models") or {})]),
+             *FIXED_RETRIEVALS]
     for name in conf.get("map_rerank") or []:
         if name not in known[1:]:
             raise InputError(None, f"--map-rerank: unknown retrieval {name!r} (known: {', '.join(dict.fromkeys(known[1:]))})")
@@ -229,7 +254,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
             atomic_write_json(memory_path, memory)
 
     if conf.get("synth"):
-        from groundret.data.synth import generate
+        from groundret.data.synth.generate import generate
 
         synth = {"preset": conf["synth"], "textures": textures, "seed": seed, "resolution": conf.get("resolution"),
                  "area_m2": conf.get("area_m2")}
@@ -255,11 +280,13 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         settings = _family_settings(family, tconf)
         stage = Stage(f"train-{family}", [path], {**common, "family": family,
                                                    **{k2: v for k2, v in tconf.items() if k2 != "threads"},
-                                                   "settings": _settings_key(settings)}, lambda: None)
+                                                   "settings": _settings_key(settings),
+                                                   "one_network": family in DENSE_MODELS_OF_PAPER}, lambda: None)
         resume = runner.recorded_key(stage.name) == runner.key(stage)  # a killed run of these inputs: continue it
         stage.action = (lambda f=family, s=settings, p=path, c=tconf, r=resume: _train(f, s, data, p, c, r))
         run(stage)
         models[family] = path
+    given = {name: Path(path) for name, path in (conf.get("models") or {}).items()}  # trained elsewhere
     forms: dict[str, dict] = {}  # retrieval name -> the projection its model is (for the report)
     for family in compact_families(conf):
         source, path = models[family], out / "models" / f"{family}_compact.pt"
@@ -284,7 +311,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     # 4. retrievals at k
     files: dict[str, Path] = {}
     plans: list[tuple[str, str, dict, dict]] = []
-    for family, path in models.items():
+    for family, path in [*models.items(), *given.items()]:
         name = retrieval_name(family)
         plans.append((name, "dml", {"model": path}, {"model": digest(path)}))
     for name, (folder, _) in sweeps.items():
@@ -336,7 +363,8 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
                   lambda c=lconf, t=target, r=retrievals: run_localize(c, data, t, r)))
         loc[mode] = target
     budgets = {f: minutes_of(conf, f) for f in conf.get("families") or []}  # each family's, for the report's cuts
-    return write_results(out, data, {**conf, "family_budgets": budgets, "compact_forms": forms}, k, tex_list, files,
+    return write_results(out, data, {**conf, "family_budgets": budgets, "compact_forms": forms,
+                                     "given_models": {retrieval_name(n): p for n, p in given.items()}}, k, tex_list, files,
                          loc, runner, memory)
 
 
@@ -356,6 +384,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--family-minutes", type=family_minutes, default={"*": DEFAULT_FAMILY_MINUTES},
                         help=f"time budget of each family's training, all its textures together (default "
                              f"{DEFAULT_FAMILY_MINUTES:g}); FAMILY=MINUTES entries set one family's, e.g. 5,cnn=20")
+    parser.add_argument("--models", type=given_models, default={},
+                        help="models trained elsewhere (groundret train) whose retrieval this run adds as dml-NAME, "
+                             "e.g. general=assets/models/dml_general_compact.pt (default: none)")
     parser.add_argument("--family-steps", type=int, default=None, help="train each family for N steps instead (sift_netvlad: per texture)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads for training")
     parser.add_argument("--sweep-features", default=",".join(DEFAULT_SWEEP_FEATURES), help="feature types the BoW sweeps try")
@@ -388,7 +419,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     conf = {"synth": args.synth, "resolution": args.resolution, "area_m2": args.area_m2,
             "textures": parse_name_list(args.textures), "k": args.k, "families": parse_name_list(args.families) or [],
-            "family_minutes": args.family_minutes, "family_steps": args.family_steps, "threads": args.threads,
+            "family_minutes": args.family_minutes, "models": args.models, "family_steps": args.family_steps, "threads": args.threads,
             "sweep_features": parse_name_list(args.sweep_features), "sweep_keypoints": args.sweep_keypoints,
             "sweep_queries": args.sweep_queries, "geo_soft": args.geo_soft, "geo_weights": args.geo_weights,
             "localize": parse_name_list(args.localize) or [],

@@ -11,7 +11,7 @@ from typing import Any
 
 from groundret.io import atomic_write_json, atomic_write_text
 from groundret.markdown import MISSING, percent, table
-from groundret.evaluation.metrics import THRESHOLDS
+from groundret.metrics import THRESHOLDS
 from groundret.localization.summary import whole_map_queries
 from groundret.retrieval.map_rerank import SUFFIX as MAP_SUFFIX
 
@@ -30,12 +30,15 @@ def _read(path: Path) -> dict | None:
         return None
 
 
-def _label(name: str, compact: Any = ()) -> str:
-    """A method's row label; ``compact``: the retrievals that searched their model's compact form."""
+def _label(name: str, compact: Any = (), given: dict | None = None) -> str:
+    """A method's row label; ``compact``: the retrievals that searched their model's compact form;
+    ``given``: retrieval name -> model file, of the models trained elsewhere (``--models``)."""
     if name.endswith(MAP_SUFFIX):
-        return f"{_label(name[: -len(MAP_SUFFIX)], compact)}, re-ranked on the map"
+        return f"{_label(name[: -len(MAP_SUFFIX)], compact, given)}, re-ranked on the map"
     if not name.startswith("dml"):
         return LABELS.get(name, name)
+    if given and name in given:
+        return f"DML ({name[4:]}: `{Path(given[name]).name}`, not trained here)"
     family = "NetVLAD over SIFT" if name == "dml" else name[4:]
     return f"DML ({family}, trained here{', compact' if name in compact else ''})"
 
@@ -49,6 +52,14 @@ def _compact_note(forms: dict) -> list[str]:
             f"not the full embedding" for name, c in forms.items()]
     return ["Compact rows: " + "; ".join(said) + ". The shipped default of `groundret retrieve` is of this kind "
             "(README, Compact embeddings).", ""]
+
+
+def _given_note(given: dict) -> list[str]:
+    """Markdown lines that name the models this run did not train (``--models``) and their cards."""
+    if not given:
+        return []
+    said = [f"`{name}` is `{path}` (its card: `{Path(path).with_suffix('.json').name}` beside it)" for name, path in given.items()]
+    return ["Models trained elsewhere, retrieved with as they are: " + "; ".join(said) + ".", ""]
 
 
 def cuts(conf: dict, k: int, textures: list) -> list[str]:
@@ -77,14 +88,24 @@ def cuts(conf: dict, k: int, textures: list) -> list[str]:
     return out
 
 
-def _retrieval_rows(reports: dict[str, dict], k: int, compact: Any = ()) -> list[list[str]]:
+def _paper_row_of(name: str, reports: dict[str, dict]) -> str | None:
+    """The paper figure (a PAPER_RETRIEVAL key) to show after ``name``'s row: the paper's DML after
+    the first of this run's DML retrievals (not re-ranked), its BoW after the plain BoW's."""
+    if name.startswith("dml") and not name.endswith(MAP_SUFFIX):
+        first = next(n for n in reports if n.startswith("dml") and not n.endswith(MAP_SUFFIX))
+        return "dml" if name == first else None
+    return name if name in PAPER_RETRIEVAL and name != "dml" else None
+
+
+def _retrieval_rows(reports: dict[str, dict], k: int, compact: Any = (), given: dict | None = None) -> list[list[str]]:
     rows = []
     for name, rep in reports.items():
         m = rep["mean"]
-        rows.append([_label(name, compact)] + [percent(m["recall"].get(str(x))) for x in THRESHOLDS] + [str(m["failures"])])
-        paper = PAPER_RETRIEVAL.get(name)
+        rows.append([_label(name, compact, given)] + [percent(m["recall"].get(str(x))) for x in THRESHOLDS] + [str(m["failures"])])
+        which = _paper_row_of(name, reports)
+        paper = PAPER_RETRIEVAL.get(which) if which else None
         if paper is not None:
-            rows.append([f"*paper, Micro-GPS, k = 100: {name.upper()}*"] + [percent(paper.get(str(x))) if str(x) in paper else MISSING for x in THRESHOLDS]
+            rows.append([f"*paper, Micro-GPS, k = 100: {which.upper()}*"] + [percent(paper.get(str(x))) if str(x) in paper else MISSING for x in THRESHOLDS]
                         + [str(paper["failures"])])
     return rows
 
@@ -101,7 +122,7 @@ def _texture_rows(reports: dict[str, dict]) -> list[list[str]]:
     return rows
 
 
-def _loc_rows(loc: dict[str, Path], k: int, n_refs: str, compact: Any = ()) -> tuple[list[list[str]], dict]:
+def _loc_rows(loc: dict[str, Path], k: int, n_refs: str, compact: Any = (), given: dict | None = None) -> tuple[list[list[str]], dict]:
     rows, summary = [], {}
     for mode, folder in loc.items():
         rep = _read(folder / "localization.json")
@@ -114,7 +135,7 @@ def _loc_rows(loc: dict[str, Path], k: int, n_refs: str, compact: Any = ()) -> t
                          "matching_ms_median": mean["time_ms_median"]["matching"], "total_ms_mean": mean["time_ms"]["total"],
                          "queries": queries, "whole_map_queries": fallbacks}
         paper = PAPER_LOCALIZATION_MS.get("dml" if mode.startswith("dml") else mode)  # the paper's DML: any of ours
-        candidates = f"all ({n_refs})" if mode == "all" else f"{_label(mode, compact)}: top {k}"
+        candidates = f"all ({n_refs})" if mode == "all" else f"{_label(mode, compact, given)}: top {k}"
         rows.append([candidates, percent(mean["success_rate"]), f"{mean['time_ms']['matching']:.1f}",
                      f"{mean['time_ms_median']['matching']:.1f}", f"{mean['time_ms']['total']:.1f}", str(queries),
                      MISSING if fallbacks is None else str(fallbacks), f"{paper[0]} ({paper[1]})" if paper else MISSING])
@@ -128,7 +149,8 @@ def write_results(out: Path, data: Path, conf: dict, k: int, textures: list, fil
     refs = [len(t.database) for t in textures]
     n_refs = (f"{min(refs):,}" if min(refs) == max(refs) else f"{min(refs):,}-{max(refs):,}") + " references" if refs else "?"
     forms = conf.get("compact_forms") or {}
-    loc_rows, loc_summary = _loc_rows(loc, k, n_refs, forms)
+    given = conf.get("given_models") or {}
+    loc_rows, loc_summary = _loc_rows(loc, k, n_refs, forms, given)
     wall_s = float(sum(runner.times.values()))
     peak_mb = max(memory.values()) if memory else None
     cut = cuts(conf, k, textures)
@@ -140,7 +162,7 @@ def write_results(out: Path, data: Path, conf: dict, k: int, textures: list, fil
              f"{'x'.join(map(str, textures[0].image_size)) if textures else '?'}; k = {k}.", ""]
     lines += ["**Cut from the paper's scale:** " + "; ".join(cut) + "." if cut else "Nothing was cut from the paper's scale.", ""]
     lines += ["## Retrieval (as the paper's Table 3), mean over textures", "",
-              table(["method"] + thr + ["failures"], _retrieval_rows(reports, k, forms)), "", *_compact_note(forms),
+              table(["method"] + thr + ["failures"], _retrieval_rows(reports, k, forms, given)), "", *_compact_note(forms), *_given_note(given),
               f"The rows in italics are the paper's Micro-GPS figures at k = 100 (R_0@100 and failures only; the other "
               f"thresholds are not quoted here: {MISSING}). They are not measured on the same floors.", "",
               "Per texture:", "", table(["texture", "method"] + thr + ["failures", "queries"], _texture_rows(reports)), "",
@@ -170,7 +192,8 @@ def write_results(out: Path, data: Path, conf: dict, k: int, textures: list, fil
         "image_size": list(textures[0].image_size) if textures else None, "cut": cut,
         "retrieval": {n: {"recall": r["mean"]["recall"], "failures": r["mean"]["failures"]} for n, r in reports.items()},
         "localization": loc_summary,
-        "compact": {n: {o: str(v) for o, v in c.items()} for n, c in forms.items()}, "paper": {"retrieval": PAPER_RETRIEVAL,
+        "compact": {n: {o: str(v) for o, v in c.items()} for n, c in forms.items()},
+        "given_models": {n: str(p) for n, p in given.items()}, "paper": {"retrieval": PAPER_RETRIEVAL,
                                                "localization_matching_ms": {m: v[0] for m, v in PAPER_LOCALIZATION_MS.items()}},
         "wall_s": wall_s, "peak_rss_mb": peak_mb, "stages": runner.times, "written": time.strftime("%Y-%m-%d %H:%M:%S")})
     return md

@@ -33,14 +33,14 @@ def compact_conf(conf: dict, source: Path) -> dict:
 
 def project_model(pconf: dict, data: Path, target: Path, log: Callable[[str], None]) -> None:
     """``groundret project`` with ``pconf`` (``compact_conf``) into ``target``."""
-    from groundret.retrieval import projection
+    from groundret.training import projection
 
     projection.main(pconf, data, target, log=log)
 
 
 def method_settings(method: str, options: dict) -> dict:
     """A retrieval's options with the method's defaults resolved (its stage key: a changed default reruns it)."""
-    from groundret.retrieval.methods import load_method
+    from groundret.retrieval.methods.registry import load_method
     from groundret.retrieval.retrieve import method_options
 
     return {n: str(v) for n, v in asdict(method_options(load_method(method), options)).items()}

@@ -107,36 +107,36 @@ class LocalizeConf:
         if self.matcher not in MATCHERS:
             raise InputError(None, f"unknown matcher {self.matcher!r} (known: {', '.join(MATCHERS)})")
         if not 0 < self.ratio <= 1:
-            raise InputError(None, f"--ratio must be in (0, 1], got {self.ratio}")
+            raise InputError(None, f"ratio must be in (0, 1], got {self.ratio}")
         if self.feature.max_keypoints < 0:
-            raise InputError(None, f"--keypoints must be a positive integer (0: by image size), got {self.feature.max_keypoints}")
+            raise InputError(None, f"keypoints must be a positive integer (0: by image size), got {self.feature.max_keypoints}")
         for name in ("cell", "angle_bin_deg", "inlier", "distinct", "keypoints_at_320x240", "reference_keypoint_factor"):
             if not getattr(self, name) > 0:
                 raise InputError(None, f"{name} must be positive, got {getattr(self, name)}")
         for name in ("cell_px", "inlier_px", "distinct_px"):
             value = getattr(self, name)
             if value is not None and not value > 0:
-                raise InputError(None, f"--{name.replace('_', '-')} must be positive, got {value}")
+                raise InputError(None, f"{name} must be positive, got {value}")
         if self.retry_normalize not in NORMALIZATIONS:
             raise InputError(None, f"unknown retry normalization {self.retry_normalize!r} (known: {', '.join(NORMALIZATIONS)})")
         if self.first_candidates < 0:
-            raise InputError(None, f"--first-candidates must be 0 (off) or more, got {self.first_candidates}")
+            raise InputError(None, f"first_candidates must be 0 (off) or more, got {self.first_candidates}")
         if self.expand_candidates < 0:
             raise InputError(None, f"expand_candidates must be 0 or more, got {self.expand_candidates}")
         if self.retrieval_depth < 1:
-            raise InputError(None, f"--retrieval-depth must be a positive integer (1: never), got {self.retrieval_depth}")
+            raise InputError(None, f"retrieval_depth must be a positive integer (1: never), got {self.retrieval_depth}")
         if not 0 < self.max_ring_fraction <= 1:
             raise InputError(None, f"max_ring_fraction must be in (0, 1], got {self.max_ring_fraction}")
         if self.ivf_probe < 1:
-            raise InputError(None, f"--probe must be a positive integer, got {self.ivf_probe}")
+            raise InputError(None, f"ivf_probe must be a positive integer, got {self.ivf_probe}")
         if self.map_keypoints is not None and self.map_keypoints < 1:
-            raise InputError(None, f"--map-keypoints must be a positive integer, got {self.map_keypoints}")
+            raise InputError(None, f"map_keypoints must be a positive integer, got {self.map_keypoints}")
         if not 0 < self.coarse_scale <= 1:
-            raise InputError(None, f"--coarse-scale must be in (0, 1] (1: no coarse try), got {self.coarse_scale}")
+            raise InputError(None, f"coarse_scale must be in (0, 1] (1: no coarse try), got {self.coarse_scale}")
         if self.coarse_min_width < 1:
             raise InputError(None, f"coarse_min_width must be a positive integer, got {self.coarse_min_width}")
         if self.descriptor_dims is not None and self.descriptor_dims < 1:
-            raise InputError(None, f"--descriptor-dims must be a positive integer, got {self.descriptor_dims}")
+            raise InputError(None, f"descriptor_dims must be a positive integer, got {self.descriptor_dims}")
         if self.knn < 2:
             raise InputError(None, f"knn must be at least 2, got {self.knn}")
         return self

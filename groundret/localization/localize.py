@@ -292,74 +292,71 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | 
 
 
 # ----------------------------------------------------------------------------- CLI
+# Named presets of ``localize --preset``: LocalizeConf settings over its defaults.
+PRESETS: dict[str, dict] = {
+    "default": {},
+    # a top k's first ten candidates alone first, all k only where they find no pose
+    "fast": {"first_candidates": 10},
+    # maps of millions of descriptors: approximate inverted-file search, each reference's 100 strongest keypoints
+    "big-map": {"matcher": "ivf", "map_keypoints": 100},
+}
+# the settings of --set besides LocalizeConf's own fields: the keypoint budget (0: by image size)
+EXTRA_SETTINGS = {"keypoints": 0}
+
+
+def settings(preset: str = "default", given: list[str] | None = None) -> dict:
+    """The localization settings of the command line: LocalizeConf's defaults, then ``preset``,
+    then ``given`` (NAME=VALUE entries); the values ``stage_conf`` takes."""
+    from dataclasses import fields
+
+    from groundret.settings import merge_settings
+
+    d = LocalizeConf()
+    base = {f.name: getattr(d, f.name) for f in fields(LocalizeConf) if f.name != "feature"}
+    kinds = {f.name: ("float" if "float" in str(f.type) else "int") for f in fields(LocalizeConf) if getattr(d, f.name) is None}
+    out, _ = merge_settings({**base, **EXTRA_SETTINGS}, PRESETS[preset], given or [], "localize", kinds=kinds)
+    return out
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = LocalizeConf()
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout)")
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--retrievals", type=Path, action="append",
                      help="RETRIEVALS.tsv: match against each query's top-k references; given twice or more, the top k of "
-                          "each, interleaved rank by rank without repeats (with --rerank: verified candidates of several methods)")
+                          "each, interleaved rank by rank without repeats")
     src.add_argument("--all", action="store_true", help="match against all references of the texture")
     parser.add_argument("--k", type=int, default=DEFAULT_K, help="candidates per query from --retrievals (default 100)")
     parser.add_argument("--pipeline", choices=PIPELINES, default="groundret",
                         help="groundret (default) or opencv: the plain OpenCV baseline (SIFT, FLANN, estimateAffinePartial2D)")
     parser.add_argument("--feature", default=d.feature.name, help=f"local feature type (default {d.feature.name})")
-    parser.add_argument("--keypoints", type=int, default=None,
-                        help=f"keypoints kept per query image (default: {d.keypoints_at_320x240} at 320x240, growing with "
-                             "the square root of the image area)")
-    parser.add_argument("--ratio", type=float, default=d.ratio, help=f"ratio-test threshold (default {d.ratio})")
-    parser.add_argument("--matcher", choices=MATCHERS, default=d.matcher,
-                        help="bf: exact, on the fastest back end here (default: the bfloat16 screen where the CPU has "
-                             "bfloat16 units, else torch for a top-k, faiss for all); bf16, torch, faiss: exact on that "
-                             "back end; ivf: approximate, faiss inverted file (maps of millions of descriptors); "
-                             "flann: approximate kd-tree / LSH")
-    parser.add_argument("--cell-px", type=float, default=None,
-                        help=f"voting cell size in map pixels (default {d.cell:g} x the image width)")
-    parser.add_argument("--inlier-px", type=float, default=None,
-                        help=f"RANSAC inlier threshold in map pixels (default {d.inlier:g} x the image width, at least 1.5)")
-    parser.add_argument("--probe", type=int, default=d.ivf_probe,
-                        help=f"--matcher ivf: inverted-file cells searched per descriptor (default {d.ivf_probe})")
-    parser.add_argument("--map-keypoints", type=int, default=None,
-                        help="keypoints of each reference in the map, its strongest by the selection (default: all, "
-                             "as many as the query's budget); fewer make a big map faster")
-    parser.add_argument("--descriptor-dims", type=int, default=None,
-                        help="project float descriptors onto this many principal components of the map's before "
-                             "matching (default: as extracted; Micro-GPS uses 8), with --map-keypoints for big maps")
-    parser.add_argument("--min-inliers", type=int, default=d.min_inliers, help=f"fewer inliers is a failure (default {d.min_inliers})")
-    parser.add_argument("--first-candidates", type=int, default=d.first_candidates,
-                        help="try a top k's first N candidates alone first, at every scale (default "
-                             f"{d.first_candidates}; 0: off; not with --rerank); all k only where they find no pose")
-    parser.add_argument("--expand-rings", type=int, default=d.expand_candidates,
-                        help="a query with no pose among its candidates is tried again against the references that overlap "
-                             f"them, up to this many rings out (default {d.expand_candidates}; 0: never)")
-    parser.add_argument("--retrieval-depth", type=int, default=d.retrieval_depth,
-                        help="then, where the retrievals file ranks more than k references, its top N x k "
-                             f"(default {d.retrieval_depth}; 1: never; retrieve with --k N x k to give it them)")
-    parser.add_argument("--whole-map-fallback", action=argparse.BooleanOptionalAction, default=d.whole_map_fallback,
-                        help="a query with no pose among its candidates and their rings is tried against the whole map "
-                             f"last (default {'on' if d.whole_map_fallback else 'off'}; its index built on first need)")
-    parser.add_argument("--coarse-scale", type=float, default=None,
-                        help=f"a first try on the query resized by this factor (default {d.coarse_scale:g}, with --rerank 1; "
-                             "1: none); "
-                             "the full-resolution tries run only where it finds no pose")
+    parser.add_argument("--preset", choices=list(PRESETS), default="default",
+                        help="named settings: default; fast: a top k's first ten candidates alone first; big-map: "
+                             "approximate search and 100 keypoints a reference (default: default)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="one setting over the preset, e.g. ratio=0.8 or matcher=faiss (repeatable; see --show-settings)")
+    parser.add_argument("--show-settings", action="store_true", help="print the settings at this preset and exit")
     parser.add_argument("--rerank", action="store_true", help="also write DIR/reranked.tsv (candidates by inlier count)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--sequence", help="sequence name (default: the evaluation sequences)")
-    parser.add_argument("--max-queries", type=int, help="only the first N queries of each sequence (big maps)")
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--max-queries", type=int, help="only the first N queries of each sequence (default: all)")
+    parser.add_argument("--out", type=Path, help="output folder (required)")
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = {"mode": "all" if args.all else "retrievals", "k": args.k, "pipeline": args.pipeline, "feature": args.feature,
-            "keypoints": args.keypoints, "ratio": args.ratio, "matcher": args.matcher, "cell_px": args.cell_px,
-            "inlier_px": args.inlier_px, "min_inliers": args.min_inliers, "ivf_probe": args.probe,
-            "map_keypoints": args.map_keypoints, "first_candidates": args.first_candidates,
-            "expand_candidates": args.expand_rings,
-            "retrieval_depth": args.retrieval_depth,
-            "whole_map_fallback": args.whole_map_fallback,
-            "coarse_scale": args.coarse_scale, "descriptor_dims": args.descriptor_dims,
-            "rerank": args.rerank,
+    from groundret.settings import print_settings
+
+    values = settings(args.preset, args.set)
+    if args.show_settings:
+        print_settings(values)
+        return 0
+    if args.out is None:
+        raise InputError(None, "--out is required")
+    conf = {**values, "keypoints": values["keypoints"] or None, "mode": "all" if args.all else "retrievals", "k": args.k,
+            "pipeline": args.pipeline, "feature": args.feature, "rerank": args.rerank,
             "textures": parse_name_list(args.textures), "sequence": args.sequence, "max_queries": args.max_queries}
+    if args.rerank and not any(e.partition("=")[0].strip().replace("-", "_") == "coarse_scale" for e in args.set):
+        conf["coarse_scale"] = None  # re-ranking: full resolution unless given (stage_conf)
     out = main(conf, args.data, args.out, args.retrievals)
     print(out / "localization.json")
     return 0

@@ -9,8 +9,8 @@ import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
-from groundret.localization.descriptor_search import BF16Screen, bf16_supported, exact_l2_neighbours
-from groundret.localization.torch_search import TorchSearch
+from groundret.nn.descriptor_search import BF16Screen, bf16_supported, exact_l2_neighbours
+from groundret.nn.torch_search import TorchSearch
 from groundret.models.local_features import FeatureConf, extraction_threads
 
 # Sign of a feature's keypoint angle in the y-down image frame: +1 when the angle a means

@@ -31,13 +31,11 @@ class BackboneSpec:
     """One registry entry.
 
     Attributes:
-        kind: "torchvision" (``factory`` is a torchvision.models function) or "small".
-        factory: torchvision model function name; for "small": "" (small CNN) or "wide".
+        kind: "torchvision" (``factory`` is a torchvision.models function) or "small" (the test model).
+        factory: torchvision model function name; "" for "small".
         features: channels after the last convolution (input of the head).
         embedding_dim: default embedding size.
         input_size: default (W, H) the images are downscaled to.
-        pool: "avg" (adaptive average pooling) or "gem" (generalised mean, learnt exponent,
-            init 3: leans towards the strongest, i.e. most distinctive, local responses).
     """
 
     kind: str
@@ -45,19 +43,17 @@ class BackboneSpec:
     features: int
     embedding_dim: int
     input_size: tuple[int, int]
-    pool: str = "avg"
 
 
 BACKBONES: dict[str, BackboneSpec] = {
     "resnet18": BackboneSpec("torchvision", "resnet18", 512, 1000, (224, 168)),
     "resnet50": BackboneSpec("torchvision", "resnet50", 2048, 1000, (224, 168)),
     "densenet161": BackboneSpec("torchvision", "densenet161", 2208, 1000, (224, 168)),
-    # Trains in minutes on two CPU cores; see SmallCNN.
+    # The test model: trains in seconds on two CPU cores; not offered by the command line.
     "smallcnn": BackboneSpec("small", "", 128, 128, (128, 96)),
-    # Wider early stages at 160x120: the textures' distinguishing detail (grains, pores) is fine.
-    "smallcnn_wide": BackboneSpec("small", "wide", 128, 128, (160, 120)),
-    "smallcnn_wide_gem": BackboneSpec("small", "wide", 128, 128, (160, 120), "gem"),
 }
+# the image CNNs the command line offers: the paper's backbones, for users with ImageNet weights on disk
+USER_BACKBONES = ("resnet50", "densenet161")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -78,18 +74,6 @@ def _small_cnn_trunk() -> "torch.nn.Module":
 
     layers = (block(1, 24, 2, 5) + block(24, 32, 2) + block(32, 32, 1) + block(32, 64, 2)
               + block(64, 64, 1) + block(64, 128, 2) + block(128, 128, 1))
-    return nn.Sequential(*layers)
-
-
-def _small_cnn_wide_trunk() -> "torch.nn.Module":
-    """The small CNN with a wider first stage: ~100 MFLOP per 160x120 image, 0.4 M parameters."""
-    from torch import nn
-
-    def block(cin: int, cout: int, stride: int, kernel: int = 3) -> list[nn.Module]:
-        return [nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
-
-    layers = (block(1, 32, 2, 5) + block(32, 48, 2) + block(48, 48, 1) + block(48, 96, 2)
-              + block(96, 96, 1) + block(96, 128, 2) + block(128, 128, 1))
     return nn.Sequential(*layers)
 
 
@@ -167,17 +151,6 @@ def _make_class():
     import torch
     from torch import nn
 
-    class GeM(nn.Module):
-        """Generalised-mean pooling (B, F, h, w) -> (B, F, 1, 1), exponent p learnt."""
-
-        def __init__(self, p: float = 3.0) -> None:
-            super().__init__()
-            self.p = nn.Parameter(torch.tensor(float(p)))
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            p = self.p.clamp(min=1.0)
-            return x.clamp(min=1e-6).pow(p).mean(dim=(2, 3), keepdim=True).pow(1.0 / p)
-
     class EmbeddingNet(nn.Module):
         """Backbone trunk -> adaptive average pooling -> FC (the embedding).
 
@@ -192,12 +165,12 @@ def _make_class():
             self.embedding_dim = embedding_dim
             self.spec = spec
             if spec.kind == "small":
-                self.trunk = _small_cnn_wide_trunk() if spec.factory == "wide" else _small_cnn_trunk()
+                self.trunk = _small_cnn_trunk()
             else:
                 self.trunk = _torchvision_trunk(spec)
             if weights is not None:
                 _load_imagenet_weights(self.trunk, spec, Path(weights))
-            self.pool = GeM() if spec.pool == "gem" else nn.AdaptiveAvgPool2d(1)
+            self.pool = nn.AdaptiveAvgPool2d(1)
             self.head = nn.Linear(spec.features, embedding_dim)
             if spec.kind == "torchvision":
                 self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)

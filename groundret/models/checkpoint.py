@@ -6,7 +6,7 @@ configuration), ``model`` (the state dict), ``history`` (a JSON string) and, for
 that can be resumed, the optimiser and RNG state, the step, the stream position and the
 pair-table digest. Optional: ``projection`` and ``projection_config``, the compact-embedding
 projection of ``groundret project`` (format ``groundret-projection-1``, see
-``groundret.retrieval.compact``; a checkpoint without them loads as before). It is read with ``torch.load(weights_only=True)``: no pickled objects.
+``groundret.models.compact``; a checkpoint without them loads as before). It is read with ``torch.load(weights_only=True)``: no pickled objects.
 """
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ class LoadedModel:
     config: dict
     path: Path
     digest: str
-    # groundret.retrieval.compact.ModelProjection: the compact-embedding block, or None (full embeddings)
+    # groundret.models.compact.ModelProjection: the compact-embedding block, or None (full embeddings)
     projection: Any = None
 
     @property
@@ -108,7 +108,7 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         raw["config"] = json.loads(raw["config"])
         raw["history"] = json.loads(raw.get("history", "{}"))
-        if "projection_config" in raw:  # optional compact-embedding block (groundret.retrieval.compact)
+        if "projection_config" in raw:  # optional compact-embedding block (groundret.models.compact)
             raw["projection_config"] = json.loads(raw["projection_config"])
     except (KeyError, TypeError, json.JSONDecodeError):
         raise InputError(path, "checkpoint has no valid configuration") from None
@@ -139,6 +139,6 @@ def load_model(path: str | Path) -> LoadedModel:
     raw = read_checkpoint(path)
     model = model_from_checkpoint(raw, path)
     model.eval()
-    from groundret.retrieval.compact import ModelProjection
+    from groundret.models.compact import ModelProjection
 
     return LoadedModel(model, raw["config"], path, file_digest(path), ModelProjection.from_raw(raw, path))

@@ -287,24 +287,6 @@ def query_vectors(embeddings: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.hstack([embeddings, np.zeros((len(embeddings), 1), np.float32)]), dtype=np.float32)
 
 
-def first_distinct(owner: np.ndarray, idx: np.ndarray, dist: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Ranked vectors (Q, m) -> the first k distinct owners per query and their distances.
-
-    ``m >= V k`` guarantees k distinct owners when every reference has V vectors.
-    """
-    out_i = np.empty((len(idx), k), np.int64)
-    out_d = np.empty((len(idx), k), np.float64)
-    for q in range(len(idx)):
-        refs = owner[idx[q]]
-        _, first = np.unique(refs, return_index=True)
-        keep = np.sort(first)[:k]
-        if len(keep) < k:
-            raise ValueError(f"query {q}: only {len(keep)} distinct references among {idx.shape[1]} candidates")
-        out_i[q] = refs[keep]
-        out_d[q] = dist[q, keep]
-    return out_i, out_d
-
-
 def rank_with_penalties(sq_dists: list[np.ndarray], penalty: np.ndarray, k: int) -> np.ndarray:
     """Top k (Q, k) by ``min_v (sq_dists[v] + penalty[v])`` over (Q, R) squared distances (ties: lower index)."""
     best = np.min([d + p for d, p in zip(sq_dists, penalty)], axis=0)

@@ -30,7 +30,7 @@ from groundret.data.dataset import Texture, load_dataset, parse_name_list
 from groundret.errors import InputError
 from groundret.io import atomic_write_json, atomic_write_text
 from groundret.markdown import MISSING, percent, table
-from groundret.evaluation.metrics import THRESHOLDS, score_texture
+from groundret.metrics import THRESHOLDS, score_texture
 
 if TYPE_CHECKING:
     from groundret.retrieval.bow import BowConf

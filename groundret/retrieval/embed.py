@@ -68,7 +68,7 @@ def embed_texture(texture: Texture, paths: Sequence[str], checkpoint: str | Path
     never held (bounded memory); the (N, d) result is cached as ``dtype`` (float16 storage),
     keyed also by ``transform_key``.
     """
-    loaded = checkpoint if isinstance(checkpoint, LoadedModel) else load_model(checkpoint)
+    loaded = (checkpoint if isinstance(checkpoint, LoadedModel) else load_model(checkpoint)).for_texture(texture)
     if blur_sigma > 0 and not loaded.on_local_features:
         raise ValueError("blurred variants are embedded by NetVLAD models only")
     paths = list(paths)

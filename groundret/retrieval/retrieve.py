@@ -10,7 +10,7 @@ from typing import Any
 
 from groundret.data.dataset import load_dataset, parse_name_list, resolve_sequences
 from groundret.errors import InputError
-from groundret.retrieval.methods import REGISTRY, load_method
+from groundret.retrieval.methods.registry import REGISTRY, canonical_name, load_method
 from groundret.formats import Retrievals, write_retrievals
 
 DEFAULT_K = 100
@@ -45,7 +45,7 @@ def main(conf: dict, data: Path, out: Path) -> Path:
     options = method_options(method, conf.get("options"))
     k = check_k(int(conf.get("k", DEFAULT_K)))
     dataset = load_dataset(data, conf.get("textures"))
-    result = Retrievals(method=conf["method"], meta={"k": k, "data": str(data), **method.describe(options)})
+    result = Retrievals(method=canonical_name(conf["method"]), meta={"k": k, "data": str(data), **method.describe(options)})
     for texture in dataset.textures.values():
         sequences = resolve_sequences(texture, conf.get("sequence"))
         if not sequences:
@@ -66,7 +66,9 @@ def main(conf: dict, data: Path, out: Path) -> Path:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout)")
-    parser.add_argument("--method", required=True, choices=list(REGISTRY), help="retrieval method")
+    parser.add_argument("--method", required=True, type=canonical_name, choices=list(REGISTRY),
+                        help="retrieval method: dml (the learned model), bow (Bag-of-Words), imagenet (an image CNN's "
+                             "features, untrained without --imagenet-weights; also named cnn), random")
     parser.add_argument("--k", type=int, default=DEFAULT_K, help="references retrieved per query (default 100)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--sequence", help="sequence name (default: the evaluation sequences)")

@@ -26,7 +26,7 @@ import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.errors import InputError
-from groundret.retrieval.methods import load_method
+from groundret.retrieval.methods.registry import load_method
 
 METHODS = ("dml", "bow")
 
@@ -89,7 +89,7 @@ class SingleQuery:
     def _setup_dml(self) -> None:
         from groundret.models.checkpoint import load_model
         from groundret.retrieval.embed import embed_texture
-        from groundret.retrieval.index import build_index
+        from groundret.nn.index import build_index
         from groundret.retrieval.methods.dml import default_model
 
         path = Path(self.options.model or default_model())
@@ -194,7 +194,8 @@ class SingleQuery:
         if self.owner is None:
             dist, idx = self.index.search(q, k)
             return dist[0].astype(np.float64), idx[0].astype(np.int64)
-        from groundret.models.netvlad import first_distinct, query_vectors
+        from groundret.models.netvlad import query_vectors
+        from groundret.ranking import first_distinct
 
         dist, idx = self.index.search(query_vectors(q), min(len(self.vectors), self.variants * k))
         refs_i, refs_d = first_distinct(self.owner, idx, dist, k)

@@ -1,6 +1,6 @@
 """Training of the CNN family (pixels in) with the overlap loss.
 
-Pairs: ``groundret.data.pairs.texture_pairs`` of every selected texture (one model for all of
+Pairs: ``groundret.training.pairs.texture_pairs`` of every selected texture (one model for all of
 them), minus the pairs whose query is a held-out validation image (the last
 ``val_fraction`` of each training sequence). The pair list of all textures is one global
 table; epoch e visits it in the order ``default_rng([seed, 7, e]).permutation(P)``, so the

@@ -20,7 +20,7 @@ import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.errors import InputError
-from groundret.evaluation.metrics import recall_at_k
+from groundret.metrics import recall_at_k
 from groundret.interrupts import deferred
 from groundret.models.checkpoint import CHECKPOINT_FORMAT, write_state
 from groundret.training.best import BestKeeper
@@ -49,7 +49,7 @@ def kmeans_centroids(x: np.ndarray, mask: np.ndarray, k: int, iters: int, seed: 
 
 def _recall0(queries: np.ndarray, refs: np.ndarray, overlap: Any, k: int) -> dict:
     """R_0@k, R_20@k and failures of (Q, D) query against (R, D) reference embeddings (exact search)."""
-    from groundret.retrieval.index import build_index
+    from groundret.nn.index import build_index
 
     _, idx = build_index("brute", refs).search(queries, min(k, len(refs)))
     rec, fail = recall_at_k(overlap, idx)

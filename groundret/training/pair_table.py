@@ -1,7 +1,7 @@
 """The CNN family's training data: every pair of every texture as rows into one image store.
 
 ``build_data`` decodes every image once (``groundret.data.images``) into one global uint8
-store, builds the pair table of all textures (``groundret.data.pairs.texture_pairs``,
+store, builds the pair table of all textures (``groundret.training.pairs.texture_pairs``,
 minus the pairs whose query is a held-out validation image) and the validation sets. The
 data order is a pure function of (seed, stream position): see ``batch_ids``.
 """
@@ -51,7 +51,7 @@ def build_data(conf: dict, data: Path) -> tuple[list[Texture], "Any", PairTable,
     import torch
 
     from groundret.data.images import texture_images
-    from groundret.data.pairs import texture_pairs
+    from groundret.training.pairs import texture_pairs
     from groundret.geometry.overlap import overlap_matrix
 
     dataset = load_dataset(data, conf["textures"])

@@ -25,7 +25,7 @@ class AllPairsSampler:
     """
 
     def __init__(self, table: PairTable, group_size: int = 4) -> None:
-        from groundret.data.pairs import POSITIVE_MIN_OVERLAP
+        from groundret.training.pairs import POSITIVE_MIN_OVERLAP
 
         rows = np.concatenate([table.q_rows, table.r_rows])
         uniq, first = np.unique(rows, return_index=True)

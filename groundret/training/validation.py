@@ -1,6 +1,6 @@
 """Held-out validation of a model during training: which images are held out, and their recall.
 
-Validation uses the one R_x@k of ``groundret.evaluation.metrics`` (SPEC section 2) with an
+Validation uses the one R_x@k of ``groundret.metrics`` (SPEC section 2) with an
 exact search, at the benchmark's k (``val_k``).
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from groundret.data.dataset import Texture
-from groundret.evaluation.metrics import recall_at_k
+from groundret.metrics import recall_at_k
 
 
 @dataclass
@@ -45,7 +45,7 @@ def split_validation(texture: Texture, fraction: float, max_queries: int) -> set
 def validate(model: Any, store: Any, val_sets: list[ValSet], k_conf: int | None) -> dict:
     """Mean R_0@k, R_20@k and failures over the textures' held-out queries (brute-force index)."""
     from groundret.retrieval.embed import embed_pixels
-    from groundret.retrieval.index import build_index
+    from groundret.nn.index import build_index
 
     pixels = store.numpy()
     per = {}

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from groundret.data.dataset import load_dataset
-from groundret.data.synth import FAMILIES, PRESETS, generate, plan_texture
+from groundret.data.synth.textures import FAMILIES
+from groundret.data.synth.presets import PRESETS
+from groundret.data.synth.generate import generate, plan_texture
 from groundret.data.synth.capture import capture
 from groundret.data.synth.presets import resolve
 from groundret.data.synth.textures import render_patch, texture_salt
@@ -266,7 +268,7 @@ def test_generator_digest_follows_the_generator_source(tmp_path):
     worlds must not reuse worlds drawn by older code."""
     import shutil
 
-    from groundret.data.synth import generator_digest
+    from groundret.data.synth.generate import generator_digest
 
     package = Path(generator_digest.__code__.co_filename).parent
     copy = tmp_path / "synth"

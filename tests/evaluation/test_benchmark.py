@@ -14,8 +14,8 @@ from groundret.retrieval.methods.dml import default_model
 
 def _conf(**kw):
     conf = {"textures": ["carpet", "wood"], "sweep_features": ["orb", "sift"], "sweep_keypoints": [100, 200],
-            "sweep_queries": 10, "timing_queries": 2, "k": 3, "cnn_backbone": "smallcnn",
-            "methods": ["bow", "cnn", "random"]}  # dml has its own tests; the shipped model may be retrained meanwhile
+            "sweep_queries": 10, "timing_queries": 2, "k": 3, "imagenet_backbone": "smallcnn",
+            "methods": ["bow", "imagenet", "random"]}  # dml has its own tests; the shipped model may be retrained meanwhile
     conf.update(kw)
     return conf
 
@@ -35,7 +35,7 @@ def test_benchmark_tiny_end_to_end_and_resume(tiny_data, tmp_path):
     again = map_rerank.main(map_rerank.MapRerankConf(), tiny_data, out / "retrievals" / "bow.tsv", tmp_path / "again.tsv")
     assert (out / "retrievals" / "bow+map.tsv").read_bytes() == again.read_bytes()
     assert read_retrievals(again).method == "bow+map"
-    assert any(label.startswith("cnn (untrained") for label in bench["retrieval"])
+    assert any(label.startswith("imagenet (untrained") for label in bench["retrieval"])
     for name in ("all", "opencv", "all-faiss", "bow", "bow-faiss", "random"):  # no dml: bow takes its faiss row
         assert name in bench["localization"]
         loc = json.loads((out / "localization" / name / "localization.json").read_text())
@@ -97,7 +97,7 @@ def test_condition_table_sums_over_textures():
     assert "| OpenCV baseline, all references | 50.0 | 50.0 | 50.0 |" in text and "| all references | – | – | 25.0 |" in text
 
 
-def test_dml_heads_decide_whether_dml_runs():
+def test_dml_heads_decide_whether_dml_runs(smallcnn_model):
     if not default_model().is_file():
         pytest.skip("no shipped DML model in this checkout")
     # the default is one model for every floor: it embeds any floor, whatever its name
@@ -106,7 +106,7 @@ def test_dml_heads_decide_whether_dml_runs():
     assert dml_missing_heads(models / "dml_cnn_compact_demo.pt", ["carpet", "moon", "ihc"]) == ["moon", "ihc"]
     for per_texture in ("dml_netvlad_demo.pt", "dml_cnn_demo.pt", "dml_cnn_photos.pt"):  # a head / network a texture
         assert dml_missing_heads(models / per_texture, ["carpet", "moon"]) == (["carpet"] if "photos" in per_texture else ["moon"])
-    assert dml_missing_heads(models / "dml_smallcnn_demo.pt", ["moon"]) == []  # an image CNN embeds any texture
+    assert dml_missing_heads(smallcnn_model, ["moon"]) == []  # an image CNN embeds any texture
 
 
 @pytest.mark.slow

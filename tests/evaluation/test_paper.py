@@ -109,10 +109,35 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, cap
         recorded = json.loads((out / "localization" / mode / "localization.json").read_text())["conf"]["first_candidates"]
         assert recorded == (0 if mode == "all" else 1), mode
 
+    # the cnn family is trained as the paper trains its DML: one network for every texture
+    assert load_model(out / "models" / "cnn.pt").model.shared
+
+    # --models: a model trained elsewhere adds its retrieval (here this run's compact cnn model,
+    # copied away: the same file searched again gives the same report); nothing else reruns
+    import shutil
+
+    elsewhere = tmp_path / "elsewhere.pt"
+    shutil.copyfile(out / "models" / "cnn_compact.pt", elsewhere)
+    capsys.readouterr()
+    assert paper.run(parser.parse_args([str(tiny_data), "--out", str(out), *map(str, PAPER), "--first-candidates", "1",
+                                        "--models", f"given={elsewhere}", "--localize", "all,dml-given"])) == 0
+    err = capsys.readouterr().err
+    for kept in ("train-cnn", "retrieve-dml-cnn", "retrieve-bow", "localize-all"):
+        assert f"{kept}: up to date, reused" in err, kept
+    given = json.loads((out / "retrieval" / "dml-given" / "report.json").read_text())["mean"]
+    assert given == json.loads((out / "retrieval" / "dml-cnn" / "report.json").read_text())["mean"]
+    md = (out / "results.paper.md").read_text()
+    assert "DML (given: `elsewhere.pt`, not trained here)" in md and "DML (given: `elsewhere.pt`, not trained here), re-ranked on the map" in md
+    assert (out / "localization" / "dml-given" / "localization.json").is_file()
+
 
 def test_paper_bad_input_is_one_line(tiny_data, run_cli, tmp_path):
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--families", "nonsense").assert_input_error("--families", "nonsense")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--k", "0").assert_input_error("--k")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--models", "x=nowhere.pt").assert_input_error(
+        "nowhere.pt", "no such model file")
+    run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--models", "random=nowhere.pt").assert_input_error(
+        "--models", "'random'")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--family-minutes", "5,nonsense=3").assert_input_error("--family-minutes", "nonsense")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--family-minutes", "5,cnn=0").assert_input_error("--family-minutes", "cnn=0")
     run_cli("groundret", "paper", tiny_data, "--out", tmp_path / "o", "--localize", "all,dml-nonsense").assert_input_error("--localize", "dml-nonsense")

@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """The tiny preset's wood texture, retrieved by DML (the shipped model) and BoW with `groundret retrieve`."""
-    from groundret.data.synth import generate
+    from groundret.data.synth.generate import generate
     from groundret.retrieval import retrieve
 
     root = tmp_path_factory.mktemp("sq")

@@ -23,7 +23,7 @@ QUERIES = 4
 @pytest.fixture(scope="module")
 def worlds(tmp_path_factory) -> dict[tuple[int, int], Path]:
     """The tiny preset's concrete at three resolutions (the same ground, the same poses in mm)."""
-    from groundret.data.synth import generate
+    from groundret.data.synth.generate import generate
 
     out = {}
     for size in ((160, 120), (320, 240), (640, 480)):

@@ -63,7 +63,7 @@ def test_deeper_ranking_cuts_at_depth_times_k():
     assert loc.deeper_ranking(ranked[:4], 4, 5) is None  # nothing past k
     assert loc.deeper_ranking(ranked, 4, 1) is None
     assert loc.deeper_ranking(None, 4, 5) is None and loc.deeper_ranking(ranked, None, 5) is None
-    with pytest.raises(InputError, match="retrieval-depth"):
+    with pytest.raises(InputError, match="retrieval_depth"):
         LocalizeConf(retrieval_depth=0).check()
 
 

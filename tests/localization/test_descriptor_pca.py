@@ -42,7 +42,7 @@ def test_empty_in_empty_out_and_bad_dims():
 def test_the_stage_and_the_inspector_localize_with_projected_descriptors(tmp_path):
     """16-d descriptors of a 50-keypoint-a-reference map searched by a kd-tree, Micro-GPS style."""
     from groundret.data.dataset import load_texture
-    from groundret.data.synth import generate
+    from groundret.data.synth.generate import generate
     from groundret.formats import read_details
     from groundret.localization import localize as loc
     from groundret.localization.inspect import Inspector

@@ -44,7 +44,7 @@ def test_the_first_candidates_come_first_once_and_only_where_they_are_fewer_than
         wide = LocalizeConf(first_candidates=many, expand_candidates=1, max_ring_fraction=0.5)
         assert [s.kind for s in candidate_sets(refs, n, wide, lambda: near)] == ["candidates", "ring", "map"]
     assert [s.kind for s in candidate_sets(None, n, conf, lambda: near)] == ["map"]  # all references: one set
-    with pytest.raises(InputError, match="first-candidates"):
+    with pytest.raises(InputError, match="first_candidates"):
         LocalizeConf(first_candidates=-1).check()
     # re-ranking wants every candidate's inliers: no first try there
     assert stage_conf({"first_candidates": 3, "rerank": True}).first_candidates == 0

@@ -455,6 +455,29 @@ def test_cli_writes_outputs(hand_data, tmp_path, capsys):
     assert (tmp_path / "c" / "localization.json").exists() and (tmp_path / "c" / "poses.tsv").exists()
 
 
+def test_cli_preset_and_set_reach_the_stage(hand_data, tmp_path, capsys):
+    """``--preset`` then ``--set`` over it: the settings shown are those the stage runs with and
+    records in localization.json."""
+    import json
+
+    from groundret.localization.localize import PRESETS
+
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["localize", str(hand_data), "--all", "--preset", "big-map", "--set", "ivf_probe=8", "--show-settings"])
+    assert exc.value.code == 0
+    shown = dict(line.split("=", 1) for line in capsys.readouterr().out.splitlines())
+    assert shown["matcher"] == PRESETS["big-map"]["matcher"] == "ivf" and shown["ivf_probe"] == "8"
+    assert shown["map_keypoints"] == str(PRESETS["big-map"]["map_keypoints"])
+    out = tmp_path / "s"
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["localize", str(hand_data), "--all", "--sequence", "test_free", "--set", "matcher=faiss",
+                  "--set", "min_inliers=7", "--set", "keypoints=300", "--out", str(out)])
+    assert exc.value.code == 0
+    conf = json.loads((out / "localization.json").read_text())["conf"]
+    assert conf["matcher"] == "faiss" and conf["min_inliers"] == 7 and conf["map_keypoints"] is None
+    assert conf["feature"]["max_keypoints"] == 300
+
+
 def _cli_error(args: list[str], capsys) -> str:
     with pytest.raises(SystemExit) as exc:
         cli_main(["localize", *args])
@@ -479,9 +502,11 @@ def test_bad_input_exits_2_with_one_line(hand_data, tmp_path, capsys):
     assert "nosuch" in err
     err = _cli_error([str(hand_data), "--all", "--textures", "nosuch", "--out", str(out)], capsys)
     assert "nosuch" in err
-    for flag in ("--probe", "--map-keypoints"):
-        err = _cli_error([str(hand_data), "--all", flag, "0", "--out", str(out)], capsys)
-        assert flag in err
+    for name in ("ivf_probe", "map_keypoints"):
+        err = _cli_error([str(hand_data), "--all", "--set", f"{name}=0", "--out", str(out)], capsys)
+        assert f"{name} must be a positive integer" in err
+    err = _cli_error([str(hand_data), "--all", "--set", "nosuch=1", "--out", str(out)], capsys)
+    assert "--set nosuch: not a setting of localize" in err
     assert not out.exists()  # no partial output
 
 

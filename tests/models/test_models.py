@@ -7,7 +7,7 @@ from groundret.errors import InputError
 from groundret.models.backbones import BACKBONES, build_model, default_input_size, parse_size
 
 
-@pytest.mark.parametrize("name", ["smallcnn", "smallcnn_wide", "smallcnn_wide_gem", "resnet18"])
+@pytest.mark.parametrize("name", ["smallcnn", "resnet18"])
 def test_forward_shapes_on_gray_input(name):
     import torch
 
@@ -20,20 +20,9 @@ def test_forward_shapes_on_gray_input(name):
         model(torch.rand(2, 3, 64, 48))
 
 
-def test_gem_pooling_against_literal_mean_and_small_models_fit_the_size_limit():
-    import torch
-
-    model = build_model("smallcnn_wide_gem").eval()
-    fmap = torch.rand(2, 5, 3, 4)
-    p = float(model.pool.p.detach())
-    literal = torch.tensor([[(sum(float(fmap[b, c, i, j]) ** p for i in range(3) for j in range(4)) / 12) ** (1 / p)
-                             for c in range(5)] for b in range(2)])
-    assert torch.allclose(model.pool(fmap).flatten(1), literal, atol=1e-5)
-    assert model.pool(fmap).amax() <= fmap.amax() + 1e-6  # a mean: between the average and the maximum
-    for name in ("smallcnn", "smallcnn_wide", "smallcnn_wide_gem"):
-        n_params = sum(p.numel() for p in build_model(name).parameters())
-        assert 4 * n_params < 25e6, name  # the shipped checkpoint limit (float32)
-    assert default_input_size("smallcnn_wide", (320, 240)) == (160, 120)
+def test_small_model_fits_the_size_limit():
+    n_params = sum(p.numel() for p in build_model("smallcnn").parameters())
+    assert 4 * n_params < 25e6  # the shipped checkpoint limit (float32)
 
 
 def test_registry_defaults_follow_the_paper():

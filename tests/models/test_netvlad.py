@@ -142,56 +142,62 @@ def test_dml_method_with_a_netvlad_model_retrieves_overlapping_references(tiny_d
     assert not bad.exists()
 
 
-def test_train_cli_refuses_options_of_the_other_family(tiny_data, tmp_path, run_cli):
+def test_train_cli_refuses_settings_of_the_other_family(tiny_data, tmp_path, run_cli):
     out = tmp_path / "x.pt"
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--no-augment").assert_input_error(
-        "--no-augment", "sift_netvlad")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--input-size", "32x24").assert_input_error(
-        "--input-size")
-    run_cli("groundret", "train", tiny_data, "--backbone", "smallcnn", "--out", out, "--clusters", "8").assert_input_error("--clusters")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--reference-blur", "x").assert_input_error(
-        "--reference-blur")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--reference-blur", "-1").assert_input_error(
-        "blur sigmas must be positive")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--clusters", "0").assert_input_error(
-        "--clusters", "positive")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--warmup", "0.3").assert_input_error(
-        "--warmup", "sift_netvlad")
-    run_cli("groundret", "train", tiny_data, "--backbone", "smallcnn", "--out", out, "--warmup", "0.3").assert_input_error(
-        "--warmup", "applies only to --backbone cnn")
-    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--warmup", "1.5").assert_input_error(
-        "warm-up must be in [0, 1]")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--local-norm", "0.1").assert_input_error(
-        "--local-norm", "sift_netvlad")
-    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--local-norm", "-1").assert_input_error(
-        "local norm must not be negative")
-    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--attention", "-1").assert_input_error(
-        "attention must not be negative")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--attention", "2").assert_input_error(
-        "--attention", "sift_netvlad")
-    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--regions", "-1").assert_input_error(
-        "regions must not be negative")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--regions", "2").assert_input_error(
-        "--regions", "sift_netvlad")
-    run_cli("groundret", "train", tiny_data, "--backbone", "sift_netvlad", "--out", out, "--kernels", "radial").assert_input_error(
-        "--kernels", "sift_netvlad")
-    run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--out", out, "--descriptor-dim", "0").assert_input_error(
-        "cnn dim must be positive")
+
+    def train(backbone, *extra):
+        return run_cli("groundret", "train", tiny_data, "--backbone", backbone, "--out", out, *extra)
+
+    for backbone, setting in (("sift_netvlad", "photometric=false"), ("sift_netvlad", "input_size=32x24"),
+                              ("smallcnn", "clusters=8"), ("sift_netvlad", "warmup=0.3"), ("smallcnn", "warmup=0.3"),
+                              ("sift_netvlad", "local_norm=0.1"), ("sift_netvlad", "attention=2"),
+                              ("sift_netvlad", "regions=2"), ("sift_netvlad", "c4=false")):
+        train(backbone, "--set", setting).assert_input_error(f"--set {setting.split('=')[0]}",
+                                                             f"not a setting of --backbone {backbone}")
+    train("sift_netvlad", "--set", "reference_blur=x").assert_input_error("--set reference_blur=x")
+    train("sift_netvlad", "--set", "reference_blur=-1").assert_input_error("blur sigmas must be positive")
+    train("sift_netvlad", "--set", "clusters=0").assert_input_error("clusters", "positive")
+    train("cnn", "--set", "warmup=1.5").assert_input_error("warm-up must be in [0, 1]")
+    train("cnn", "--set", "local_norm=-1").assert_input_error("local norm must not be negative")
+    train("cnn", "--set", "attention=-1").assert_input_error("attention must not be negative")
+    train("cnn", "--set", "regions=-1").assert_input_error("regions must not be negative")
+    train("cnn", "--set", "dim=0").assert_input_error("cnn dim must be positive")
+    train("cnn", "--set", "c4=maybe").assert_input_error("--set c4=maybe", "true or false")
+    train("cnn", "--set", "clusters").assert_input_error("expected NAME=VALUE")
+    train("sift_netvlad", "--curve", tmp_path / "c.png").assert_input_error("--curve", "sift_netvlad")
+    train("resnet18", "--per-floor").assert_input_error("--per-floor", "applies only to --backbone cnn")
+    train("vgg", "--steps", "1").assert_input_error("--backbone", "vgg")
     assert not out.exists()
 
 
+def test_train_show_settings_merges_defaults_preset_and_set(run_cli):
+    from groundret.models.dense_cnn import DenseConf
+    from groundret.training.train import PRESETS
+
+    def shown(*extra):
+        res = run_cli("groundret", "train", "--show-settings", *extra)
+        assert res.code == 0, res.stderr
+        return dict(line.split("=", 1) for line in res.stdout.splitlines())
+
+    assert shown()["steps"] == str(DenseConf().steps) and shown()["clusters"] == str(DenseConf().clusters)
+    assert shown("--preset", "quick")["steps"] == str(PRESETS["quick"]["cnn"]["steps"])
+    given = shown("--preset", "quick", "--set", "steps=7", "--set", "val_every=3")
+    assert given["steps"] == "7" and given["val_every"] == given["warmup_val_every"] == "3"  # the InfoNCE phase's too
+    assert shown("--backbone", "sift_netvlad", "--set", "reference_blur=none")["reference_blur"] == "()"
+
+
 def test_cnn_kernels_and_descriptor_size_reach_the_checkpoint(tiny_data, tmp_path, run_cli):
-    """``--kernels radial --descriptor-dim 8 --clusters 4 --attention 0 --regions 0``: the checkpoint
+    """``--set c4=false dim=8 clusters=4 attention=0 regions=0``: the checkpoint
     holds that trunk, a 4 x 8 embedding, unweighted aggregation and whole-image retrieval; the
     default is the C4 trunk, weighted, with region vectors."""
     from groundret.models.checkpoint import load_model
     from groundret.models.dense_cnn import DenseConf
 
-    for extra, c4, dim in ((["--kernels", "radial", "--descriptor-dim", "8", "--attention", "0", "--regions", "0"], False, 8),
+    for extra, c4, dim in ((["--set", "c4=false", "--set", "dim=8", "--set", "attention=0", "--set", "regions=0"], False, 8),
                            ([], True, 32)):
         out = tmp_path / f"k{int(c4)}.pt"
-        res = run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--textures", "wood", "--steps", "2", "--clusters", "4",
-                      "--input-size", "32x24", "--threads", "1", "--out", out, *extra)
+        res = run_cli("groundret", "train", tiny_data, "--backbone", "cnn", "--textures", "wood", "--steps", "2", "--set", "clusters=4",
+                      "--set", "input_size=32x24", "--threads", "1", "--out", out, *extra)
         assert res.code == 0, res.stderr
         model = load_model(out).model
         assert model.conf.c4 is c4 and model.conf.dim == dim and model.embedding_dim == 4 * dim
@@ -203,8 +209,9 @@ def test_cnn_kernels_and_descriptor_size_reach_the_checkpoint(tiny_data, tmp_pat
 
 
 def test_augmented_search_equals_the_literal_min_over_variants():
-    from groundret.retrieval.index import build_index
-    from groundret.models.netvlad import augmented_references, first_distinct, query_vectors, rank_with_penalties, squared_distances
+    from groundret.nn.index import build_index
+    from groundret.ranking import first_distinct
+    from groundret.models.netvlad import augmented_references, query_vectors, rank_with_penalties, squared_distances
 
     rng = np.random.default_rng(4)
     variants = [rng.normal(size=(9, 5)).astype(np.float32) for _ in range(3)]

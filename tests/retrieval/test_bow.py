@@ -99,8 +99,8 @@ def test_all_six_features_or_a_clear_message():
 
 def _score(data, options, method):
     from groundret.data.dataset import load_dataset
-    from groundret.evaluation.metrics import score_texture
-    from groundret.retrieval.methods import load_method
+    from groundret.metrics import score_texture
+    from groundret.retrieval.methods.registry import load_method
     from groundret.geometry.overlap import overlap_matrix
 
     ds = load_dataset(data)

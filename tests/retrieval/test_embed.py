@@ -112,3 +112,21 @@ def test_throughput_report_measures_both_paths():
     for key in ("forward_s", "embed_s", "forward_backward_s", "train_step_s"):
         assert rep[key] > 0
     assert rep["embed_ratio"] == pytest.approx(rep["embed_s"] / rep["forward_s"])
+
+
+def test_the_imagenet_method_answers_to_the_spec_name_cnn(run_cli, tiny_data, tmp_path):
+    """``--method cnn`` (SPEC section 3) is the ImageNet-features baseline under its new name: the same
+    retrievals, recorded as ``imagenet``."""
+    from groundret.formats import read_retrievals
+
+    tables = {}
+    for name in ("cnn", "imagenet"):
+        out = tmp_path / f"{name}.tsv"
+        res = run_cli("groundret", "retrieve", tiny_data, "--method", name, "--imagenet-backbone", "smallcnn", "--k", "3",
+                      "--textures", "wood", "--out", out)
+        assert res.code == 0, res.stderr
+        tables[name] = read_retrievals(out)
+    rows = {n: {(t, s, q): (r.references, r.distances.tolist()) for (t, s), b in tab.blocks.items() for q, r in b.items()}
+            for n, tab in tables.items()}
+    assert rows["cnn"] == rows["imagenet"] and rows["cnn"]
+    assert tables["cnn"].method == tables["imagenet"].method == "imagenet"

@@ -64,7 +64,7 @@ def _literal_best_pair(queries: np.ndarray, refs: np.ndarray, k: int) -> tuple[n
 
 @pytest.mark.parametrize("index_name", ["brute", "faiss"])
 def test_best_pair_ranking_is_exact_against_a_literal_loop(index_name):
-    from groundret.retrieval.index import build_index
+    from groundret.nn.index import build_index
     from groundret.retrieval.methods.dml_regions import rank_by_best_pair
 
     rng = np.random.default_rng(2)
@@ -87,7 +87,7 @@ def test_best_pair_ranking_is_exact_against_a_literal_loop(index_name):
 def _identity_pq(dim: int, runs: int, centroids: int, rng: np.random.Generator):
     """A ``compact.Projection`` that leaves vectors as they are, with a random product-quantiser
     codebook of ``runs`` x ``centroids`` (its codes decode to those centroids)."""
-    from groundret.retrieval.compact import Projection
+    from groundret.models.compact import Projection
 
     return Projection(np.zeros(dim, np.float32), np.eye(dim, dtype=np.float32), np.zeros(dim, np.int64), 1,
                       codebook=rng.normal(size=(runs, centroids, dim // runs)).astype(np.float32))
@@ -98,7 +98,7 @@ def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
     float16 references and product-quantiser codes read a block at a time (``CodedVectors``),
     blocks smaller than the map, query chunks that do not divide the queries, a duplicated
     reference (a tie goes to the lower index), k above the map's size, and empty input."""
-    from groundret.retrieval.compact import CodedVectors
+    from groundret.models.compact import CodedVectors
     from groundret.retrieval.methods import dml_regions
     from groundret.retrieval.methods.dml_regions import best_pair_search, reference_mean
 
@@ -154,7 +154,7 @@ def test_region_search_takes_the_blocked_search_for_exact_indexes_and_the_index_
     assert got_i.shape == (5, 3) and got_i[0, 0] == 17
     # product-quantiser codes: an exact index searches the codes as they are, an approximate one
     # is built over their reconstructions
-    from groundret.retrieval.compact import CodedVectors
+    from groundret.models.compact import CodedVectors
 
     proj = _identity_pq(8, 2, 32, rng)
     coded = CodedVectors(proj.encode(refs.reshape(-1, 8)).reshape(30, 4, 2), proj)

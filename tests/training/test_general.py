@@ -68,7 +68,7 @@ def test_from_map_raises_recall_on_a_floor_with_no_training_sequence(tiny_data, 
     data = _new_floor(tiny_data, tmp_path / "mapped", "concrete", "dock_3", keep_training=False)
     out, card = tmp_path / "adapted.pt", tmp_path / "adapted.json"
     res = run_cli("groundret", "train", data, "--from-map", "--init", two_floor_model, "--steps", "240",
-                  "--val-every", "80", "--threads", "2", "--out", out, "--card", card)
+                  "--set", "val_every=80", "--threads", "2", "--out", out, "--card", card)
     assert res.code == 0, res.stderr
     info = json.loads(card.read_text())
     assert info["data"]["from_map"] and info["trained_on"] == ["dock_3"]
@@ -204,7 +204,7 @@ def test_from_map_stopped_by_ctrl_c_resumes_where_it_stopped(tiny_data, tmp_path
 
     data = _new_floor(tiny_data, tmp_path / "mapped", "carpet", "lab_2", keep_training=False)
     out = tmp_path / "adapted.pt"
-    args = ["train", data, "--from-map", "--init", two_floor_model, "--steps", "300", "--val-every", "100",
+    args = ["train", data, "--from-map", "--init", two_floor_model, "--steps", "300", "--set", "val_every=100",
             "--threads", "2", "--out", out]
     stopped = stop_cli_when("groundret", args, lambda lines: any("step 100 " in ln for ln in lines), signal.SIGINT)
     stopped.assert_interrupted("groundret train", "--resume")
@@ -226,7 +226,7 @@ def test_several_folders_name_their_floors_and_init_must_be_a_model_for_every_fl
     other.mkdir()
     shutil.copytree(tiny_data / "wood", other / "wood")
     out = tmp_path / "two.pt"
-    res = run_cli("groundret", "train", tiny_data, other, "--textures", "wood", "--steps", "4", "--val-every", "2",
+    res = run_cli("groundret", "train", tiny_data, other, "--textures", "wood", "--steps", "4", "--set", "val_every=2",
                   "--threads", "2", "--out", out)
     assert res.code == 0, res.stderr
     assert load_model(out).model.trained_on == [f"{tiny_data.name}/wood", "site_b/wood"]

@@ -6,8 +6,8 @@ import signal
 
 import pytest
 
-ARGS = ["--backbone", "sift_netvlad", "--textures", "concrete,wood", "--clusters", "8", "--descriptors", "200",
-        "--steps", "30", "--batch-size", "8", "--threads", "1"]
+ARGS = ["--backbone", "sift_netvlad", "--textures", "concrete,wood", "--set", "clusters=8", "--set", "descriptors=200",
+        "--steps", "30", "--set", "batch_size=8", "--threads", "1"]
 
 
 def _state(path):
@@ -41,7 +41,7 @@ def test_killed_then_interrupted_training_resumes_to_the_uninterrupted_weights(t
     train(conf_with(clusters=8, descriptors=200, steps=30, batch_size=8), tiny_data, clean, ["concrete", "wood"], threads=1)
     out = tmp_path / "nv.pt"
     partial = tmp_path / "nv.pt.partial"
-    args = ["train", tiny_data, "--out", out, *ARGS, "--checkpoint-every", "2"]
+    args = ["train", tiny_data, "--out", out, *ARGS, "--set", "checkpoint_every=2"]
     # 1. SIGKILL in the middle of the first head: up to two steps are lost and redone.
     stopped = stop_cli_when("groundret", args, _at(partial, "concrete", 6, 0))
     assert stopped.code == -signal.SIGKILL and not out.exists()
@@ -56,7 +56,7 @@ def test_killed_then_interrupted_training_resumes_to_the_uninterrupted_weights(t
     run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", partial, "--textures", "concrete",
             "--out", tmp_path / "r.tsv").assert_input_error("nv.pt.partial", "not a groundret DML checkpoint")
     # A resume with another model option is refused, and the state is left as it was.
-    run_cli("groundret", "train", tiny_data, "--out", out, *ARGS, "--resume", "--clusters", "4").assert_input_error(
+    run_cli("groundret", "train", tiny_data, "--out", out, *ARGS, "--resume", "--set", "clusters=4").assert_input_error(
         "nv.pt.partial", "clusters", "cannot resume")
     # 3. --resume finishes: the uninterrupted run's weights and history, bit for bit.
     res = run_cli("groundret", *args, "--resume")

@@ -159,7 +159,7 @@ def test_batch_ids_visit_every_pair_once_per_epoch_and_repeat():
 def test_recall_at_k_against_literal_definition():
     from scipy import sparse
 
-    from groundret.evaluation.metrics import recall_at_k
+    from groundret.metrics import recall_at_k
 
     rng = np.random.default_rng(0)
     dense = np.where(rng.random((30, 50)) < 0.1, rng.random((30, 50)), 0.0)
@@ -226,7 +226,7 @@ def test_cli_train_with_time_budget_then_resume(world_data, tmp_path, capsys):
     from groundret.models.checkpoint import load_model
 
     out = tmp_path / "m.pt"
-    args = [str(world_data), "--out", str(out), "--input-size", "32x24", "--batch-size", "8", "--threads", "1"]
+    args = [str(world_data), "--out", str(out), "--set", "input_size=32x24", "--set", "batch_size=8", "--threads", "1"]
     assert run_verbs("groundret", VERBS, "", ["train", "--backbone", "smallcnn", *args, "--minutes", "0.02"]) == 0
     first = _state(out)["step"]
     assert first >= 1 and out.exists()
@@ -244,7 +244,7 @@ def test_cli_bad_options_are_one_line_errors(world_data, tmp_path, capsys):
     assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--out", str(out), "--weights", str(tmp_path / "none.pth"), "--backbone", "resnet18"]) == 2
     err = capsys.readouterr().err
     assert "none.pth" in err and len(err.strip().splitlines()) == 1
-    assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--backbone", "smallcnn", "--out", str(out), "--input-size", "3x"]) == 2
+    assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--backbone", "smallcnn", "--out", str(out), "--set", "input_size=3x"]) == 2
     assert not out.exists()
 
 
@@ -267,7 +267,7 @@ def test_torchrun_two_cpu_processes(world_data, tmp_path):
     out = tmp_path / "ddp.pt"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "groundret", "train", str(world_data), "--backbone", "smallcnn",
-           "--out", str(out), "--steps", "4", "--input-size", "32x24", "--batch-size", "8", "--val-every", "2", "--threads", "1"]
+           "--out", str(out), "--steps", "4", "--set", "input_size=32x24", "--set", "batch_size=8", "--set", "val_every=2", "--threads", "1"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert _state(out)["step"] == 4
@@ -285,8 +285,8 @@ def test_sigkill_mid_run_then_resume_gives_the_uninterrupted_weights(world_data,
     main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, full)
 
     killed = tmp_path / "killed.pt"
-    args = ["train", world_data, "--backbone", "smallcnn", "--out", killed, "--input-size", "32x24", "--batch-size", "16", "--threads", "1",
-            "--steps", steps, "--val-every", "1000", "--checkpoint-every", "2"]
+    args = ["train", world_data, "--backbone", "smallcnn", "--out", killed, "--set", "input_size=32x24", "--set", "batch_size=16", "--threads", "1",
+            "--steps", steps, "--set", "val_every=1000", "--set", "checkpoint_every=2"]
     # Kill once a checkpoint exists and the run is still going.
     sigkill_cli_when(args, lambda: killed.exists() and _state(killed)["step"] >= 4, timeout=120)
     mid = _state(killed)["step"]
@@ -311,8 +311,8 @@ def test_ctrl_c_mid_run_then_resume_gives_the_uninterrupted_weights(world_data, 
     main({**SMALL, "steps": steps, "val_every": 1000, "checkpoint_every": 2}, world_data, full)
 
     stopped = tmp_path / "stopped.pt"
-    args = ["train", world_data, "--backbone", "smallcnn", "--out", stopped, "--input-size", "32x24", "--batch-size", "16",
-            "--threads", "1", "--steps", steps, "--val-every", "1000", "--checkpoint-every", "2"]
+    args = ["train", world_data, "--backbone", "smallcnn", "--out", stopped, "--set", "input_size=32x24", "--set", "batch_size=16",
+            "--threads", "1", "--steps", steps, "--set", "val_every=1000", "--set", "checkpoint_every=2"]
     # Stop once a checkpoint exists and the run is still going.
     result = stop_cli_when("groundret", args, lambda lines: stopped.exists() and _state(stopped)["step"] >= 4,
                            sig=signal.SIGINT, timeout=120)

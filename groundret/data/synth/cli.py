@@ -8,6 +8,9 @@ import time
 from groundret.data.synth.presets import PRESET_NAMES
 from groundret.data.synth.textures import FAMILIES
 
+# what a rerun does after Ctrl-C (groundret.cli.interrupted_message)
+ON_INTERRUPT = "rerun the same command to finish: the images already written are kept"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
@@ -36,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from groundret.data.synth import generate
+    from groundret.data.synth.generate import generate
 
     # Ctrl-C or SIGTERM (groundret.cli) stops the workers; a rerun keeps the whole images.
     start = time.perf_counter()

@@ -76,7 +76,7 @@ def describe(options: Options) -> dict:
 def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, options: Options) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     from groundret.models.checkpoint import load_model
     from groundret.retrieval.embed import embed_texture
-    from groundret.retrieval.index import build_index
+    from groundret.nn.index import build_index
 
     batch = int(options.batch_size or 256)
     if batch <= 0:
@@ -118,8 +118,9 @@ def _retrieve_netvlad(texture: Texture, sequences: list[ImageSequence], k: int, 
     """NetVLAD: every reference as V vectors (sharp + blurred variants, with their penalties);
     the first k distinct references of the V k nearest vectors (``groundret.models.netvlad``)."""
     from groundret.retrieval.embed import embed_texture
-    from groundret.retrieval.index import build_index
-    from groundret.models.netvlad import augmented_references, first_distinct, query_vectors
+    from groundret.nn.index import build_index
+    from groundret.models.netvlad import augmented_references, query_vectors
+    from groundret.ranking import first_distinct
 
     head = loaded.model.head(texture.name, loaded.path)
     conf = loaded.model.conf

@@ -47,7 +47,7 @@ def projected_embeddings(texture: Texture, paths: list[str], loaded: Any, batch:
 
 def projected_index(index_name: str, refs: np.ndarray, storage: str) -> Any:
     """The index of projected reference vectors: float16 storage keeps float16 values."""
-    from groundret.retrieval.index import build_index
+    from groundret.nn.index import build_index
 
     if storage == "float16":
         refs = np.asarray(refs, np.float16)
@@ -69,7 +69,8 @@ def retrieve_projected(texture: Texture, sequences: list[ImageSequence], k: int,
             dist, idx = index.search(projected_embeddings(texture, list(seq.paths), loaded, batch), k)
             out[seq.name] = (dist.astype(np.float64), idx.astype(np.int64))
         return out
-    from groundret.models.netvlad import augmented_references, first_distinct, query_vectors
+    from groundret.models.netvlad import augmented_references, query_vectors
+    from groundret.ranking import first_distinct
 
     proj = loaded.projection.for_texture(texture.name, loaded.path)
     conf = loaded.model.conf

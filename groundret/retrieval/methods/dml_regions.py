@@ -19,8 +19,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from groundret.data.dataset import ImageSequence, Texture
-from groundret.retrieval.compact import CodedVectors
-from groundret.retrieval.index_base import RERANK_MARGIN
+from groundret.models.compact import CodedVectors
+from groundret.nn.index_base import RERANK_MARGIN
 
 # best_pair_search's bounds: float32 elements of one (query vectors, reference vectors) distance
 # block, and of one block of references read (decoded) at a time; queries scored together
@@ -125,7 +125,7 @@ def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regi
         (Q, k) reference indices and (Q, k) distances, best first (ties: the earlier query
         vector, then the earlier list position).
     """
-    from groundret.models.netvlad import first_distinct
+    from groundret.ranking import first_distinct
 
     q = len(dist) // regions
     if q == 0:
@@ -229,7 +229,7 @@ class RegionSearch:
     """
 
     def __init__(self, refs: Any, index_name: str, storage: str = "float32") -> None:
-        from groundret.retrieval.index import EXACT_INDEXES
+        from groundret.nn.index import EXACT_INDEXES
         from groundret.retrieval.methods.dml_compact import projected_index
 
         self.n, self.regions, dim = refs.shape

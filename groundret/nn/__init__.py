@@ -1,0 +1,1 @@
+"""Nearest-neighbour search: the embedding indexes of retrieval and the descriptor search of localization."""

@@ -1,0 +1,58 @@
+"""Nearest-neighbour indexes over embeddings: k-d tree, exact brute force, faiss.
+
+``build_index(kind, vectors) -> Index``; ``index.search(queries (Q, D), k) -> (dist (Q, k), idx (Q, k))``
+with L2 distances (not squared), ascending, ties broken by the smaller reference index.
+
+Exact back-ends (``kdtree``, ``brute``, ``brute-bf16``, ``faiss``) give identical top-k: each
+one selects ``k + margin`` candidates its own way, then all re-rank the candidates by the same
+float64 distance ``||q - r||`` and the same (distance, index) order. A true top-k member is lost
+only if it falls behind ``margin`` other candidates through float32 rounding in the first stage
+(``brute-bf16`` proves its bfloat16 screen lost nothing, see ``index_bf16.BruteBF16Index``).
+
+``brute-fp16`` (``index_fp16``) keeps the map as float16 only: exact over those rounded values.
+``faiss-hnsw`` (HNSW graph) and ``faiss-ivf`` (inverted lists over k-means cells, ``nprobe``
+cells scanned per query) are approximate: measure their recall against ``brute`` (see
+``recall_against``) before trusting them.
+
+Modules: ``index_base`` (the ``Index`` base class, the re-rank, ``brute``), ``index_bf16``
+(``brute-bf16``), ``index_backends`` (``kdtree`` and the faiss indexes), ``index_shards``
+(``ShardedIndex``, ``merge_topk``, ``build_sharded``: maps past one machine), and this one,
+the registry.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from groundret.nn.index_backends import FaissFlatIndex, FaissHNSWIndex, FaissIVFIndex, KDTreeIndex
+from groundret.nn.index_base import BruteIndex, Index
+from groundret.nn.index_bf16 import BruteBF16Index
+from groundret.nn.index_fp16 import BruteF16Index
+
+INDEXES: dict[str, type[Index]] = {
+    "kdtree": KDTreeIndex,
+    "brute": BruteIndex,
+    "brute-bf16": BruteBF16Index,
+    "faiss": FaissFlatIndex,
+    "faiss-hnsw": FaissHNSWIndex,
+    "faiss-ivf": FaissIVFIndex,
+}
+EXACT_INDEXES = tuple(k for k, v in INDEXES.items() if v.exact)
+# Indexes over a lower-precision copy of the map (not exact against float32 input, so not in INDEXES)
+STORAGE_INDEXES: dict[str, type[Index]] = {"brute-fp16": BruteF16Index}
+
+
+def build_index(kind: str, vectors: np.ndarray, **options) -> Index:
+    """An index of ``vectors`` (R, D) of one of the kinds in ``INDEXES``."""
+    if kind in STORAGE_INDEXES:
+        return STORAGE_INDEXES[kind](vectors, **options)
+    if kind not in INDEXES:
+        raise ValueError(f"unknown index {kind!r} (known: {', '.join(INDEXES)})")
+    return INDEXES[kind](vectors, **options)
+
+
+def recall_against(approx_idx: np.ndarray, exact_idx: np.ndarray) -> float:
+    """Fraction of the exact top-k found by an approximate search: (Q, k), (Q, k) -> [0, 1]."""
+    if exact_idx.size == 0:
+        return 1.0
+    hits = sum(len(np.intersect1d(a, e)) for a, e in zip(approx_idx, exact_idx))
+    return hits / exact_idx.size
