@@ -87,8 +87,14 @@ def screenshots(viewer, out: Path, texture_map: str, texture_failure: str, settl
         viewer.set_position(0)
         shot("viewer_map.png")
         viewer.set_texture(texture_failure)
+        # failures only, worst first, of the first method that has a failure on that floor
+        failing = [m for m in viewer.view.methods if any(r["failure"] for r in viewer.view.query_table(m, texture_failure))]
+        first = viewer.method
+        if failing:
+            viewer.set_method(failing[0])
         viewer.set_order(sort="recall", failures_only=True)
         shot("viewer_failure.png")
+        viewer.set_method(first)
         viewer.set_order(sort="file", failures_only=False)
         viewer.set_position(0)
         qv = viewer.view.query_view(viewer.method, viewer.texture, viewer.current_query())

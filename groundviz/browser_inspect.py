@@ -26,13 +26,23 @@ def screenshots(viewer, out: Path, texture: str, sequence: str | None = None, se
 
         page.get_by_text("Query and candidates").first.click()  # folded: room for the inspection folders
         viewer.set_texture(texture)
+        # compare: method A the one of the two that fails more queries on this floor, so that the
+        # view of "A fails, B does not" has queries to show
+        methods = list(viewer.view.methods)
+        if len(methods) > 1:
+            fails = {m: sum(bool(r["failure"]) for r in viewer.view.query_table(m, texture)) for m in methods[:2]}
+            a, b = sorted(methods[:2], key=lambda m: -fails[m])
+            viewer.set_method(a)
+            viewer.set_method_b(b)
         viewer.set_mode("compare")
         viewer.set_order(sort="recall_diff", compare="a_not_b")
         page.get_by_text("Compare A / B", exact=True).first.click()
         wait_for_text(page, "B = ")
         shot("viewer_compare.png")
         page.get_by_text("Compare A / B", exact=True).first.click()
-        viewer.set_order(sort="file", compare="all", reason=next(r for r in viewer.inspect.reason.options if r not in ("all", "ok (localized)")))
+        # matches: a query that failed to localize where there is one, else the first query (localized)
+        reasons = [r for r in viewer.inspect.reason.options if r not in ("all", "ok (localized)")]
+        viewer.set_order(sort="file", compare="all", reason=reasons[0] if reasons else "all")
         viewer.set_mode("matches")
         page.get_by_text("Matches", exact=True).first.click()
         wait_for_text(page, "ratio-tested matches", 120)

@@ -187,6 +187,8 @@ class Viewer:
             if name not in self.view.methods:
                 raise ValueError(f"unknown method {name!r}")
             self.method = name
+            if self.panel.method.value != name:  # called from code: the control follows
+                self.panel.method.value = name
             warm_keypoints(self)
             self.set_order()
 
@@ -263,6 +265,8 @@ class Viewer:
         """Show the query at ``position`` of the current order."""
         with self.lock:
             self.position = int(np.clip(position, 0, max(len(self.order) - 1, 0)))
+            if int(self.panel.query.value) != self.position:  # called from code: the slider follows
+                self.panel.query.value = self.position
             self.override = None
             if self.mode == "overlap debug":
                 self.reference = None  # follow the new query's top candidate
@@ -346,8 +350,13 @@ class Viewer:
             self.panel.info.content = no_query_text(self.texture, self.method, self.failures_only)
             for name in QUERY_NODES:
                 scene.add_frame(name, show_axes=False, visible=False)
+            for j in range(self.conf.labels):  # no query: no candidate labels, no thumbnails
+                scene.add_label(f"/map/labels/rank_{j + 1}", "", visible=False)
+            self.panel.sheet.visible = False
+            self.shown["thumbnails"] = 0
             hide(self)
             return
+        self.panel.sheet.visible = True
         qv = self.override[0] if self.override is not None else self.view.query_view(self.method, self.texture, qi)
         self.shown.update(query=qv.query, sequence=qv.sequence, index=qv.index, override=self.override is not None,
                           estimate=None if qv.estimated_pose is None else qv.estimated_pose.tolist(), candidates=[tv.texture.database.paths[int(r)] for r in qv.ranked],

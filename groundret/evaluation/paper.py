@@ -12,7 +12,7 @@ killed run resumes where it stopped and a changed input re-runs exactly what it 
    project`` of that model, with the shipped default's settings, -> ``models/<family>_compact.pt``,
    which that family's retrieval then searches (the full 4,096-d region vectors of the cnn family
    cost 2 x 900 queries x 50 x N references x 50 x 4,096 = 37 to 75 TFLOP of best-pair search a
-   texture at the paper's N = 2,014-4,043; see the README);
+   texture at the paper's N = 2,014-4,043);
 3. ``sweep-bow``: plain BoW tuned per texture on the training sequences -> ``sweep/sweep.json``;
    ``sweep-bow-geo``: the improved BoW (soft assignment x angle-vote weight) tuned the same way
    -> ``sweep_geo/sweep.json``;

@@ -51,7 +51,7 @@ def _compact_note(forms: dict) -> list[str]:
             f"--power {c['power']:g}` (its `project-` stage; `{Path(c['model']).stem}_compact.pt` beside the model), "
             f"not the full embedding" for name, c in forms.items()]
     return ["Compact rows: " + "; ".join(said) + ". The shipped default of `groundret retrieve` is of this kind "
-            "(README, Compact embeddings).", ""]
+            "(`groundret project`).", ""]
 
 
 def _given_note(given: dict) -> list[str]:

@@ -58,7 +58,7 @@ class LocalizeConf:
     # Then, where the retrievals file ranks more than k references, against its top
     # ``retrieval_depth`` x k (a retrieval that put the right place a little past k). 1 (the
     # default): never. At paper scale on wood, depth 5 took 3 of the 6 whole-map fallbacks of a
-    # top 100 and cost the rest its own search: the same successes and mean time (README).
+    # top 100 and cost the rest its own search: the same successes and mean time.
     retrieval_depth: int = 1
     # Then, as the last resort, against the whole map (a retrieval that found the wrong place:
     # the robot is still localized, at a whole-map search's cost). Its index is built once per
@@ -214,8 +214,12 @@ def stage_conf(conf: dict) -> LocalizeConf:
     33: R_0@11 62.7 % against 67.1 % at full resolution), and no first try of the first
     candidates alone (``first_candidates``: the others would have no inliers to order by)."""
     lconf = make_conf(conf)
-    if conf.get("rerank") and conf.get("coarse_scale") is None:
+    return for_rerank(lconf, conf.get("coarse_scale") is not None) if conf.get("rerank") else lconf
+
+
+def for_rerank(lconf: LocalizeConf, coarse_given: bool) -> LocalizeConf:
+    """``lconf`` for re-ranking (``--rerank``): no coarse try unless ``coarse_given``, and no first
+    try of the first candidates alone (every candidate's inliers are wanted, not the first pose)."""
+    if not coarse_given:
         lconf = replace(lconf, coarse_scale=1.0)
-    if conf.get("rerank"):  # every candidate's inliers are wanted, not the first pose
-        lconf = replace(lconf, first_candidates=0)
-    return lconf
+    return replace(lconf, first_candidates=0)

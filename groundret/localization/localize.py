@@ -40,7 +40,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -51,7 +51,7 @@ from groundret.data.dataset import ImageSequence, Texture, load_dataset, parse_n
 from groundret.errors import InputError
 from groundret.formats import (DetailRow, PoseRow, Retrievals, check_against_dataset, read_retrievals,
                                write_details, write_localization_summary, write_poses, write_retrievals)
-from groundret.localization.conf import MATCHERS, LocalizeConf, stage_conf
+from groundret.localization.conf import MATCHERS, LocalizeConf, for_rerank, make_conf, stage_conf
 from groundret.localization.pose_estimation import WRONG_POSE
 from groundret.localization.summary import TextureTally, mean_report
 from groundret.localization.query_tries import level_state, localize_query
@@ -84,17 +84,43 @@ def deeper_ranking(ranked: Sequence[int] | None, k: int | None, depth: int) -> n
     return np.asarray(ranked[:depth * k], np.int64)
 
 
-def _plan(conf: dict, data: Path, retrievals: list[Path] | None) -> tuple[list[Job], Retrievals | None, int | None]:
-    mode = conf.get("mode", "retrievals" if retrievals is not None else "all")
+@dataclass(frozen=True)
+class LocalizeJob:
+    """One localize run, built once (by the command line, or from a stage's conf dict by
+    ``from_dict``) and used as it is: the pipeline's settings and which queries go against what.
+
+    mode: "all" or "retrievals" (None: "retrievals" where a RETRIEVALS.tsv is given); k: candidates
+    per query from it (None: the file's k); pipeline: "groundret" or "opencv"; rerank: also write
+    reranked.tsv; textures / sequence: None for all / the evaluation sequences; max_queries: the
+    first N of each sequence (None: all).
+    """
+
+    settings: LocalizeConf = field(default_factory=LocalizeConf)
+    mode: str | None = None
+    k: int | None = DEFAULT_K
+    pipeline: str = "groundret"
+    rerank: bool = False
+    textures: list[str] | None = None
+    sequence: str | None = None
+    max_queries: int | None = None
+
+    @classmethod
+    def from_dict(cls, conf: dict) -> "LocalizeJob":
+        """The job of a conf dict (``main``'s keys, see there)."""
+        return cls(stage_conf(conf), conf.get("mode"), conf.get("k", DEFAULT_K), conf.get("pipeline") or "groundret",
+                   bool(conf.get("rerank", False)), conf.get("textures"), conf.get("sequence"), conf.get("max_queries"))
+
+
+def _plan(job: LocalizeJob, data: Path, retrievals: list[Path] | None) -> tuple[list[Job], Retrievals | None, int | None]:
+    mode = job.mode or ("retrievals" if retrievals is not None else "all")
     if mode not in ("all", "retrievals"):
         raise InputError(None, f"mode must be 'all' or 'retrievals', got {mode!r}")
-    k = conf.get("k", DEFAULT_K)
-    k = None if k is None else int(k)
+    k = None if job.k is None else int(job.k)
     if k is not None and k <= 0:
         raise InputError(None, f"--k must be a positive integer, got {k}")
-    textures = conf.get("textures")
-    sequence = conf.get("sequence")
-    limit = conf.get("max_queries")
+    textures = job.textures
+    sequence = job.sequence
+    limit = job.max_queries
     if limit is not None and int(limit) <= 0:
         raise InputError(None, f"--max-queries must be a positive integer, got {limit}")
     limit = None if limit is None else int(limit)
@@ -158,11 +184,11 @@ def condition_of(sequence: str) -> str:
     return sequence.split("_", 1)[1] if sequence.startswith("test_") else sequence
 
 
-def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | None = None) -> Path:
+def main(conf: "dict | LocalizeJob", data: Path, out: Path, retrievals: Path | Sequence[Path] | None = None) -> Path:
     """Localize every selected query; write ``out``/localization.json, poses.tsv, details.tsv.
 
     Args:
-        conf: ``mode`` ('all' or 'retrievals'; default: 'retrievals' when ``retrievals`` is
+        conf: a ``LocalizeJob`` (the command line's), or a dict of its parts: ``mode`` ('all' or 'retrievals'; default: 'retrievals' when ``retrievals`` is
             given), ``k`` (candidates per query from the retrievals file, default 100; in
             'all' mode only the length of reranked.tsv lists), ``pipeline`` ('groundret',
             the default, or 'opencv': the plain OpenCV baseline of ``opencv_baseline``),
@@ -183,15 +209,16 @@ def main(conf: dict, data: Path, out: Path, retrievals: Path | Sequence[Path] | 
 
     from groundret.models.local_features import image_contrast
 
-    lconf = stage_conf(conf)
-    pipeline = conf.get("pipeline") or "groundret"
+    job = conf if isinstance(conf, LocalizeJob) else LocalizeJob.from_dict(conf)
+    lconf = job.settings.check()
+    pipeline = job.pipeline
     if pipeline not in PIPELINES:
         raise InputError(None, f"unknown pipeline {pipeline!r} (known: {', '.join(PIPELINES)})")
     sources = None if retrievals is None else [Path(p) for p in ([retrievals] if isinstance(retrievals, (str, Path)) else retrievals)]
-    jobs, ret, k = _plan(conf, Path(data), sources)
+    jobs, ret, k = _plan(job, Path(data), sources)
     source_names = None if sources is None else ",".join(str(p) for p in sources)
     mode = "all" if ret is None else "retrievals"
-    rerank = bool(conf.get("rerank", False))
+    rerank = job.rerank
     poses: list[tuple[tuple[str, str, str], PoseRow]] = []
     details: list[tuple[tuple[str, str, str], DetailRow]] = []
     reranked = Retrievals(method=(f"{ret.method}+rerank" if ret is not None else "all+rerank"),
@@ -304,9 +331,9 @@ PRESETS: dict[str, dict] = {
 EXTRA_SETTINGS = {"keypoints": 0}
 
 
-def settings(preset: str = "default", given: list[str] | None = None) -> dict:
+def settings(preset: str = "default", given: list[str] | None = None) -> tuple[dict, set[str]]:
     """The localization settings of the command line: LocalizeConf's defaults, then ``preset``,
-    then ``given`` (NAME=VALUE entries); the values ``stage_conf`` takes."""
+    then ``given`` (NAME=VALUE entries). Returns (the settings, the names ``preset`` and ``given`` set)."""
     from dataclasses import fields
 
     from groundret.settings import merge_settings
@@ -314,8 +341,8 @@ def settings(preset: str = "default", given: list[str] | None = None) -> dict:
     d = LocalizeConf()
     base = {f.name: getattr(d, f.name) for f in fields(LocalizeConf) if f.name != "feature"}
     kinds = {f.name: ("float" if "float" in str(f.type) else "int") for f in fields(LocalizeConf) if getattr(d, f.name) is None}
-    out, _ = merge_settings({**base, **EXTRA_SETTINGS}, PRESETS[preset], given or [], "localize", kinds=kinds)
-    return out
+    out, named = merge_settings({**base, **EXTRA_SETTINGS}, PRESETS[preset], given or [], "localize", kinds=kinds)
+    return out, named | set(PRESETS[preset])
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -346,17 +373,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from groundret.settings import print_settings
 
-    values = settings(args.preset, args.set)
+    values, named = settings(args.preset, args.set)
     if args.show_settings:
         print_settings(values)
         return 0
     if args.out is None:
         raise InputError(None, "--out is required")
-    conf = {**values, "keypoints": values["keypoints"] or None, "mode": "all" if args.all else "retrievals", "k": args.k,
-            "pipeline": args.pipeline, "feature": args.feature, "rerank": args.rerank,
-            "textures": parse_name_list(args.textures), "sequence": args.sequence, "max_queries": args.max_queries}
-    if args.rerank and not any(e.partition("=")[0].strip().replace("-", "_") == "coarse_scale" for e in args.set):
-        conf["coarse_scale"] = None  # re-ranking: full resolution unless given (stage_conf)
-    out = main(conf, args.data, args.out, args.retrievals)
+    lconf = make_conf({**values, "keypoints": values["keypoints"] or None, "feature": args.feature})
+    if args.rerank:
+        lconf = for_rerank(lconf, "coarse_scale" in named)
+    job = LocalizeJob(lconf, "all" if args.all else "retrievals", args.k, args.pipeline, args.rerank,
+                      parse_name_list(args.textures), args.sequence, args.max_queries)
+    out = main(job, args.data, args.out, args.retrievals)
     print(out / "localization.json")
     return 0

@@ -61,18 +61,15 @@ class DenseConf:
         dim: descriptor size D.
         clusters: NetVLAD centroids K (embedding K x D).
         alpha: starting assignment sharpness; 0: set from the k-means (see training).
-        steps: optimisation steps per texture when no --minutes ends them first (on 2 cores about
-            4 minutes a 160x120 texture with the default warm-up alone, from the step times of the demo run
-            of the README; the shipped models were trained by --minutes instead).
+        steps: optimisation steps per texture when no --minutes ends them first.
         batch_size: training images per step; references: references per step (the batch's
             overlapping ones first, the rest at random).
         lr: Adam learning rate of the joint phase (trunk and head, both losses).
         warmup: share of the budget (of ``--minutes``, or of ``steps``) spent first on the
             InfoNCE alone, trunk only; at its end the head is fitted again to the trained
             descriptors (k-means, sharpness, scale). 0: no warm-up; 1 (the default): the
-            InfoNCE alone all the way, no joint phase. On every demo and paper texture the
-            joint phase lowered held-out recall at its first validation and never won it
-            back (README, *The CPU CNN family*); checkpoints before this default said 0.5.
+            InfoNCE alone all the way, no joint phase (on the demo and paper-scale floors the joint
+            phase lowered held-out recall).
         warmup_lr: Adam learning rate of the warm-up.
         warmup_val_every: steps between validations during the warm-up; each fits the head
             to the descriptors of that step first (the warm-up does not train it).
@@ -99,13 +96,12 @@ class DenseConf:
         local_norm: the input's standardisation window, a Gaussian of sigma ``local_norm`` x the
             image width: each pixel minus its local mean, over its local standard deviation, so
             a smooth change of gain (an LED spot at night, another day's light) leaves the input
-            as it was (default 0.1; measured better than 0 on the demo floors and both real-photo
-            sets, README). 0: the whole image's mean and deviation, as every checkpoint before
+            as it was (default 0.1). 0: the whole image's mean and deviation, as every checkpoint before
             this field (they load as 0).
         attention: each local descriptor's weight in the aggregation is the length of the
             trunk's output there, over its mean in the image, to this power: a strong response
             is a distinctive spot (as DELF weighs its descriptors, but read from the trunk's
-            output rather than learned apart). Default 2, chosen on the demo floors (README);
+            output rather than learned apart). Default 2, chosen on the demo floors;
             0: every descriptor weighs the same, as every checkpoint before this field (they
             load as 0).
         regions: retrieval's region scale n. Besides the whole image, every image is embedded
@@ -114,7 +110,7 @@ class DenseConf:
             reference is the smallest over every pair of their vectors, the whole image's
             included. A reference that overlaps the query by a sliver shares a larger part of
             some window than of the whole image. Training does not use it (it validates on
-            the whole image). Default 4, chosen on the demo floors (README); 0: the whole image
+            the whole image). Default 4, chosen on the demo floors; 0: the whole image
             only, as every checkpoint before this field (they load as 0).
         seed: initial weights, k-means, batches and augmentation.
     """

@@ -2,7 +2,7 @@
 
 Why a second DML family beside the image CNNs: on these floors a place is told apart by the
 exact arrangement of grains and pores, which a pooled CNN descriptor trained for minutes on
-two CPU cores does not learn (README, "The shipped CNN model"). The strongest detector of
+two CPU cores does not learn. The strongest detector of
 such spots is already at hand, the SIFT keypoints the localization matches, so this model
 learns how to aggregate them into one global embedding (Arandjelović et al., NetVLAD):
 

@@ -79,6 +79,7 @@ def test_failures_filter_and_sorting(viewer):
     from groundviz.data import order_queries
 
     viewer.set_method("shuffled")
+    assert viewer.panel.method.value == "shuffled"  # the control follows a change made from code
     table = viewer.view.query_table("shuffled", "concrete")
     viewer.panel.failures.value = True
     assert viewer.order == [r["index"] for r in table if r["failure"]]
@@ -92,6 +93,25 @@ def test_failures_filter_and_sorting(viewer):
     assert np.isnan(errors[0])  # unlocalized first, then the largest error
     finite = [e for e in errors if not np.isnan(e)]
     assert finite == sorted(finite, reverse=True)
+
+
+def test_controls_follow_changes_made_from_code(viewer):
+    viewer.set_order(failures_only=False)
+    viewer.set_position(2)
+    assert int(viewer.panel.query.value) == 2 and viewer.position == 2
+    viewer.panel.query.value = 1  # and the other way round
+    assert viewer.position == 1 and viewer.shown["position"] == 1
+
+
+def test_no_query_to_show_hides_the_last_querys_labels_and_thumbnails(viewer):
+    """A filter that keeps no query: nothing of the query shown before stays on screen."""
+    viewer.set_order(failures_only=False)
+    assert viewer.shown["thumbnails"] > 0 and viewer.panel.sheet.visible
+    viewer.set_order(reason="a reason no query has")
+    assert viewer.order == [] and viewer.shown["query"] is None
+    assert viewer.shown["thumbnails"] == 0 and not viewer.panel.sheet.visible
+    viewer.set_order(reason="all")
+    assert viewer.shown["thumbnails"] > 0 and viewer.panel.sheet.visible
 
 
 def test_click_selects_reference_and_overlap_debug(viewer):
