@@ -347,8 +347,8 @@ def settings(preset: str = "default", given: list[str] | None = None) -> tuple[d
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = LocalizeConf()
-    parser.add_argument("data", type=Path, help="dataset folder (SPEC layout)")
-    src = parser.add_mutually_exclusive_group(required=True)
+    parser.add_argument("data", type=Path, nargs="?", help="dataset folder (SPEC layout)")
+    src = parser.add_mutually_exclusive_group()
     src.add_argument("--retrievals", type=Path, action="append",
                      help="RETRIEVALS.tsv: match against each query's top-k references; given twice or more, the top k of "
                           "each, interleaved rank by rank without repeats")
@@ -377,6 +377,10 @@ def run(args: argparse.Namespace) -> int:
     if args.show_settings:
         print_settings(values)
         return 0
+    if args.data is None:
+        raise InputError(None, "a dataset folder is required")
+    if not args.all and not args.retrievals:
+        raise InputError(None, "give --retrievals RETRIEVALS.tsv (a top k) or --all (every reference)")
     if args.out is None:
         raise InputError(None, "--out is required")
     lconf = make_conf({**values, "keypoints": values["keypoints"] or None, "feature": args.feature})

@@ -463,7 +463,7 @@ def test_cli_preset_and_set_reach_the_stage(hand_data, tmp_path, capsys):
     from groundret.localization.localize import PRESETS
 
     with pytest.raises(SystemExit) as exc:
-        cli_main(["localize", str(hand_data), "--all", "--preset", "big-map", "--set", "ivf_probe=8", "--show-settings"])
+        cli_main(["localize", "--preset", "big-map", "--set", "ivf_probe=8", "--show-settings"])
     assert exc.value.code == 0
     shown = dict(line.split("=", 1) for line in capsys.readouterr().out.splitlines())
     assert shown["matcher"] == PRESETS["big-map"]["matcher"] == "ivf" and shown["ivf_probe"] == "8"
@@ -507,6 +507,8 @@ def test_bad_input_exits_2_with_one_line(hand_data, tmp_path, capsys):
         assert f"{name} must be a positive integer" in err
     err = _cli_error([str(hand_data), "--all", "--set", "nosuch=1", "--out", str(out)], capsys)
     assert "--set nosuch: not a setting of localize" in err
+    err = _cli_error([str(hand_data), "--out", str(out)], capsys)
+    assert "--retrievals" in err and "--all" in err
     assert not out.exists()  # no partial output
 
 
