@@ -30,8 +30,6 @@ def _recall(overlap, idx: np.ndarray) -> float:
 
 
 def run(quick: bool = False) -> list[Row]:
-    import torch
-
     from groundret.data.dataset import load_dataset
     from groundret.models.checkpoint import LoadedModel, load_model
     from groundret.models.netvlad import NetVladModel

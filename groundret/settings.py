@@ -6,7 +6,9 @@ each setting's default and refuses a name the conf does not have.
 """
 from __future__ import annotations
 
-from typing import Any, Callable
+import argparse
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
 from groundret.errors import InputError
 
@@ -67,6 +69,20 @@ def merge_settings(base: dict[str, Any], preset: dict[str, Any], entries: list[s
             raise InputError(None, f"--set {name}={text}: {exc}") from None
         named.add(name)
     return out, named
+
+
+def named_paths(text: str, usage: str, allowed: Sequence[str] | None = None) -> dict[str, Path]:
+    """argparse type of a comma-separated list of ``NAME=FILE`` entries -> {NAME: Path(FILE)};
+    ``usage`` is the form the error message asks for, ``allowed`` the names taken (None: any)."""
+    out: dict[str, Path] = {}
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        name, _, path = (s.strip() for s in part.partition("="))
+        if not name or not path or (allowed is not None and name not in allowed):
+            raise argparse.ArgumentTypeError(f"expected {usage}, got {part!r}")
+        out[name] = Path(path)
+    return out
 
 
 def print_settings(values: dict[str, Any]) -> None:

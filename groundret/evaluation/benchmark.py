@@ -41,6 +41,7 @@ from groundret.data.dataset import load_dataset, parse_name_list
 from groundret.errors import InputError
 from groundret.evaluation.benchmark_report import LocRun, write_report
 from groundret.io import atomic_write_json
+from groundret.settings import named_paths
 from groundret.stages import Runner, Stage
 
 # what a rerun does after Ctrl-C (groundret.cli.interrupted_message)
@@ -310,13 +311,7 @@ def _minutes(text: str) -> tuple[float, ...]:
 
 
 def _sets(text: str) -> dict:
-    out = {}
-    for part in (p for p in text.split(",") if p.strip()):
-        name, _, path = part.partition("=")
-        if name not in ("data", "check", "ground") or not path:
-            raise argparse.ArgumentTypeError(f"expected SET=CKPT with SET data, check or ground, got {part!r}")
-        out[name] = Path(path)
-    return out
+    return named_paths(text, "SET=CKPT with SET data, check or ground", ("data", "check", "ground"))
 
 
 def run_unseen(args: argparse.Namespace) -> int:

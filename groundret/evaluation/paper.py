@@ -45,6 +45,7 @@ from groundret.evaluation.paper_stages import (DEFAULT_COMPACT, DEFAULT_COMPACT_
 from groundret.io import atomic_write_json
 from groundret.retrieval.bow_sweep import float_list, int_list
 from groundret.retrieval.map_rerank import SUFFIX as MAP_SUFFIX
+from groundret.settings import named_paths
 from groundret.stages import Runner, Stage
 
 # what a rerun does after Ctrl-C (groundret.cli.interrupted_message)
@@ -63,8 +64,6 @@ DEFAULT_GEO_WEIGHTS = (0.0, 1.0, 4.0)
 # family's (the default DML model of `groundret retrieve`), BoW's
 DEFAULT_LOCALIZE = ("all", "dml", "dml-cnn", "dml-cnn+map", "bow")
 FIXED_RETRIEVALS = ("bow", "bow-geo", "random")
-# the families trained as one network for all textures, as the paper trains its DML
-DENSE_MODELS_OF_PAPER = ("cnn",)
 
 
 def map_reranked(conf: dict, files: dict) -> list[str]:
@@ -104,15 +103,7 @@ def minutes_of(conf: dict, family: str) -> float:
 def given_models(text: str) -> dict[str, Path]:
     """argparse type of --models: ``"general=assets/models/dml_general_compact.pt"`` (comma-separated
     NAME=FILE entries) -> {"general": Path(...)}."""
-    out: dict[str, Path] = {}
-    for part in (t.strip() for t in text.split(",")):
-        name, sep, path = part.partition("=")
-        if not part:
-            continue
-        if not sep or not name.strip() or not path.strip():
-            raise argparse.ArgumentTypeError(f"{part!r} is not NAME=MODEL_FILE")
-        out[name.strip()] = Path(path.strip())
-    return out
+    return named_paths(text, "NAME=MODEL_FILE")
 
 
 def retrieval_name(family: str) -> str:
@@ -230,6 +221,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     from groundret.data.dataset import load_dataset
     from groundret.evaluation import evaluate
     from groundret.evaluation.paper_report import write_results
+    from groundret.models.dense_cnn import DENSE_MODELS
     from groundret.retrieval import bow_sweep, retrieve
 
     check_conf(conf)
@@ -281,7 +273,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
         stage = Stage(f"train-{family}", [path], {**common, "family": family,
                                                    **{k2: v for k2, v in tconf.items() if k2 != "threads"},
                                                    "settings": _settings_key(settings),
-                                                   "one_network": family in DENSE_MODELS_OF_PAPER}, lambda: None)
+                                                   "one_network": family in DENSE_MODELS}, lambda: None)
         resume = runner.recorded_key(stage.name) == runner.key(stage)  # a killed run of these inputs: continue it
         stage.action = (lambda f=family, s=settings, p=path, c=tconf, r=resume: _train(f, s, data, p, c, r))
         run(stage)

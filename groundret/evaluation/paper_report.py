@@ -88,21 +88,15 @@ def cuts(conf: dict, k: int, textures: list) -> list[str]:
     return out
 
 
-def _paper_row_of(name: str, reports: dict[str, dict]) -> str | None:
-    """The paper figure (a PAPER_RETRIEVAL key) to show after ``name``'s row: the paper's DML after
-    the first of this run's DML retrievals (not re-ranked), its BoW after the plain BoW's."""
-    if name.startswith("dml") and not name.endswith(MAP_SUFFIX):
-        first = next(n for n in reports if n.startswith("dml") and not n.endswith(MAP_SUFFIX))
-        return "dml" if name == first else None
-    return name if name in PAPER_RETRIEVAL and name != "dml" else None
-
-
 def _retrieval_rows(reports: dict[str, dict], k: int, compact: Any = (), given: dict | None = None) -> list[list[str]]:
+    """One row per retrieval, each paper figure after the row it compares with: the paper's DML
+    after the first of this run's DML retrievals (not re-ranked), its BoW after the plain BoW's."""
+    first_dml = next((n for n in reports if n.startswith("dml") and not n.endswith(MAP_SUFFIX)), None)
     rows = []
     for name, rep in reports.items():
         m = rep["mean"]
         rows.append([_label(name, compact, given)] + [percent(m["recall"].get(str(x))) for x in THRESHOLDS] + [str(m["failures"])])
-        which = _paper_row_of(name, reports)
+        which = "dml" if name == first_dml else name if name != "dml" else None
         paper = PAPER_RETRIEVAL.get(which) if which else None
         if paper is not None:
             rows.append([f"*paper, Micro-GPS, k = 100: {which.upper()}*"] + [percent(paper.get(str(x))) if str(x) in paper else MISSING for x in THRESHOLDS]

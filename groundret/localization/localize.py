@@ -51,7 +51,7 @@ from groundret.data.dataset import ImageSequence, Texture, load_dataset, parse_n
 from groundret.errors import InputError
 from groundret.formats import (DetailRow, PoseRow, Retrievals, check_against_dataset, read_retrievals,
                                write_details, write_localization_summary, write_poses, write_retrievals)
-from groundret.localization.conf import MATCHERS, LocalizeConf, for_rerank, make_conf, stage_conf
+from groundret.localization.conf import LocalizeConf, for_rerank, make_conf, stage_conf
 from groundret.localization.pose_estimation import WRONG_POSE
 from groundret.localization.summary import TextureTally, mean_report
 from groundret.localization.query_tries import level_state, localize_query

@@ -86,6 +86,7 @@ LOSSES = ("allpairs", "pairs")
 # May change on --resume: they do not alter what the next step computes.
 RUN_KEYS = ("steps", "minutes", "val_every", "checkpoint_every", "threads", "curve", "card", "command")
 DEFAULT_STEPS = 10_000
+DEFAULT_VAL_EVERY = 200
 
 
 def train_step_allpairs(model: "Any", optimizer: "Any", x: "Any", overlap: "Any", mask: "Any") -> float:
@@ -173,7 +174,7 @@ def main(conf: dict, data: Path, out: Path, resume: bool = False) -> Path:
         mconf = resolve_conf(model_conf, data)
     steps = int(run["steps"]) if run["steps"] is not None else (None if run["minutes"] is not None else DEFAULT_STEPS)
     budget = float(run["minutes"]) * 60.0 if run["minutes"] is not None else None
-    val_every = int(run["val_every"] or 200)
+    val_every = int(run["val_every"] or DEFAULT_VAL_EVERY)
     ckpt_every = int(run["checkpoint_every"] or val_every)
 
     device = torch.device("cpu")

@@ -44,9 +44,6 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 PRESET_HELP = {"quick": "a first model in minutes", "demo": "the defaults",
                "paper": "longer runs; the image CNNs on the paper's pair list"}
-# run settings every family takes through --set besides its conf's fields
-RUN_SETTINGS = {"cnn": ("input_size",), "sift_netvlad": ("checkpoint_every",),
-                "image": ("val_every", "checkpoint_every")}
 # the cnn family's settings that make up the network: an --init model brings its own
 ARCHITECTURE = ("width", "dim", "clusters", "isotropic", "c4", "local_norm", "attention", "regions", "input_size")
 
@@ -63,10 +60,10 @@ def defaults(backbone: str) -> dict[str, Any]:
         return {**asdict(DenseConf()), "input_size": None}
     if family == "sift_netvlad":
         return {**asdict(NetVladConf()), "checkpoint_every": None}
-    from groundret.training.cnn import DEFAULT_STEPS, DEFAULTS
+    from groundret.training.cnn import DEFAULT_STEPS, DEFAULT_VAL_EVERY, DEFAULTS
 
     skip = ("backbone", "textures", "seed", "weights")
-    return {**{k: v for k, v in DEFAULTS.items() if k not in skip}, "steps": DEFAULT_STEPS, "val_every": 200,
+    return {**{k: v for k, v in DEFAULTS.items() if k not in skip}, "steps": DEFAULT_STEPS, "val_every": DEFAULT_VAL_EVERY,
             "checkpoint_every": None}
 
 
