@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from groundret.nn.index import build_index
-from groundret.retrieval.methods.dml_regions import best_pair_search, rank_by_best_pair
+from groundret.nn.best_pair import best_pair_search, rank_by_best_pair
 
 from .bench_index import unit_random
 from .common import Row, latencies

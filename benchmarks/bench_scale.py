@@ -4,7 +4,7 @@
 ~41,000 references with ``--full``, a smaller floor of the same kind otherwise), then the
 reference embeddings streamed chunk by chunk into an .npy on disk (decode, INTER_AREA
 resize, smallcnn forward; seeded untrained weights: only the time matters here), then a
-sharded exact index over the memory-mapped file and the test queries' top-100. Each step
+Milvus Lite collection (exact FLAT) written from the memory-mapped file and the test queries' top-100. Each step
 runs in its own process; its wall time and the peak RSS of its process tree (psutil,
 sampled every 50 ms, worker processes included) go in the table.
 
@@ -78,26 +78,33 @@ def step_embed(data: Path) -> dict:
 
 
 def step_index(data: Path) -> dict:
-    """A sharded exact index over the memory-mapped embeddings; top-100 of every test query."""
-    from groundret.nn.index import build_index, recall_against
-    from groundret.nn.index_shards import build_sharded
+    """The memory-mapped embeddings into an embedded Milvus Lite collection (FLAT: exact), then
+    the top-100 of every test query from it, against float64 exact search."""
+    from groundret.nn.index import recall_against
+    from groundret.nn.vector_db import CollectionInfo, MapCollection, row_ids
 
     refs = np.load(data.parent / "refs.npy", mmap_mode="r")
     queries = np.load(data.parent / "queries.npy")
+    uri = str(data.parent / "maps.db")
     t0 = time.perf_counter()
-    index = build_sharded("brute", refs, shards=4)
+    col = MapCollection.open(uri, "scale", CollectionInfo("untrained", "smallcnn", "flat", 1, refs.shape[1]), create=True)
+    for a in range(0, len(refs), 20_000):
+        b = min(len(refs), a + 20_000)
+        col.write("warehouse", [str(i) for i in range(a, b)], np.broadcast_to(np.eye(3), (b - a, 3, 3)),
+                  np.asarray(refs[a:b], np.float32)[:, None])
+    col.flush()
+    col.search_rows("warehouse", queries[:1], 1)  # the engine builds its index on the first search
     build = time.perf_counter() - t0
     t0 = time.perf_counter()
-    _, idx = index.search(queries, 100)
+    number = {int(r): i for i, r in enumerate(row_ids("warehouse", [str(i) for i in range(len(refs))], 1))}
+    idx = np.array([[number[row] for row, _ in hits] for hits in col.search_rows("warehouse", queries, 100)])
     per_q = (time.perf_counter() - t0) / max(1, len(queries))
-    _, single = build_index("brute", np.asarray(refs)).search(queries, 100)
+    col.close()
     # Float64 ground truth, one query at a time: near-identical embeddings of
     # an untrained model put many references within float32 rounding of the 100th.
     r64 = np.asarray(refs, np.float64)
     truth = np.stack([np.lexsort((np.arange(len(r64)), ((r64 - q) ** 2).sum(1)))[:100] for q in queries.astype(np.float64)])
-    return {"build_s": build, "per_query_ms": per_q * 1000,
-            "same_as_unsharded": float(recall_against(idx, single)),
-            "recall_vs_float64": float(recall_against(idx, truth)), "unsharded_vs_float64": float(recall_against(single, truth))}
+    return {"build_s": build, "per_query_ms": per_q * 1000, "recall_vs_float64": float(recall_against(idx, truth))}
 
 
 def step_project(data: Path) -> dict:
@@ -188,9 +195,9 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
                 f"peak RSS {m_gen:,.0f} MiB (all workers); {n / t_gen:.1f} refs/s {note}", {"peak_rss_mib": m_gen}),
             Row(SECTION, f"{tag}: embed references + {emb['queries']} queries, streamed to .npy ({CHUNK}/chunk)", t_emb, "s",
                 f"peak RSS {m_emb:,.0f} MiB; {n / t_emb:.0f} refs/s; smallcnn {emb['dim']}-d", {"peak_rss_mib": m_emb}),
-            Row(SECTION, f"{tag}: sharded exact index (4 shards, memory-mapped) + top-100 of the queries", t_idx, "s",
-                f"peak RSS {m_idx:,.0f} MiB; {idx['per_query_ms']:.2f} ms/query; overlap with the unsharded top-100 {idx['same_as_unsharded']:.4f}"
-                f"; recall@100 against float64 exact: sharded {idx['recall_vs_float64']:.4f}, unsharded {idx['unsharded_vs_float64']:.4f}",
+            Row(SECTION, f"{tag}: embedded Milvus Lite collection (FLAT) + top-100 of the queries", t_idx, "s",
+                f"peak RSS {m_idx:,.0f} MiB; {idx['per_query_ms']:.2f} ms/query; recall@100 against float64 exact "
+                f"{idx['recall_vs_float64']:.4f}",
                 {"peak_rss_mib": m_idx, **idx}),
         ]
         rows += cnn_compact_rows(data, tag, n, Path(tmp) / "cache")

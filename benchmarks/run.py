@@ -26,6 +26,7 @@ SECTIONS: dict[str, str] = {
     "bow": "benchmarks.bench_bow",
     "localize": "benchmarks.bench_localize",
     "scale": "benchmarks.bench_scale",
+    "vector_db": "benchmarks.bench_vector_db",
     "regions": "benchmarks.bench_regions",
     "groundviz": "benchmarks.bench_groundviz",
 }

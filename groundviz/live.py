@@ -1,4 +1,4 @@
-"""Live queries: one image retrieved (``groundret.retrieval.single_query``) and localized
+"""Live queries: one image retrieved (``groundret.retrieval.methods.registry.TextureRetriever``) and localized
 (``groundret.localization.inspect``, the stage's own steps) in-process, as a ``QueryView`` the
 viewer shows as it shows a logged query; and reference pairs shown as a query (a reference as
 the query), for the scatter's clicks.
@@ -22,7 +22,7 @@ from groundret.geometry import rigid as g2
 from groundret.geometry.overlap import overlap_matrix
 from groundret.localization.inspect import MatchExplanation
 from groundret.localization.localize import SUCCESS_DEG, SUCCESS_MM
-from groundret.retrieval.single_query import for_retrievals
+from groundret.retrieval.methods.registry import for_retrievals
 
 from groundviz.data import QueryView, TextureView, ViewData
 from groundviz.matches import MatchCache, candidates_of, deeper_of
@@ -40,7 +40,7 @@ class LiveResult:
 
 
 class Retrievers:
-    """One-image retrievals per (method, texture) (``single_query.for_retrievals``: a ``SingleQuery``,
+    """One-image retrievals per (method, texture) (``registry.for_retrievals``: a ``TextureRetriever``,
     or one re-ranked on the map), each built on first use and kept."""
 
     def __init__(self) -> None:

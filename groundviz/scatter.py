@@ -1,6 +1,6 @@
 """Distance against overlap: per texture, the embedding distance of each query's candidates (from
 RETRIEVALS.tsv) against their true overlap, and the same for pairs of references (distances from
-``groundret.retrieval.single_query``), drawn as one image with the line the overlap loss wants,
+``groundret.retrieval.methods.registry.TextureRetriever``), drawn as one image with the line the overlap loss wants,
 ``d = 1 - o``; a pixel of that image picks the nearest point (the viewer opens its pair).
 
 Pure data and drawing: ``candidate_points``, ``reference_points``, ``draw_scatter``, ``pick``.

@@ -9,15 +9,16 @@ float64 distance ``||q - r||`` and the same (distance, index) order. A true top-
 only if it falls behind ``margin`` other candidates through float32 rounding in the first stage
 (``brute-bf16`` proves its bfloat16 screen lost nothing, see ``index_bf16.BruteBF16Index``).
 
-``brute-fp16`` (``index_fp16``) keeps the map as float16 only: exact over those rounded values.
+``brute-fp16`` (``index_fp16``) keeps the map as float16 only: exact over those rounded values
+(``build_stored_index`` picks it for a compact model's float16 storage).
 ``faiss-hnsw`` (HNSW graph) and ``faiss-ivf`` (inverted lists over k-means cells, ``nprobe``
 cells scanned per query) are approximate: measure their recall against ``brute`` (see
 ``recall_against``) before trusting them.
 
 Modules: ``index_base`` (the ``Index`` base class, the re-rank, ``brute``), ``index_bf16``
-(``brute-bf16``), ``index_backends`` (``kdtree`` and the faiss indexes), ``index_shards``
-(``ShardedIndex``, ``merge_topk``, ``build_sharded``: maps past one machine), and this one,
-the registry.
+(``brute-bf16``), ``index_backends`` (``kdtree`` and the faiss indexes), ``best_pair`` (images
+as several vectors each), ``vector_db`` (a map in Milvus, for maps past one process), and this
+one, the registry.
 """
 from __future__ import annotations
 
@@ -48,6 +49,18 @@ def build_index(kind: str, vectors: np.ndarray, **options) -> Index:
     if kind not in INDEXES:
         raise ValueError(f"unknown index {kind!r} (known: {', '.join(INDEXES)})")
     return INDEXES[kind](vectors, **options)
+
+
+def build_stored_index(kind: str, vectors: np.ndarray, storage: str = "float32") -> Index:
+    """An index of reference vectors kept at ``storage`` precision: "float16" keeps float16
+    values (``brute`` becomes ``brute-fp16``; another kind gets those values as float32), any
+    other storage (float32, product-quantiser reconstructions) the vectors as they are."""
+    if storage == "float16":
+        vectors = np.asarray(vectors, np.float16)
+        if kind == "brute":
+            return build_index("brute-fp16", vectors)
+        vectors = vectors.astype(np.float32)
+    return build_index(kind, vectors)
 
 
 def recall_against(approx_idx: np.ndarray, exact_idx: np.ndarray) -> float:

@@ -198,7 +198,7 @@ def rerank(retrievals: Retrievals, dataset, k: int | None, conf: MapRerankConf) 
 class MapReranked:
     """A one-image retrieval re-ranked on the map as this stage re-ranks a file: the inner
     retrieval's top ``candidates`` (the input file's k), re-ranked, cut to k. The distances are
-    the new ranks, as in the file. ``inner`` is a ``single_query.SingleQuery`` (or another
+    the new ranks, as in the file. ``inner`` is a ``registry.TextureRetriever`` (or another
     ``MapReranked``) of one texture."""
 
     def __init__(self, inner, conf: MapRerankConf, candidates: int) -> None:

@@ -88,7 +88,7 @@ def _region_fit(texture: Texture, loaded: Any, paths: list[str], batch: int, sca
     quantiser. {} for a model without regions."""
     from groundret.models.dense_cnn import region_count
     from groundret.models.compact import MomentAccumulator
-    from groundret.retrieval.methods.dml_regions import region_batches
+    from groundret.retrieval.embed import region_batches
 
     if scale <= 1 or not paths:
         return {}
@@ -239,7 +239,7 @@ def main(conf: dict, data: Path, out: Path, log=print) -> Path:
     per_texture = hasattr(loaded.model, "for_texture")  # the cnn family (groundret.models.dense_cnn)
     if per_texture:
         from groundret.models.dense_cnn import region_count
-        from groundret.retrieval.methods.dml_regions import region_scale
+        from groundret.retrieval.methods.dml import region_scale
 
         scale = region_scale(loaded, None)
     blocks = conf.get("blocks") or (loaded.model.conf.clusters if local else 1)

@@ -28,22 +28,33 @@ def tiny(tmp_path_factory):
     for name, model in (("cnn", "dml_cnn_demo.pt"), ("netvlad", "dml_netvlad_demo.pt")):
         out[name] = retrieve.main({"method": "dml", "k": 5, "textures": None, "sequence": None,
                                    "options": {"model": REPO / "assets" / "models" / model}}, data, root / f"{name}.tsv")
+    # the improved BoW (soft assignment and the angle vote) and the cnn model without its regions
+    out["bow-geo"] = retrieve.main({"method": "bow", "k": 5, "textures": None, "sequence": None,
+                                    "options": {"soft": 3, "geo_weight": 0.5}}, data, root / "bow-geo.tsv")
+    out["cnn-flat"] = retrieve.main({"method": "dml", "k": 5, "textures": None, "sequence": None,
+                                     "options": {"model": REPO / "assets" / "models" / "dml_cnn_demo.pt", "regions": 0}},
+                                    data, root / "cnn-flat.tsv")
     return out
 
 
-@pytest.mark.parametrize("method", ["dml", "bow", "cnn", "netvlad"])
-def test_single_query_gives_the_top_k_of_groundret_retrieve(tiny, method):
+@pytest.mark.parametrize("method", ["dml", "bow", "bow-geo", "cnn", "cnn-flat", "netvlad"])
+def test_one_image_retrieval_gives_the_top_k_of_groundret_retrieve(tiny, method):
+    """The viewer's one-image retrieval (the family object's encode_queries of the image itself,
+    not its cached vectors) ranks as the batch stage for every vector form: regions (compact
+    and full), flat, NetVLAD variants, plain and improved BoW."""
     from groundret.data.dataset import load_dataset
     from groundret.formats import read_retrievals
-    from groundret.retrieval.single_query import SingleQuery, options_from_meta
+    from groundret.retrieval.methods.registry import TextureRetriever, load_method
 
     r = read_retrievals(tiny[method])
     tex = load_dataset(tiny["data"])["wood"]
-    base = "bow" if method == "bow" else "dml"
-    sq = SingleQuery(tex, base, options_from_meta(base, r.meta))
+    base = "bow" if method.startswith("bow") else "dml"
+    sq = TextureRetriever(tex, base, load_method(base).options_from_meta(r.meta))
     if base == "dml":
-        assert sq.regions == {"dml": 4, "cnn": 4, "netvlad": 0}[method]
-        assert (sq.projection is not None) == (method == "dml")  # the default model is the compact one
+        assert sq.family.scale == {"dml": 4, "cnn": 4, "cnn-flat": 0, "netvlad": 0}[method]
+        assert (sq.family.loaded.projection is not None) == (method == "dml")  # the default model is the compact one
+    else:
+        assert sq.references.geometric == (method == "bow-geo")
     rows = [(s, q, res) for (t, s), block in r.blocks.items() for q, res in block.items()]
     assert len(rows) >= 16
     for _, query, res in rows:
@@ -55,10 +66,10 @@ def test_single_query_gives_the_top_k_of_groundret_retrieve(tiny, method):
 @pytest.mark.parametrize("method", ["netvlad", "bow"])
 def test_reference_distances_are_those_of_a_reference_retrieved_as_a_query(tiny, method):
     from groundret.data.dataset import load_dataset
-    from groundret.retrieval.single_query import SingleQuery
+    from groundret.retrieval.methods.registry import TextureRetriever
 
     tex = load_dataset(tiny["data"])["wood"]
-    sq = SingleQuery(tex, "bow") if method == "bow" else SingleQuery(tex, "dml", {"model": REPO / "assets" / "models" / "dml_netvlad_demo.pt"})
+    sq = TextureRetriever(tex, "bow") if method == "bow" else TextureRetriever(tex, "dml", {"model": REPO / "assets" / "models" / "dml_netvlad_demo.pt"})
     for a in (0, 7, len(tex.database) - 1):
         dist, idx = sq.retrieve(tex.load_image(tex.database.paths[a]), 6)
         np.testing.assert_allclose(sq.reference_distances(np.full(len(idx), a), idx), dist, atol=1e-4)
@@ -71,7 +82,7 @@ def test_a_map_re_ranked_file_is_redone_for_one_image(tiny, method, tmp_path):
     from groundret.data.dataset import load_dataset
     from groundret.formats import read_retrievals
     from groundret.retrieval import map_rerank
-    from groundret.retrieval.single_query import for_retrievals
+    from groundret.retrieval.methods.registry import for_retrievals
 
     path = map_rerank.main(map_rerank.MapRerankConf(), tiny["data"], tiny[method], tmp_path / "map.tsv")
     source, reranked = read_retrievals(tiny[method]), read_retrievals(path)
@@ -94,16 +105,18 @@ def test_a_map_re_ranked_file_is_redone_for_one_image(tiny, method, tmp_path):
         for_retrievals(tex, reranked.method, old)
 
 
-def test_single_query_refuses_what_it_cannot_do(tiny):
+def test_one_image_retrieval_refuses_what_it_cannot_do(tiny):
     from groundret.data.dataset import load_dataset
     from groundret.errors import InputError
-    from groundret.retrieval.single_query import SingleQuery
+    from groundret.retrieval.methods.registry import TextureRetriever, for_retrievals
 
     tex = load_dataset(tiny["data"])["wood"]
-    with pytest.raises(InputError):
-        SingleQuery(tex, "random")
-    with pytest.raises(InputError):
-        SingleQuery(tex, "bow", {"geo_weight": 0.5})
+    with pytest.raises(InputError, match="supports dml, bow"):
+        TextureRetriever(tex, "random")
+    with pytest.raises(InputError, match="live queries need a dml or bow"):
+        for_retrievals(tex, "random", {"method": "random"})
+    with pytest.raises(InputError, match="expected an \\(H, W\\) image"):
+        TextureRetriever(tex, "bow").retrieve(np.zeros((2, 3, 4, 5), np.uint8), 3)
 
 
 def test_groundviz_imports_no_private_groundret_name():

@@ -65,7 +65,7 @@ def _literal_best_pair(queries: np.ndarray, refs: np.ndarray, k: int) -> tuple[n
 @pytest.mark.parametrize("index_name", ["brute", "faiss"])
 def test_best_pair_ranking_is_exact_against_a_literal_loop(index_name):
     from groundret.nn.index import build_index
-    from groundret.retrieval.methods.dml_regions import rank_by_best_pair
+    from groundret.nn.best_pair import rank_by_best_pair
 
     rng = np.random.default_rng(2)
     n, regions, dim, k = 30, 5, 8, 4
@@ -99,8 +99,8 @@ def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
     blocks smaller than the map, query chunks that do not divide the queries, a duplicated
     reference (a tie goes to the lower index), k above the map's size, and empty input."""
     from groundret.models.compact import CodedVectors
-    from groundret.retrieval.methods import dml_regions
-    from groundret.retrieval.methods.dml_regions import best_pair_search, reference_mean
+    from groundret.nn import best_pair
+    from groundret.nn.best_pair import best_pair_search, reference_mean
 
     rng = np.random.default_rng(5)
     n, regions, dim, k = 40, 5, 8, 6
@@ -115,11 +115,11 @@ def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
     decoded = identity.decode(codes.reshape(-1, 4)).reshape(n, regions, dim)
     assert coded.shape == decoded.shape and np.array_equal(coded[3:5], decoded[3:5])
     assert np.array_equal(coded[np.array([9, 2])], decoded[[9, 2]])
-    monkeypatch.setattr(dml_regions, "QUERY_CHUNK", 4)  # 4 + 4 + 1 queries
+    monkeypatch.setattr(best_pair, "QUERY_CHUNK", 4)  # 4 + 4 + 1 queries
     # (references a distance block of a 4-query chunk, references a read): 3 / all, all / 2, 1 / 1
     for pair_block, read_block in ((regions * regions * 3, 10 ** 6), (10 ** 6, regions * dim * 2), (1, 1)):
-        monkeypatch.setattr(dml_regions, "PAIR_BLOCK_ELEMENTS", pair_block * 4)
-        monkeypatch.setattr(dml_regions, "REFERENCE_BLOCK_ELEMENTS", read_block)
+        monkeypatch.setattr(best_pair, "PAIR_BLOCK_ELEMENTS", pair_block * 4)
+        monkeypatch.setattr(best_pair, "REFERENCE_BLOCK_ELEMENTS", read_block)
         for stored in (refs, refs.astype(np.float16), coded):
             got_i, got_d = best_pair_search(stored, queries, k)
             want_i, want_d = _literal_best_pair(queries, np.asarray(stored[:], np.float32), k)
@@ -135,8 +135,8 @@ def test_blocked_best_pair_search_is_exact_against_a_literal_loop(monkeypatch):
 
 
 def test_region_search_takes_the_blocked_search_for_exact_indexes_and_the_index_path_otherwise(monkeypatch):
-    from groundret.retrieval.methods import dml_regions
-    from groundret.retrieval.methods.dml_regions import RegionSearch
+    from groundret.nn import best_pair
+    from groundret.nn.best_pair import RegionSearch
 
     rng = np.random.default_rng(6)
     refs = rng.normal(size=(30, 4, 8)).astype(np.float32)
@@ -161,7 +161,7 @@ def test_region_search_takes_the_blocked_search_for_exact_indexes_and_the_index_
     want_i, _ = _literal_best_pair(queries, coded[:], 3)
     small = RegionSearch(coded, "brute", "pq")  # within the budget: decoded once
     assert isinstance(small.refs, np.ndarray) and np.array_equal(small.search(queries, 3)[0], want_i)
-    monkeypatch.setattr(dml_regions, "DECODED_BUDGET", coded.decoded_bytes - 1)
+    monkeypatch.setattr(best_pair, "DECODED_BUDGET", coded.decoded_bytes - 1)
     large = RegionSearch(coded, "brute", "pq")  # past it: the codes, decoded a block at a time
     assert large.refs is coded and np.array_equal(large.search(queries, 3)[0], want_i)
     assert RegionSearch(coded, "faiss-hnsw", "pq").search(queries, 3)[0].shape == (5, 3)

@@ -111,7 +111,8 @@ def test_region_fit_set_is_every_region_vector_of_the_sampled_images(tiny_data):
     from groundret.data.dataset import load_dataset
     from groundret.models.checkpoint import load_model
     from groundret.models.dense_cnn import region_count
-    from groundret.retrieval.methods.dml_regions import embed_regions, region_scale
+    from groundret.retrieval.embed import embed_regions
+    from groundret.retrieval.methods.dml import region_scale
     from groundret.training.projection import _region_fit
 
     texture = load_dataset(tiny_data, ["wood"]).textures["wood"]
@@ -304,8 +305,8 @@ def test_pq_storage_retrieves_as_the_literal_best_pair_over_the_reconstructions(
     reconstructions; the one-image retrieval (groundviz's live query) gives the same."""
     from groundret.data.dataset import load_dataset
     from groundret.models.checkpoint import load_model
-    from groundret.retrieval.methods.dml_regions import embed_regions
-    from groundret.retrieval.single_query import SingleQuery
+    from groundret.retrieval.embed import embed_regions
+    from groundret.retrieval.methods.registry import TextureRetriever
 
     loaded = load_model(projected["pq"])
     assert loaded.projection.storage == "pq"
@@ -319,7 +320,7 @@ def test_pq_storage_retrieves_as_the_literal_best_pair_over_the_reconstructions(
     seq = texture.sequences[texture.test_sequences[0]]
     queries = embed_regions(texture, seq.paths, own, 4, 64)
     names = list(texture.database.paths)
-    single = SingleQuery(texture, "dml", {"model": str(projected["pq"])})
+    single = TextureRetriever(texture, "dml", {"model": str(projected["pq"])})
     for q, path in enumerate(seq.paths):
         qv = proj.apply(queries[q]).astype(np.float64)
         best = [min(float(np.linalg.norm(a - b)) for a in qv for b in ref_v[r]) for r in range(len(refs))]

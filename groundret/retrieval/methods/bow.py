@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -22,6 +22,7 @@ from groundret.data.dataset import ImageSequence, Texture
 from groundret.errors import InputError
 
 if TYPE_CHECKING:
+    from groundret.models.local_features import FeatureSet
     from groundret.retrieval.bow import BowConf
     from groundret.retrieval.bow_geometric import GeoConf
 
@@ -141,14 +142,74 @@ def describe(options: Options) -> dict:
     return out
 
 
+def options_from_meta(meta: dict) -> Options:
+    """The ``Options`` a RETRIEVALS sidecar records (``describe``'s output); the fields it does
+    not name keep their defaults."""
+    names = {f.name for f in fields(Options)}
+    given = {k: v for k, v in dict(meta.get("bow") or {}).items() if k in names}
+    if meta.get("bow_tuned"):
+        given["tuned"] = Path(meta["bow_tuned"])
+    improved = dict(meta.get("bow_improved") or {})
+    for key, name in (("soft", "soft"), ("sigma", "sigma"), ("geo_weight", "geo_weight"), ("candidates", "geo_candidates")):
+        if key in improved:
+            given[name] = improved[key]
+    return Options(**given)
+
+
+class BoW:
+    """Bag-of-Words with one set of options: ``encode_references(texture)`` (the vocabulary and
+    the references' TF-IDF rows, cached) and ``encode_queries(texture, paths or images)`` (the
+    queries' local features), as ``dml.DML``."""
+
+    def __init__(self, options: Options | None = None) -> None:
+        self.options = options or Options()
+        self._confs: dict[str, tuple] = {}  # a floor's (BowConf, GeoConf): its tuned file read and warned about once
+
+    def confs(self, texture: Texture) -> "tuple[BowConf, GeoConf]":
+        if texture.name not in self._confs:
+            self._confs[texture.name] = texture_confs(texture, self.options)
+        return self._confs[texture.name]
+
+    def encode_references(self, texture: Texture) -> "BowReferences":
+        from groundret.retrieval import bow, bow_geometric
+
+        conf, geo = self.confs(texture)
+        if geo.active:
+            return BowReferences(bow_geometric.build_geo_index(texture, conf, geo), True)
+        return BowReferences(bow.build_index(texture, conf), False)
+
+    def encode_queries(self, texture: Texture, queries: Sequence[str] | np.ndarray) -> "FeatureSet":
+        """The local features of ``queries`` (image paths of ``texture``, through the cache, or
+        (Q, H, W) uint8 gray images), extracted as the references' (strongest first)."""
+        from groundret.models.local_features import extract_images, texture_features
+
+        conf = self.confs(texture)[0].extraction()
+        if not isinstance(queries, np.ndarray):
+            return texture_features(texture, [str(q) for q in queries], conf)
+        return extract_images(lambda i: queries[int(i)], [str(i) for i in range(len(queries))], conf, threads=1)
+
+
+class BowReferences:
+    """A floor's BoW index: ``search(features, k)`` as ``dml.References``; ``distances(a, b)``
+    is 1 - the cosine of the references' TF-IDF rows."""
+
+    def __init__(self, index, geometric: bool) -> None:
+        self.index, self.geometric = index, geometric
+
+    def __len__(self) -> int:
+        return int(self.index.refs.shape[0])
+
+    def search(self, fs: "FeatureSet", k: int) -> tuple[np.ndarray, np.ndarray]:
+        found = self.index.search(fs, k) if self.geometric else self.index.search(self.index.vectors(fs), k)
+        return np.asarray(found[0], np.float64), np.asarray(found[1], np.int64)
+
+    def distances(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        a, b = np.asarray(a, np.int64).ravel(), np.asarray(b, np.int64).ravel()
+        refs = self.index.refs
+        return np.maximum(1.0 - np.asarray(refs[a].multiply(refs[b]).sum(axis=1), np.float64).ravel(), 0.0)
+
+
 def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, options: Options) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    from groundret.retrieval import bow
-
-    conf, geo = texture_confs(texture, options)
-    if geo.active:
-        from groundret.retrieval import bow_geometric
-
-        gindex = bow_geometric.build_geo_index(texture, conf, geo)
-        return {seq.name: bow_geometric.retrieve(texture, seq.paths, k, conf, geo, gindex) for seq in sequences}
-    index = bow.build_index(texture, conf)
-    return {seq.name: bow.retrieve(texture, seq.paths, k, conf, index) for seq in sequences}
+    bow = BoW(options)
+    refs = bow.encode_references(texture)
+    return {seq.name: refs.search(bow.encode_queries(texture, list(seq.paths)), k) for seq in sequences}

@@ -7,17 +7,31 @@ projected and product-quantised to 8,000 bytes a reference by ``groundret projec
 any floor, whatever its name. It is found at ``Path(__file__).resolve().parents[3] /
 "assets/models/"``: the repository root of a source checkout or an editable install (``pip
 install -e .``). A wheel install does not carry ``assets/``; pass ``--model`` there.
+
+``DML(options)`` is the one object that batch retrieval (``retrieve_texture``), the paper runner
+and the viewer's live query (``registry.TextureRetriever``) call:
+``encode_references(texture) -> References`` once per floor, ``encode_queries(texture, paths or
+images)`` per batch and ``References.search(queries, k)``. The vectors follow the model:
+
+* flat: one vector an image (an image CNN, the cnn family without regions), compact models'
+  vectors projected (references as stored: float16 values or product-quantiser reconstructions);
+* variants (NetVLAD): every reference as V vectors, sharp and blurred, with their penalties;
+  the first k distinct references of the V k nearest vectors (``groundret.models.netvlad``);
+* regions (the cnn family's ``DenseConf.regions``): every image as R vectors, references ranked
+  by their best pair (``groundret.nn.best_pair``), compact ones held as their codes.
 """
 from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from groundret.data.dataset import ImageSequence, Texture
 from groundret.errors import InputError
+from groundret.ranking import first_distinct
 
 DEFAULT_INDEX = "brute"
 DEFAULT_MODEL = "dml_general_compact.pt"  # in assets/models/; its card: dml_general_compact.json
@@ -29,6 +43,8 @@ class Options:
     index: str = DEFAULT_INDEX
     batch_size: int = 256
     regions: int | None = None  # the cnn family's region scale; None: the model's own (DenseConf.regions)
+    index_uri: str | None = None  # a vector database (groundret index): Milvus Lite file or server URI; None: in-process
+    collection: str = "groundret_maps"
 
 
 def default_model() -> Path:
@@ -47,6 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="cnn-family models: besides the whole image, embed every image over windows of 1/N of its "
                              "side at a stride of 1/(2N) and rank references by their best pair of vectors "
                              "(default: the model's own, 4 for models trained since the option; 0: the whole image only)")
+    parser.add_argument("--index-uri", default=None, metavar="URI",
+                        help="search the references in a vector database made by groundret index: a Milvus Lite file "
+                             "or a Milvus server's http://HOST:19530 (default: in-process search)")
+    parser.add_argument("--collection", default=Options.collection,
+                        help=f"the vector database's collection (default {Options.collection})")
 
 
 def _model_path(options: Options) -> Path:
@@ -64,75 +85,398 @@ def describe(options: Options) -> dict:
     path = _model_path(options)
     out = {"model": str(path), "model_sha256": file_digest(path) if path.is_file() else None,
            "index": options.index}
+    if options.index_uri is not None:
+        out["index_uri"], out["collection"] = str(options.index_uri), options.collection
     if options.regions is not None:
         out["regions"] = int(options.regions)
     if path.is_file():
-        from groundret.retrieval.methods.dml_compact import describe_projection
-
         out.update(describe_projection(path))
     return out
 
 
+def describe_projection(path: Path) -> dict:
+    """Retrieval metadata of a projected model ({} for a full-embedding one)."""
+    from groundret.models.checkpoint import read_checkpoint
+
+    conf = read_checkpoint(path).get("projection_config")
+    if conf is None:
+        return {}
+    dims = sorted({int(e["dims"]) for e in conf["entries"].values()})
+    return {"projection": {"format": conf["format"], "storage": conf["storage"], "scope": conf["scope"], "dims": dims}}
+
+
+def options_from_meta(meta: dict) -> Options:
+    """The ``Options`` a RETRIEVALS sidecar records (``describe``'s output); the fields it does
+    not name keep their defaults."""
+    given: dict[str, Any] = {}
+    if meta.get("model"):
+        given["model"] = Path(meta["model"])
+    if meta.get("index"):
+        given["index"] = str(meta["index"])
+    if meta.get("regions") is not None:
+        given["regions"] = int(meta["regions"])
+    return Options(**given)
+
+
+def region_scale(loaded: Any, override: int | None) -> int:
+    """The region scale a retrieval uses: ``override`` (--regions) where given, else the model's."""
+    if override is not None:
+        return int(override)
+    conf = getattr(loaded.model, "conf", None)
+    return int(getattr(conf, "regions", 0) or 0)
+
+
+class DML:
+    """A DML model loaded once: ``encode_references(texture)`` and ``encode_queries(texture, ...)``."""
+
+    def __init__(self, options: Options | None = None) -> None:
+        from groundret.models.checkpoint import load_model
+
+        self.options = options = options or Options()
+        self.batch = int(options.batch_size or 256)
+        if self.batch <= 0:
+            raise InputError(None, f"--batch-size must be positive, got {self.batch}")
+        self.loaded = load_model(_model_path(options))
+        self.scale = 0
+        if hasattr(self.loaded.model, "for_texture"):  # the cnn family (groundret.models.dense_cnn)
+            self.scale = region_scale(self.loaded, options.regions)
+            if self.scale < 0:
+                raise InputError(None, f"--regions must not be negative, got {self.scale}")
+        elif options.regions is not None:
+            raise InputError(self.loaded.path, "--regions applies to cnn-family models (groundret train --backbone cnn) only")
+
+    def vectors_for(self, texture: Texture) -> "_Vectors":
+        loaded = self.loaded.for_texture(texture)
+        form = _Regions if self.scale > 1 else _Variants if loaded.on_local_features else _Flat
+        return form(texture, loaded, self.batch, self.scale)
+
+    def encode_references(self, texture: Texture) -> "References":
+        """The reference side of one floor: its vectors (cached) in the index of ``options.index``,
+        or, with ``options.index_uri``, that vector database's rows of the floor."""
+        if self.options.index_uri is not None:
+            from groundret.nn.vector_db import MapCollection
+
+            vectors = self.vectors_for(texture)
+            collection = MapCollection.open(self.options.index_uri, self.options.collection, self.collection_info(vectors))
+            return engine_references(texture, vectors, collection)
+        return self.vectors_for(texture).references(self.options.index)
+
+    def collection_info(self, vectors: "_Vectors", index: str = "flat", nlist: int = 0, nprobe: int = 0) -> Any:
+        """The ``vector_db.CollectionInfo`` of this model's vectors."""
+        from groundret.nn.vector_db import CollectionInfo
+
+        return CollectionInfo(model_sha256=self.loaded.digest, model=self.loaded.path.name, form=vectors.form,
+                              rows_per_reference=vectors.rows_per_reference, dim=vectors.row_dim,
+                              index=index, nlist=nlist, nprobe=nprobe)
+
+    def reference_rows(self, texture: Texture) -> tuple["_Vectors", Any]:
+        """The floor's vector form and its references' (N, m, d) rows as stored (an array, or
+        ``CodedVectors`` decoded a slice at a time)."""
+        vectors = self.vectors_for(texture)
+        return vectors, vectors.reference_rows()
+
+    def encode_queries(self, texture: Texture, queries: Sequence[str] | np.ndarray) -> np.ndarray:
+        """Query vectors of ``queries``: image paths of ``texture`` (embedded through the cache),
+        or (Q, H, W) uint8 gray images at the floor's resolution. (Q, D) for flat models, (Q, R, D)
+        for region vectors."""
+        vectors = self.vectors_for(texture)
+        if isinstance(queries, np.ndarray):
+            return vectors.of_images(queries)
+        return vectors.of_paths(list(queries))
+
+
+class References:
+    """One floor's references as a model stores and searches them.
+
+    ``search(queries, k) -> (dist (Q, k) float64, idx (Q, k) int64)``, best first (the order of
+    ``Index.search``); ``distances(a, b) -> (P,)`` the embedding distance of reference pairs
+    (``a`` taken as the query; region models: the whole images' vectors)."""
+
+    def __init__(self, count: int, search: Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray]],
+                 distances: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> None:
+        self.count, self._search, self._distances = count, search, distances
+
+    def __len__(self) -> int:
+        return self.count
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        dist, idx = self._search(queries, min(int(k), self.count))
+        return np.asarray(dist, np.float64), np.asarray(idx, np.int64)
+
+    def distances(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return self._distances(np.asarray(a, np.int64).ravel(), np.asarray(b, np.int64).ravel())
+
+
+def _l2_rows(vectors: Callable[[], np.ndarray]) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """Pair distances over the rows of ``vectors()`` (computed on first use, then kept)."""
+    held: list[np.ndarray] = []
+
+    def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        if not held:
+            held.append(np.asarray(vectors()))
+        rows = held[0]
+        return np.sqrt(np.sum((np.asarray(rows[a], np.float64) - np.asarray(rows[b], np.float64)) ** 2, axis=1))
+
+    return distances
+
+
+class _Vectors:
+    """How one floor's network makes vectors: references, queries from paths, queries from images."""
+
+    def __init__(self, texture: Texture, loaded: Any, batch: int, scale: int) -> None:
+        self.texture, self.loaded, self.batch, self.scale = texture, loaded, batch, scale
+        self.proj = None if loaded.projection is None else loaded.projection.for_texture(texture.name, loaded.path)
+        self.storage = "float32" if loaded.projection is None else loaded.projection.storage
+
+    def _resized(self, images: np.ndarray) -> np.ndarray:
+        """(Q, H, W) uint8 -> (Q, h, w) uint8 at the model's input size, as the image store."""
+        import cv2
+
+        w, h = self.loaded.input_size
+        if len(images) == 0:
+            return np.zeros((0, h, w), np.uint8)
+        return np.stack([cv2.resize(np.ascontiguousarray(im), (w, h), interpolation=cv2.INTER_AREA) for im in images])
+
+    def of_paths(self, paths: list[str]) -> np.ndarray:
+        from groundret.retrieval.embed import embed_texture, projected_embeddings
+
+        if self.proj is None:
+            return embed_texture(self.texture, paths, self.loaded, self.batch)
+        return projected_embeddings(self.texture, paths, self.loaded, self.batch)
+
+    def _stored(self, blur_sigma: float = 0.0) -> np.ndarray:
+        """The references' vectors as the model stores them."""
+        from groundret.retrieval.embed import embed_texture, projected_embeddings
+
+        paths = list(self.texture.database.paths)
+        if self.proj is None:
+            return embed_texture(self.texture, paths, self.loaded, self.batch, blur_sigma=blur_sigma)
+        return projected_embeddings(self.texture, paths, self.loaded, self.batch, blur_sigma=blur_sigma, store=True)
+
+
+class _Flat(_Vectors):
+    form = "flat"
+
+    @property
+    def rows_per_reference(self) -> int:
+        return 1
+
+    @property
+    def row_dim(self) -> int:
+        return int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim)
+
+    def reference_rows(self) -> np.ndarray:
+        return np.asarray(self._stored(), np.float32)[:, None]
+
+    def query_rows(self, queries: np.ndarray) -> np.ndarray:
+        return np.asarray(queries, np.float32)[:, None]
+
+    def references(self, index_name: str) -> References:
+        from groundret.nn.index import build_stored_index
+
+        refs = self._stored()
+        index = build_stored_index(index_name, refs, self.storage)
+        return References(len(refs), index.search, _l2_rows(lambda: refs))
+
+    def of_images(self, images: np.ndarray) -> np.ndarray:
+        from groundret.retrieval.embed import embed_pixels
+
+        out = embed_pixels(self.loaded.model, self._resized(images))
+        return out if self.proj is None else np.asarray(self.proj.apply(out), np.float32)
+
+
+class _Variants(_Vectors):
+    """NetVLAD: every reference as V vectors ``[e, sqrt(penalty)]`` (``netvlad.augmented_references``)."""
+
+    form = "variants"
+
+    @property
+    def rows_per_reference(self) -> int:
+        return 1 + len(self.loaded.model.conf.reference_blur)
+
+    @property
+    def row_dim(self) -> int:
+        return 1 + (int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim))
+
+    def _augmented(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """(V N, D + 1) rows, variant-major, their owners, and N."""
+        from groundret.models.netvlad import augmented_references
+
+        conf = self.loaded.model.conf
+        variants = [self._stored()] + [self._stored(s) for s in conf.reference_blur]
+        penalty = self.proj.penalty if self.proj is not None and self.proj.penalty is not None else \
+            self.loaded.model.head(self.texture.name, self.loaded.path).variant_penalty.numpy()
+        rows, owner = augmented_references([np.asarray(v, np.float32) for v in variants], penalty)
+        return rows, owner, len(variants[0])
+
+    def reference_rows(self) -> np.ndarray:
+        rows, _, n = self._augmented()
+        return np.ascontiguousarray(rows.reshape(-1, n, rows.shape[1]).transpose(1, 0, 2))
+
+    def query_rows(self, queries: np.ndarray) -> np.ndarray:
+        from groundret.models.netvlad import query_vectors
+
+        return query_vectors(np.asarray(queries, np.float32))[:, None]
+
+    def references(self, index_name: str) -> References:
+        from groundret.models.netvlad import query_vectors
+        from groundret.nn.index import build_stored_index
+
+        conf = self.loaded.model.conf
+        rows, owner, n = self._augmented()
+        index = build_stored_index(index_name, rows, self.storage)
+        dim = rows.shape[1] - 1
+
+        def search(queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+            dist, idx = index.search(query_vectors(queries), min(len(rows), conf.variants * k))
+            refs_i, refs_d = first_distinct(owner, idx, dist, k)
+            return refs_d, refs_i
+
+        def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            # the nearest of b's vectors (sharp and blurred, with their penalties), as a query sees it
+            q = np.asarray(rows[a, :dim], np.float64)
+            best = np.full(len(a), np.inf)
+            for v in range(len(rows) // max(n, 1)):
+                r = np.asarray(rows[v * n + b], np.float64)
+                best = np.minimum(best, np.sum((q - r[:, :dim]) ** 2, axis=1) + r[:, dim] ** 2)
+            return np.sqrt(best)
+
+        return References(n, search, distances)
+
+    def of_images(self, images: np.ndarray) -> np.ndarray:
+        from groundret.models.local_features import Extractor, FeatureSet
+        from groundret.models.netvlad import embed_descriptors, padded_descriptors
+
+        conf = self.loaded.model.conf
+        head = self.loaded.model.head(self.texture.name, self.loaded.path)
+        extractor = Extractor(conf.feature())
+        out = np.zeros((len(images), head.embedding_dim), np.float32)
+        for i, image in enumerate(images):
+            kp, desc = extractor(image)
+            x, mask = padded_descriptors(FeatureSet(kp, desc, np.array([0, len(kp)], np.int64)), conf.descriptors)
+            out[i] = embed_descriptors(head, x, mask)[0]
+        return out if self.proj is None else np.asarray(self.proj.apply(out), np.float32)
+
+
+class _Regions(_Vectors):
+    """The cnn family's region vectors: (N, R, D), references ranked by their best pair."""
+
+    form = "regions"
+
+    @property
+    def rows_per_reference(self) -> int:
+        from groundret.models.dense_cnn import region_count
+
+        return region_count(self.scale)
+
+    @property
+    def row_dim(self) -> int:
+        return int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim)
+
+    def reference_rows(self) -> Any:
+        return self._regions(list(self.texture.database.paths), True)
+
+    def query_rows(self, queries: np.ndarray) -> np.ndarray:
+        return np.asarray(queries, np.float32)
+
+    def _regions(self, paths: list[str], references: bool) -> np.ndarray:
+        from groundret.retrieval.embed import compact_regions, embed_regions
+
+        if self.proj is None:
+            return embed_regions(self.texture, paths, self.loaded, self.scale, self.batch)
+        return compact_regions(self.texture, paths, self.loaded, self.scale, self.batch, self.proj, references)
+
+    def references(self, index_name: str) -> References:
+        from groundret.nn.best_pair import RegionSearch
+        from groundret.retrieval.embed import embed_texture
+
+        stored = self._regions(list(self.texture.database.paths), True)
+        search = RegionSearch(stored, index_name, self.storage)
+
+        def whole() -> np.ndarray:  # the whole images' vectors: full ones, never the map's N x R full vectors
+            if self.proj is None:
+                return np.ascontiguousarray(stored[:, 0])
+            return embed_texture(self.texture, self.texture.database.paths, self.loaded, self.batch)
+
+        def ranked(queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+            refs_i, refs_d = search.search(queries, k)
+            return refs_d, refs_i
+
+        return References(len(stored), ranked, _l2_rows(whole))
+
+    def of_paths(self, paths: list[str]) -> np.ndarray:
+        return self._regions(paths, False)
+
+    def of_images(self, images: np.ndarray) -> np.ndarray:
+        import torch
+
+        from groundret.retrieval.embed import project_regions
+
+        px = torch.from_numpy(self._resized(images)).float().div_(255.0)
+        with torch.inference_mode():
+            emb = self.loaded.model.region_embeddings(px[:, None], self.scale).numpy()
+        return project_regions(emb, self.proj)
+
+
+def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> References:
+    """A floor's references in a vector database (``vector_db.MapCollection``), searched as
+    in-process: every query vector asks the engine for its (k + margin) m nearest rows, the
+    first k + margin distinct references are the candidates, and their stored rows re-rank them
+    by the exact float64 best pair (a flat model's one pair; NetVLAD's penalties are a coordinate
+    of the rows), ties to the lower reference index: with the engine's exact ``flat`` index, the
+    top k of in-process search."""
+    from groundret.nn.index_base import RERANK_MARGIN
+    from groundret.nn.vector_db import row_ids
+
+    names = {p: i for i, p in enumerate(texture.database.paths)}
+    m = vectors.rows_per_reference
+    owner = {int(r): i // m for i, r in enumerate(row_ids(texture.name, texture.database.paths, m))}
+    stored = collection.complete_images(texture.name)
+    missing = [p for p in names if p not in stored]
+    if missing:
+        raise InputError(collection.uri, f"collection {collection.name!r} lacks {len(missing)} of the {len(names)} references "
+                                         f"of {texture.name} (first {missing[0]!r}); run groundret index again")
+
+    def best_pair(q: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """(m', d) query rows, (c, m, d) reference rows -> (c,) float64 best-pair L2 distances."""
+        q64, r64 = np.asarray(q, np.float64), np.asarray(rows, np.float64).reshape(-1, rows.shape[-1])
+        sq = (q64 * q64).sum(1)[:, None] + (r64 * r64).sum(1)[None, :] - 2.0 * (q64 @ r64.T)
+        return np.sqrt(np.maximum(sq.reshape(len(q64), len(rows), m).min(axis=(0, 2)), 0.0))
+
+    def search(queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        rows = vectors.query_rows(queries)
+        per = rows.shape[1] if rows.ndim == 3 else 1
+        keep = min(len(names), k + RERANK_MARGIN)
+        hits = collection.search_rows(texture.name, rows.reshape(len(rows) * per, -1), keep * m) if len(rows) else []
+        out_d, out_i = np.zeros((len(rows), k)), np.zeros((len(rows), k), np.int64)
+        for qi in range(len(rows)):
+            merged = sorted((d, owner.get(row, -1)) for j in range(per) for row, d in hits[qi * per + j])
+            cands: list[int] = []
+            for _, ref in merged:
+                if ref < 0:
+                    raise InputError(collection.uri, f"collection {collection.name!r} holds a reference of {texture.name} "
+                                                     "that is not in its map now: rebuild it (groundret index)")
+                if ref not in cands:
+                    cands.append(ref)
+                    if len(cands) == keep:
+                        break
+            idx = np.array(cands, np.int64)
+            paths = texture.database.paths
+            best = best_pair(rows[qi], collection.vectors_of(texture.name, [paths[i] for i in cands], m))
+            order = np.lexsort((idx, best))[:k]
+            out_i[qi], out_d[qi] = idx[order], best[order]
+        return out_d, out_i
+
+    def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        paths = texture.database.paths
+        return np.array([best_pair(collection.vectors_of(texture.name, [paths[i]], m)[0],
+                                   collection.vectors_of(texture.name, [paths[j]], m))[0] for i, j in zip(a, b)])
+
+    return References(len(names), search, distances)
+
+
 def retrieve_texture(texture: Texture, sequences: list[ImageSequence], k: int, options: Options) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    from groundret.models.checkpoint import load_model
-    from groundret.retrieval.embed import embed_texture
-    from groundret.nn.index import build_index
-
-    batch = int(options.batch_size or 256)
-    if batch <= 0:
-        raise InputError(None, f"--batch-size must be positive, got {batch}")
-    loaded = load_model(_model_path(options))
-    scale = 0
-    if hasattr(loaded.model, "for_texture"):  # the cnn family (groundret.models.dense_cnn)
-        from groundret.retrieval.methods.dml_regions import region_scale
-
-        scale = region_scale(loaded, options.regions)
-        if scale < 0:
-            raise InputError(None, f"--regions must not be negative, got {scale}")
-        loaded = loaded.for_texture(texture)
-    elif options.regions is not None:
-        raise InputError(loaded.path, "--regions applies to cnn-family models (groundret train --backbone cnn) only")
-    index_name = options.index
-    if scale > 1:
-        from groundret.retrieval.methods.dml_regions import retrieve_regions
-
-        return retrieve_regions(texture, sequences, k, loaded, index_name, batch, scale)
-    if loaded.projection is not None:  # a compact-embedding model (groundret project)
-        from groundret.retrieval.methods.dml_compact import retrieve_projected
-
-        return retrieve_projected(texture, sequences, k, loaded, index_name, batch)
-    if loaded.on_local_features:
-        return _retrieve_netvlad(texture, sequences, k, loaded, index_name, batch)
-    refs = embed_texture(texture, texture.database.paths, loaded, batch)
-    index = build_index(index_name, refs)
-    out = {}
-    for seq in sequences:
-        queries = embed_texture(texture, seq.paths, loaded, batch)
-        dist, idx = index.search(queries, k)
-        out[seq.name] = (dist.astype(np.float64), idx.astype(np.int64))
-    return out
-
-
-def _retrieve_netvlad(texture: Texture, sequences: list[ImageSequence], k: int, loaded, index_name: str,
-                      batch: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """NetVLAD: every reference as V vectors (sharp + blurred variants, with their penalties);
-    the first k distinct references of the V k nearest vectors (``groundret.models.netvlad``)."""
-    from groundret.retrieval.embed import embed_texture
-    from groundret.nn.index import build_index
-    from groundret.models.netvlad import augmented_references, query_vectors
-    from groundret.ranking import first_distinct
-
-    head = loaded.model.head(texture.name, loaded.path)
-    conf = loaded.model.conf
-    variants = [embed_texture(texture, texture.database.paths, loaded, batch)]
-    variants += [embed_texture(texture, texture.database.paths, loaded, batch, blur_sigma=s) for s in conf.reference_blur]
-    refs, owner = augmented_references(variants, head.variant_penalty.numpy())
-    index = build_index(index_name, refs)
-    wide = min(len(refs), conf.variants * k)
-    out = {}
-    for seq in sequences:
-        queries = query_vectors(embed_texture(texture, seq.paths, loaded, batch))
-        dist, idx = index.search(queries, wide)
-        refs_i, refs_d = first_distinct(owner, idx, dist, k)
-        out[seq.name] = (refs_d, refs_i)
-    return out
+    """{sequence: (dist (Q, k) float64, idx (Q, k) int64)} of one floor's sequences."""
+    dml = DML(options)
+    refs = dml.encode_references(texture)
+    return {seq.name: refs.search(dml.encode_queries(texture, list(seq.paths)), k) for seq in sequences}

@@ -1,26 +1,23 @@
-"""DML retrieval with region vectors (the cnn family's ``DenseConf.regions``).
+"""Best-pair search: images as R vectors each, references ranked by their best pair.
 
-Every image is R vectors: the whole image's embedding and one per window of
-``groundret.models.dense_cnn.region_windows`` (the same head over that window's descriptors).
-A query's distance to a reference is the smallest over the R x R pairs of their vectors. All
-references' vectors go into one index of ``len(references) * R`` rows; every query vector asks
-for its ``k * R`` nearest rows, and the first k distinct references of that union, ordered by
-distance, are the answer. That is exact: a reference whose best pair is missing from its query
-vector's list is beaten by ``k * R`` rows of at least k other references (``rank_by_best_pair``,
-tested against a literal loop over every pair). That path serves the approximate indexes
-(``faiss-hnsw``, ``faiss-ivf``); every exact index gives the same answer as the blocked search of
-``best_pair_search``, which is used for them because it re-ranks k + 8 references a query in
-float64 instead of the ``k * R`` rows of each of its R vectors.
+A query's distance to a reference is the smallest L2 distance over the R' x R pairs of their
+vectors. ``best_pair_search`` finds the k nearest references exactly, in bounded memory, over
+float32 arrays, float16 values or product-quantiser codes (``compact.CodedVectors``, decoded a
+block at a time). ``rank_by_best_pair`` turns per-vector neighbour lists of any flat index over
+the N x R rows into the same answer: a reference whose best pair is missing from its query
+vector's list is beaten by ``k * R`` rows of at least k other references (tested against a
+literal loop over every pair). ``RegionSearch`` picks one of the two by the index's kind.
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from groundret.data.dataset import ImageSequence, Texture
 from groundret.models.compact import CodedVectors
+from groundret.nn.index import EXACT_INDEXES, build_stored_index
 from groundret.nn.index_base import RERANK_MARGIN
+from groundret.ranking import first_distinct
 
 # best_pair_search's bounds: float32 elements of one (query vectors, reference vectors) distance
 # block, and of one block of references read (decoded) at a time; queries scored together
@@ -30,86 +27,6 @@ QUERY_CHUNK = 16
 # product-quantised references are decoded once where all of them fit in this many bytes (the
 # demo map: 14 MB), else read a block at a time (the 41,209-reference warehouse floor: 2.6 GB)
 DECODED_BUDGET = 1 << 28
-
-
-def region_scale(loaded: Any, override: int | None) -> int:
-    """The region scale a retrieval uses: ``override`` (--regions) where given, else the model's."""
-    if override is not None:
-        return int(override)
-    conf = getattr(loaded.model, "conf", None)
-    return int(getattr(conf, "regions", 0) or 0)
-
-
-def region_batches(texture: Texture, paths: list[str], loaded: Any, scale: int, batch_size: int):
-    """Yield (start, (b, R, D) float32 region embeddings) of ``paths``, ``batch_size`` images at a time."""
-    import torch
-
-    from groundret.data.images import texture_images
-
-    store = texture_images(texture, loaded.input_size)
-    rows = store.rows(paths)
-    net = loaded.model
-    net.eval()
-    with torch.inference_mode():
-        for start in range(0, len(paths), batch_size):
-            x = torch.from_numpy(np.ascontiguousarray(store.pixels[rows[start:start + batch_size]])).unsqueeze(1)
-            yield start, net.region_embeddings(x.float().mul_(1.0 / 255.0), scale).numpy()
-
-
-def _region_key(texture: Texture, paths: list[str], loaded: Any, scale: int, form: str) -> str:
-    from groundret.cache import make_key
-    from groundret.data.images import digest_paths, preprocessing
-
-    return make_key(kind="dml-region-embeddings", checkpoint=loaded.digest, texture=texture.fingerprint(),
-                    paths=digest_paths(paths), prep=preprocessing(loaded.input_size), scale=int(scale), form=form)
-
-
-def embed_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: int, batch_size: int) -> np.ndarray:
-    """(N, R, D) float32 region embeddings of ``paths`` by one texture's cnn network, cached by
-    the checkpoint's digest, the texture, the paths, the preprocessing and the scale."""
-    from groundret.cache import cached_arrays
-    from groundret.models.dense_cnn import region_count
-
-    paths = list(paths)
-    shape = (len(paths), region_count(scale), loaded.model.embedding_dim)
-
-    def run() -> dict[str, np.ndarray]:
-        out = np.empty(shape, np.float32)
-        for start, emb in region_batches(texture, paths, loaded, scale, batch_size):
-            out[start:start + len(emb)] = emb
-        return {"embeddings": out}
-
-    if not paths:
-        return np.zeros(shape, np.float32)
-    return cached_arrays("embeddings", _region_key(texture, paths, loaded, scale, "full"), run)["embeddings"]
-
-
-def compact_regions(texture: Texture, paths: Sequence[str], loaded: Any, scale: int, batch_size: int, proj: Any,
-                    references: bool) -> np.ndarray:
-    """(N, R, d) float32 projected region vectors of ``paths`` (a compact model, ``proj`` its
-    texture's ``compact.Projection``), computed a batch of images at a time so the full (N, R, D)
-    vectors are never all held, and cached in their compact form: ``references`` of a
-    product-quantised model as their codes (N, R, M) uint8, returned as ``CodedVectors`` (their
-    reconstructions on reading); queries and other references as the projected float32 vectors."""
-    from groundret.cache import cached_arrays
-    from groundret.models.dense_cnn import region_count
-
-    paths = list(paths)
-    regions = region_count(scale)
-    codes = references and proj.codebook is not None
-    if not paths:
-        return np.zeros((0, regions, proj.dims), np.float32)
-
-    def run() -> dict[str, np.ndarray]:
-        width = proj.codebook.shape[0] if codes else proj.dims
-        out = np.empty((len(paths), regions, width), np.uint8 if codes else np.float32)
-        for start, emb in region_batches(texture, paths, loaded, scale, batch_size):
-            y = proj.apply(emb.reshape(-1, emb.shape[-1]))
-            out[start:start + len(emb)] = (proj.encode(y) if codes else y).reshape(len(emb), regions, width)
-        return {"vectors": out}
-
-    got = cached_arrays("embeddings", _region_key(texture, paths, loaded, scale, "codes" if codes else "projected"), run)["vectors"]
-    return CodedVectors(got, proj) if codes else got
 
 
 def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regions: int,
@@ -125,8 +42,6 @@ def rank_by_best_pair(dist: np.ndarray, idx: np.ndarray, owner: np.ndarray, regi
         (Q, k) reference indices and (Q, k) distances, best first (ties: the earlier query
         vector, then the earlier list position).
     """
-    from groundret.ranking import first_distinct
-
     q = len(dist) // regions
     if q == 0:
         return np.zeros((0, k), np.int64), np.zeros((0, k), np.float64)
@@ -209,16 +124,6 @@ def best_pair_search(refs: Any, queries: np.ndarray, k: int,
     return out_i, out_d
 
 
-def project_regions(emb: np.ndarray, proj: Any) -> np.ndarray:
-    """A query's side: (N, R, D) region vectors -> (N, R, d) float32 by ``proj`` (a
-    ``compact.Projection``; None: as they are), unquantised. References are stored by
-    ``compact_regions``."""
-    if proj is None:
-        return emb
-    flat = proj.apply(emb.reshape(-1, emb.shape[-1]))
-    return np.ascontiguousarray(flat, dtype=np.float32).reshape(len(emb), emb.shape[1], flat.shape[-1])
-
-
 class RegionSearch:
     """The best-pair search over references' region vectors, for batch and one-image retrieval.
 
@@ -229,9 +134,6 @@ class RegionSearch:
     """
 
     def __init__(self, refs: Any, index_name: str, storage: str = "float32") -> None:
-        from groundret.nn.index import EXACT_INDEXES
-        from groundret.retrieval.methods.dml_compact import projected_index
-
         self.n, self.regions, dim = refs.shape
         self.index, self.mean = None, None
         if isinstance(refs, CodedVectors) and refs.decoded_bytes <= DECODED_BUDGET:
@@ -240,7 +142,7 @@ class RegionSearch:
             self.refs = refs.astype(np.float16) if storage == "float16" else refs
         else:
             rows = np.asarray(refs[:], np.float32).reshape(-1, dim)
-            self.index = projected_index(index_name, np.ascontiguousarray(rows), storage)
+            self.index = build_stored_index(index_name, np.ascontiguousarray(rows), storage)
             self.owner = np.repeat(np.arange(self.n, dtype=np.int64), self.regions)
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -251,26 +153,3 @@ class RegionSearch:
             return best_pair_search(self.refs, queries, k, self.mean)
         dist, idx = self.index.search(queries.reshape(-1, queries.shape[-1]), min(self.n * self.regions, k * self.regions))
         return rank_by_best_pair(dist, idx, self.owner, self.regions, k)
-
-
-def retrieve_regions(texture: Texture, sequences: list[ImageSequence], k: int, loaded: Any, index_name: str,
-                     batch: int, scale: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """As ``dml.retrieve_texture`` with region vectors: {sequence: (dist (Q, k), idx (Q, k))}.
-    A compact-embedding model (``groundret project``) projects every region vector with its
-    texture's projection (fitted on whole-image and window vectors) and keeps its storage (float16,
-    or product-quantiser codes: the references held as their codes and searched as their
-    reconstructions, decoded a block at a time)."""
-    proj = None if loaded.projection is None else loaded.projection.for_texture(texture.name, loaded.path)
-
-    def vectors(paths: Sequence[str], references: bool = False) -> np.ndarray:
-        if proj is None:
-            return embed_regions(texture, paths, loaded, scale, batch)
-        return compact_regions(texture, paths, loaded, scale, batch, proj, references)
-
-    search = RegionSearch(vectors(texture.database.paths, True), index_name,
-                          "float32" if proj is None else loaded.projection.storage)
-    out = {}
-    for seq in sequences:
-        refs_i, refs_d = search.search(vectors(seq.paths), k)
-        out[seq.name] = (refs_d, refs_i)
-    return out

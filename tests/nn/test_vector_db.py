@@ -1,0 +1,109 @@
+"""The map in a real embedded Milvus Lite: `groundret index` and `retrieve --index-uri` give the
+same RETRIEVALS.tsv as in-process search, a killed index resumes to the same collection, and
+what cannot be searched honestly is refused with one line."""
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+NETVLAD = REPO / "assets" / "models" / "dml_netvlad_demo.pt"
+CNN = REPO / "assets" / "models" / "dml_cnn_demo.pt"
+
+
+def _rows(uri: Path) -> dict[int, tuple]:
+    """Every row of the default collection: id -> (texture, image, row, pose, vector)."""
+    from groundret.nn.vector_db import DEFAULT_COLLECTION, MapCollection
+
+    col = MapCollection.open(str(uri), DEFAULT_COLLECTION)
+    try:
+        recs = col._query('texture != ""', ["id", "texture", "image", "row", "x", "y", "theta", "vector"])
+    finally:
+        col.close()  # Milvus Lite: one process at a time
+    return {int(r["id"]): (r["texture"], r["image"], int(r["row"]), (r["x"], r["y"], r["theta"]),
+                           tuple(np.round(np.asarray(r["vector"], np.float32), 6))) for r in recs}
+
+
+@pytest.mark.parametrize("model", [None, NETVLAD, "cnn-flat"], ids=["shipped-regions", "netvlad-variants", "cnn-flat"])
+def test_milvus_lite_retrievals_equal_in_process_search(run_cli, tiny_data, tmp_path, model):
+    """Every vector form (the shipped compact model's 50 region vectors a reference, NetVLAD's
+    sharp and blurred variants with their penalties, one whole-image vector): the engine's
+    RETRIEVALS.tsv is byte for byte the in-process one, and the collection holds every
+    reference's m rows with its pose."""
+    from groundret.data.dataset import load_dataset
+
+    extra = [] if model is None else ["--model", CNN, "--regions", "0"] if model == "cnn-flat" else ["--model", model]
+    uri = tmp_path / "maps.db"
+    run = run_cli("groundret", "index", tiny_data, "--uri", uri, "--textures", "wood", *extra)
+    assert run.code == 0, run.stderr
+    assert "references added" in run.stderr
+    base = ["retrieve", tiny_data, "--method", "dml", "--k", "6", "--textures", "wood", *extra]
+    local = run_cli("groundret", *base, "--out", tmp_path / "local.tsv")
+    engine = run_cli("groundret", *base, "--index-uri", uri, "--out", tmp_path / "engine.tsv")
+    assert local.code == 0 and engine.code == 0, (local.stderr, engine.stderr)
+    want = (tmp_path / "local.tsv").read_text()
+    assert len(want.splitlines()) > 60
+    assert (tmp_path / "engine.tsv").read_text() == want
+    texture = load_dataset(tiny_data, ["wood"]).textures["wood"]
+    rows = _rows(uri)
+    m = {None: 50, NETVLAD: 2, "cnn-flat": 1}[model]
+    assert len(rows) == len(texture.database) * m
+    first = texture.database.paths[3]
+    pose = texture.database.poses[3]
+    got = [v for v in rows.values() if v[1] == first and v[2] == 0][0]
+    assert got[0] == "wood" and np.allclose(got[3][:2], (pose[0, 2], pose[1, 2]))
+
+
+def test_a_killed_index_resumes_to_the_same_collection(run_cli, stop_cli_when, tiny_data, tmp_path):
+    """SIGKILL after the first floor's rows are written; the rerun adds only the rest, and the
+    collection equals one built in a single run (every id, pose and vector)."""
+    killed, fresh = tmp_path / "killed.db", tmp_path / "fresh.db"
+    args = ["index", tiny_data, "--uri", killed, "--model", CNN, "--regions", "0"]
+    stopped = stop_cli_when("groundret", args, lambda lines: any("references written" in ln for ln in lines),
+                            sig=signal.SIGKILL)
+    assert stopped.code == -signal.SIGKILL
+    partial = _rows(killed)
+    again = run_cli("groundret", *args)
+    assert again.code == 0, again.stderr
+    whole = run_cli("groundret", "index", tiny_data, "--uri", fresh, "--model", CNN, "--regions", "0")
+    assert whole.code == 0, whole.stderr
+    want = _rows(fresh)
+    assert 0 < len(partial) < len(want)
+    assert _rows(killed) == want
+    added = int(again.stderr.split(" references added")[0].rsplit(" ", 1)[-1])
+    assert added == len(want) - len(partial)  # only what was missing
+    rerun = run_cli("groundret", *args)
+    assert " 0 references added" in rerun.stderr
+
+
+def test_what_the_engine_cannot_search_honestly_is_refused(run_cli, tiny_data, tmp_path):
+    uri = tmp_path / "maps.db"
+    assert run_cli("groundret", "index", tiny_data, "--uri", uri, "--textures", "wood").code == 0
+    out = tmp_path / "r.tsv"
+    base = ["retrieve", tiny_data, "--method", "dml", "--k", "3", "--out", out]
+    # a collection built by another model
+    run_cli("groundret", *base, "--textures", "wood", "--model", NETVLAD, "--index-uri", uri).assert_input_error(
+        "built by model dml_general_compact.pt", "not by dml_netvlad_demo.pt")
+    # ... and the same refusal when indexing into it with that model
+    run_cli("groundret", "index", tiny_data, "--uri", uri, "--model", NETVLAD).assert_input_error("built by model")
+    # a floor it does not hold
+    run_cli("groundret", *base, "--textures", "concrete", "--index-uri", uri).assert_input_error(
+        "lacks", "of concrete", "run groundret index again")
+    # no such database, a file that is not one, an unreachable server
+    run_cli("groundret", *base, "--index-uri", tmp_path / "none.db").assert_input_error("none.db", "no such vector database")
+    (tmp_path / "file.db").write_text("x")
+    run_cli("groundret", *base, "--index-uri", tmp_path / "file.db").assert_input_error("not a Milvus Lite database")
+    run_cli("groundret", *base, "--index-uri", "http://127.0.0.1:9").assert_input_error("http://127.0.0.1:9", "cannot reach Milvus")
+    # a Milvus Lite file held open by another process
+    from groundret.nn.vector_db import DEFAULT_COLLECTION, MapCollection
+
+    held = MapCollection.open(str(uri), DEFAULT_COLLECTION)
+    try:
+        run_cli("groundret", *base, "--textures", "wood", "--index-uri", uri).assert_input_error("in use by another process")
+    finally:
+        held.close()
+    assert not out.exists() and not (tmp_path / "none.db").exists()
+    assert run_cli("groundret", *base, "--textures", "wood", "--index-uri", uri).code == 0  # released: searchable again
