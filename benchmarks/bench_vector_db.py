@@ -133,7 +133,7 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
     codes, codebook, real_q = real_rows(2 if quick else 6)
     rng = np.random.default_rng(1)
     queries = real_q[rng.choice(len(real_q), min(QUERIES + WARMUP, len(real_q)), replace=False)]
-    sizes = [10_000, 100_000] if quick else [10_000, 100_000, 1_000_000]
+    sizes = [10_000, 100_000] if quick else [10_000, 100_000, 300_000] + ([1_000_000] if full else [])
     out: list[Row] = []
     for n in sizes:
         rows = synthetic_rows(codes, codebook, n)

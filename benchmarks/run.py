@@ -27,6 +27,7 @@ SECTIONS: dict[str, str] = {
     "localize": "benchmarks.bench_localize",
     "scale": "benchmarks.bench_scale",
     "vector_db": "benchmarks.bench_vector_db",
+    "engine": "benchmarks.bench_engine",
     "regions": "benchmarks.bench_regions",
     "groundviz": "benchmarks.bench_groundviz",
 }

@@ -21,7 +21,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "photos": ("groundret.data.photos", "build the real-photo check set (maps cut from real photographs)"),
     "pairs": ("groundret.training.pairs", "count and write the balanced training pairs of a dataset"),
     "train": ("groundret.training.train", "train the deep metric learning model (overlap loss)"),
-    "index": ("groundret.retrieval.index_map", "embed a dataset's references into a vector database (Milvus) to retrieve from"),
+    "index": ("groundret.localization.index_map", "a map's stores: its references' vectors in a vector database (Milvus), their features on disk"),
     "retrieve": ("groundret.retrieval.retrieve", "retrieve the top-k references of each query -> RETRIEVALS.tsv"),
     "project": ("groundret.training.projection", "fit a compact-embedding projection (PCA-whitening, float16) for a DML model"),
     "map-rerank": ("groundret.retrieval.map_rerank", "re-rank a RETRIEVALS.tsv by where its candidates lie on the map"),

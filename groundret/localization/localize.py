@@ -40,12 +40,13 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from groundret import parallel
 from groundret.geometry import rigid as g2
 from groundret.data.dataset import ImageSequence, Texture, load_dataset, parse_name_list, resolve_sequences
 from groundret.errors import InputError
@@ -103,12 +104,15 @@ class LocalizeJob:
     textures: list[str] | None = None
     sequence: str | None = None
     max_queries: int | None = None
+    feature_store: Path | None = None  # reference features read from this store (groundret index --feature-store)
+    ray: parallel.RayConf = field(default_factory=parallel.RayConf)  # query batches fanned out on Ray (opt-in)
 
     @classmethod
     def from_dict(cls, conf: dict) -> "LocalizeJob":
         """The job of a conf dict (``main``'s keys, see there)."""
         return cls(stage_conf(conf), conf.get("mode"), conf.get("k", DEFAULT_K), conf.get("pipeline") or "groundret",
-                   bool(conf.get("rerank", False)), conf.get("textures"), conf.get("sequence"), conf.get("max_queries"))
+                   bool(conf.get("rerank", False)), conf.get("textures"), conf.get("sequence"), conf.get("max_queries"),
+                   conf.get("feature_store"))
 
 
 def _plan(job: LocalizeJob, data: Path, retrievals: list[Path] | None) -> tuple[list[Job], Retrievals | None, int | None]:
@@ -184,6 +188,81 @@ def condition_of(sequence: str) -> str:
     return sequence.split("_", 1)[1] if sequence.startswith("test_") else sequence
 
 
+def texture_state(tex: Texture, lconf: LocalizeConf, candidates: list | None, pipeline: str,
+                  store: Any = None) -> tuple[dict[str, Any], float, str | None]:
+    """What every query of one texture shares: (state, the index build time in ms, the
+    nearest-neighbour back end's name or None): the OpenCV baseline, or the map and search of
+    each scale the tries use (the coarse first try's beside the full resolution's)."""
+    tconf = lconf.for_image(tex.image_size)  # pixel parameters and budgets for this image size
+    # index_build_ms: the nearest-neighbour index alone, in both pipelines (not the references' features)
+    if pipeline == "opencv":
+        from groundret.localization.opencv_baseline import OpenCVBaseline
+
+        baseline = OpenCVBaseline(tex)
+        return {"texture": tex.name, "baseline": baseline}, baseline.build_ms["index_ms"], None
+    levels = [level_state(tex, c, candidates, store) for c in (lconf.coarse(tex.image_size), tconf) if c is not None]
+    build_ms = sum(level["build_ms"] for level in levels)
+    full = levels[-1]
+    if store is not None:
+        backend = "feature store, each query's candidates read alone"
+    else:
+        searched = (len(full["tmap"].descriptors) if candidates is None else  # rows of a top-k's references
+                    len(full["tmap"].descriptors) * max(map(len, candidates), default=0) // max(1, len(tex.database)))
+        backend = backend_name(tconf, full["tmap"].descriptors, searched)
+    return {"texture": tex.name, "tconf": tconf, "levels": levels}, build_ms, backend
+
+
+def localize_one(state: dict[str, Any], job: Job, qi: int, lconf: LocalizeConf, k: int | None, pipeline: str) -> Any:
+    """The ``QueryOutcome`` of the ``qi``-th query of ``job`` (its step times and their total filled in)."""
+    from groundret.models.local_features import image_contrast
+
+    tex, query = job.texture, job.queries[qi]
+    image = tex.load_image(query)
+    refs = (np.arange(len(tex.database), dtype=np.int64) if job.candidates is None
+            else np.asarray(job.candidates[qi], np.int64))
+    if pipeline == "opencv":
+        res = state["baseline"].localize(image, None if job.candidates is None else refs)
+    else:
+        deeper = deeper_ranking(None if job.ranked is None else job.ranked[qi], k, lconf.retrieval_depth)
+        res = localize_query(state, tex, query, image, refs, job.candidates is None, lconf.seed, deeper)
+    for s in ("features", "matching", "voting", "ransac"):
+        res.times.setdefault(s, 0.0)
+    res.times["total"] = sum(res.times[s] for s in ("features", "matching", "voting", "ransac"))
+    if res.reason == "too few keypoints":
+        res.reason = f"too few keypoints ({res.keypoints}, contrast {image_contrast(image):.0f} gray levels)"
+    return res
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Some queries of one job, localized as one Ray task (``localize_chunk``)."""
+
+    job: Job
+    settings: LocalizeConf
+    k: int | None
+    pipeline: str
+    feature_store: Path | None
+
+
+def replace_job(job: Job, rows: Sequence[int]) -> Job:
+    """``job`` with only its queries ``rows`` (consecutive)."""
+    rows = list(rows)
+    pick = (lambda v: None if v is None else [v[i] for i in rows])
+    return Job(job.texture, job.sequence, [job.queries[i] for i in rows], pick(job.candidates), pick(job.ranked))
+
+
+def localize_chunk(chunk: Chunk) -> tuple[list[Any], float, str | None]:
+    """A Ray task: (the outcomes of ``chunk``'s queries in order, the index build ms, the back end)."""
+    store = None
+    if chunk.feature_store is not None:
+        from groundret.models.feature_store import FeatureStore
+
+        store = FeatureStore(chunk.feature_store)
+    state, build_ms, backend = texture_state(chunk.job.texture, chunk.settings, chunk.job.candidates, chunk.pipeline, store)
+    out = [localize_one(state, chunk.job, qi, chunk.settings, chunk.k, chunk.pipeline) for qi in range(len(chunk.job.queries))]
+    return out, build_ms, backend
+
+
 def main(conf: "dict | LocalizeJob", data: Path, out: Path, retrievals: Path | Sequence[Path] | None = None) -> Path:
     """Localize every selected query; write ``out``/localization.json, poses.tsv, details.tsv.
 
@@ -207,8 +286,6 @@ def main(conf: "dict | LocalizeJob", data: Path, out: Path, retrievals: Path | S
     """
     from tqdm import tqdm
 
-    from groundret.models.local_features import image_contrast
-
     job = conf if isinstance(conf, LocalizeJob) else LocalizeJob.from_dict(conf)
     lconf = job.settings.check()
     pipeline = job.pipeline
@@ -216,6 +293,20 @@ def main(conf: "dict | LocalizeJob", data: Path, out: Path, retrievals: Path | S
         raise InputError(None, f"unknown pipeline {pipeline!r} (known: {', '.join(PIPELINES)})")
     sources = None if retrievals is None else [Path(p) for p in ([retrievals] if isinstance(retrievals, (str, Path)) else retrievals)]
     jobs, ret, k = _plan(job, Path(data), sources)
+    store = None
+    if job.feature_store is not None:
+        from groundret.models.feature_store import FeatureStore
+
+        if ret is None or pipeline != "groundret":
+            raise InputError(job.feature_store, "a feature store serves the groundret pipeline's top-k candidates "
+                                                "(--retrievals); every reference would read the whole map")
+        if lconf.descriptor_dims is not None:
+            raise InputError(job.feature_store, "descriptor_dims fits its projection on the whole map; not with a feature store")
+        if not Path(job.feature_store).is_dir():
+            raise InputError(job.feature_store, "no such feature store (make one with groundret index --feature-store)")
+        store = FeatureStore(job.feature_store)
+        # the whole map is never read: no whole-map fallback
+        lconf = replace(lconf, whole_map_fallback=False)
     source_names = None if sources is None else ",".join(str(p) for p in sources)
     mode = "all" if ret is None else "retrievals"
     rerank = job.rerank
@@ -232,74 +323,60 @@ def main(conf: "dict | LocalizeJob", data: Path, out: Path, retrievals: Path | S
     jobs.sort(key=lambda j: order[j.texture.name])
     state: dict[str, Any] = {}
     backends: dict[str, str] = {}  # texture -> the nearest-neighbour back end its matching ran on
-    for job in jobs:
-        tex = job.texture
-        if state.get("texture") != tex.name:
-            state.clear()
-            tconf = lconf.for_image(tex.image_size)  # pixel parameters and budgets for this image size
-            # index_build_ms: the nearest-neighbour index alone, in both pipelines (not the references' features)
-            if pipeline == "opencv":
-                from groundret.localization.opencv_baseline import OpenCVBaseline
-
-                baseline = OpenCVBaseline(tex)
-                state.update(texture=tex.name, baseline=baseline)
-                build_ms = baseline.build_ms["index_ms"]
+    with parallel.cluster(job.ray) as pool:
+        for part in jobs:
+            tex = part.texture
+            if pool is not None:  # the queries in one task per worker, each with its own state of the texture
+                chunks = [Chunk(replace_job(part, piece), lconf, k, pipeline, job.feature_store)
+                          for piece in parallel.split(range(len(part.queries)), pool.workers)]
+                done = pool.map(localize_chunk, chunks)
+                outcomes = [res for got, _, _ in done for res in got]
+                if tex.name not in tallies:
+                    tallies[tex.name] = TextureTally(index_build_ms=max(ms for _, ms, _ in done))
+                    backends[tex.name] = done[0][2]
             else:
-                # The coarse first try's map and search beside the full-resolution ones.
-                levels = [level_state(tex, c, job.candidates) for c in (lconf.coarse(tex.image_size), tconf) if c is not None]
-                build_ms = sum(level["build_ms"] for level in levels)
-                full = levels[-1]
-                searched = (len(full["tmap"].descriptors) if job.candidates is None else  # rows of a top-k's references
-                            len(full["tmap"].descriptors) * max(map(len, job.candidates), default=0) // max(1, len(tex.database)))
-                backends[tex.name] = backend_name(tconf, full["tmap"].descriptors, searched)
-                state.update(texture=tex.name, tconf=tconf, levels=levels)
-            tallies[tex.name] = TextureTally(index_build_ms=build_ms)
-        tally = tallies[tex.name]
-        gt_index = {p: i for i, p in enumerate(job.sequence.paths)}
-        for qi, query in enumerate(job.queries):
-            image = tex.load_image(query)
-            refs = (np.arange(len(tex.database), dtype=np.int64) if job.candidates is None
-                    else np.asarray(job.candidates[qi], np.int64))
-            if pipeline == "opencv":
-                res = state["baseline"].localize(image, None if job.candidates is None else refs)
-            else:
-                deeper = deeper_ranking(None if job.ranked is None else job.ranked[qi], k, lconf.retrieval_depth)
-                res = localize_query(state, tex, query, image, refs, job.candidates is None, lconf.seed, deeper)
-            n_keypoints = res.keypoints
-            for s in ("features", "matching", "voting", "ransac"):
-                res.times.setdefault(s, 0.0)
-            res.times["total"] = sum(res.times[s] for s in ("features", "matching", "voting", "ransac"))
-            if res.reason == "too few keypoints":
-                res.reason = f"too few keypoints ({n_keypoints}, contrast {image_contrast(image):.0f} gray levels)"
-            seq = job.sequence
-            errors = None
-            success = res.pose is not None
-            if seq.has_poses and res.pose is not None:
-                errors = g2.pose_errors(res.pose, seq.poses[gt_index[query]], tex.image_size, tex.mm_per_px)
-                success = errors[0] < SUCCESS_MM and errors[1] < SUCCESS_DEG
-                if not success:
-                    res.reason = f"{WRONG_POSE} ({errors[0]:.1f} mm, {errors[1]:.1f} deg)"
-            tally.add(seq.name, condition_of(seq.name), bool(success), res.pose is not None, seq.has_poses, errors,
-                      res.reason, res.candidates, res.times, res.whole_map, res.deeper)
-            if res.whole_map:  # the query that built the whole map's index is one of these
-                tally.whole_map_index_build_ms = sum(lv.get("fallback_build_ms", 0.0) for lv in state["levels"])
-            x = y = th = math.nan  # empty cells: no pose found
-            if res.pose is not None:
-                cx, cy = g2.apply(res.pose, np.array([[tex.image_size[0] / 2.0, tex.image_size[1] / 2.0]]))[0]
-                x, y, th = float(cx), float(cy), g2.angle_deg(res.pose)
-            key = (tex.name, seq.name, query)
-            poses.append((key, PoseRow(bool(success), x, y, th, math.nan if errors is None else errors[0],
-                                       math.nan if errors is None else errors[1])))
-            details.append((key, DetailRow(res.reason, res.candidates, n_keypoints, res.matches, res.votes, res.inliers,
-                                           res.times, res.pose)))
-            if rerank:
-                ranked = sorted(range(len(refs)), key=lambda i: (-res.ref_inliers.get(int(refs[i]), 0),
-                                                                  -res.ref_matches.get(int(refs[i]), 0), i))
-                if k is not None:
-                    ranked = ranked[:k]
-                reranked.add(tex.name, seq.name, query, [tex.database.paths[int(refs[i])] for i in ranked],
-                             [1.0 / (1.0 + res.ref_inliers.get(int(refs[i]), 0)) for i in ranked])
-            bar.update(1)
+                if state.get("texture") != tex.name:
+                    state.clear()
+                    built, build_ms, backend = texture_state(tex, lconf, part.candidates, pipeline, store)
+                    state.update(built)
+                    tallies[tex.name] = TextureTally(index_build_ms=build_ms)
+                    if backend is not None:
+                        backends[tex.name] = backend
+                outcomes = (localize_one(state, part, qi, lconf, k, pipeline) for qi in range(len(part.queries)))
+            tally = tallies[tex.name]
+            gt_index = {p: i for i, p in enumerate(part.sequence.paths)}
+            for qi, (query, res) in enumerate(zip(part.queries, outcomes)):
+                refs = (np.arange(len(tex.database), dtype=np.int64) if part.candidates is None
+                        else np.asarray(part.candidates[qi], np.int64))
+                seq = part.sequence
+                errors = None
+                success = res.pose is not None
+                if seq.has_poses and res.pose is not None:
+                    errors = g2.pose_errors(res.pose, seq.poses[gt_index[query]], tex.image_size, tex.mm_per_px)
+                    success = errors[0] < SUCCESS_MM and errors[1] < SUCCESS_DEG
+                    if not success:
+                        res.reason = f"{WRONG_POSE} ({errors[0]:.1f} mm, {errors[1]:.1f} deg)"
+                tally.add(seq.name, condition_of(seq.name), bool(success), res.pose is not None, seq.has_poses, errors,
+                          res.reason, res.candidates, res.times, res.whole_map, res.deeper)
+                if res.whole_map and pool is None:  # the query that built the whole map's index is one of these
+                    tally.whole_map_index_build_ms = sum(lv.get("fallback_build_ms", 0.0) for lv in state["levels"])
+                x = y = th = math.nan  # empty cells: no pose found
+                if res.pose is not None:
+                    cx, cy = g2.apply(res.pose, np.array([[tex.image_size[0] / 2.0, tex.image_size[1] / 2.0]]))[0]
+                    x, y, th = float(cx), float(cy), g2.angle_deg(res.pose)
+                key = (tex.name, seq.name, query)
+                poses.append((key, PoseRow(bool(success), x, y, th, math.nan if errors is None else errors[0],
+                                           math.nan if errors is None else errors[1])))
+                details.append((key, DetailRow(res.reason, res.candidates, res.keypoints, res.matches, res.votes, res.inliers,
+                                               res.times, res.pose)))
+                if rerank:
+                    ranked = sorted(range(len(refs)), key=lambda i: (-res.ref_inliers.get(int(refs[i]), 0),
+                                                                      -res.ref_matches.get(int(refs[i]), 0), i))
+                    if k is not None:
+                        ranked = ranked[:k]
+                    reranked.add(tex.name, seq.name, query, [tex.database.paths[int(refs[i])] for i in ranked],
+                                 [1.0 / (1.0 + res.ref_inliers.get(int(refs[i]), 0)) for i in ranked])
+                bar.update(1)
     bar.close()
 
     report = {"mode": mode, "k": k if mode == "retrievals" else None, "pipeline": pipeline,
@@ -367,7 +444,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
     parser.add_argument("--sequence", help="sequence name (default: the evaluation sequences)")
     parser.add_argument("--max-queries", type=int, help="only the first N queries of each sequence (default: all)")
+    parser.add_argument("--feature-store", type=Path, default=None, metavar="DIR",
+                        help="read the candidates' reference features from this store (groundret index --feature-store) "
+                             "instead of holding the map's in memory; needs --retrievals (default: in memory)")
     parser.add_argument("--out", type=Path, help="output folder (required)")
+    parallel.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -387,7 +468,8 @@ def run(args: argparse.Namespace) -> int:
     if args.rerank:
         lconf = for_rerank(lconf, "coarse_scale" in named)
     job = LocalizeJob(lconf, "all" if args.all else "retrievals", args.k, args.pipeline, args.rerank,
-                      parse_name_list(args.textures), args.sequence, args.max_queries)
+                      parse_name_list(args.textures), args.sequence, args.max_queries, args.feature_store,
+                      parallel.from_args(args))
     out = main(job, args.data, args.out, args.retrievals)
     print(out / "localization.json")
     return 0

@@ -17,7 +17,8 @@ from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
 from groundret.nn.descriptor_search import BF16Screen
 from groundret.localization.pose_estimation import QueryOutcome, localize_features
-from groundret.localization.texture_map import Matcher, TextureMap, backend_name, to_spec_pixels, uses_bf16_screen
+from groundret.localization.texture_map import (Matcher, StoredMap, TextureMap, backend_name, to_spec_pixels,
+                                                uses_bf16_screen)
 from groundret.nn.torch_search import TorchSearch
 
 
@@ -102,11 +103,18 @@ def try_plan(sets: list[CandidateSet], levels: int) -> list[tuple[int, int, bool
     return plan
 
 
-def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None) -> dict[str, Any]:
+def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None, store: Any = None) -> dict[str, Any]:
     """One scale's map of a texture, its search (all references: one matcher; a top-k: one
     bfloat16 copy of the map that the searches share, where that is the back end) and the
-    query extractors (as detected, then the retry's normalization)."""
+    query extractors (as detected, then the retry's normalization). With a feature ``store``
+    (``models.feature_store.FeatureStore``) the map is a ``StoredMap``: each try reads its
+    candidates' features and searches them alone."""
     from groundret.models.local_features import Extractor
+
+    if store is not None:
+        return {"tconf": tconf, "tmap": StoredMap(store, tex, tconf), "stored": True, "matcher": None, "screen": None,
+                "torch_search": None, "extractors": [Extractor(f) for f in tconf.query_features()],
+                "projection": None, "build_ms": 0.0}
 
     tmap = TextureMap.build(tex, tconf)
     if tconf.map_keypoints is not None:
@@ -167,7 +175,12 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
         level, cands = levels[li], sets[si].refs
         lconf, tmap = level["tconf"], level["tmap"]
         whole = covers_map(cands, n_refs)
-        if whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
+        if level.get("stored"):  # the candidates' features read from the store, searched alone
+            t1 = time.perf_counter()
+            tmap, rows = tmap.subset(cands), None
+            matcher = Matcher(tmap.descriptors, lconf)
+            spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # reading + index
+        elif whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
             matcher, rows = whole_map_matcher(level), None
         else:
             t1 = time.perf_counter()

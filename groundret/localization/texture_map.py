@@ -195,6 +195,25 @@ class ReferenceMap:
         return TextureMap.concatenate(parts, self.descriptor_dim, self.dtype)
 
 
+class StoredMap:
+    """A texture's reference keypoints read from a feature store (``models.feature_store``),
+    only the references asked for: ``subset(refs)`` gives the rows of
+    ``TextureMap.build(...).subset(refs)`` (cut to ``map_keypoints``) with memory bounded by
+    ``refs``, not the map."""
+
+    def __init__(self, store: Any, texture: Texture, conf: LocalizeConf) -> None:
+        self.store, self.texture, self.conf = store, texture, conf
+        self.feature = conf.reference_feature(texture.image_size)
+        store.entry(self.feature)  # refused here, before any query, where the store lacks these settings
+
+    def subset(self, refs: np.ndarray) -> TextureMap:
+        refs = np.asarray(refs, np.int64)
+        fs = self.store.read(self.feature, self.texture, refs)
+        part = TextureMap.from_feature_set(fs, self.feature, self.texture.database.poses[refs])
+        part.ref_of = refs[part.ref_of] if len(refs) else part.ref_of
+        return part if self.conf.map_keypoints is None else part.first_keypoints(self.conf.map_keypoints)
+
+
 def uses_bf16_screen(conf: LocalizeConf, descriptors: np.ndarray) -> bool:
     """Whether ``conf.matcher`` searches these descriptors through the bfloat16 screen: "bf16",
     or "bf" for float descriptors on a CPU with bfloat16 matrix units."""

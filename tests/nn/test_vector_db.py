@@ -24,7 +24,7 @@ def _rows(uri: Path) -> dict[int, tuple]:
     finally:
         col.close()  # Milvus Lite: one process at a time
     return {int(r["id"]): (r["texture"], r["image"], int(r["row"]), (r["x"], r["y"], r["theta"]),
-                           tuple(np.round(np.asarray(r["vector"], np.float32), 6))) for r in recs}
+                           np.asarray(r["vector"], np.float32).tobytes()) for r in recs}
 
 
 @pytest.mark.parametrize("model", [None, NETVLAD, "cnn-flat"], ids=["shipped-regions", "netvlad-variants", "cnn-flat"])
@@ -107,3 +107,24 @@ def test_what_the_engine_cannot_search_honestly_is_refused(run_cli, tiny_data, t
         held.close()
     assert not out.exists() and not (tmp_path / "none.db").exists()
     assert run_cli("groundret", *base, "--textures", "wood", "--index-uri", uri).code == 0  # released: searchable again
+
+
+def test_index_on_a_local_ray_cluster_of_two_workers_writes_the_same_collection_and_store(run_cli, tiny_data, tmp_path):
+    """`groundret index --ray --ray-workers 2`: the references embedded a batch a Ray task and
+    their features extracted a part a task give the collection (every id, pose and vector, bit
+    for bit) and the feature store (every part's arrays) of one process."""
+    import h5py
+
+    args = ["index", tiny_data, "--model", CNN, "--regions", "0", "--textures", "wood,concrete"]
+    one = run_cli("groundret", *args, "--uri", tmp_path / "one.db", "--feature-store", tmp_path / "one")
+    fanned = run_cli("groundret", *args, "--uri", tmp_path / "ray.db", "--feature-store", tmp_path / "ray",
+                     "--ray", "--ray-workers", "2")
+    assert one.code == 0 and fanned.code == 0, (one.stderr, fanned.stderr)
+    want = _rows(tmp_path / "one.db")
+    assert len(want) == 32 and _rows(tmp_path / "ray.db") == want
+    parts = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("part-*.h5"))
+    assert parts and parts == sorted(p.relative_to(tmp_path / "ray") for p in (tmp_path / "ray").rglob("part-*.h5"))
+    for rel in parts:
+        with h5py.File(tmp_path / "one" / rel) as a, h5py.File(tmp_path / "ray" / rel) as b:
+            for name in ("keypoints", "descriptors", "offsets", "images"):
+                assert np.array_equal(a[name][:], b[name][:]), (rel, name)

@@ -169,11 +169,11 @@ class DML:
                               rows_per_reference=vectors.rows_per_reference, dim=vectors.row_dim,
                               index=index, nlist=nlist, nprobe=nprobe)
 
-    def reference_rows(self, texture: Texture) -> tuple["_Vectors", Any]:
-        """The floor's vector form and its references' (N, m, d) rows as stored (an array, or
-        ``CodedVectors`` decoded a slice at a time)."""
+    def reference_rows(self, texture: Texture, paths: list[str] | None = None) -> tuple["_Vectors", Any]:
+        """The floor's vector form and its references' (of ``paths``, default all) (N, m, d)
+        rows as stored (an array, or ``CodedVectors`` decoded a slice at a time)."""
         vectors = self.vectors_for(texture)
-        return vectors, vectors.reference_rows()
+        return vectors, vectors.reference_rows(paths)
 
     def encode_queries(self, texture: Texture, queries: Sequence[str] | np.ndarray) -> np.ndarray:
         """Query vectors of ``queries``: image paths of ``texture`` (embedded through the cache),
@@ -244,11 +244,11 @@ class _Vectors:
             return embed_texture(self.texture, paths, self.loaded, self.batch)
         return projected_embeddings(self.texture, paths, self.loaded, self.batch)
 
-    def _stored(self, blur_sigma: float = 0.0) -> np.ndarray:
-        """The references' vectors as the model stores them."""
+    def _stored(self, blur_sigma: float = 0.0, paths: list[str] | None = None) -> np.ndarray:
+        """The references' vectors (of ``paths``, default all) as the model stores them."""
         from groundret.retrieval.embed import embed_texture, projected_embeddings
 
-        paths = list(self.texture.database.paths)
+        paths = list(self.texture.database.paths if paths is None else paths)
         if self.proj is None:
             return embed_texture(self.texture, paths, self.loaded, self.batch, blur_sigma=blur_sigma)
         return projected_embeddings(self.texture, paths, self.loaded, self.batch, blur_sigma=blur_sigma, store=True)
@@ -265,8 +265,8 @@ class _Flat(_Vectors):
     def row_dim(self) -> int:
         return int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim)
 
-    def reference_rows(self) -> np.ndarray:
-        return np.asarray(self._stored(), np.float32)[:, None]
+    def reference_rows(self, paths: list[str] | None = None) -> np.ndarray:
+        return np.asarray(self._stored(paths=paths), np.float32)[:, None]
 
     def query_rows(self, queries: np.ndarray) -> np.ndarray:
         return np.asarray(queries, np.float32)[:, None]
@@ -298,19 +298,19 @@ class _Variants(_Vectors):
     def row_dim(self) -> int:
         return 1 + (int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim))
 
-    def _augmented(self) -> tuple[np.ndarray, np.ndarray, int]:
-        """(V N, D + 1) rows, variant-major, their owners, and N."""
+    def _augmented(self, paths: list[str] | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+        """(V N, D + 1) rows of the references (``paths``, default all), variant-major, their owners, and N."""
         from groundret.models.netvlad import augmented_references
 
         conf = self.loaded.model.conf
-        variants = [self._stored()] + [self._stored(s) for s in conf.reference_blur]
+        variants = [self._stored(paths=paths)] + [self._stored(s, paths) for s in conf.reference_blur]
         penalty = self.proj.penalty if self.proj is not None and self.proj.penalty is not None else \
             self.loaded.model.head(self.texture.name, self.loaded.path).variant_penalty.numpy()
         rows, owner = augmented_references([np.asarray(v, np.float32) for v in variants], penalty)
         return rows, owner, len(variants[0])
 
-    def reference_rows(self) -> np.ndarray:
-        rows, _, n = self._augmented()
+    def reference_rows(self, paths: list[str] | None = None) -> np.ndarray:
+        rows, _, n = self._augmented(paths)
         return np.ascontiguousarray(rows.reshape(-1, n, rows.shape[1]).transpose(1, 0, 2))
 
     def query_rows(self, queries: np.ndarray) -> np.ndarray:
@@ -373,8 +373,8 @@ class _Regions(_Vectors):
     def row_dim(self) -> int:
         return int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim)
 
-    def reference_rows(self) -> Any:
-        return self._regions(list(self.texture.database.paths), True)
+    def reference_rows(self, paths: list[str] | None = None) -> Any:
+        return self._regions(list(self.texture.database.paths if paths is None else paths), True)
 
     def query_rows(self, queries: np.ndarray) -> np.ndarray:
         return np.asarray(queries, np.float32)

@@ -1,0 +1,106 @@
+"""The engine path end to end against the in-memory one, as a user runs it (each command in a
+process of its own; its wall time and the peak RSS of its process tree):
+
+1. a demo floor (wood, 800 references): ``groundret index --uri --feature-store`` (the shipped
+   model's 50 region vectors a reference into embedded Milvus Lite; SIFT at both scales the
+   localize stage tries into the HDF5 feature store); ``retrieve --method dml --k 11`` in-process
+   and ``--index-uri``; ``localize`` of those top 11 with the map in memory and from the store;
+2. a floor 5.8x larger (the paper-scale wood floor of ``data/paper6``, 4,608 references at
+   320x240): ``index --feature-store`` and ``localize`` of the committed paper run's DML top
+   100 (its first ``PAPER_QUERIES`` queries a sequence) in memory and from the store: the store's
+   peak memory follows the candidates, the in-memory map's the floor.
+
+Whole-map fallback is off on both sides (the store never reads the whole map), so that the two
+localize the same queries against the same candidates.
+
+    python -m benchmarks.bench_engine   (needs data/demo and data/paper6 with benchmarks/paper/retrievals)
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .common import Row
+
+SECTION = "engine"
+PAPER_QUERIES = 20
+NO_FALLBACK = ["--set", "whole_map_fallback=false"]
+
+
+def measured(*args: str) -> tuple[float, float]:
+    """``groundret ARGS`` in a child process: (seconds, peak RSS of its process tree in MiB)."""
+    import psutil
+
+    cmd = [sys.executable, "-m", "groundret", *map(str, args)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    root, peak = psutil.Process(proc.pid), 0
+    while proc.poll() is None:
+        try:
+            peak = max(peak, sum(p.memory_info().rss for p in [root, *root.children(recursive=True)] if p.is_running()))
+        except psutil.Error:
+            pass
+        time.sleep(0.05)
+    err = proc.stderr.read()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {err[-2000:]}")
+    return time.perf_counter() - t0, peak / 2 ** 20
+
+
+def success(folder: Path) -> tuple[float, int]:
+    """(success %, queries) of a localize output folder."""
+    rows = [line.split("\t") for line in (folder / "poses.tsv").read_text().splitlines()[1:]]
+    return 100.0 * sum(r[3] == "1" for r in rows) / max(1, len(rows)), len(rows)
+
+
+def run(quick: bool = False) -> list[Row]:
+    from groundret.models.feature_store import FeatureStore
+
+    out: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="groundret-engine-") as tmp:
+        t = Path(tmp)
+        demo = Path("data/demo")
+        s, m = measured("index", demo, "--textures", "wood", "--uri", t / "maps.db", "--feature-store", t / "store")
+        refs = 800
+        out.append(Row(SECTION, "demo wood (800 refs): index into Milvus Lite + feature store", s, "s",
+                       f"peak {m:,.0f} MiB; feature store {FeatureStore(t / 'store').disk_bytes() / refs / 1024:.0f} KiB a "
+                       f"reference; Milvus Lite folder {sum(f.stat().st_size for f in (t / 'maps.db').rglob('*') if f.is_file()) / refs / 1024:.0f} KiB a reference"))
+        base = ["retrieve", demo, "--method", "dml", "--k", "11", "--textures", "wood"]
+        s_in, m_in = measured(*base, "--out", t / "local.tsv")
+        s_en, m_en = measured(*base, "--index-uri", t / "maps.db", "--out", t / "engine.tsv")
+        same = (t / "local.tsv").read_text() == (t / "engine.tsv").read_text()
+        out += [Row(SECTION, "demo wood, 120 queries: retrieve in-process (k 11)", s_in, "s", f"peak {m_in:,.0f} MiB"),
+                Row(SECTION, "demo wood, 120 queries: retrieve --index-uri (k 11)", s_en, "s",
+                    f"peak {m_en:,.0f} MiB; RETRIEVALS.tsv {'identical to' if same else 'DIFFERENT from'} in-process")]
+        loc = ["localize", demo, "--retrievals", t / "engine.tsv", "--k", "11", *NO_FALLBACK]
+        for name, extra in (("in memory", []), ("from the feature store", ["--feature-store", t / "store"])):
+            folder = t / name.replace(" ", "_")
+            s, m = measured(*loc, *extra, "--out", folder)
+            ok, n = success(folder)
+            out.append(Row(SECTION, f"demo wood: localize {n} queries {name}", s, "s", f"success {ok:.1f} %; peak {m:,.0f} MiB"))
+        same = (t / "in_memory" / "poses.tsv").read_text() == (t / "from_the_feature_store" / "poses.tsv").read_text()
+        out.append(Row(SECTION, "demo wood: poses.tsv of the two", float(same), "identical", ""))
+        if quick:
+            return out
+        paper = Path("data/paper6")
+        ret = Path("benchmarks/paper/retrievals/dml-general.tsv")
+        s, m = measured("index", paper, "--textures", "wood", "--feature-store", t / "big")
+        out.append(Row(SECTION, "paper-scale wood (4,608 refs): index --feature-store", s, "s",
+                       f"peak {m:,.0f} MiB; {FeatureStore(t / 'big').disk_bytes() / 4608 / 1024:.0f} KiB a reference"))
+        loc = ["localize", paper, "--retrievals", ret, "--k", "100", "--textures", "wood", "--max-queries", str(PAPER_QUERIES),
+               *NO_FALLBACK]
+        for name, extra in (("in memory", []), ("from the feature store", ["--feature-store", t / "big"])):
+            folder = t / ("big_" + name.replace(" ", "_"))
+            s, m = measured(*loc, *extra, "--out", folder)
+            ok, n = success(folder)
+            out.append(Row(SECTION, f"paper-scale wood: localize {n} queries {name} (top 100)", s, "s",
+                           f"success {ok:.1f} %; peak {m:,.0f} MiB"))
+    return out
+
+
+if __name__ == "__main__":
+    for r in run(quick="--quick" in sys.argv):
+        print(r)
