@@ -10,8 +10,9 @@ process of its own; its wall time and the peak RSS of its process tree):
    100 (its first ``PAPER_QUERIES`` queries a sequence) in memory and from the store: the store's
    peak memory follows the candidates, the in-memory map's the floor.
 
-Whole-map fallback is off on both sides (the store never reads the whole map), so that the two
-localize the same queries against the same candidates.
+Whole-map fallback is off and rings are capped at a tenth of the map on both sides (the store
+sets both: it never reads the whole map), so that the two localize the same queries against the
+same candidates.
 
     python -m benchmarks.bench_engine   (needs data/demo and data/paper6 with benchmarks/paper/retrievals)
 """
@@ -27,7 +28,7 @@ from .common import Row
 
 SECTION = "engine"
 PAPER_QUERIES = 20
-NO_FALLBACK = ["--set", "whole_map_fallback=false"]
+NO_FALLBACK = ["--set", "whole_map_fallback=false", "--set", "bounded_rings=true"]
 
 
 def measured(*args: str) -> tuple[float, float]:

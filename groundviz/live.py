@@ -1,5 +1,5 @@
 """Live queries: one image retrieved (``groundret.retrieval.methods.registry.TextureRetriever``) and localized
-(``groundret.localization.inspect``, the stage's own steps) in-process, as a ``QueryView`` the
+(``groundret.localization.query_tries.Inspector``, the stage's own steps) in-process, as a ``QueryView`` the
 viewer shows as it shows a logged query; and reference pairs shown as a query (a reference as
 the query), for the scatter's clicks.
 
@@ -20,7 +20,7 @@ from groundret.errors import InputError
 from groundret.formats import PoseRow
 from groundret.geometry import rigid as g2
 from groundret.geometry.overlap import overlap_matrix
-from groundret.localization.inspect import MatchExplanation
+from groundret.localization.pose_estimation import MatchExplanation
 from groundret.localization.localize import SUCCESS_DEG, SUCCESS_MM
 from groundret.retrieval.methods.registry import for_retrievals
 

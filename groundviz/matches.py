@@ -1,4 +1,4 @@
-"""The feature matches behind a query's pose, recomputed in-process (``groundret.localization.inspect``).
+"""The feature matches behind a query's pose, recomputed in-process (``groundret.localization.query_tries.Inspector``).
 
 One ``Inspector`` (the texture's map of reference keypoints) is built per texture and
 localization configuration on first use and kept; the configuration is the one the
@@ -16,7 +16,8 @@ from typing import Iterator
 
 import numpy as np
 
-from groundret.localization.inspect import Inspector, MatchExplanation
+from groundret.localization.pose_estimation import MatchExplanation
+from groundret.localization.query_tries import Inspector
 from groundret.localization.localize import deeper_ranking
 
 from groundviz.data import QueryView, TextureView, ViewData

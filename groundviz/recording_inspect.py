@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from groundret.localization.inspect import MatchExplanation
+from groundret.localization.pose_estimation import MatchExplanation
 
 from groundviz.data import QueryView, TextureView
 from groundviz.drawing import match_colors, match_pair

@@ -23,7 +23,8 @@ from groundret.models.local_features import NORMALIZATIONS, FeatureConf, check_f
 # file (maps of millions of descriptors: a paper-scale texture against all its references).
 MATCHERS = ("bf", "bf16", "torch", "faiss", "ivf", "flann")
 # Settings of a top k's wider tries (rings, the whole map): against all references they do nothing.
-TOP_K_ONLY = ("first_candidates", "expand_candidates", "retrieval_depth", "whole_map_fallback", "max_ring_fraction")
+TOP_K_ONLY = ("first_candidates", "expand_candidates", "retrieval_depth", "whole_map_fallback", "max_ring_fraction",
+              "bounded_rings")
 DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01, select="scale")
 
 
@@ -69,6 +70,9 @@ class LocalizeConf:
     # the whole map took 175).
     whole_map_fallback: bool = True
     max_ring_fraction: float = 0.1
+    # Rings capped at ``max_ring_fraction`` of the map even without the whole-map fallback (a
+    # feature store sets it: a query then never reads more than that share of the map).
+    bounded_rings: bool = False
     # A first, coarse try: the query resized by this factor against the references' features at
     # the same scale (a quarter of the pixels: features and matching ~3x faster), with a budget
     # smaller by the same factor. Most queries find their pose there; the full-resolution tries

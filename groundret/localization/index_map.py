@@ -176,7 +176,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the vector database to write: a Milvus Lite file (made if missing, e.g. maps.db) or a "
                              "Milvus server's http://HOST:19530 (default: none)")
     parser.add_argument("--feature-store", type=Path, default=None, metavar="DIR",
-                        help="also write the references' local features (the localize stage's, every scale it tries) "
+                        help="write the references' local features (the localize stage's, every scale it tries) "
                              "into this HDF5 feature store folder, for localize --feature-store (default: none)")
     parser.add_argument("--feature", default="sift", help="the feature store's local feature type (default sift)")
     parser.add_argument("--model", type=Path, default=None,

@@ -305,8 +305,8 @@ def main(conf: "dict | LocalizeJob", data: Path, out: Path, retrievals: Path | S
         if not Path(job.feature_store).is_dir():
             raise InputError(job.feature_store, "no such feature store (make one with groundret index --feature-store)")
         store = FeatureStore(job.feature_store)
-        # the whole map is never read: no whole-map fallback
-        lconf = replace(lconf, whole_map_fallback=False)
+        # the whole map is never read: no whole-map fallback, rings of at most max_ring_fraction of it
+        lconf = replace(lconf, whole_map_fallback=False, bounded_rings=True)
     source_names = None if sources is None else ",".join(str(p) for p in sources)
     mode = "all" if ret is None else "retrievals"
     rerank = job.rerank

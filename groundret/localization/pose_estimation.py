@@ -35,6 +35,67 @@ class QueryOutcome:
     ref_matches: dict[int, int] = field(default_factory=dict)  # reference index -> ratio-test matches
     whole_map: bool = False          # a top k's try that fell back to every reference
     deeper: bool = False             # a top k's query that was tried against the retrieval's deeper ranking
+    trace: "MatchExplanation | None" = None  # every intermediate of the last try, where asked for
+
+
+@dataclass
+class MatchExplanation:
+    """One try's intermediates, for inspection (the viewer): what ``localize_features`` computes
+    and throws away.
+
+    keypoints: (n, 2) query keypoints, SPEC image px. For each ratio-tested match m:
+    ``query_kp[m]`` its query keypoint, ``reference[m]`` its reference index, ``ref_uv[m]`` the
+    matched keypoint in that reference's image px, ``map_xy[m]`` in map px, ``voted[m]`` in the
+    winning vote's neighbourhood, ``inlier[m]`` a final RANSAC inlier. ``candidates``: the
+    references matched against; ``tries`` and ``times_ms``: of the whole query.
+    """
+
+    keypoints: np.ndarray
+    query_kp: np.ndarray
+    reference: np.ndarray
+    ref_uv: np.ndarray
+    map_xy: np.ndarray
+    voted: np.ndarray
+    inlier: np.ndarray
+    pose: np.ndarray | None
+    reason: str
+    candidates: np.ndarray
+    tries: int = 1
+    times_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def matches(self) -> int:
+        return len(self.query_kp)
+
+    @property
+    def inliers(self) -> int:
+        return int(self.inlier.sum())
+
+    def best_references(self, n: int = 2) -> list[int]:
+        """The ``n`` references with most inliers (then most matches), best first."""
+        if not len(self.reference):
+            return []
+        refs = np.unique(self.reference)
+        inl = np.array([int(np.sum(self.inlier[self.reference == r])) for r in refs])
+        cnt = np.array([int(np.sum(self.reference == r)) for r in refs])
+        order = np.lexsort((refs, -cnt, -inl))
+        return [int(refs[i]) for i in order[:n]]
+
+
+def explanation(qkps: np.ndarray, q: np.ndarray, r: np.ndarray, voted: np.ndarray, inlier: np.ndarray,
+                pose: np.ndarray | None, reason: str, tmap: TextureMap, candidates: np.ndarray,
+                poses: np.ndarray) -> MatchExplanation:
+    """A try's ``MatchExplanation``; ``poses`` (R, 3, 3) the texture's reference poses."""
+    refs = tmap.ref_of[r] if len(r) else np.zeros(0, np.int64)
+    uv = np.zeros((len(r), 2))
+    if len(r):
+        inv = np.linalg.inv(poses[refs])
+        h = np.concatenate([tmap.xy[r], np.ones((len(r), 1))], axis=1)
+        uv = np.einsum("nij,nj->ni", inv, h)[:, :2]
+    none = np.zeros(len(q), bool)
+    return MatchExplanation(qkps[:, :2].astype(np.float64), q, refs, uv, tmap.xy[r] if len(r) else np.zeros((0, 2)),
+                            none if voted is None else voted, none if inlier is None else inlier, pose, reason,
+                            np.asarray(candidates, np.int64))
 
 
 def match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher, rows: np.ndarray | None,
@@ -162,14 +223,31 @@ def refine(src: np.ndarray, dst: np.ndarray, T: np.ndarray, conf: LocalizeConf) 
 
 def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int, int], tmap: TextureMap,
                       matcher: Matcher, rows: np.ndarray | None, conf: LocalizeConf,
-                      rng: np.random.Generator, candidates: int) -> QueryOutcome:
+                      rng: np.random.Generator, candidates: int,
+                      trace: tuple[np.ndarray, np.ndarray] | None = None) -> QueryOutcome:
     """Localize one query from its features (n, 4) / (n, D) against ``matcher``'s descriptors.
 
     ``rows`` maps matcher indices to TextureMap rows (None: the matcher holds every row).
     Timings of matching, voting and RANSAC are filled in (ms); never raises on bad luck.
+    ``trace`` (the candidate references (C,), the texture's reference poses (R, 3, 3)): also keep
+    every intermediate in ``out.trace`` (a ``MatchExplanation``).
     """
+    out = _localize_features(qkps, qdesc, image_size, tmap, matcher, rows, conf, rng, candidates, trace is not None)
+    if trace is not None:
+        q, r, voted, inlier = out.trace
+        out.trace = explanation(qkps, q, r, voted, inlier, out.pose, out.reason, tmap, trace[0], trace[1])
+    return out
+
+
+def _localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int, int], tmap: TextureMap,
+                       matcher: Matcher, rows: np.ndarray | None, conf: LocalizeConf,
+                       rng: np.random.Generator, candidates: int, keep: bool) -> QueryOutcome:
+    """``localize_features``; where ``keep``, ``out.trace`` is (q, r, voted, inlier) of the try."""
     times: dict[str, float] = {}
     out = QueryOutcome(None, "", candidates=candidates, keypoints=len(qkps), times=times)
+    empty = np.zeros(0, np.int64)
+    if keep:
+        out.trace = (empty, empty, None, None)
     if candidates == 0 or tmap.xy.shape[0] == 0:
         out.reason = "no candidates"
         return out
@@ -181,6 +259,8 @@ def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int
     t1 = time.perf_counter()
     times["matching"] = (t1 - t0) * 1e3
     out.matches = len(q)
+    if keep:
+        out.trace = (q, r, None, None)
     refs, counts = np.unique(tmap.ref_of[r], return_counts=True)
     out.ref_matches = dict(zip(refs.tolist(), counts.tolist()))
     if len(q) < conf.min_matches:
@@ -192,6 +272,8 @@ def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int
     t2 = time.perf_counter()
     times["voting"] = (t2 - t1) * 1e3
     out.votes = int(mask.sum())
+    if keep:
+        out.trace = (q, r, mask, None)
     if votes < conf.min_votes:
         out.reason = "no consistent vote"
         return out
@@ -203,6 +285,8 @@ def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int
         T, inl = refine(src_all, dst_all, T, conf)
     times["ransac"] = (time.perf_counter() - t2) * 1e3
     out.inliers = int(inl.sum()) if T is not None else 0
+    if keep and T is not None:
+        out.trace = (q, r, mask, inl)
     if T is None or out.inliers < conf.min_inliers:
         out.reason = "too few inliers"
         return out

@@ -68,11 +68,12 @@ def candidate_sets(refs: np.ndarray | None, n_refs: int, conf: LocalizeConf,
     candidates, their rings (``expand_candidates``), the retrieval's deeper
     ranking ``deeper`` (its top ``retrieval_depth`` x k, where it adds a reference the sets
     before lack) and, with ``whole_map_fallback``, the whole map (rings then at most
-    ``max_ring_fraction`` of it), unless a set before already holds every reference."""
+    ``max_ring_fraction`` of it, as with ``bounded_rings``), unless a set before already holds
+    every reference."""
     if refs is None:
         return [CandidateSet(np.arange(n_refs, dtype=np.int64), "map")]
     fallback = conf.whole_map_fallback
-    limit = int(conf.max_ring_fraction * n_refs) if fallback else None
+    limit = int(conf.max_ring_fraction * n_refs) if fallback or conf.bounded_rings else None
     rings = candidate_rings(refs, conf.expand_candidates, neighbours, limit)
     # a ring that grew to every reference (no size limit without the whole map after) is the map,
     # tried as the map is: coarse first
@@ -151,7 +152,7 @@ def whole_map_matcher(level: dict[str, Any]) -> Matcher:
 
 
 def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.ndarray, refs: np.ndarray,
-                  against_all: bool, seed: int, deeper: np.ndarray | None = None) -> QueryOutcome:
+                  against_all: bool, seed: int, deeper: np.ndarray | None = None, trace: bool = False) -> QueryOutcome:
     """This project's pipeline on one query image, in tries, each only where the ones before
     found no pose (``try_plan`` over ``candidate_sets``): at the coarse scale (``coarse_scale``),
     the query as detected against the candidates; then at full resolution, the candidates with
@@ -162,7 +163,9 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     scale: a retrieval that ranked the right place a little past k); last, the whole map as the
     all-references search tries it (``whole_map_fallback``: a retrieval that found the wrong
     place). Times add up; the last try's outcome is kept, with ``whole_map`` set where it
-    searched every reference and ``deeper`` where the deeper ranking was searched."""
+    searched every reference and ``deeper`` where the deeper ranking was searched. ``trace``:
+    the outcome's ``trace`` explains its last try (``pose_estimation.MatchExplanation``, with the
+    number of tries and the times of them all)."""
     n_refs = len(tex.database)
     tconf = state["tconf"]
     sets = candidate_sets(None if against_all else refs, n_refs, tconf, lambda: map_neighbours(state, tex),
@@ -171,13 +174,16 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     levels = state["levels"]
     features: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, float]] = {}
     res = QueryOutcome(None, "no candidates")
+    tries = 0
     for si, li, coarse in try_plan(sets, len(levels)):
         level, cands = levels[li], sets[si].refs
         lconf, tmap = level["tconf"], level["tmap"]
         whole = covers_map(cands, n_refs)
-        if level.get("stored"):  # the candidates' features read from the store, searched alone
+        if level.get("stored"):  # the candidates' features read as they are needed, searched alone
             t1 = time.perf_counter()
             tmap, rows = tmap.subset(cands), None
+            if level["projection"] is not None and level.get("project_subsets"):
+                tmap = replace(tmap, descriptors=level["projection"](tmap.descriptors))
             matcher = Matcher(tmap.descriptors, lconf)
             spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # reading + index
         elif whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
@@ -199,14 +205,80 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
             qkps, qdesc, _ = features[li, e]
             # RANSAC seeded per query: a query's result does not depend on what else runs.
             rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
-            res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands))
+            res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands),
+                                    (cands, tex.database.poses) if trace else None)
+            tries += 1
             # a fallback, not candidates that were every reference
             res.whole_map = whole and si > 0 and sets[si].kind != "candidates"
             res.deeper = any(s.kind == "deeper" for s in sets[:si + 1])
             for step, ms in res.times.items():
                 spent[step] = spent.get(step, 0.0) + ms
             if res.pose is not None:
-                res.times = spent
-                return res
+                return _finished(res, spent, tries)
+    return _finished(res, spent, tries)
+
+
+def _finished(res: QueryOutcome, spent: dict[str, float], tries: int) -> QueryOutcome:
+    """The query's outcome with the times of all its tries (and, traced, their count)."""
     res.times = spent
+    if res.trace is not None:
+        res.trace.tries, res.trace.times_ms = tries, dict(spent)
     return res
+
+
+class Inspector:
+    """The localize stage's tries for single queries (the viewer's explanations): one texture's
+    reference keypoints at each scale (``ReferenceMap``: loaded from the stage's cache, else
+    extracted as queries need them), the stage's descriptor projection where it has one, and
+    ``explain``, which is ``localize_query`` with its trace. Thread-safe: explanations may run
+    side by side (query extractors are one set per thread)."""
+
+    def __init__(self, texture: Texture, conf: dict | LocalizeConf | None = None) -> None:
+        import threading
+
+        from groundret.localization.conf import make_conf
+        from groundret.localization.texture_map import ReferenceMap
+
+        lconf = conf if isinstance(conf, LocalizeConf) else make_conf(dict(conf or {}))
+        self.texture, self.seed = texture, lconf.seed
+        self.conf = lconf.for_image(texture.image_size)
+        t0 = time.perf_counter()
+        self.levels = []
+        for c in (lconf.coarse(texture.image_size), self.conf):
+            if c is not None:
+                refmap = ReferenceMap(texture, c)
+                projection = None
+                if c.descriptor_dims is not None:  # fitted as the stage fits it: on the scale's whole map
+                    from groundret.localization.descriptor_pca import DescriptorProjection
+
+                    whole = refmap.subset(np.arange(len(texture.database)))
+                    projection = DescriptorProjection.fit(whole.descriptors, c.descriptor_dims, c.seed)
+                self.levels.append({"tconf": c, "tmap": refmap, "stored": True, "projection": projection,
+                                    "project_subsets": True})
+        self.build_ms = (time.perf_counter() - t0) * 1e3
+        self.local = threading.local()
+        self.neighbours = map_neighbours({}, texture)
+
+    def _state(self) -> dict[str, Any]:
+        from groundret.models.local_features import Extractor
+
+        if not hasattr(self.local, "state"):  # extractors are not thread-safe: one set per thread
+            levels = [dict(level, extractors=[Extractor(f) for f in level["tconf"].query_features()]) for level in self.levels]
+            self.local.state = {"tconf": self.conf, "levels": levels, "texture": self.texture.name,
+                                "neighbours": self.neighbours}
+        return self.local.state
+
+    def warm(self, stop: Any = None) -> None:
+        """Every reference's keypoints in memory, at each scale the tries use (``ReferenceMap.warm``)."""
+        for level in self.levels:
+            if not (stop is not None and stop.is_set()):
+                level["tmap"].warm(stop)
+
+    def explain(self, image: np.ndarray, refs: np.ndarray | None, query: str = "", deeper: np.ndarray | None = None) -> Any:
+        """The stage's tries for ``image`` (named ``query`` for its RANSAC seed) against ``refs``
+        (None: every reference; ``deeper``: the retrieval's ranking past them): the
+        ``MatchExplanation`` of the try that found the pose, else of the last."""
+        state = self._state()
+        n = len(self.texture.database)
+        cands = np.arange(n, dtype=np.int64) if refs is None else np.asarray(refs, np.int64)
+        return localize_query(state, self.texture, query, image, cands, refs is None, self.seed, deeper, trace=True).trace

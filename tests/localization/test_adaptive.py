@@ -152,13 +152,13 @@ def test_coarse_try_finds_poses_and_the_full_resolution_tries_follow_where_it_ca
 
 def test_inspector_makes_the_stage_s_tries_with_the_coarse_one_first(worlds, tmp_path):
     from groundret.data.dataset import load_texture
-    from groundret.localization.inspect import Inspector
+    from groundret.localization.query_tries import Inspector
 
     data = worlds[(320, 240)]
     _localize(data, tmp_path / "loc")
     tex = load_texture(data / "concrete")
     inspector = Inspector(tex)
-    assert inspector.coarse_map is not None
+    assert len(inspector.levels) == 2 and inspector.levels[0]["tconf"].feature.downscale < 1  # the coarse scale first
     for query, row in _stage_rows(tmp_path / "loc").items():
         got = inspector.explain(tex.load_image(query), None, query)
         assert np.allclose(got.pose, row.pose), query

@@ -14,7 +14,7 @@ from groundret.formats import read_details
 from groundret.geometry import rigid as g2
 from groundret.localization import localize as loc
 from groundret.localization.conf import LocalizeConf
-from groundret.localization.inspect import Inspector
+from groundret.localization.query_tries import Inspector
 from groundret.localization.query_tries import candidate_sets, try_plan
 
 from tests.localization.test_localize import (H, QUERY_POSES, W, build_dataset, estimated_poses, overlapping,

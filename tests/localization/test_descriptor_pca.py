@@ -45,7 +45,7 @@ def test_the_stage_and_the_inspector_localize_with_projected_descriptors(tmp_pat
     from groundret.data.synth.generate import generate
     from groundret.formats import read_details
     from groundret.localization import localize as loc
-    from groundret.localization.inspect import Inspector
+    from groundret.localization.query_tries import Inspector
 
     data = tmp_path / "data"
     generate(data, preset="tiny", seed=0, textures=["concrete"], resolution=(320, 240))

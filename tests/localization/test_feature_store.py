@@ -71,7 +71,7 @@ def test_localize_from_the_store_writes_the_same_poses_and_resumes_by_part(run_c
     assert made.code == 0, made.stderr
     parts = sorted(store.rglob("part-*.h5"))
     assert parts and "part 1/" in made.stderr
-    common = ["localize", tiny_data, "--retrievals", ret, "--k", "5", "--set", "whole_map_fallback=false"]
+    common = ["localize", tiny_data, "--retrievals", ret, "--k", "5", "--set", "whole_map_fallback=false", "--set", "bounded_rings=true"]
     memory = run_cli("groundret", *common, "--out", tmp_path / "memory")
     stored = run_cli("groundret", *common, "--feature-store", store, "--out", tmp_path / "stored")
     assert memory.code == 0 and stored.code == 0, (memory.stderr, stored.stderr)

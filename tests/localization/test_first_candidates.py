@@ -13,7 +13,7 @@ from groundret.formats import read_details
 from groundret.geometry import rigid as g2
 from groundret.localization import localize as loc
 from groundret.localization.conf import LocalizeConf, stage_conf
-from groundret.localization.inspect import Inspector
+from groundret.localization.query_tries import Inspector
 from groundret.localization.query_tries import candidate_sets, try_plan
 
 from tests.localization.test_deeper_ranking import line_map

@@ -351,7 +351,7 @@ def test_wrong_candidates_fall_back_to_the_whole_map_with_its_pose(hand_data, tm
     report = json.loads((fallback / "localization.json").read_text())["textures"]["ground"]
     assert report["whole_map_queries"] == 1 and report["success_rate"] == 1.0
     # groundviz's explanation makes the same tries: the whole map's pose too
-    from groundret.localization.inspect import Inspector
+    from groundret.localization.query_tries import Inspector
 
     refs = np.array([tex.database.paths.index(r) for r in elsewhere[:4]])
     explained = Inspector(tex, {"expand_candidates": 0}).explain(tex.load_image(q), refs, q)
