@@ -106,7 +106,8 @@ def test_what_the_engine_cannot_search_honestly_is_refused(run_cli, tiny_data, t
     finally:
         held.close()
     assert not out.exists() and not (tmp_path / "none.db").exists()
-    assert run_cli("groundret", *base, "--textures", "wood", "--index-uri", uri).code == 0  # released: searchable again
+    again = run_cli("groundret", "index", tiny_data, "--uri", uri, "--textures", "wood")  # released: open again
+    assert again.code == 0 and " 0 references added" in again.stderr
 
 
 def test_index_on_a_local_ray_cluster_of_two_workers_writes_the_same_collection_and_store(run_cli, tiny_data, tmp_path):

@@ -420,8 +420,10 @@ class _Regions(_Vectors):
 
 def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> References:
     """A floor's references in a vector database (``vector_db.MapCollection``), searched as
-    in-process: every query vector asks the engine for its (k + margin) m nearest rows, the
-    first k + margin distinct references are the candidates, and their stored rows re-rank them
+    in-process: every query vector asks the engine for enough nearest rows to hold k + margin
+    distinct references (a reference missing from every list is then beaten by k + margin others
+    on its best pair), the first k + margin distinct references of their union are the
+    candidates, and their stored rows re-rank them
     by the exact float64 best pair (a flat model's one pair; NetVLAD's penalties are a coordinate
     of the rows), ties to the lower reference index: with the engine's exact ``flat`` index, the
     top k of in-process search."""
@@ -443,11 +445,27 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
         sq = (q64 * q64).sum(1)[:, None] + (r64 * r64).sum(1)[None, :] - 2.0 * (q64 @ r64.T)
         return np.sqrt(np.maximum(sq.reshape(len(q64), len(rows), m).min(axis=(0, 2)), 0.0))
 
+    def nearest_rows(flat: np.ndarray, keep: int) -> list[list[tuple[int, float]]]:
+        """Each query vector's nearest rows, enough of them to hold ``keep`` distinct references:
+        2 keep rows first, four times as many for the vectors whose list holds fewer, up to keep m
+        (which always holds them)."""
+        out: list[list[tuple[int, float]]] = [[] for _ in range(len(flat))]
+        todo, limit = list(range(len(flat))), min(2 * keep, keep * m)
+        while todo:
+            got = collection.search_rows(texture.name, flat[todo], limit)
+            short = []
+            for i, found in zip(todo, got):
+                out[i] = found
+                if limit < keep * m and len({owner.get(row, -1) for row, _ in found}) < keep:
+                    short.append(i)
+            todo, limit = short, min(4 * limit, keep * m)
+        return out
+
     def search(queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         rows = vectors.query_rows(queries)
         per = rows.shape[1] if rows.ndim == 3 else 1
         keep = min(len(names), k + RERANK_MARGIN)
-        hits = collection.search_rows(texture.name, rows.reshape(len(rows) * per, -1), keep * m) if len(rows) else []
+        hits = nearest_rows(rows.reshape(len(rows) * per, -1), keep)
         out_d, out_i = np.zeros((len(rows), k)), np.zeros((len(rows), k), np.int64)
         for qi in range(len(rows)):
             merged = sorted((d, owner.get(row, -1)) for j in range(per) for row, d in hits[qi * per + j])
@@ -461,8 +479,7 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
                     if len(cands) == keep:
                         break
             idx = np.array(cands, np.int64)
-            paths = texture.database.paths
-            best = best_pair(rows[qi], collection.vectors_of(texture.name, [paths[i] for i in cands], m))
+            best = best_pair(rows[qi], collection.vectors_of(texture.name, [texture.database.paths[i] for i in cands], m))
             order = np.lexsort((idx, best))[:k]
             out_i[qi], out_d[qi] = idx[order], best[order]
         return out_d, out_i
