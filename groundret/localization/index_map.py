@@ -137,8 +137,7 @@ def index_vectors(conf: IndexConf, textures: list, uri: str, pool: Any = None) -
     from groundret.retrieval.methods.dml import DML, Options
 
     dml = DML(Options(model=conf.model, regions=conf.regions, batch_size=conf.batch_size))
-    forms = {t.name: dml.vectors_for(t) for t in textures}
-    first = forms[textures[0].name]
+    first = dml.vectors_for(textures[0])  # every floor's vectors have its form, rows and size
     nlist = nprobe = 0
     if conf.engine_index == "ivf":
         nlist, nprobe = ivf_settings(sum(len(t.database) for t in textures) * first.rows_per_reference)

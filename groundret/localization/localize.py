@@ -333,7 +333,8 @@ def main(conf: "dict | LocalizeJob", data: Path, out: Path, retrievals: Path | S
                 outcomes = [res for got, _, _ in done for res in got]
                 if tex.name not in tallies:
                     tallies[tex.name] = TextureTally(index_build_ms=max(ms for _, ms, _ in done))
-                    backends[tex.name] = done[0][2]
+                    if done[0][2] is not None:  # as one process: the OpenCV baseline names none
+                        backends[tex.name] = done[0][2]
             else:
                 if state.get("texture") != tex.name:
                     state.clear()

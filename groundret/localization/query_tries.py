@@ -182,7 +182,7 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
         if level.get("stored"):  # the candidates' features read as they are needed, searched alone
             t1 = time.perf_counter()
             tmap, rows = tmap.subset(cands), None
-            if level["projection"] is not None and level.get("project_subsets"):
+            if level["projection"] is not None:  # fitted on the whole map (the Inspector's; a store has none)
                 tmap = replace(tmap, descriptors=level["projection"](tmap.descriptors))
             matcher = Matcher(tmap.descriptors, lconf)
             spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # reading + index
@@ -253,8 +253,7 @@ class Inspector:
 
                     whole = refmap.subset(np.arange(len(texture.database)))
                     projection = DescriptorProjection.fit(whole.descriptors, c.descriptor_dims, c.seed)
-                self.levels.append({"tconf": c, "tmap": refmap, "stored": True, "projection": projection,
-                                    "project_subsets": True})
+                self.levels.append({"tconf": c, "tmap": refmap, "stored": True, "projection": projection})
         self.build_ms = (time.perf_counter() - t0) * 1e3
         self.local = threading.local()
         self.neighbours = map_neighbours({}, texture)

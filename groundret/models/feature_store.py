@@ -73,9 +73,6 @@ class FeatureStore:
 
     def register(self, conf: FeatureConf) -> str:
         """Add ``conf``'s entry to the store's index (before its parts are written); its name."""
-        return self._add_entry(conf)
-
-    def _add_entry(self, conf: FeatureConf) -> str:
         from groundret.io import atomic_write_json
 
         entries = self.entries()
@@ -113,7 +110,7 @@ class FeatureStore:
         Returns the references written."""
         from groundret.models.local_features import extract_images
 
-        entry = self._add_entry(conf)
+        entry = self.register(conf)
         todo = self.missing_parts(conf, texture) if parts is None else parts
         extract = extract or (lambda paths: extract_images(texture.load_image, paths, conf, desc=f"{conf.name} {texture.name}"))
         paths = list(texture.database.paths)

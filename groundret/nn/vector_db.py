@@ -139,7 +139,7 @@ class MapCollection:
 
     def __init__(self, client: Any, name: str, uri: str) -> None:
         self.client, self.name, self.uri = client, name, str(uri)
-        self._info: CollectionInfo | None = None  # read once, on the first search
+        self._info: CollectionInfo | None = None  # read once: a collection's CollectionInfo never changes
 
     def close(self) -> None:
         """Close the client; a Milvus Lite database is released for other processes."""
@@ -188,12 +188,15 @@ class MapCollection:
                                       properties={INFO_PROPERTY: json.dumps(asdict(info))})
 
     def info(self) -> CollectionInfo:
+        if self._info is not None:
+            return self._info
         desc = (self.client.describe_collection(self.name).get("properties") or {}).get(INFO_PROPERTY) or ""
         try:
             got = json.loads(desc)
-            return CollectionInfo(**{k: got[k] for k in CollectionInfo.__dataclass_fields__ if k in got})
+            self._info = CollectionInfo(**{k: got[k] for k in CollectionInfo.__dataclass_fields__ if k in got})
         except (ValueError, TypeError, KeyError):
             raise InputError(self.uri, f"collection {self.name!r} was not made by groundret index") from None
+        return self._info
 
     # ------------------------------------------------------------------ writing
     def complete_images(self, texture: str) -> set[str]:
@@ -250,9 +253,7 @@ class MapCollection:
     def search_rows(self, texture: str, queries: np.ndarray, limit: int) -> list[list[tuple[int, float]]]:
         """For each (Q, d) query vector its ``limit`` nearest rows of ``texture``'s partition:
         [(row id, squared L2 distance)], nearest first (``row_ids`` names the rows)."""
-        if self._info is None:
-            self._info = self.info()
-        info = self._info
+        info = self.info()
         limit = max(1, min(int(limit), MAX_LIMIT))
         params = {"params": {"nprobe": int(info.nprobe)}} if info.index == "ivf" else {}
         out: list[list[tuple[int, float]]] = []

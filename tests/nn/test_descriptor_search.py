@@ -114,11 +114,14 @@ def test_identical_rows_tie_by_index() -> None:
     np.testing.assert_array_equal(idx[0], np.arange(8))
 
 
-def test_empty_input_gives_empty_output() -> None:
-    screen = BF16Screen(sift_like(np.random.default_rng(3), 100))
-    d, i = screen.knn(np.zeros((0, 128), np.float32), 8)
+@pytest.mark.parametrize("kind", ["bf16-screen", "torch"])
+def test_empty_input_gives_empty_output(kind: str) -> None:
+    from groundret.nn.torch_search import TorchSearch
+
+    search = (BF16Screen if kind == "bf16-screen" else TorchSearch)(sift_like(np.random.default_rng(3), 100))
+    d, i = search.knn(np.zeros((0, 128), np.float32), 8)
     assert d.shape == (0, 0) and i.shape == (0, 0)
-    d, i = screen.knn(np.zeros((5, 128), np.float32), 8, rows=np.zeros(0, np.int64))
+    d, i = search.knn(np.zeros((5, 128), np.float32), 8, rows=np.zeros(0, np.int64))
     assert d.shape == (5, 0) and i.shape == (5, 0)
 
 
@@ -175,13 +178,3 @@ def test_torch_search_equals_literal_loop(kind: str, block_elements: int | None,
     dist, idx = search.knn(query[:2], 8, rows[:5])
     assert idx.shape == (2, 5)
     np.testing.assert_array_equal(idx, literal_knn(query[:2], data[rows[:5]], 5)[1])
-
-
-def test_torch_search_empty_input_gives_empty_output() -> None:
-    from groundret.nn.torch_search import TorchSearch
-
-    search = TorchSearch(sift_like(np.random.default_rng(3), 100))
-    d, i = search.knn(np.zeros((0, 128), np.float32), 8)
-    assert d.shape == (0, 0) and i.shape == (0, 0)
-    d, i = search.knn(np.zeros((5, 128), np.float32), 8, rows=np.zeros(0, np.int64))
-    assert d.shape == (5, 0) and i.shape == (5, 0)

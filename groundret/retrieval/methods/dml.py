@@ -228,6 +228,11 @@ class _Vectors:
         self.proj = None if loaded.projection is None else loaded.projection.for_texture(texture.name, loaded.path)
         self.storage = "float32" if loaded.projection is None else loaded.projection.storage
 
+    @property
+    def row_dim(self) -> int:
+        """The dimension of one stored row: the projection's, else the embedding's."""
+        return int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim)
+
     def _resized(self, images: np.ndarray) -> np.ndarray:
         """(Q, H, W) uint8 -> (Q, h, w) uint8 at the model's input size, as the image store."""
         import cv2
@@ -261,10 +266,6 @@ class _Flat(_Vectors):
     def rows_per_reference(self) -> int:
         return 1
 
-    @property
-    def row_dim(self) -> int:
-        return int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim)
-
     def reference_rows(self, paths: list[str] | None = None) -> np.ndarray:
         return np.asarray(self._stored(paths=paths), np.float32)[:, None]
 
@@ -296,7 +297,7 @@ class _Variants(_Vectors):
 
     @property
     def row_dim(self) -> int:
-        return 1 + (int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim))
+        return 1 + super().row_dim  # and the variant's penalty
 
     def _augmented(self, paths: list[str] | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         """(V N, D + 1) rows of the references (``paths``, default all), variant-major, their owners, and N."""
@@ -368,10 +369,6 @@ class _Regions(_Vectors):
         from groundret.models.dense_cnn import region_count
 
         return region_count(self.scale)
-
-    @property
-    def row_dim(self) -> int:
-        return int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim)
 
     def reference_rows(self, paths: list[str] | None = None) -> Any:
         return self._regions(list(self.texture.database.paths if paths is None else paths), True)
