@@ -121,7 +121,6 @@ def _command_peak_rss(data: Path, tsv: Path, loc: Path, out: Path, matches: str)
 def live_rows(viewer, note: str, n: int) -> list[Row]:
     """Live queries of test images with BoW, once the viewer's background warm-up has brought the
     reference keypoints into memory (the retriever is built by the first query)."""
-    from groundviz.viewer_live import run_dataset_image
 
     viewer.set_method(next(m for m in viewer.view.methods if m.startswith("bow")))
     viewer.set_mode("retrieval")
@@ -130,12 +129,12 @@ def live_rows(viewer, note: str, n: int) -> list[Row]:
         thread.join()
     warmed = time.perf_counter() - t0
     t0 = time.perf_counter()
-    run_dataset_image(viewer, "test", 0)
+    viewer.live.run_dataset_image("test", 0)
     first = time.perf_counter() - t0
     times, inner = [], []
     for i in range(1, n + 1):
         t0 = time.perf_counter()
-        run_dataset_image(viewer, "test", i)
+        viewer.live.run_dataset_image("test", i)
         times.append(1000 * (time.perf_counter() - t0))
         inner.append(viewer.shown["live"]["times_ms"])
     ok = bool(viewer.shown.get("live", {}).get("success"))

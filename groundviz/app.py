@@ -1,4 +1,4 @@
-"""``groundviz serve``: load a dataset's stage outputs and serve the web viewer (``groundviz.viewer``).
+"""``groundviz serve``: load a dataset's stage outputs and serve the web viewer (``groundviz.viewer.core``).
 
 ``groundviz serve DATA --retrievals FILE [--retrievals FILE2 | a.tsv,b.tsv] [--localization DIR]``
 """
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from groundviz.data import load_view_data, split_paths
-from groundviz.viewer import Viewer, ViewerConf
+from groundviz.viewer.core import Viewer, ViewerConf
 
 # what a rerun does after Ctrl-C (groundret.cli.interrupted_message)
 ON_INTERRUPT = "the viewer stopped"
@@ -22,7 +22,7 @@ def benchmark_query_change(viewer: Viewer, n: int = 20) -> dict:
     times = []
     for i in range(n):
         t0 = time.perf_counter()
-        viewer.set_position((i * 7 + 1) % max(len(viewer.order), 1))
+        viewer.set_position((i * 7 + 1) % max(len(viewer.state.order), 1))
         times.append(1000 * (time.perf_counter() - t0))
     return {"n": n, "median_ms": float(np.median(times)), "mean_ms": float(np.mean(times)), "max_ms": float(np.max(times))}
 

@@ -89,7 +89,7 @@ def screenshots(viewer, out: Path, texture_map: str, texture_failure: str, settl
         viewer.set_texture(texture_failure)
         # failures only, worst first, of the first method that has a failure on that floor
         failing = [m for m in viewer.view.methods if any(r["failure"] for r in viewer.view.query_table(m, texture_failure))]
-        first = viewer.method
+        first = viewer.state.method
         if failing:
             viewer.set_method(failing[0])
         viewer.set_order(sort="recall", failures_only=True)
@@ -97,7 +97,7 @@ def screenshots(viewer, out: Path, texture_map: str, texture_failure: str, settl
         viewer.set_method(first)
         viewer.set_order(sort="file", failures_only=False)
         viewer.set_position(0)
-        qv = viewer.view.query_view(viewer.method, viewer.texture, viewer.current_query())
+        qv = viewer.view.query_view(viewer.state.method, viewer.state.texture, viewer.state.current_query())
         partial = [int(r) for r, o in zip(qv.ranked, qv.overlaps) if 0.2 < o < 0.6]
         viewer.set_mode("overlap debug")
         if partial:

@@ -50,7 +50,7 @@ def screenshots(viewer, out: Path, texture: str, sequence: str | None = None, se
         page.get_by_text("Matches", exact=True).first.click()
         viewer.set_order(reason="all", sequence=sequence or "all")
         viewer.set_mode("replay")
-        viewer.set_position(min(12, len(viewer.order) - 1))
+        viewer.set_position(min(12, len(viewer.state.order) - 1))
         page.get_by_text("Replay", exact=True).first.click()
         wait_for_text(page, "jumps the motion cannot explain")
         shot("viewer_replay.png")

@@ -1,9 +1,8 @@
 """The package layout: layers import downward only, and no two modules import each other in a
 loop (modules split where the design splits, not at a line count).
 
-Every import counts, module-level or inside a function. The loop test leaves out ``if
-TYPE_CHECKING:`` blocks, which never run; the layer test counts them too. A loop is a strongly
-connected set of modules in that graph.
+Every import counts, module-level, inside a function or under ``if TYPE_CHECKING:`` (a type-only
+import back up is still a back edge). A loop is a strongly connected set of modules in that graph.
 """
 from __future__ import annotations
 
@@ -42,31 +41,14 @@ def layer_of(module: str) -> int:
     return LAYERS.index(name) if name in LAYERS else -1
 
 
-def _runtime_nodes(tree: ast.AST, type_checking: bool = False):
-    """Every node except those under ``if TYPE_CHECKING:`` (with ``type_checking``: every node)."""
-    if type_checking:
-        yield from ast.walk(tree)
-        return
-    stack = [tree]
-    while stack:
-        node = stack.pop()
-        yield node
-        for child in ast.iter_child_nodes(node):
-            if isinstance(child, ast.If) and "TYPE_CHECKING" in ast.unparse(child.test):
-                stack.extend(child.orelse)
-                continue
-            stack.append(child)
-
-
-def import_graph(type_checking: bool = False) -> dict[str, set[str]]:
-    """module -> the project modules it imports (resolved to modules, not packages, where they are);
-    with ``type_checking`` the imports under ``if TYPE_CHECKING:`` too."""
+def import_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports (resolved to modules, not packages, where they are)."""
     modules = _modules()
     graph: dict[str, set[str]] = {m: set() for m in modules}
     for name, path in modules.items():
         is_pkg = path.name == "__init__.py"
         package = name if is_pkg else name.rpartition(".")[0]
-        for node in _runtime_nodes(ast.parse(path.read_text(encoding="utf-8")), type_checking):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             targets: list[str] = []
             if isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
@@ -151,7 +133,7 @@ def test_layers_import_downward_only():
     """data < geometry < models < nn < retrieval < training < localization < evaluation < cli, the
     shared top-level modules below them all, groundviz above: no module imports a higher layer,
     not even under TYPE_CHECKING (``groundret.__main__`` only runs the command line)."""
-    upward = [f"{m} -> {t}" for m, targets in import_graph(type_checking=True).items() if m != "groundret.__main__"
+    upward = [f"{m} -> {t}" for m, targets in import_graph().items() if m != "groundret.__main__"
               for t in sorted(targets) if layer_of(t) > layer_of(m)]
     assert not upward, f"imports up the layers: {upward}"
 
@@ -159,4 +141,4 @@ def test_layers_import_downward_only():
 def test_the_layer_order_is_what_the_check_reads():
     assert layer_of("groundret.io") == -1 and layer_of("groundret.data.dataset") == 0
     assert layer_of("groundret.retrieval.methods.dml") < layer_of("groundret.training.dense") < layer_of("groundret.cli")
-    assert layer_of("groundviz.viewer") > layer_of("groundret.cli")
+    assert layer_of("groundviz.viewer.core") > layer_of("groundret.cli")

@@ -79,14 +79,14 @@ def test_browser_compare_matches_and_replay(free_port, chromium, sample):
                 wait_for_text(page, "jumps the motion cannot explain")
                 page.get_by_role("button", name="Play").first.click()
                 deadline = time.time() + 20
-                while v.position < 4 and time.time() < deadline:
+                while v.state.position < 4 and time.time() < deadline:
                     time.sleep(0.1)
                 page.get_by_role("button", name="Pause").first.click()
                 deadline = time.time() + 10
                 while v.player.playing and time.time() < deadline:
                     time.sleep(0.1)
-                assert v.position >= 4 and not v.player.playing
-                wait_for_text(page, f"frame {v.position + 1} of 16")
+                assert v.state.position >= 4 and not v.player.playing
+                wait_for_text(page, f"frame {v.state.position + 1} of 16")
                 time.sleep(1.0)
                 _png(page, "inspect_replay_browser.png")
             finally:

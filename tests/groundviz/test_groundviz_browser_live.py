@@ -31,16 +31,16 @@ def _screen_of_world(client, world, size) -> tuple[float, float]:
 
 def _screen_of(v, client, xy_drawing, size) -> tuple[float, float]:
     """Page px of a drawing pixel of the scatter."""
-    from groundviz.viewer_live import SCATTER_SIZE, SCATTER_Z, scatter_rect
+    from groundviz.viewer.live_panel import SCATTER_SIZE, SCATTER_Z
 
-    rect = scatter_rect(v)[0]
+    rect = v.live.scatter_rect()[0]
     s = SCATTER_SIZE[0] / float(rect[1, 0] - rect[0, 0])
-    return _screen_of_world(client, v.frame.world(rect[0] + np.asarray(xy_drawing) / s, SCATTER_Z), size)
+    return _screen_of_world(client, v.state.frame.world(rect[0] + np.asarray(xy_drawing) / s, SCATTER_Z), size)
 
 
 def _screen_of_map(v, client, xy, size) -> tuple[float, float]:
     """Page px of map point ``xy`` (on the plane z = 0)."""
-    return _screen_of_world(client, v.frame.world(np.asarray(xy, float), 0.0), size)
+    return _screen_of_world(client, v.state.frame.world(np.asarray(xy, float), 0.0), size)
 
 
 @pytest.mark.browser
@@ -51,7 +51,6 @@ def test_browser_scatter_click_opens_overlap_debug_and_upload_is_localized(free_
 
     from groundviz.app import serve
     from groundviz.browser import launch, open_viewer, wait_for_text
-    from groundviz.viewer_live import scatter_sets
 
     v = serve(sample["data"], [sample["bow"], sample["random"]], [sample["loc"]], "127.0.0.1", free_port())
     size = (1280, 820)
@@ -69,7 +68,7 @@ def test_browser_scatter_click_opens_overlap_debug_and_upload_is_localized(free_
                 ARTIFACTS.mkdir(exist_ok=True)
                 page.screenshot(path=str(ARTIFACTS / "scatter_browser.png"))
                 # Click the most isolated query-candidate point (so that the nearest one is unambiguous).
-                sets, _, layout = scatter_sets(v)
+                sets, _, layout = v.live.scatter_sets()
                 cand = sets[0]
                 xy = layout.to_px(0, cand.overlap, cand.distance)
                 d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
@@ -81,11 +80,11 @@ def test_browser_scatter_click_opens_overlap_debug_and_upload_is_localized(free_
                 assert 0 < sx < size[0] * 0.7 and 0 < sy < size[1], (sx, sy)
                 page.mouse.click(sx, sy)
                 deadline = time.time() + 20
-                while v.opened is None and time.time() < deadline:
+                while v.state.opened is None and time.time() < deadline:
                     time.sleep(0.1)
                 with v.lock:  # the click's render has finished
-                    assert v.mode == "overlap debug", v.shown.get("scatter_click")
-                    assert v.opened["a"] == int(cand.a[j]) and v.opened["b"] == int(cand.b[j])
+                    assert v.state.mode == "overlap debug", v.shown.get("scatter_click")
+                    assert v.state.opened["a"] == int(cand.a[j]) and v.state.opened["b"] == int(cand.b[j])
                     assert v.shown["reference"] == int(cand.b[j]) and v.shown["index"] == int(cand.a[j])
                 page.get_by_text("Overlap debug", exact=True).first.click()
                 wait_for_text(page, f"overlap o(q, r) = {cand.overlap[j]:.4f}")

@@ -212,29 +212,29 @@ def test_viewer_compare_matches_and_replay(sample):
         port = s.getsockname()[1]
     v = serve(sample["data"], [sample["random"], sample["bow"]], [sample["loc"]], "127.0.0.1", port)
     try:
-        v.panel.texture.value = "wood"
-        v.panel.mode.value = "compare"
+        v.map.texture.value = "wood"
+        v.map.mode.value = "compare"
         v.inspect.compare.value = "fails with A, not with B"
-        rows = {r["index"]: r for r in v.table()}
-        assert v.order and all(rows[i]["fails"] and not rows[i]["fails_b"] for i in v.order)
-        qv_b = v.view.query_view("bow", "wood", v.current_query())
+        rows = {r["index"]: r for r in v.ctx.table()}
+        assert v.state.order and all(rows[i]["fails"] and not rows[i]["fails_b"] for i in v.state.order)
+        qv_b = v.view.query_view("bow", "wood", v.state.current_query())
         assert v.shown["compare"]["candidates_b"] == [v.view.dataset["wood"].database.paths[int(r)] for r in qv_b.ranked]
         assert "A = random" in v.inspect.compare_info.content and "B = bow" in v.inspect.compare_info.content
         v.inspect.compare.value = "all queries"
         v.inspect.reason.value = "too few inliers"
-        assert v.order and all(rows[i]["reason_kind"] == "too few inliers" for i in v.order)
-        v.panel.mode.value = "matches"
+        assert v.state.order and all(rows[i]["reason_kind"] == "too few inliers" for i in v.state.order)
+        v.map.mode.value = "matches"
         assert v.shown["matches"]["reason"].startswith("too few inliers") and v.shown["matches"]["pose"] is None
         assert "too few inliers" in v.inspect.matches_info.content
         v.inspect.reason.value = "all"
-        v.panel.mode.value = "replay"
+        v.map.mode.value = "replay"
         assert v.shown["replay"]["row"] == 0 and v.shown["replay"]["frames"] == 16
         v.inspect.speed.value = "20.0"
         v.play()
         deadline = time.time() + 10
-        while v.position < 5 and time.time() < deadline:
+        while v.state.position < 5 and time.time() < deadline:
             time.sleep(0.05)
         v.pause()
-        assert v.position >= 5 and v.shown["replay"]["row"] == v.position and not v.shown["replay"]["playing"]
+        assert v.state.position >= 5 and v.shown["replay"]["row"] == v.state.position and not v.shown["replay"]["playing"]
     finally:
         v.stop()

@@ -156,11 +156,10 @@ def viewer(sample):
 
 def test_scatter_points_are_the_candidates_and_open_in_overlap_debug(viewer):
     from groundviz.scatter import pick
-    from groundviz.viewer_live import open_point, scatter_sets
 
     v = viewer
     v.set_mode("distance vs overlap")
-    sets, _, layout = scatter_sets(v)
+    sets, _, layout = v.live.scatter_sets()
     tv = v.view.texture("wood")
     cand, refs = sets
     assert len(cand) == 5 * len(tv.queries) and len(refs) > 0
@@ -176,13 +175,13 @@ def test_scatter_points_are_the_candidates_and_open_in_overlap_debug(viewer):
     kind, i = pick(sets, layout, px, py)
     assert kind == 0 and np.isclose(cand.overlap[i], cand.overlap[j]) and np.isclose(cand.distance[i], cand.distance[j])
     # A query's candidate opens that query and reference in overlap debug, its overlap recomputed there.
-    open_point(v, 0, j)
-    assert v.mode == "overlap debug" and v.shown["index"] == int(cand.a[j]) and v.shown["reference"] == int(cand.b[j])
+    v.live.open_point(0, j)
+    assert v.state.mode == "overlap debug" and v.shown["index"] == int(cand.a[j]) and v.shown["reference"] == int(cand.b[j])
     assert v.shown["debug_overlap"] == pytest.approx(cand.overlap[j], abs=1e-9)
     # A reference pair opens reference a as the query and b as the reference.
     for j in (int(np.argmax(refs.overlap)), int(np.argmin(refs.overlap))):
         v.set_mode("distance vs overlap")
-        open_point(v, 1, j)
+        v.live.open_point(1, j)
         assert v.shown["query"] == tv.texture.database.paths[refs.a[j]] and v.shown["reference"] == int(refs.b[j])
         assert v.shown["debug_overlap"] == pytest.approx(refs.overlap[j], abs=1e-9)
     assert refs.overlap.max() > 0 and refs.overlap.min() == 0
@@ -194,7 +193,6 @@ def test_live_query_of_a_dataset_image_and_of_an_upload(viewer, sample):
     import cv2
 
     from groundret.formats import read_retrievals
-    from groundviz.viewer_live import run_dataset_image, run_upload
 
     v = viewer
     v.set_method("bow")
@@ -203,7 +201,7 @@ def test_live_query_of_a_dataset_image_and_of_an_upload(viewer, sample):
     batch = read_retrievals(sample["bow"]).blocks[("wood", "test")]
     centre = np.array([tex.image_size[0] / 2, tex.image_size[1] / 2, 1.0])
     for i in (2, 9):
-        run_dataset_image(v, "test", i)
+        v.live.run_dataset_image("test", i)
         live = v.shown["live"]
         assert live["candidates"] == list(batch[seq.paths[i]].references)   # the batch stage's top k
         assert v.shown["override"] and v.shown["candidates"] == live["candidates"]
@@ -212,18 +210,18 @@ def test_live_query_of_a_dataset_image_and_of_an_upload(viewer, sample):
         assert v.shown["recall"] == pytest.approx(v.view.query_view("bow", "wood", v.view.texture("wood").queries.index(("test", seq.paths[i]))).recall)
     # An uploaded file (PNG bytes, colour): no truth, the same pose.
     ok, png = cv2.imencode(".png", cv2.cvtColor(tex.load_image(seq.paths[9]), cv2.COLOR_GRAY2BGR))
-    run_upload(v, "mine.png", png.tobytes())
+    v.live.run_upload("mine.png", png.tobytes())
     live = v.shown["live"]
     assert live["query"] == "mine.png" and live["success"] and np.isnan(live["translation_error_mm"])
     np.testing.assert_allclose([live["x_px"], live["y_px"]], (seq.poses[9] @ centre)[:2], atol=2.0)
     np.testing.assert_allclose(np.array(v.shown["estimate"]) @ centre, seq.poses[9] @ centre, atol=2.0)
-    assert "nan" not in v.panel.info.content and "no true pose to check it" in v.panel.info.content
+    assert "nan" not in v.map.info.content and "no true pose to check it" in v.map.info.content
     v.set_mode("matches")  # the matches view explains the live query too
     assert v.shown["matches"]["inliers"] == live["inliers"] > 0
-    run_upload(v, "junk.png", b"not an image")
+    v.live.run_upload("junk.png", b"not an image")
     assert "error" in v.shown["live"]
     v.set_method("random")  # a method with no retriever says so
-    run_dataset_image(v, "test", 0)
+    v.live.run_dataset_image("test", 0)
     assert "live queries need a dml or bow" in v.shown["live"]["error"]
 
 
@@ -252,10 +250,10 @@ def test_a_query_drawn_on_the_map_is_localized_where_it_was_drawn(viewer):
     heading = centre + pose[:2, :2] @ np.array([60.0, 0.0])
 
     def click(xy):  # a ray straight down onto map point xy, as the browser sends it
-        v.on_map_click(SimpleNamespace(ray_origin=tuple(v.frame.world(xy, 5.0)), ray_direction=(0.0, 0.0, -1.0)))
+        v.on_map_click(SimpleNamespace(ray_origin=tuple(v.state.frame.world(xy, 5.0)), ray_direction=(0.0, 0.0, -1.0)))
 
     click(centre)  # drawing off: a click selects a reference
-    assert v.shown.get("drawn") is None and v.reference is not None
+    assert v.shown.get("drawn") is None and v.state.reference is not None
     v.live.draw.value = True
     click(centre)
     np.testing.assert_allclose(v.shown["drawn"]["centre"], centre, atol=1e-6)

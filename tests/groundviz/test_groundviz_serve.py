@@ -63,15 +63,15 @@ def test_binds_loopback_by_default_and_host_when_asked(free_port, sample):
 def test_query_control_changes_what_is_shown(viewer):
     first = dict(viewer.shown)
     assert first["texture"] == "concrete" and first["method"] == "oracle" and first["query"] == "test/00000.png"
-    viewer.panel.query.value = 3  # as a browser would: fires on_update in-process
+    viewer.map.query.value = 3  # as a browser would: fires on_update in-process
     assert viewer.shown["query"] == "test/00003.png" and viewer.shown["candidates"] != first["candidates"]
     tv = viewer.view.texture("concrete")
     qv = viewer.view.query_view("oracle", "concrete", 3)
     assert viewer.shown["candidates"] == [tv.texture.database.paths[int(r)] for r in qv.ranked]
-    assert "test/00003.png" in viewer.panel.info.content
-    viewer.panel.method.value = "shuffled"
+    assert "test/00003.png" in viewer.map.info.content
+    viewer.map.method.value = "shuffled"
     assert viewer.shown["method"] == "shuffled" and viewer.shown["position"] == 0
-    viewer.panel.texture.value = "wood"
+    viewer.map.texture.value = "wood"
     assert viewer.shown["texture"] == "wood"
 
 
@@ -79,17 +79,17 @@ def test_failures_filter_and_sorting(viewer):
     from groundviz.data import order_queries
 
     viewer.set_method("shuffled")
-    assert viewer.panel.method.value == "shuffled"  # the control follows a change made from code
+    assert viewer.map.method.value == "shuffled"  # the control follows a change made from code
     table = viewer.view.query_table("shuffled", "concrete")
-    viewer.panel.failures.value = True
-    assert viewer.order == [r["index"] for r in table if r["failure"]]
-    viewer.panel.failures.value = False
-    viewer.panel.sort.value = "recall (worst first)"
-    recalls = [next(r["recall"] for r in table if r["index"] == i) for i in viewer.order]
-    assert recalls == sorted(recalls) and viewer.order == order_queries(table, "recall")
+    viewer.map.failures.value = True
+    assert viewer.state.order == [r["index"] for r in table if r["failure"]]
+    viewer.map.failures.value = False
+    viewer.map.sort.value = "recall (worst first)"
+    recalls = [next(r["recall"] for r in table if r["index"] == i) for i in viewer.state.order]
+    assert recalls == sorted(recalls) and viewer.state.order == order_queries(table, "recall")
     viewer.set_method("oracle")
-    viewer.panel.sort.value = "localization error (worst first)"
-    errors = [next(r["translation_error_mm"] for r in viewer.table() if r["index"] == i) for i in viewer.order]
+    viewer.map.sort.value = "localization error (worst first)"
+    errors = [next(r["translation_error_mm"] for r in viewer.ctx.table() if r["index"] == i) for i in viewer.state.order]
     assert np.isnan(errors[0])  # unlocalized first, then the largest error
     finite = [e for e in errors if not np.isnan(e)]
     assert finite == sorted(finite, reverse=True)
@@ -98,20 +98,20 @@ def test_failures_filter_and_sorting(viewer):
 def test_controls_follow_changes_made_from_code(viewer):
     viewer.set_order(failures_only=False)
     viewer.set_position(2)
-    assert int(viewer.panel.query.value) == 2 and viewer.position == 2
-    viewer.panel.query.value = 1  # and the other way round
-    assert viewer.position == 1 and viewer.shown["position"] == 1
+    assert int(viewer.map.query.value) == 2 and viewer.state.position == 2
+    viewer.map.query.value = 1  # and the other way round
+    assert viewer.state.position == 1 and viewer.shown["position"] == 1
 
 
 def test_no_query_to_show_hides_the_last_querys_labels_and_thumbnails(viewer):
     """A filter that keeps no query: nothing of the query shown before stays on screen."""
     viewer.set_order(failures_only=False)
-    assert viewer.shown["thumbnails"] > 0 and viewer.panel.sheet.visible
+    assert viewer.shown["thumbnails"] > 0 and viewer.map.sheet.visible
     viewer.set_order(reason="a reason no query has")
-    assert viewer.order == [] and viewer.shown["query"] is None
-    assert viewer.shown["thumbnails"] == 0 and not viewer.panel.sheet.visible
+    assert viewer.state.order == [] and viewer.shown["query"] is None
+    assert viewer.shown["thumbnails"] == 0 and not viewer.map.sheet.visible
     viewer.set_order(reason="all")
-    assert viewer.shown["thumbnails"] > 0 and viewer.panel.sheet.visible
+    assert viewer.shown["thumbnails"] > 0 and viewer.map.sheet.visible
 
 
 def test_click_selects_reference_and_overlap_debug(viewer):
@@ -126,23 +126,23 @@ def test_click_selects_reference_and_overlap_debug(viewer):
     w = viewer.world(centre)
     event = SimpleNamespace(ray_origin=(w[0] + 0.1, w[1] - 0.2, 5.0), ray_direction=(-0.1 / 5, 0.2 / 5, -1.0))
     viewer.on_map_click(event)
-    assert viewer.reference == target and viewer.shown["reference"] == target
-    assert int(viewer.panel.reference.value) == target
-    viewer.panel.mode.value = "overlap debug"
+    assert viewer.state.reference == target and viewer.shown["reference"] == target
+    assert int(viewer.debug.reference.value) == target
+    viewer.map.mode.value = "overlap debug"
     size = tv.texture.image_size
-    qpose = tv.query_pose(viewer.current_query())
+    qpose = tv.query_pose(viewer.state.current_query())
     o = pair_overlap(footprints(qpose, size), footprints(tv.texture.database.poses[target], size))[0]
     assert viewer.shown["debug_overlap"] == pytest.approx(o)
-    assert f"{o:.4f}" in viewer.panel.debug_info.content
-    viewer.panel.reference.value = 0  # the number box picks any reference
+    assert f"{o:.4f}" in viewer.debug.info.content
+    viewer.debug.reference.value = 0  # the number box picks any reference
     o0 = pair_overlap(footprints(qpose, size), footprints(tv.texture.database.poses[0], size))[0]
-    assert viewer.reference == 0 and viewer.shown["debug_overlap"] == pytest.approx(o0)
+    assert viewer.state.reference == 0 and viewer.shown["debug_overlap"] == pytest.approx(o0)
     # A click outside every footprint selects nothing.
     far = viewer.world(tv.ref_footprints.reshape(-1, 2).min(0) - 500)
     viewer.on_map_click(SimpleNamespace(ray_origin=(far[0], far[1], 5.0), ray_direction=(0.0, 0.0, -1.0)))
-    assert viewer.reference == 0
-    viewer.panel.mode.value = "coverage"
-    assert viewer.coverage_layer.visible and viewer.panel.coverage_info.visible
+    assert viewer.state.reference == 0
+    viewer.map.mode.value = "coverage"
+    assert viewer.map.coverage_layer.visible and viewer.map.coverage_info.visible
 
 
 def test_benchmark_query_change_runs(viewer):
