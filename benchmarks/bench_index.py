@@ -153,8 +153,8 @@ def measure(sizes: list[int], dims: tuple[int, ...], n_single: int, kd_max: int,
                 if name == "kdtree":
                     note += f"; build {kd_build:.2f} s"
                 if name == "brute-bf16":
-                    note += (f"; build {bf16_build:.2f} s; index {bf16.low.numel() * 2 / 2**20:,.0f} MiB bfloat16"
-                             f" + {bf16.vectors.nbytes / 2**20:,.0f} MiB float32; {bf16.fallbacks} float32 fallbacks so far")
+                    note += (f"; build {bf16_build:.2f} s; index {bf16.screen.low.numel() * 2 / 2**20:,.0f} MiB bfloat16"
+                             f" + {bf16.vectors.nbytes / 2**20:,.0f} MiB float32")
                 rows.append(Row(SECTION, f"{label}: {name} single query p50", p50, "ms", note,
                                 {"p99_ms": p99, "floor_ms": floor, "ratio_to_floor": p50 / floor}))
             # Batched: one GEMM per 64 queries (brute), faiss's own BLAS path.

@@ -15,11 +15,10 @@ import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
-from groundret.nn.descriptor_search import BF16Screen
+from groundret.nn.knn import BF16Screen, TorchSearch
 from groundret.localization.pose_estimation import QueryOutcome, localize_features
 from groundret.localization.texture_map import (Matcher, StoredMap, TextureMap, backend_name, to_spec_pixels,
                                                 uses_bf16_screen)
-from groundret.nn.torch_search import TorchSearch
 
 
 def map_neighbours(state: dict[str, Any], tex: Texture) -> Any:

@@ -9,8 +9,8 @@ import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
-from groundret.nn.descriptor_search import BF16Screen, bf16_supported, exact_l2_neighbours
-from groundret.nn.torch_search import TorchSearch
+from groundret.nn.bf16 import bf16_supported
+from groundret.nn.knn import BF16Screen, TorchSearch, exact_l2_neighbours
 from groundret.models.local_features import FeatureConf, extraction_threads
 
 # Sign of a feature's keypoint angle in the y-down image frame: +1 when the angle a means
@@ -259,9 +259,9 @@ def ivf_index(data: np.ndarray, probe: int, seed: int = 0) -> tuple[Any, Any]:
 class Matcher:
     """k-nearest-neighbour search over a fixed set of descriptors (built once).
 
-    Back ends (``conf.matcher``): "bf16", the exact bfloat16 screen of ``descriptor_search``
+    Back ends (``conf.matcher``): "bf16", the exact bfloat16 screen of ``nn.knn``
     (the default "bf" where the CPU has bfloat16 matrix units); "torch", float32 products and
-    top-k selections in blocks (``torch_search``; one per texture, shared by its top-k
+    top-k selections in blocks (``nn.knn.TorchSearch``; one per texture, shared by its top-k
     searches as the screen is); "faiss", faiss's flat index; "ivf", faiss's inverted file (approximate: the
     ``ivf_probe`` nearest of ~2 sqrt(N) k-means cells are searched; for maps of millions of
     rows); "flann", OpenCV's approximate kd-tree or LSH.

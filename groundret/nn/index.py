@@ -7,7 +7,7 @@ Exact back-ends (``kdtree``, ``brute``, ``brute-bf16``, ``faiss``) give identica
 one selects ``k + margin`` candidates its own way, then all re-rank the candidates by the same
 float64 distance ``||q - r||`` and the same (distance, index) order. A true top-k member is lost
 only if it falls behind ``margin`` other candidates through float32 rounding in the first stage
-(``brute-bf16`` proves its bfloat16 screen lost nothing, see ``index_bf16.BruteBF16Index``).
+(``brute-bf16`` proves its bfloat16 screen lost nothing, see ``knn.BF16Screen``).
 
 ``brute-fp16`` (``index_fp16``) keeps the map as float16 only: exact over those rounded values
 (``build_stored_index`` picks it for a compact model's float16 storage).
@@ -15,8 +15,9 @@ only if it falls behind ``margin`` other candidates through float32 rounding in 
 cells scanned per query) are approximate: measure their recall against ``brute`` (see
 ``recall_against``) before trusting them.
 
-Modules: ``index_base`` (the ``Index`` base class, the re-rank, ``brute``), ``index_bf16``
-(``brute-bf16``), ``index_backends`` (``kdtree`` and the faiss indexes), ``best_pair`` (images
+Modules: ``index_base`` (the ``Index`` base class, the re-rank, ``brute`` and ``brute-bf16``),
+``knn`` (the exact k nearest rows in torch and the bfloat16 screen, which localization's
+descriptor matching uses too), ``index_backends`` (``kdtree`` and the faiss indexes), ``best_pair`` (images
 as several vectors each), ``vector_db`` (a map in Milvus, for maps past one process), and this
 one, the registry.
 """
@@ -25,8 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from groundret.nn.index_backends import FaissFlatIndex, FaissHNSWIndex, FaissIVFIndex, KDTreeIndex
-from groundret.nn.index_base import BruteIndex, Index
-from groundret.nn.index_bf16 import BruteBF16Index
+from groundret.nn.index_base import BruteBF16Index, BruteIndex, Index
 from groundret.nn.index_fp16 import BruteF16Index
 
 INDEXES: dict[str, type[Index]] = {

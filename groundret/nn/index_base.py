@@ -1,5 +1,6 @@
 """The exact core shared by every nearest-neighbour index: the ``Index`` base class, the
-float64 re-rank and the float32 brute-force search (``brute``).
+float64 re-rank, the float32 brute-force search (``brute``) and its bfloat16 twin
+(``brute-bf16``, the screen of ``groundret.nn.knn``).
 
 Each index selects ``k + RERANK_MARGIN`` candidates its own way (``Index._candidates``);
 ``rerank`` then orders them all by the same float64 distance ``||q - r||`` and the same
@@ -8,6 +9,8 @@ Each index selects ``k + RERANK_MARGIN`` candidates its own way (``Index._candid
 from __future__ import annotations
 
 import numpy as np
+
+from groundret.nn.knn import BF16Screen
 
 RERANK_MARGIN = 8
 # Candidates re-ranked per pass: 64 x 1,000 float64 (512 KiB) stays in a core's L2 cache.
@@ -110,7 +113,7 @@ class BruteIndex(Index):
 
     def _candidates(self, queries: np.ndarray, m: int) -> np.ndarray:
         """(Q, >= m) candidates by query blocks, -1 padded where a block keeps fewer than the
-        widest (``brute`` keeps m per block; ``brute-bf16`` a varying number)."""
+        widest (``brute`` keeps m per block)."""
         n = len(self)
         if m >= n:
             return np.broadcast_to(np.arange(n), (len(queries), n)).copy()
@@ -142,6 +145,30 @@ class BruteIndex(Index):
             best_d.append(keep_d)
             best_i.append(keep_i)
         return merge_best_m(best_d, best_i, m)
+
+
+class BruteBF16Index(BruteIndex):
+    """Exact, with the (centred) map streamed in bfloat16: ``knn.BF16Screen``, whose error bound
+    proves which references can be among the nearest, finds each query's exact k + margin
+    nearest; they are re-ranked like every other index's, so it returns what ``brute`` returns.
+
+    The bfloat16 copy is half the bytes of float32 and runs on the CPU's bfloat16 matrix units
+    (AVX512-BF16 / AMX) where there are some. Blocks of fewer than ``MIN_BATCH`` queries go
+    straight to float32: a single query is bound by memory bandwidth, where float32 already runs
+    at the floor and torch's bfloat16 matrix-vector product is slower.
+    """
+
+    kind = "brute-bf16"
+    MIN_BATCH = 16
+
+    def __init__(self, vectors: np.ndarray) -> None:
+        super().__init__(vectors)
+        self.screen = BF16Screen(self.search_vectors)
+
+    def _block_candidates(self, q: np.ndarray, m: int) -> np.ndarray:
+        if len(q) < self.MIN_BATCH:
+            return super()._block_candidates(q, m)
+        return self.screen.knn(q, m)[1]
 
 
 def block_best_m(d: np.ndarray, offset: int, m: int) -> tuple[np.ndarray, np.ndarray]:

@@ -89,7 +89,7 @@ def _unit(rng, n, dim):
 
 
 def test_bf16_screen_proves_its_candidates_on_random_unit_vectors():
-    """The bfloat16 screen is the fast path: no float32 fallback on random unit vectors, yet the
+    """The bfloat16 screen is the fast path: few exact distances on random unit vectors, yet the
     literal answer, for batches and for single queries."""
     rng = np.random.default_rng(7)
     refs, queries = _unit(rng, 6000, 96), _unit(rng, 30, 96)
@@ -99,16 +99,17 @@ def test_bf16_screen_proves_its_candidates_on_random_unit_vectors():
         dist, idx = index.search(batch, 40)
         assert np.array_equal(idx, exp_i[:len(batch)])
         assert np.allclose(dist, exp_d[:len(batch)], rtol=1e-9)
-    assert index.fallbacks == 0
-    # The proof keeps few candidates beyond the k + margin needed (the bound is tight enough).
-    cand = index._candidates(queries, 48)
-    assert (cand >= 0).sum(axis=1).max() < 4 * 48
+    # The proof keeps few candidates beyond the k + margin needed (the bound is tight enough):
+    # the batch's exact distances, per query, against the 6,000 references of a plain search.
+    before = index.screen.candidates
+    index._candidates(queries, 48)
+    assert (index.screen.candidates - before) / len(queries) < 4 * 48
 
 
-def test_bf16_near_ties_fall_back_to_float32_and_stay_exact():
+def test_bf16_near_ties_become_candidates_and_stay_exact():
     """References bfloat16 cannot tell apart (q.r within 1e-5 of one value for all of them):
-    the bound cannot prove the screen, so the query is searched in float32, with the literal
-    answer."""
+    the bound cannot tell which are nearest, so every one gets its exact distance, and the
+    answer is the literal one."""
     rng = np.random.default_rng(8)
     u = _unit(rng, 1, 64)[0]
     side = _unit(rng, 2000, 64)
@@ -120,5 +121,5 @@ def test_bf16_near_ties_fall_back_to_float32_and_stay_exact():
     index = build_index("brute-bf16", refs)
     assert index_batch >= index.MIN_BATCH  # the bfloat16 screen runs (smaller batches: float32)
     _, idx = index.search(queries, 10)
-    assert index.fallbacks == index_batch
+    assert index.screen.candidates == index_batch * len(refs)
     assert np.array_equal(idx, _literal(refs, queries, 10)[1])

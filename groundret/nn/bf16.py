@@ -1,13 +1,29 @@
-"""bfloat16 numbers as bit patterns, for the exact screen of ``descriptor_search``.
+"""bfloat16 arithmetic for the exact screens: bit patterns, rounding units, and the checks that
+the CPU and this torch build do what the error bounds assume.
 
 bfloat16 is float32's upper half: a value's pattern is its float32 bits rounded to 16, and
 the patterns of numbers that are not negative, read as int16, sort as the numbers do.
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
+
+BF16_UNIT = 2.0 ** -9   # bfloat16 round-to-nearest: relative error at most 2^-9
+FP32_UNIT = 2.0 ** -24
+
+
+@lru_cache(maxsize=1)
+def bf16_supported() -> bool:
+    """Whether this CPU has bfloat16 matrix units (where bfloat16 products are fast, not emulated)."""
+    import torch
+
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # a torch without the probes: assume emulation (slow)
+        return False
 
 
 def half_norm_columns(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -61,3 +77,19 @@ def key_above(values: np.ndarray) -> np.ndarray:
     bits = single.view(np.uint32)
     # bfloat16 is float32's upper half: truncation rounds down, so up by one where it cut bits.
     return ((bits >> 16) + ((bits & 0xFFFF) != 0)).astype(np.int16)
+
+
+def check_bf16_accumulation(dim: int) -> None:
+    """Fail loudly if bfloat16 products here do not accumulate in float32 (the bound's premise)."""
+    import torch
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((4, max(dim, 1))).astype(np.float32)
+    b = rng.standard_normal((300, max(dim, 1))).astype(np.float32)
+    at, bt = torch.from_numpy(a).to(torch.bfloat16), torch.from_numpy(b).to(torch.bfloat16)
+    exact = at.double() @ bt.double().T
+    for got in ((at @ bt.T).double(), (bt @ at[0]).double()[None, :]):
+        ref = exact[: got.shape[0]]
+        allowed = 2 * BF16_UNIT * ref.abs() + 1.01 * dim * FP32_UNIT * (at.double().norm(dim=1)[: got.shape[0], None] * bt.double().norm(dim=1)[None, :])
+        if bool(((got - ref).abs() > allowed).any()):
+            raise ValueError("this torch build's bfloat16 matrix product loses more than float32 accumulation; use index 'brute'")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from groundret.nn.descriptor_search import BF16Screen, exact_l2_neighbours
+from groundret.nn.knn import BF16Screen, TorchSearch, exact_l2_neighbours
 
 
 def literal_knn(query: np.ndarray, data: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -66,7 +66,7 @@ def test_screen_equals_literal_loop(kind: str) -> None:
 def test_many_blocks_equal_literal_loop(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """Score blocks of 256 rows: each block's threshold comes from the group minima and the
     exact k-th distance of the blocks before it; the answer is still the literal one."""
-    import groundret.nn.descriptor_search as search
+    import groundret.nn.knn as search
 
     monkeypatch.setattr(search, "BLOCK_ELEMENTS", 40 * 256)
     rng = np.random.default_rng(6)
@@ -116,7 +116,6 @@ def test_identical_rows_tie_by_index() -> None:
 
 @pytest.mark.parametrize("kind", ["bf16-screen", "torch"])
 def test_empty_input_gives_empty_output(kind: str) -> None:
-    from groundret.nn.torch_search import TorchSearch
 
     search = (BF16Screen if kind == "bf16-screen" else TorchSearch)(sift_like(np.random.default_rng(3), 100))
     d, i = search.knn(np.zeros((0, 128), np.float32), 8)
@@ -156,13 +155,13 @@ def test_torch_search_equals_literal_loop(kind: str, block_elements: int | None,
     """The torch back end: in one score block and in many (each block's k best, then the k best
     of those), over all rows and over a subset, twice in a row (kept buffers), the literal k
     nearest with their exact distances."""
-    import groundret.nn.torch_search as torch_search
+    import groundret.nn.knn as knn
 
     if block_elements is not None:
-        monkeypatch.setattr(torch_search, "BLOCK_ELEMENTS", block_elements)
+        monkeypatch.setattr(knn, "BLOCK_ELEMENTS", block_elements)
     rng = np.random.default_rng(7)
     data, query = _data_and_queries(kind, rng)
-    search = torch_search.TorchSearch(data)
+    search = knn.TorchSearch(data)
     ref_d, ref_i = literal_knn(query, data, 8)
     for _ in range(2):
         dist, idx = search.knn(query, 8)

@@ -1,11 +1,23 @@
-"""Exact k-nearest-neighbour search of local descriptors, and its bfloat16 screen.
+"""Exact k nearest rows of a map of float rows (local descriptors, embeddings): a float32
+search in torch (``TorchSearch``) and a bfloat16 screen with a proven error bound (``BF16Screen``).
 
-Matching a query's ~1,000 descriptors against a top-k's ~11,000 reference descriptors is one
+Both keep the map's rows once, search all of them or a subset (a top-k's references: gathered
+into a kept buffer, so a query pays neither a copy into a fresh array nor the norms again), and
+return the k nearest by exact distance (float32 sums for OpenCV's whole-number SIFT, exact for
+them; float64 otherwise), each query's sorted by (distance, index). Score blocks and gathered rows
+go into buffers kept from search to search: a fresh block of a few MB costs page faults every
+query, which at a top 11's size is as much as the arithmetic.
+
+``TorchSearch``: ``||q - r||^2 = ||q||^2 - 2 q.r + ||r||^2`` ranks the rows, as a BLAS search
+ranks them, for blocks of at most ``BLOCK_ELEMENTS`` (query x row) values, so a map of millions
+of rows costs time, not memory; each block's k smallest, then the k smallest of those get their
+exact distances.
+
+``BF16Screen``: matching a query's ~1,000 descriptors against a top-k's ~11,000 reference descriptors is one
 (1000 x 128) x (128 x 11000) product. On a CPU with bfloat16 matrix units (AVX512-BF16, AMX)
 that product runs ~10x faster in bfloat16 than in float32. bfloat16 keeps 8 significant bits,
 so the screen's scores are only near the true ones; what keeps the search exact is a bound on
-that error (the argument of ``groundret.nn.index_bf16``, here for descriptor rows and
-any subset of them):
+that error, for any subset of the rows:
 
 1. screen: ``s ~ v = ||q - r||^2 / 2`` for every row by one bfloat16 product (in blocks);
 2. bound: ``|s - v| <= 2u |s| + c`` from the rounding of q, of r, of the norm columns, of the
@@ -27,21 +39,21 @@ from __future__ import annotations
 
 import threading
 from contextlib import contextmanager
-from functools import lru_cache
 from typing import Any, Iterator
 
 import numpy as np
 
-from groundret.nn.bf16_bits import as_bf16, bf16_bits, bf16_value, bf16_value32, half_norm_columns, key_above
+from groundret.nn.bf16 import (BF16_UNIT, FP32_UNIT, as_bf16, bf16_bits, bf16_value, bf16_value32,
+                               check_bf16_accumulation, half_norm_columns, key_above)
 
-BF16_UNIT = 2.0 ** -9   # bfloat16 round-to-nearest: relative error at most 2^-9
-FP32_UNIT = 2.0 ** -24
 # Score blocks of at most this many (query x row) values.
 BLOCK_ELEMENTS = 1 << 24
 # The screen's columns come in groups of this many (padded with rows that score 1e38).
 GROUP = 32
 # Exact distances of at most this many candidate pairs at once.
 EXACT_CHUNK = 1 << 18
+# float64 values of one chunk of ``pair_distances`` (256 KiB: in a core's L2 cache).
+PAIR_CHUNK_VALUES = 1 << 15
 
 
 def exact_l2_neighbours(query: np.ndarray, data: np.ndarray, idx: np.ndarray, rows: np.ndarray | None = None,
@@ -76,9 +88,19 @@ def pair_distances(query: np.ndarray, query_rows: np.ndarray, data: np.ndarray, 
     """
     if len(query_rows) == 0:
         return np.zeros(0)
-    dtype = np.float32 if _float32_exact(data_integer_range, query) else np.float64
-    diff = data[data_rows].astype(dtype, copy=False) - query[query_rows].astype(dtype, copy=False)
-    return np.sqrt(np.einsum("md,md->m", diff, diff).astype(np.float64))
+    if _float32_exact(data_integer_range, query):
+        diff = data[data_rows].astype(np.float32, copy=False) - query[query_rows].astype(np.float32, copy=False)
+        return np.sqrt(np.einsum("md,md->m", diff, diff).astype(np.float64))
+    # float64 differences of chunks that stay in cache, straight from the float32 rows (no
+    # float64 copies of them): the same sums, 2x faster at a few hundred pairs of 1,000 values.
+    out = np.empty(len(query_rows))
+    step = max(1, PAIR_CHUNK_VALUES // data.shape[1])
+    buf = np.empty((step, data.shape[1]))
+    for a in range(0, len(query_rows), step):
+        rows = buf[:min(len(query_rows), a + step) - a]
+        np.subtract(data[data_rows[a:a + step]], query[query_rows[a:a + step]], out=rows, dtype=np.float64)
+        out[a:a + step] = np.einsum("md,md->m", rows, rows)
+    return np.sqrt(out)
 
 
 def _float32_exact(data_integer_range: tuple[float, float] | None, query: np.ndarray) -> bool:
@@ -88,17 +110,6 @@ def _float32_exact(data_integer_range: tuple[float, float] | None, query: np.nda
         return False
     span = max(float(query.max()), data_integer_range[1]) - min(float(query.min()), data_integer_range[0])
     return query.shape[1] * span ** 2 < 2 ** 24 and bool(np.array_equal(query, np.round(query)))
-
-
-@lru_cache(maxsize=1)
-def bf16_supported() -> bool:
-    """Whether this CPU has bfloat16 matrix units (where bfloat16 products are fast, not emulated)."""
-    import torch
-
-    try:
-        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-    except AttributeError:  # a torch without the probes: assume emulation (slow)
-        return False
 
 
 class MapRows:
@@ -139,8 +150,6 @@ class BF16Screen(MapRows):
 
     def __init__(self, descriptors: np.ndarray) -> None:
         import torch
-
-        from groundret.nn.index_bf16 import check_bf16_accumulation
 
         super().__init__(descriptors)
         data = self.data
@@ -392,3 +401,67 @@ class _Best:
         order = np.lexsort((table_p, table_d), axis=1)[:, :k]
         self.dist = np.take_along_axis(table_d, order, axis=1)
         self.pos = np.where(np.isfinite(self.dist), np.take_along_axis(table_p, order, axis=1), -1)
+
+
+class TorchSearch(MapRows):
+    """k nearest rows by a float32 product and top-k, re-ranked by exact distances.
+
+    Args:
+        descriptors: (N, D) float rows of the map (kept by reference where already float32).
+    """
+
+    def __init__(self, descriptors: np.ndarray) -> None:
+        super().__init__(descriptors)
+        self.norms = (self._data_t * self._data_t).sum(dim=1)                 # (N,)
+
+    def knn(self, query: np.ndarray, k: int, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The k nearest rows of each query descriptor.
+
+        Args:
+            query: (n, D) float. k: neighbours (capped at the rows searched).
+            rows: (R,) int64 map rows to search (None: all). Returned indices count into ``rows``.
+        Returns:
+            dist (n, k) float64 L2 ascending (ties by index), idx (n, k) int64.
+        """
+        import torch
+
+        n_rows, k, q = self._sized(query, k, rows)
+        n = len(q)
+        if k == 0 or n == 0:
+            return np.zeros((n, 0)), np.zeros((n, 0), np.int64)
+        qt = torch.from_numpy(q)
+        with kept_workspace(self._kept, self._kept_lock) as work:
+            if rows is None:
+                sub, norms = self._data_t, self.norms
+            else:
+                rows = np.asarray(rows, np.int64)
+                take = torch.from_numpy(rows)
+                sub = torch.index_select(self._data_t, 0, take, out=work.get("subset", (n_rows, self.data.shape[1]),
+                                                                                  torch.float32))
+                norms = torch.index_select(self.norms, 0, take, out=work.get("norms", (n_rows,), torch.float32))
+            step = min(n_rows, max(k, BLOCK_ELEMENTS // n))
+            buffer = work.get("scores", (n * step,), torch.float32)
+            values, found = [], []
+            for start in range(0, n_rows, step):
+                block = sub[start:start + step]
+                d2 = torch.addmm(norms[None, start:start + step], qt, block.T, beta=1.0, alpha=-2.0,
+                                 out=buffer[:n * len(block)].view(n, len(block)))
+                v, i = torch.topk(d2, min(k, len(block)), dim=1, largest=False, sorted=False)
+                values.append(v)
+                found.append(i + start if start else i)
+            if len(found) > 1:  # each block's k best, then the k best of those
+                v, pick = torch.topk(torch.cat(values, 1), k, dim=1, largest=False, sorted=False)
+                idx = torch.gather(torch.cat(found, 1), 1, pick).numpy()
+            else:
+                idx = found[0].numpy()
+            pair_query = np.repeat(np.arange(n), k)
+            pos = idx.reshape(-1)
+            data_rows = pos if rows is None else rows[pos]
+            if _float32_exact(self.integer_range, q):
+                dist = whole_number_distances(self._data_t, q, data_rows, pair_query, work)
+            else:
+                dist = pair_distances(q, pair_query, self.data, data_rows)
+        dist = dist.reshape(n, k)
+        order = np.lexsort((idx, dist), axis=1)
+        return np.take_along_axis(dist, order, axis=1), np.take_along_axis(idx, order, axis=1).astype(np.int64)
+
