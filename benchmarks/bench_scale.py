@@ -24,7 +24,6 @@ cache in the temporary folder.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -33,7 +32,7 @@ from typing import Callable
 
 import numpy as np
 
-from .common import Row
+from .common import Row, run_measured
 
 SECTION = "scale"
 CHUNK = 1024  # images decoded and embedded at a time: bounds the memory of the embed step
@@ -153,30 +152,8 @@ STEPS = {"generate": step_generate, "embed": step_embed, "index": step_index, "p
 
 def measured(step: str, *args: str, timeout_s: float = 4 * 3600, env: dict | None = None) -> tuple[float, float, dict]:
     """Run one step in a child process: (seconds, peak RSS of its process tree in MiB, its result)."""
-    import os
-
-    import psutil
-
-    cmd = [sys.executable, "-m", "benchmarks.bench_scale", step, *args]
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
-    root = psutil.Process(proc.pid)
-    peak = 0
-    while proc.poll() is None:
-        if time.perf_counter() - t0 > timeout_s:
-            proc.kill()
-            raise RuntimeError(f"{' '.join(cmd)} ran past {timeout_s:.0f} s")
-        try:
-            tree = [root] + root.children(recursive=True)
-            peak = max(peak, sum(p.memory_info().rss for p in tree if p.is_running()))
-        except psutil.Error:
-            pass
-        time.sleep(0.05)
-    seconds = time.perf_counter() - t0
-    out = proc.stdout.read()
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed with exit status {proc.returncode}")
-    return seconds, peak / 2**20, json.loads(out.strip().splitlines()[-1] or "{}")
+    seconds, peak, out = run_measured([sys.executable, "-m", "benchmarks.bench_scale", step, *args], timeout_s, env)
+    return seconds, peak, json.loads(out.strip().splitlines()[-1] or "{}")
 
 
 def run(quick: bool = False, full: bool = False) -> list[Row]:

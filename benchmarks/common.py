@@ -21,6 +21,39 @@ class Row:
     extra: dict = field(default_factory=dict)
 
 
+def run_measured(cmd: list[str], timeout_s: float = 4 * 3600, env: dict | None = None) -> tuple[float, float, str]:
+    """Run ``cmd`` as a child process: (seconds, peak RSS of its process tree in MiB, its stdout).
+    A non-zero exit status (its stderr's tail in the message) or a run past ``timeout_s`` raises
+    ``RuntimeError``. stdout and stderr go to files, so that a chatty child never blocks on a pipe."""
+    import os
+    import subprocess
+    import tempfile
+
+    import psutil
+
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True, env={**os.environ, **(env or {})})
+        root = psutil.Process(proc.pid)
+        peak = 0
+        while proc.poll() is None:
+            if time.perf_counter() - t0 > timeout_s:
+                proc.kill()
+                raise RuntimeError(f"{' '.join(cmd)} ran past {timeout_s:.0f} s")
+            try:
+                tree = [root] + root.children(recursive=True)
+                peak = max(peak, sum(p.memory_info().rss for p in tree if p.is_running()))
+            except psutil.Error:
+                pass
+            time.sleep(0.05)
+        seconds = time.perf_counter() - t0
+        out.seek(0)
+        err.seek(0)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed with exit status {proc.returncode}: {err.read()[-2000:]}")
+        return seconds, peak / 2**20, out.read()
+
+
 def peak_rss_mib() -> float:
     """Peak resident memory of this process so far, MiB (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

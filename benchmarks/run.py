@@ -30,6 +30,7 @@ SECTIONS: dict[str, str] = {
     "engine": "benchmarks.bench_engine",
     "regions": "benchmarks.bench_regions",
     "groundviz": "benchmarks.bench_groundviz",
+    "viewer_scale": "benchmarks.bench_viewer_scale",
 }
 
 

@@ -8,8 +8,9 @@ from __future__ import annotations
 import argparse
 import shutil
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
@@ -31,6 +32,43 @@ def launch(playwright, **kwargs):
     if path is None:
         raise RuntimeError("Debian's chromium is not installed (run: make browser-deps)")
     return playwright.chromium.launch(executable_path=path, args=CHROMIUM_ARGS, **kwargs)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def rerun_web_viewer(rrd: Path, timeout_s: float = 60.0) -> Iterator[str]:
+    """Rerun's own web viewer (the rerun-sdk wheel's ``rerun --web-viewer``, served offline) with
+    ``rrd`` loaded: yields the page's URL once its port answers; ends the viewer after."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    web, grpc = _free_port(), _free_port()
+    rerun = Path(sys.executable).with_name("rerun")
+    proc = subprocess.Popen([str(rerun), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc),
+                             str(rrd)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + timeout_s
+        while time.time() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", web)) == 0:
+                    break
+            time.sleep(0.5)
+        yield f"http://127.0.0.1:{web}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+    finally:
+        # The ``rerun`` script runs the viewer binary as its child: end the whole process group,
+        # or the viewer outlives its caller and keeps a core busy.
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=20)
 
 
 def open_viewer(browser, url: str, width: int = 1280, height: int = 820, timeout_s: float = 60.0, close_notice: bool = True):

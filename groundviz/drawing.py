@@ -51,12 +51,20 @@ def srgb_to_linear(colors: Sequence[int] | np.ndarray) -> np.ndarray:
     return np.round(255.0 * c ** 2.2).astype(np.uint8)
 
 
-def display_levels(gray: np.ndarray) -> np.ndarray:
-    """Stretch the floor's gray levels into [25, 185]: contrast, and dark enough for coloured lines to stand out."""
+def level_bounds(gray: np.ndarray) -> tuple[float, float] | None:
+    """The 1st and 99th percentiles of the floor's gray levels (0 is "no floor"), None if there is none."""
     valid = gray[gray > 0]
-    if valid.size == 0:
+    return None if valid.size == 0 else tuple(float(v) for v in np.percentile(valid, [1, 99]))
+
+
+def display_levels(gray: np.ndarray, bounds: tuple[float, float] | None = None) -> np.ndarray:
+    """Stretch the floor's gray levels into [25, 185]: contrast, and dark enough for coloured lines
+    to stand out. ``bounds``: the levels mapped to 25 and 185 (default: ``level_bounds(gray)``;
+    pass the whole map's to give its tiles one look)."""
+    bounds = bounds if bounds is not None else level_bounds(gray)
+    if bounds is None:
         return gray
-    lo, hi = np.percentile(valid, [1, 99])
+    lo, hi = bounds
     out = 25 + (gray.astype(np.float32) - lo) * (160.0 / max(hi - lo, 1.0))
     return np.where(gray > 0, np.clip(out, 0, 255), 0).astype(np.uint8)
 

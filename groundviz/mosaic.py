@@ -1,15 +1,19 @@
-"""The map mosaic: reference images warped at their poses into one downscaled image per texture.
+"""The map mosaic: reference images warped at their poses into one downscaled image per texture,
+at a few levels of detail.
 
 Mosaic pixel (c, r) shows map point ``origin + (c + 0.5, r + 0.5) / scale``. The mosaic is
 split into tiles no larger than ``tile`` pixels a side (viewers cap texture sizes at about
-8,192 px), and cached by a key of everything that made it. The coverage layer counts, on
+8,192 px), and cached by a key of everything that made it. A large map has finer levels too
+(``mosaic_levels``): each twice the side of the one before, up to ``detail_side`` or the images'
+own resolution, in tiles of ``detail_tile`` px, so that a viewer can show the coarse level
+whole and the fine tiles only where it looks. The coverage layer counts, on
 its own coarser grid, how many reference footprints cover each floor point; a gap is a
 point inside the convex hull of the map that no reference covers.
 """
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from typing import Iterator
 
 import numpy as np
@@ -18,14 +22,16 @@ from groundret.cache import cached_arrays, make_key
 from groundret.data.dataset import Texture
 from groundret.geometry.overlap import footprints
 
-VERSION = 1  # bump when the drawing changes: part of the cache key
+VERSION = 2  # bump when the drawing changes: part of the cache key
 
 
 @dataclass(frozen=True)
 class MosaicConf:
-    max_side: int = 4096        # longest side of the whole mosaic, px
+    max_side: int = 4096        # longest side of the whole mosaic (its coarsest level), px
     tile: int = 8192            # longest side of one tile, px
     coverage_side: int = 1024   # longest side of the coverage grid, px
+    detail_side: int = 16384    # longest side of the finest level, px (at most the images' own resolution)
+    detail_tile: int = 1024     # longest side of one tile of the finer levels, px
 
 
 @dataclass
@@ -90,8 +96,28 @@ def _frame(fp: np.ndarray, max_side: int) -> tuple[np.ndarray, float, tuple[int,
     return lo, scale, (max(w, 1), max(h, 1))
 
 
-def _texture_key(texture: Texture, what: str, conf: MosaicConf) -> str:
-    return make_key(what=what, version=VERSION, texture=texture.fingerprint(), root=str(texture.root.resolve()), conf=asdict(conf))
+def _texture_key(texture: Texture, what: str, side: int) -> str:
+    return make_key(what=what, version=VERSION, texture=texture.fingerprint(), root=str(texture.root.resolve()), side=side)
+
+
+def level_sides(texture: Texture, conf: MosaicConf = MosaicConf()) -> list[int]:
+    """The longest side of each level, coarsest first: ``max_side``, then doubled while the level
+    before is coarser than the images (one mosaic px a map px) and the next is at most
+    ``detail_side``."""
+    fp = footprints(texture.database.poses, texture.image_size)
+    native = float(np.max(fp.reshape(-1, 2).max(axis=0) - fp.reshape(-1, 2).min(axis=0))) if len(fp) else 0.0
+    sides = [conf.max_side]
+    while sides[-1] < native and 2 * sides[-1] <= conf.detail_side:
+        sides.append(2 * sides[-1])
+    return sides
+
+
+def mosaic_levels(texture: Texture, conf: MosaicConf = MosaicConf()) -> list[Mosaic]:
+    """The mosaic at each of ``level_sides``, coarsest first (level 0 in tiles of ``tile``, the
+    finer ones in tiles of ``detail_tile``); each level cached on its own."""
+    sides = level_sides(texture, conf)
+    return [build_mosaic(texture, replace(conf, max_side=side, tile=conf.tile if i == 0 else conf.detail_tile))
+            for i, side in enumerate(sides)]
 
 
 def build_mosaic(texture: Texture, conf: MosaicConf = MosaicConf()) -> Mosaic:
@@ -120,13 +146,14 @@ def build_mosaic(texture: Texture, conf: MosaicConf = MosaicConf()) -> Mosaic:
             if x1 <= x0 or y1 <= y0:
                 continue
             local = (np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]]) @ m)[:2]
-            warped = cv2.warpAffine(image, local, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            # Edge pixels sample the image's own border, not black (no dark seams between references).
+            warped = cv2.warpAffine(image, local, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             mask = cv2.warpAffine(np.full((sh, sw), 255, np.uint8), local, (x1 - x0, y1 - y0), flags=cv2.INTER_NEAREST)
             roi = canvas[y0:y1, x0:x1]
             np.copyto(roi, np.maximum(warped, 1), where=mask > 0)  # 0 is kept for "no reference"
         return {"image": canvas, "scale": np.array(scale), "origin": origin}
 
-    arrays = cached_arrays("groundviz-mosaic", _texture_key(texture, "mosaic", conf), compute)
+    arrays = cached_arrays("groundviz-mosaic", _texture_key(texture, "mosaic", conf.max_side), compute)
     return Mosaic(arrays["image"], float(arrays["scale"]), arrays["origin"], conf.tile)
 
 
@@ -156,5 +183,5 @@ def build_coverage(texture: Texture, conf: MosaicConf = MosaicConf()) -> Coverag
         cv2.fillConvexPoly(inside, hull, 1, shift=4)
         return {"count": count, "inside": inside.astype(bool), "scale": np.array(scale), "origin": origin}
 
-    arrays = cached_arrays("groundviz-coverage", _texture_key(texture, "coverage", conf), compute)
+    arrays = cached_arrays("groundviz-coverage", _texture_key(texture, "coverage", conf.coverage_side), compute)
     return Coverage(arrays["count"], arrays["inside"], float(arrays["scale"]), arrays["origin"])

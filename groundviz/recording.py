@@ -2,7 +2,8 @@
 
 Entity paths, per texture ``T`` and method ``M``::
 
-    /T/map/mosaic/tile_R_C          reference images at their poses (JPEG), static
+    /T/map/mosaic/L{l}/tile_R_C     reference images at their poses (JPEG), static: level 0 the whole
+                                    map coarse, each finer level twice as sharp (large maps only)
     /T/coverage/tile_R_C            references covering each floor point, gaps red (PNG), static
     /T/map/references               every reference footprint: ONE batch of closed line strips, static
     /T/map/query                    (query timeline) the query footprint
@@ -35,7 +36,7 @@ from groundret.models.local_features import extraction_threads
 
 from groundviz.data import QueryView, TextureView, ViewData, load_view_data, region_in_image, split_paths
 from groundviz.matches import MODES as MATCH_MODES, MatchCache, wants_matches
-from groundviz.mosaic import Coverage, Mosaic, MosaicConf, build_coverage, build_mosaic
+from groundviz.mosaic import Coverage, Mosaic, MosaicConf, build_coverage, level_sides, mosaic_levels
 from groundviz.recording_inspect import log_matches, log_trajectory, log_trajectory_step
 from groundviz.trajectory import trajectories
 from groundviz.palette import (ESTIMATE_COLOR, MISSED_COLOR, QUERY_COLOR, REFERENCE_COLOR, REGION_COLOR, TRUTH_COLOR,
@@ -82,19 +83,24 @@ def _entity_name(name: str) -> str:
 
 
 # ----------------------------------------------------------------------------- static layers
-def log_mosaic(rec, texture: str, mosaic: Mosaic, quality: int = 80) -> int:
-    """The mosaic tiles as JPEGs placed in map pixels; returns the number of tiles."""
+def log_mosaic(rec, texture: str, levels: Seq[Mosaic], quality: int = 80) -> int:
+    """Every level's tiles as JPEGs placed in map pixels, coarsest first (a finer level is drawn
+    above the coarser ones); returns the number of tiles."""
     import cv2
     import rerun as rr
 
     n = 0
-    for r, c, tile in mosaic.tiles():
-        ok, buf = cv2.imencode(".jpg", tile, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-        path = f"{texture}/map/mosaic/tile_{r // mosaic.tile}_{c // mosaic.tile}"
-        origin = mosaic.origin + np.array([c, r]) / mosaic.scale
-        rec.log(path, rr.Transform3D(translation=[origin[0], origin[1], 0.0], scale=1.0 / mosaic.scale), static=True)
-        rec.log(path, rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg", draw_order=-10.0), static=True)
-        n += 1
+    for level, mosaic in enumerate(levels):
+        for r, c, tile in mosaic.tiles():
+            if not tile.any():  # no reference there
+                continue
+            ok, buf = cv2.imencode(".jpg", tile, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+            path = f"{texture}/map/mosaic/L{level}/tile_{r // mosaic.tile}_{c // mosaic.tile}"
+            origin = mosaic.origin + np.array([c, r]) / mosaic.scale
+            rec.log(path, rr.Transform3D(translation=[origin[0], origin[1], 0.0], scale=1.0 / mosaic.scale), static=True)
+            rec.log(path, rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg", draw_order=-10.0 + 0.1 * level),
+                    static=True)
+            n += 1
     return n
 
 
@@ -125,48 +131,103 @@ def log_references(rec, texture: str, tv: TextureView) -> None:
 
 
 # ----------------------------------------------------------------------------- per query
-def log_query(rec, tv: TextureView, index: int, conf: dict) -> None:
-    """The query's footprint, true pose and image (method-independent)."""
+def log_query_columns(rec, tv: TextureView) -> None:
+    """Every query's footprint (labelled) and true pose on the query timeline: one column send an
+    entity, not one log call a query. A query without a true pose has an empty row."""
     import rerun as rr
 
-    tex = tv.name
-    pose = tv.query_pose(index)
-    seq, rel = tv.queries[index]
-    if pose is not None:
-        from groundret.geometry.overlap import footprints
+    from groundret.geometry.overlap import footprints
 
-        rec.log(f"{tex}/map/query", rr.LineStrips2D(closed(footprints(pose, tv.texture.image_size)), colors=QUERY_COLOR,
-                                                    radii=rr.Radius.ui_points(2.5), labels=[f"query {rel}"], draw_order=5.0))
-        origin, vec = _arrow(pose, tv.texture.image_size)
-        rec.log(f"{tex}/map/truth", rr.Arrows2D(origins=[origin], vectors=[vec], colors=TRUTH_COLOR, radii=rr.Radius.ui_points(1.5), draw_order=6.0))
+    tex, size, n = tv.name, tv.texture.image_size, len(tv.queries)
+    if n == 0:
+        return
+    poses = [tv.query_pose(i) for i in range(n)]
+    have = [p is not None for p in poses]
+    known = np.stack([p for p in poses if p is not None]) if any(have) else np.zeros((0, 3, 3))
+    lengths = np.asarray(have, np.int64)
+    time = [rr.TimeColumn("query", sequence=np.arange(n))]
+    strips = closed(footprints(known, size)) if len(known) else np.zeros((0, 5, 2), np.float32)
+    labels = [f"query {rel}" for (_, rel), h in zip(tv.queries, have) if h]
+    rec.send_columns(f"{tex}/map/query", time, [
+        *rr.LineStrips2D.columns(strips=strips, labels=labels, colors=[QUERY_COLOR] * len(known),
+                                 radii=np.full(len(known), rr.Radius.ui_points(2.5))).partition(lengths),
+        *rr.LineStrips2D.columns(draw_order=np.full(n, 5.0))])
+    arrows = [_arrow(p, size) for p in known]
+    rec.send_columns(f"{tex}/map/truth", time, [
+        *rr.Arrows2D.columns(origins=np.array([a for a, _ in arrows]).reshape(-1, 2), vectors=np.array([v for _, v in arrows]).reshape(-1, 2),
+                             colors=[TRUTH_COLOR] * len(known), radii=np.full(len(known), rr.Radius.ui_points(1.5))).partition(lengths),
+        *rr.Arrows2D.columns(draw_order=np.full(n, 6.0))])
+
+
+def log_query(rec, tv: TextureView, index: int, conf: dict) -> None:
+    """The query's image (method-independent; its footprint and pose are ``log_query_columns``'s)."""
+    import rerun as rr
+
+    _, rel = tv.queries[index]
     data, _ = encode_jpeg(tv.texture.load_image(rel), conf["image_max_side"], conf["jpeg_quality"])
-    rec.log(f"{tex}/query/image", rr.EncodedImage(contents=data, media_type="image/jpeg"))
+    rec.log(f"{tv.name}/query/image", rr.EncodedImage(contents=data, media_type="image/jpeg"))
+
+
+def log_candidate_columns(rec, tv: TextureView, method: str, views: dict[int, QueryView]) -> None:
+    """Each query's top-k footprints shaded by true overlap (labelled rank, overlap, distance), the
+    missed references and the estimated pose, on the query timeline: one column send an entity.
+    ``views``: query index -> its QueryView under ``method`` (queries it did not retrieve are left out)."""
+    import rerun as rr
+
+    from groundret.geometry.overlap import footprints
+
+    if not views:
+        return
+    tex, m, size = tv.name, _entity_name(method), tv.texture.image_size
+    order = sorted(views)
+    qvs = [views[i] for i in order]
+    time = [rr.TimeColumn("query", sequence=order)]
+    rows = len(order)
+
+    def strips_of(refs: list[np.ndarray]) -> np.ndarray:
+        refs = np.concatenate(refs).astype(np.int64) if refs else np.zeros(0, np.int64)
+        return closed(tv.ref_footprints[refs]) if len(refs) else np.zeros((0, 5, 2), np.float32)
+
+    k = np.array([len(qv.ranked) for qv in qvs], np.int64)
+    overlaps = np.concatenate([qv.overlaps for qv in qvs]) if rows else np.zeros(0)
+    labels = [f"#{j + 1} o={qv.overlaps[j]:.2f} d={qv.distances[j]:.3g}" for qv in qvs for j in range(len(qv.ranked))]
+    rec.send_columns(f"{tex}/map/{m}/candidates", time, [
+        *rr.LineStrips2D.columns(strips=strips_of([qv.ranked for qv in qvs]), colors=overlap_colors(overlaps), labels=labels,
+                                 radii=np.full(len(labels), rr.Radius.ui_points(1.5))).partition(k),
+        *rr.LineStrips2D.columns(draw_order=np.full(rows, 3.0)),
+        *rr.AnyValues.columns(rank=np.concatenate([np.arange(1, n + 1) for n in k]) if rows else np.zeros(0),
+                              overlap=overlaps, distance=np.concatenate([qv.distances for qv in qvs])).partition(k)])
+    missed = np.array([len(qv.missed) for qv in qvs], np.int64)
+    missed_overlaps = np.concatenate([qv.missed_overlaps for qv in qvs])
+    rec.send_columns(f"{tex}/map/{m}/missed", time, [
+        *rr.LineStrips2D.columns(strips=strips_of([qv.missed for qv in qvs]), colors=[MISSED_COLOR] * int(missed.sum()),
+                                 labels=[f"missed o={o:.2f}" for o in missed_overlaps],
+                                 radii=np.full(int(missed.sum()), rr.Radius.ui_points(1.0))).partition(missed),
+        *rr.LineStrips2D.columns(draw_order=np.full(rows, 2.0)),
+        *rr.AnyValues.columns(overlap=missed_overlaps).partition(missed)])
+    posed = [qv.estimated_pose for qv in qvs if qv.estimated_pose is not None]
+    if not posed and all(qv.localization is None for qv in qvs):
+        return  # not localized by this method
+    lengths = np.array([qv.estimated_pose is not None for qv in qvs], np.int64)  # no pose found: an empty row
+    est = np.stack(posed) if posed else np.zeros((0, 3, 3))
+    arrows = [_arrow(p, size) for p in est]
+    rec.send_columns(f"{tex}/map/{m}/estimate", time, [
+        *rr.LineStrips2D.columns(strips=closed(footprints(est, size)) if len(est) else np.zeros((0, 5, 2), np.float32),
+                                 colors=[ESTIMATE_COLOR] * len(est), labels=["estimate"] * len(est),
+                                 radii=np.full(len(est), rr.Radius.ui_points(1.5))).partition(lengths),
+        *rr.LineStrips2D.columns(draw_order=np.full(rows, 4.0)),
+        *rr.Arrows2D.columns(origins=np.array([a for a, _ in arrows]).reshape(-1, 2), vectors=np.array([v for _, v in arrows]).reshape(-1, 2),
+                             colors=[ESTIMATE_COLOR] * len(est)).partition(lengths)])
 
 
 def log_candidates(rec, tv: TextureView, method: str, qv: QueryView, conf: dict) -> None:
-    """Top-k footprints shaded by true overlap, the missed references, thumbnails of the top few."""
+    """Thumbnails of the top few candidates, the region they share with the query outlined (their
+    footprints on the map are ``log_candidate_columns``'s)."""
     import rerun as rr
 
     tex, m = tv.name, _entity_name(method)
     size = tv.texture.image_size
-    k = len(qv.ranked)
-    labels = [f"#{j + 1} o={qv.overlaps[j]:.2f} d={qv.distances[j]:.3g}" for j in range(k)]
-    rec.log(f"{tex}/map/{m}/candidates", rr.LineStrips2D(closed(tv.ref_footprints[qv.ranked]), colors=overlap_colors(qv.overlaps),
-                                                          radii=rr.Radius.ui_points(1.5), labels=labels, draw_order=3.0),
-            rr.AnyValues(rank=np.arange(1, k + 1), overlap=qv.overlaps, distance=qv.distances))
-    rec.log(f"{tex}/map/{m}/missed", rr.LineStrips2D(closed(tv.ref_footprints[qv.missed]), colors=MISSED_COLOR, radii=rr.Radius.ui_points(1.0),
-                                                      labels=[f"missed o={o:.2f}" for o in qv.missed_overlaps], draw_order=2.0),
-            rr.AnyValues(overlap=qv.missed_overlaps))
-    if qv.estimated_pose is not None:
-        from groundret.geometry.overlap import footprints
-
-        origin, vec = _arrow(qv.estimated_pose, size)
-        rec.log(f"{tex}/map/{m}/estimate", rr.LineStrips2D(closed(footprints(qv.estimated_pose, size)), colors=ESTIMATE_COLOR,
-                                                            radii=rr.Radius.ui_points(1.5), labels=["estimate"], draw_order=4.0),
-                rr.Arrows2D(origins=[origin], vectors=[vec], colors=ESTIMATE_COLOR))
-    elif qv.localization is not None:  # localized by this method, but no pose found: nothing to draw
-        rec.log(f"{tex}/map/{m}/estimate", rr.Clear(recursive=False))
-    for j in range(min(conf["candidate_images"], k)):
+    for j in range(min(conf["candidate_images"], len(qv.ranked))):
         rel = tv.texture.database.paths[int(qv.ranked[j])]
         data, f = encode_jpeg(tv.texture.load_image(rel), conf["image_max_side"], conf["jpeg_quality"])
         path = f"{tex}/{m}/candidates/rank_{j + 1}"
@@ -177,28 +238,40 @@ def log_candidates(rec, tv: TextureView, method: str, qv: QueryView, conf: dict)
                                                    labels=[f"#{j + 1} o={qv.overlaps[j]:.2f}"] if strips else None))
 
 
-def log_metrics(rec, texture: str, method: str, qv: QueryView) -> None:
-    """Per-query recall, failure, top-1 overlap and localization errors as scalars (NaN skipped)."""
+def log_metric_columns(rec, texture: str, method: str, views: dict[int, QueryView]) -> None:
+    """Per-query recall, failure, top-1 overlap and localization errors as scalar columns on the
+    query timeline (NaN left out)."""
     import rerun as rr
 
     m = _entity_name(method)
-    values = {"recall": qv.recall, "failure": float(qv.failure),
-              "top1_overlap": float(qv.overlaps[0]) if len(qv.overlaps) else math.nan}
-    if qv.localization is not None:
-        values["translation_error_mm"] = qv.localization.translation_error_mm
-        values["rotation_error_deg"] = qv.localization.rotation_error_deg
-        values["localized"] = float(qv.localization.success)
-    for name, v in values.items():
-        if v is not None and math.isfinite(v):
-            rec.log(f"{texture}/{m}/metrics/{name}", rr.Scalars(v))
+    series: dict[str, tuple[list[int], list[float]]] = {}
+    for i in sorted(views):
+        qv = views[i]
+        values = {"recall": qv.recall, "failure": float(qv.failure),
+                  "top1_overlap": float(qv.overlaps[0]) if len(qv.overlaps) else math.nan}
+        if qv.localization is not None:
+            values["translation_error_mm"] = qv.localization.translation_error_mm
+            values["rotation_error_deg"] = qv.localization.rotation_error_deg
+            values["localized"] = float(qv.localization.success)
+        for name, v in values.items():
+            if v is not None and math.isfinite(v):
+                t, vs = series.setdefault(name, ([], []))
+                t.append(i)
+                vs.append(float(v))
+    for name, (t, vs) in series.items():
+        rec.send_columns(f"{texture}/{m}/metrics/{name}", [rr.TimeColumn("query", sequence=t)], rr.Scalars.columns(scalars=vs))
 
 
-def blueprint(textures: Seq[str], methods: Seq[str], candidate_images: int):
-    """Per texture a tab: map (mosaic, footprints) | query image, candidate thumbnails, metrics; and a coverage tab."""
+def blueprint(textures: Seq[str], methods: Seq[str], candidate_images: int, levels: dict[str, int] | None = None):
+    """Per texture a tab: map (the coarse mosaic, footprints) | query image, candidate thumbnails,
+    metrics; a matches tab, a coverage tab, and where the mosaic has ``levels[texture]`` > 1
+    levels a detail tab with the finest one (a viewer decodes its tiles only when it is opened)."""
     import rerun.blueprint as rrb
 
+    levels = levels or {}
     tabs = []
     for tex in textures:
+        fine = [f"- /{tex}/map/mosaic/L{level}/**" for level in range(1, levels.get(tex, 1))]
         thumbs = [rrb.Spatial2DView(origin=f"/{tex}/{_entity_name(m)}/candidates/rank_{j + 1}", name=f"{m} #{j + 1}")
                   for m in methods for j in range(candidate_images)]
         right = [rrb.Spatial2DView(origin=f"/{tex}/query/image", name="query image")]
@@ -208,11 +281,16 @@ def blueprint(textures: Seq[str], methods: Seq[str], candidate_images: int):
         ms = [_entity_name(m) for m in methods]
         right.append(rrb.TimeSeriesView(origin=f"/{tex}", contents=[f"/{tex}/{m}/metrics/**" for m in ms], name="metrics"))
         on_map = [f"/{tex}/{m}/{what}" for m in ms for what in ("trajectory/**", "matches/map", "matches/keypoints")]
-        map_view = rrb.Spatial2DView(origin=f"/{tex}", contents=[f"/{tex}/map/**", *on_map], name=f"{tex} map")
+        map_view = rrb.Spatial2DView(origin=f"/{tex}", contents=[f"/{tex}/map/**", *fine, *on_map], name=f"{tex} map")
         tabs.append(rrb.Horizontal(map_view, rrb.Vertical(*right), column_shares=[3, 2], name=tex))
+        if fine:
+            last = levels[tex] - 1
+            detail = [f"/{tex}/map/mosaic/L{last}/**", f"/{tex}/map/query", f"/{tex}/map/truth",
+                      *[f"/{tex}/map/{m}/{what}" for m in ms for what in ("candidates", "estimate")]]
+            tabs.append(rrb.Spatial2DView(origin=f"/{tex}", contents=detail, name=f"{tex} detail"))
         pairs = [rrb.Spatial2DView(origin=f"/{tex}/{_entity_name(m)}/matches/pair_{j}", name=f"{m} matches #{j}") for m in methods for j in (1, 2)]
         why = [rrb.TextDocumentView(origin=f"/{tex}/{_entity_name(m)}/matches/why", name=f"{m}: why") for m in methods]
-        matches_map = [f"/{tex}/map/mosaic/**", f"/{tex}/map/query", *[p for p in on_map if "/matches/" in p]]
+        matches_map = [f"/{tex}/map/mosaic/L0/**", f"/{tex}/map/query", *[p for p in on_map if "/matches/" in p]]
         tabs.append(rrb.Horizontal(rrb.Spatial2DView(origin=f"/{tex}", contents=matches_map, name=f"{tex} matches on the map"),
                                    rrb.Vertical(*pairs, *why), column_shares=[3, 2], name=f"{tex} matches"))
         tabs.append(rrb.Vertical(rrb.Spatial2DView(origin=f"/{tex}/coverage", name=f"{tex} coverage"),
@@ -233,7 +311,7 @@ def log_all(rec, view: ViewData, conf: dict) -> dict:
         if tex not in view.dataset.textures:
             raise InputError(view.dataset.root, f"no retrievals for texture {tex!r}")
         tv = view.texture(tex)
-        log_mosaic(rec, tex, build_mosaic(tv.texture, mconf), conf["jpeg_quality"])
+        log_mosaic(rec, tex, mosaic_levels(tv.texture, mconf), conf["jpeg_quality"])
         log_coverage(rec, tex, build_coverage(tv.texture, mconf))
         log_references(rec, tex, tv)
         paths = {}
@@ -245,6 +323,11 @@ def log_all(rec, view: ViewData, conf: dict) -> dict:
         # The explanations (features and matching) run in threads ahead of the logging, in order.
         views = {(name, i): qv for i in range(len(tv.queries)) for name in view.methods
                  if (qv := view.query_view(name, tex, i)) is not None}
+        log_query_columns(rec, tv)
+        for name in view.methods:
+            of_method = {i: qv for (n, i), qv in views.items() if n == name}
+            log_candidate_columns(rec, tv, name, of_method)
+            log_metric_columns(rec, tex, name, of_method)
         wanted = [(name, qv) for (name, _), qv in views.items() if wants_matches(conf["matches"], qv)]
         ready = matcher.prefetch(view, wanted, extraction_threads(len(wanted)))
         explained = {(name, qv.index) for name, qv in wanted}
@@ -260,7 +343,6 @@ def log_all(rec, view: ViewData, conf: dict) -> dict:
                     if qv is None:
                         continue
                     log_candidates(rec, tv, name, qv, conf)
-                    log_metrics(rec, tex, name, qv)
                     if (name, i) in paths:
                         log_trajectory_step(rec, *paths[(name, i)])
                     if conf["matches"] != "none":
@@ -295,9 +377,11 @@ def main(conf: dict, data: Path, retrievals: Seq[Path], out: Path, localization:
     view = load_view_data(data, list(retrievals), list(localization))
     textures = conf.get("textures") or view.texture_names()
     out = Path(out)
+    mconf = MosaicConf(**conf["mosaic"])
+    levels = {tex: len(level_sides(view.dataset[tex], mconf)) for tex in textures if tex in view.dataset.textures}
     with atomic_path(out) as tmp:
         rec = rr.RecordingStream("groundviz")
-        rec.save(tmp, default_blueprint=blueprint(textures, list(view.methods), conf["candidate_images"]))
+        rec.save(tmp, default_blueprint=blueprint(textures, list(view.methods), conf["candidate_images"], levels))
         log_all(rec, view, conf)
         rec.flush()
         rec.disconnect()  # finishes the file (footer); atomic_path then fsyncs it, renames it, fsyncs the folder

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -55,6 +56,7 @@ class Viewer:
         self.ctx = Context(view, conf, self.server, self.state)
         self.lock, self.matches = self.ctx.lock, self.ctx.matches
         self.last_update_ms = math.nan
+        self._camera_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="groundviz-detail")
         gui = self.server.gui
         self.map = MapPanel(self.ctx, gui, self.textures, names)
         self.debug = DebugPanel(self.ctx, gui)
@@ -93,8 +95,10 @@ class Viewer:
         return self.ctx.world(xy, z)
 
     def on_connect(self, client: ClientHandle) -> None:
-        """A new browser page: its camera over the whole map."""
+        """A new browser page: its camera over the whole map; its moves bring the map's detail
+        where it looks (in a worker thread, one move after another)."""
         place_overview(client.camera, self.state.frame, self.ctx.texture_view.ref_footprints)
+        client.camera.on_update(lambda _: self._camera_worker.submit(self.map.on_camera, client))
 
     # ------------------------------------------------------------------ state changes
     def set_texture(self, name: str) -> None:
@@ -271,4 +275,5 @@ class Viewer:
     def stop(self) -> None:
         self.player.stop()
         self.matches.stop_warming()
+        self._camera_worker.shutdown(wait=False, cancel_futures=True)
         self.server.stop()

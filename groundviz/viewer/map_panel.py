@@ -14,13 +14,14 @@ from groundret.geometry.overlap import footprints
 
 from groundviz.data import QueryView, region_in_image
 from groundviz.drawing import contact_sheet, display_levels, draw_region, gray_to_rgb
-from groundviz.mosaic import MosaicConf, build_coverage, build_mosaic
+from groundviz.mosaic import MosaicConf, build_coverage, build_mosaic, level_sides, mosaic_levels
 from groundviz.palette import ESTIMATE_COLOR, MISSED_COLOR, QUERY_COLOR, overlap_colors, overlap_text
 from groundviz.viewer.scene import add_map_image
 from groundviz.viewer.state import MODES, Context
+from groundviz.viewer.tiles import DetailTiles
 
 if TYPE_CHECKING:  # viser loads only when a viewer starts
-    from viser import GuiApi, SceneNodePointerEvent
+    from viser import ClientHandle, GuiApi, SceneNodePointerEvent
 
 # Scene nodes of one query, hidden while there is none.
 QUERY_NODES = ("/map/query", "/map/candidates", "/map/missed", "/map/estimate", "/map/truth", "/map/selected", "/map/intersection")
@@ -57,12 +58,19 @@ class MapPanel:
             self.sheet = gui.add_image(_blank(), label="query and top candidates (shared region in green)", format="jpeg", jpeg_quality=90)
         self.coverage_info = gui.add_markdown("", visible=False)
         self.coverage_stats: dict = {}
+        self.detail: DetailTiles | None = None
 
     def draw_map(self) -> None:
-        """The texture's static layers: mosaic, coverage and every reference footprint."""
+        """The texture's static layers: mosaic, coverage and every reference footprint; on a map
+        larger than the mosaic, its finer levels wait to be sent where a browser zooms in."""
         ctx = self.ctx
         tv, frame, scene = ctx.texture_view, ctx.state.frame, ctx.server.scene
-        mosaic = build_mosaic(tv.texture, MosaicConf(max_side=ctx.conf.map_side, tile=8192))
+        mconf = MosaicConf(max_side=ctx.conf.map_side, tile=8192, detail_tile=ctx.conf.detail_tile)
+        mosaic = build_mosaic(tv.texture, mconf)
+        if self.detail is not None:
+            self.detail.clear()
+        self.detail = (DetailTiles(mosaic, lambda: mosaic_levels(tv.texture, mconf), frame, lambda event: self.on_click(event),
+                                   ctx.conf.detail_budget) if len(level_sides(tv.texture, mconf)) > 1 else None)
         self.mosaic_layer = add_map_image(scene, frame, "/map/mosaic", gray_to_rgb(display_levels(mosaic.image)[::-1]), mosaic.scale,
                                           mosaic.origin, -0.01, format="jpeg", jpeg_quality=85)
         self.mosaic_layer.on_click(lambda event: self.on_click(event))
@@ -73,6 +81,11 @@ class MapPanel:
         self.coverage_stats = cov.stats()
         self.coverage_info.content = coverage_text(ctx.state.texture, len(tv.texture.database), self.coverage_stats)
         ctx.lines("/map/references", tv.ref_footprints, (175, 200, 230), 0.001, 1.0)
+
+    def on_camera(self, client: ClientHandle) -> None:
+        """A browser's camera moved: its detail tiles follow (see ``DetailTiles``)."""
+        if self.detail is not None:
+            self.detail.update(client)
 
     def render_empty(self) -> None:
         """No query to show: its layers, labels and thumbnails hidden."""

@@ -33,6 +33,8 @@ class ViewerConf:
     map_side: int = 2048         # px, longest side of the mosaic sent to the browser
     world_size: float = 10.0     # the map's longest side in world units
     warm_keypoints: bool = True  # extract the reference keypoints in the background (live queries)
+    detail_tile: int = 512       # px, one tile of the mosaic's finer levels (sent where a browser zooms in)
+    detail_budget: int = 16      # the most detail tiles one browser holds
 
 
 @dataclass

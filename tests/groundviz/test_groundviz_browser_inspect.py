@@ -2,11 +2,6 @@
 the Viser viewer (the play button clicked in the page), and a recording opened in Rerun's own web viewer."""
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -102,42 +97,26 @@ def test_rerun_web_viewer_opens_the_recording_and_draws_the_map(free_port, chrom
     from playwright.sync_api import sync_playwright
 
     from groundviz import recording
-    from groundviz.browser import launch
+    from groundviz.browser import launch, rerun_web_viewer
 
     rrd = recording.main({"textures": ["wood"]}, sample["data"], [sample["random"]], sample["root"] / "web.rrd", [sample["loc"]])
-    web, grpc = free_port(), free_port()
-    rerun = Path(sys.executable).with_name("rerun")
-    proc = subprocess.Popen([str(rerun), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc), str(rrd)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", web)) == 0:
+    with rerun_web_viewer(rrd) as url, sync_playwright() as p:
+        browser = launch(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(url)
+            # Software WebGL needs tens of seconds before the first frame: poll the screenshot.
+            found, deadline = 0, time.time() + 120
+            while time.time() < deadline:
+                time.sleep(5)
+                shot = _png(page, "rerun_web_viewer_browser.png")
+                h, w = shot.shape[:2]
+                found = _map_pixels(shot[int(0.13 * h):int(0.70 * h), int(0.17 * w):int(0.50 * w)])  # the map view only
+                if found > 20_000:
                     break
-            time.sleep(0.5)
-        with sync_playwright() as p:
-            browser = launch(p)
-            try:
-                page = browser.new_page(viewport={"width": 1280, "height": 800})
-                page.goto(f"http://127.0.0.1:{web}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy")
-                # Software WebGL needs tens of seconds before the first frame: poll the screenshot.
-                found, deadline = 0, time.time() + 120
-                while time.time() < deadline:
-                    time.sleep(5)
-                    shot = _png(page, "rerun_web_viewer_browser.png")
-                    h, w = shot.shape[:2]
-                    found = _map_pixels(shot[int(0.13 * h):int(0.70 * h), int(0.17 * w):int(0.50 * w)])  # the map view only
-                    if found > 20_000:
-                        break
-                assert found > 20_000, f"the map's mosaic is not drawn ({found} textured pixels)"
-            finally:
-                browser.close()
-    finally:
-        # The ``rerun`` script runs the viewer binary as its child: end the whole process group,
-        # or the viewer outlives the test and keeps a core busy.
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=20)
+            assert found > 20_000, f"the map's mosaic is not drawn ({found} textured pixels)"
+        finally:
+            browser.close()
 
 
 def _map_pixels(image: np.ndarray) -> int:

@@ -140,6 +140,28 @@ def test_mosaic_places_images_at_their_poses_and_tiles(sample):
     assert np.array_equal(rebuilt, m.image)
 
 
+def test_mosaic_levels_double_and_agree(sample):
+    """A map larger than the coarse level gets finer levels, each twice the side of the one before,
+    in small tiles, and each shows what the coarser one shows (downsampled, the same image)."""
+    import cv2
+
+    from groundret.data.dataset import load_dataset
+    from groundviz.mosaic import MosaicConf, level_sides, mosaic_levels
+
+    tex = load_dataset(sample["data"])["wood"]
+    conf = MosaicConf(max_side=100, detail_side=400, detail_tile=64)
+    assert level_sides(tex, conf) == [100, 200, 400]
+    assert level_sides(tex, MosaicConf(max_side=100000)) == [100000]  # already finer than the images: one level
+    levels = mosaic_levels(tex, conf)
+    assert [max(m.image.shape) for m in levels] == [100, 200, 400]
+    assert all(max(t.shape) <= 64 for m in levels[1:] for _, _, t in m.tiles())
+    assert levels[1].scale == pytest.approx(2 * levels[0].scale, rel=0.02)
+    for coarse, fine in zip(levels, levels[1:]):
+        down = cv2.resize(fine.image, coarse.image.shape[::-1], interpolation=cv2.INTER_AREA).astype(float)
+        both = (coarse.image > 0) & (down > 0)
+        assert both.mean() > 0.5 and np.abs(down[both] - coarse.image[both]).mean() < 12
+
+
 def test_mosaic_is_cached_by_content(sample, tmp_path):
     import shutil
 
@@ -214,7 +236,7 @@ def test_log_cli_writes_recording_read_back(sample):
     chunks = _chunks(out)
     paths = set(chunks)
     for tex in ("concrete", "wood"):
-        for suffix in ("map/mosaic/tile_0_0", "coverage/layer", "map/references", "map/query", "map/truth", "query/image",
+        for suffix in ("map/mosaic/L0/tile_0_0", "coverage/layer", "map/references", "map/query", "map/truth", "query/image",
                        "map/oracle/candidates", "map/oracle/missed", "map/oracle/estimate", "map/shuffled/candidates",
                        "oracle/candidates/rank_1", "oracle/candidates/rank_1/overlap", "oracle/metrics/recall",
                        "oracle/metrics/translation_error_mm", "shuffled/metrics/failure"):
@@ -237,6 +259,17 @@ def test_log_cli_writes_recording_read_back(sample):
     for i, q in enumerate(seq.paths):
         refs = [tex.database.paths.index(r) for r in ret.blocks[("wood", "test")][q].references]
         np.testing.assert_allclose(overlaps[i], dense[i, refs], atol=1e-6)
+    # The map layers go as columns: one chunk holds every query's footprint, the true one.
+    from groundret.geometry.overlap import footprints
+
+    assert len(chunks["/wood/map/query"]) == 1
+    query_strips = _column(chunks["/wood/map/query"], "LineStrips2D:strips")
+    assert len(query_strips) == len(seq)
+    for i, strip in enumerate(query_strips):
+        np.testing.assert_allclose(np.array(strip[0])[:4], footprints(seq.poses[i], tex.image_size)[0], atol=1e-3)
+    # The oracle's localization has a query without a pose: its estimate row is empty, the others one footprint.
+    estimates = _column(chunks["/concrete/map/oracle/estimate"], "LineStrips2D:strips")
+    assert len(estimates) == len(ds["concrete"].sequences["test"]) and [] in estimates and any(len(e) == 1 for e in estimates)
     missed = _column(chunks["/wood/map/shuffled/missed"], "LineStrips2D:strips")
     assert [len(m) for m in missed] == [int(np.sum(dense[i] > 0)) - int(np.sum(dense[i, [tex.database.paths.index(r) for r in
                                         ret.blocks[("wood", "test")][q].references]] > 0)) for i, q in enumerate(seq.paths)]
