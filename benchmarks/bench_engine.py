@@ -8,7 +8,10 @@ process of its own; its wall time and the peak RSS of its process tree):
 2. a floor 5.8x larger (the paper-scale wood floor of ``data/paper6``, 4,608 references at
    320x240): ``index --feature-store`` and ``localize`` of the committed paper run's DML top
    100 (its first ``PAPER_QUERIES`` queries a sequence) in memory and from the store: the store's
-   peak memory follows the candidates, the in-memory map's the floor.
+   peak memory follows the candidates, the in-memory map's the floor;
+3. with ``--full``, the warehouse floor (``groundret synth --preset warehouse``, 160x120) at 40
+   and 1,000 m^2 (100 queries each): ``index --feature-store``,
+   ``retrieve --method dml --k 11`` in-process, and ``localize`` in memory and from the store.
 
 Whole-map fallback is off and rings are capped at a tenth of the map on both sides (the store
 sets both: it never reads the whole map), so that the two localize the same queries against the
@@ -18,13 +21,11 @@ same candidates.
 """
 from __future__ import annotations
 
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-from .common import Row
+from .common import Row, bench_dataset, run_measured
 
 SECTION = "engine"
 PAPER_QUERIES = 20
@@ -33,22 +34,8 @@ NO_FALLBACK = ["--set", "whole_map_fallback=false", "--set", "bounded_rings=true
 
 def measured(*args: str) -> tuple[float, float]:
     """``groundret ARGS`` in a child process: (seconds, peak RSS of its process tree in MiB)."""
-    import psutil
-
-    cmd = [sys.executable, "-m", "groundret", *map(str, args)]
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    root, peak = psutil.Process(proc.pid), 0
-    while proc.poll() is None:
-        try:
-            peak = max(peak, sum(p.memory_info().rss for p in [root, *root.children(recursive=True)] if p.is_running()))
-        except psutil.Error:
-            pass
-        time.sleep(0.05)
-    err = proc.stderr.read()
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed: {err[-2000:]}")
-    return time.perf_counter() - t0, peak / 2 ** 20
+    seconds, peak, _ = run_measured([sys.executable, "-m", "groundret", *map(str, args)])
+    return seconds, peak
 
 
 def success(folder: Path) -> tuple[float, int]:
@@ -57,7 +44,7 @@ def success(folder: Path) -> tuple[float, int]:
     return 100.0 * sum(r[3] == "1" for r in rows) / max(1, len(rows)), len(rows)
 
 
-def run(quick: bool = False) -> list[Row]:
+def run(quick: bool = False, full: bool = False) -> list[Row]:
     from groundret.models.feature_store import FeatureStore
 
     out: list[Row] = []
@@ -99,6 +86,34 @@ def run(quick: bool = False) -> list[Row]:
             ok, n = success(folder)
             out.append(Row(SECTION, f"paper-scale wood: localize {n} queries {name} (top 100)", s, "s",
                            f"success {ok:.1f} %; peak {m:,.0f} MiB"))
+        if full:
+            out += warehouse_rows(t)
+    return out
+
+
+def warehouse_rows(t: Path) -> list[Row]:
+    """The warehouse floor at 40 and 1,000 m^2: the feature store, the shipped model's top 11 in-process,
+    and localize in memory and from the store."""
+    from groundret.data.dataset import load_dataset
+    from groundret.models.feature_store import FeatureStore
+
+    out: list[Row] = []
+    for area in (40.0, 1000.0):
+        data = bench_dataset("warehouse", "concrete", area_m2=area)
+        refs = len(load_dataset(data)["concrete"].database)
+        tag = f"warehouse {area:g} m^2 ({refs:,} refs)"
+        store, ret = t / f"store_{area:g}", t / f"dml_{area:g}.tsv"
+        s, m = measured("index", data, "--feature-store", store)
+        out.append(Row(SECTION, f"{tag}: index --feature-store", s, "s",
+                       f"peak {m:,.0f} MiB; {FeatureStore(store).disk_bytes() / refs / 1024:.0f} KiB a reference"))
+        s, m = measured("retrieve", data, "--method", "dml", "--k", "11", "--out", ret)
+        out.append(Row(SECTION, f"{tag}: retrieve in-process (k 11)", s, "s", f"peak {m:,.0f} MiB"))
+        loc = ["localize", data, "--retrievals", ret, "--k", "11", *NO_FALLBACK]
+        for name, extra in (("in memory", []), ("from the feature store", ["--feature-store", store])):
+            folder = t / f"wh_{area:g}_{name.replace(' ', '_')}"
+            s, m = measured(*loc, *extra, "--out", folder)
+            ok, n = success(folder)
+            out.append(Row(SECTION, f"{tag}: localize {n} queries {name} (top 11)", s, "s", f"success {ok:.1f} %; peak {m:,.0f} MiB"))
     return out
 
 

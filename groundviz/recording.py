@@ -4,7 +4,7 @@ Entity paths, per texture ``T`` and method ``M``::
 
     /T/map/mosaic/L{l}/tile_R_C     reference images at their poses (JPEG), static: level 0 the whole
                                     map coarse, each finer level twice as sharp (large maps only)
-    /T/coverage/tile_R_C            references covering each floor point, gaps red (PNG), static
+    /T/coverage/layer               references covering each floor point, gaps red (PNG), static
     /T/map/references               every reference footprint: ONE batch of closed line strips, static
     /T/map/query                    (query timeline) the query footprint
     /T/map/truth                    the true pose: centre and heading arrow

@@ -127,6 +127,11 @@ class DetailTiles:
         self.sent += 1
         return node
 
+    def forget(self, client_id: int) -> None:
+        """A browser left: its tiles went with its scene."""
+        with self._lock:
+            self.shown.pop(client_id, None)
+
     def clear(self) -> None:
         """Forget every browser's tiles (a new texture: the scene is redrawn)."""
         with self._lock:
