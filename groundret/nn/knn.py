@@ -303,8 +303,25 @@ def _candidates(keys: Any, group_min: np.ndarray, const: np.ndarray, limit: np.n
     upper = np.minimum(tau * (1 + 2 * BF16_UNIT) + const, limit)
     threshold = key_above((upper + const) / (1 - 2 * BF16_UNIT))    # (n,) int16
     qi, g = np.divmod(np.flatnonzero(block_min <= threshold[:, None]), groups)
-    p, member = np.divmod(np.flatnonzero(grouped[qi, :, g] <= threshold[qi][:, None]), GROUP)
-    return group_min, qi[p], member * groups + g[p]
+    members = grouped[qi, :, g]                                      # (groups kept, GROUP)
+    inside = members <= threshold[qi][:, None]
+    p, member = np.divmod(np.flatnonzero(inside), GROUP)
+    pair_query, column = qi[p], member * groups + g[p]
+    # Tighter, per row: the k-th smallest upper bound among a query's candidates (at least its
+    # k group-minimum rows are among them) bounds its k-th nearest too, and no row outside them
+    # can be under it; a candidate whose lower bound is over it cannot enter.
+    s = bf16_value(members[inside])
+    err = 2 * BF16_UNIT * np.abs(s) + const[pair_query]
+    upper_row = s + err
+    counts = np.bincount(pair_query, minlength=n)
+    kth = np.full(n, np.inf)
+    full = np.flatnonzero(counts >= k)
+    if len(full):
+        order = np.lexsort((upper_row, pair_query))
+        first = np.cumsum(counts) - counts
+        kth[full] = upper_row[order[first[full] + k - 1]]
+    keep = s - err <= np.minimum(kth, limit)[pair_query]
+    return group_min, pair_query[keep], column[keep]
 
 
 def whole_number_distances(data: Any, q: np.ndarray, data_rows: np.ndarray, query_rows: np.ndarray,
