@@ -18,6 +18,7 @@ load in a background thread (``MatchCache.warm_in_background``).
 from __future__ import annotations
 
 import math
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
@@ -57,6 +58,7 @@ class Viewer:
         self.lock, self.matches = self.ctx.lock, self.ctx.matches
         self.last_update_ms = math.nan
         self._camera_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="groundviz-detail")
+        self._camera_lock, self._camera_waiting = threading.Lock(), set()
         gui = self.server.gui
         self.map = MapPanel(self.ctx, gui, self.textures, names)
         self.debug = DebugPanel(self.ctx, gui)
@@ -99,7 +101,21 @@ class Viewer:
         """A new browser page: its camera over the whole map; its moves bring the map's detail
         where it looks (in a worker thread, one move after another)."""
         place_overview(client.camera, self.state.frame, self.ctx.texture_view.ref_footprints)
-        client.camera.on_update(lambda _: self._camera_worker.submit(self.map.on_camera, client))
+        client.camera.on_update(lambda _: self._camera_moved(client))
+
+    def _camera_moved(self, client: ClientHandle) -> None:
+        """Queue one detail update for ``client`` unless one is already waiting (it reads the
+        camera when it runs, so a drag's many messages cost one update, or two)."""
+        with self._camera_lock:
+            if client.client_id in self._camera_waiting:
+                return
+            self._camera_waiting.add(client.client_id)
+        self._camera_worker.submit(self._follow_camera, client)
+
+    def _follow_camera(self, client: ClientHandle) -> None:
+        with self._camera_lock:
+            self._camera_waiting.discard(client.client_id)
+        self.map.on_camera(client)
 
     # ------------------------------------------------------------------ state changes
     def set_texture(self, name: str) -> None:
