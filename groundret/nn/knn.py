@@ -112,6 +112,19 @@ def _float32_exact(data_integer_range: tuple[float, float] | None, query: np.nda
     return query.shape[1] * span ** 2 < 2 ** 24 and bool(np.array_equal(query, np.round(query)))
 
 
+def _integer_range(data: np.ndarray, rows: int = 65536) -> tuple[float, float] | None:
+    """(smallest, largest) value of (N, D) ``data`` where every value is a whole number, else None.
+    Block by block: rows that are not whole numbers (embeddings) answer at the first block, and no
+    rounded copy of the whole map is made."""
+    if not len(data):
+        return None
+    for a in range(0, len(data), rows):
+        block = data[a:a + rows]
+        if not np.array_equal(block, np.round(block)):
+            return None
+    return float(data.min()), float(data.max())
+
+
 class MapRows:
     """A map's float descriptor rows as the searches keep them: float32 (by reference where
     already so), a torch view for ``index_select``, the range of whole-number rows (OpenCV's
@@ -122,8 +135,7 @@ class MapRows:
 
         self.data = np.ascontiguousarray(descriptors, dtype=np.float32)
         self._data_t = torch.from_numpy(self.data)
-        self.integer_range = ((float(self.data.min()), float(self.data.max()))
-                              if len(self.data) and np.array_equal(self.data, np.round(self.data)) else None)
+        self.integer_range = _integer_range(self.data)
         self._kept = _Workspace()
         self._kept_lock = threading.Lock()
 
