@@ -15,7 +15,6 @@ screenshots go to ``assets/``.
 from __future__ import annotations
 
 import os
-import socket
 import sys
 import tempfile
 import time
@@ -63,12 +62,6 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
                         "Chromium, software WebGL (swiftshader); target <= 60 s"))
         rows += viser_rows(data, tsv, tag, env, REPO / "assets" / "viewer_warehouse_detail.png" if full else None)
     return rows
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def floor_pixels(image: np.ndarray) -> int:
@@ -119,13 +112,13 @@ def viser_rows(data: Path, tsv: Path, tag: str, env: dict, screenshot: Path | No
     from playwright.sync_api import sync_playwright
 
     from groundviz.app import benchmark_query_change, serve
-    from groundviz.browser import launch, open_viewer
+    from groundviz.browser import free_port, launch, open_viewer
     from groundviz.viewer.scene import place_focus
 
     saved = {name: os.environ.get(name) for name in env}
     os.environ.update(env)  # the log's cache: its mosaic levels
     t0 = time.perf_counter()
-    viewer = serve(data, [tsv], [], "127.0.0.1", _free_port())
+    viewer = serve(data, [tsv], [], "127.0.0.1", free_port())
     start = time.perf_counter() - t0
     try:
         benchmark_query_change(viewer, n=1)  # warm-up

@@ -34,7 +34,8 @@ def launch(playwright, **kwargs):
     return playwright.chromium.launch(executable_path=path, args=CHROMIUM_ARGS, **kwargs)
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 that is free now."""
     import socket
 
     with socket.socket() as s:
@@ -52,7 +53,7 @@ def rerun_web_viewer(rrd: Path, timeout_s: float = 60.0) -> Iterator[str]:
     import subprocess
     import sys
 
-    web, grpc = _free_port(), _free_port()
+    web, grpc = free_port(), free_port()
     rerun = Path(sys.executable).with_name("rerun")
     proc = subprocess.Popen([str(rerun), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc),
                              str(rrd)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)

@@ -72,10 +72,15 @@ def encode_jpeg(image: np.ndarray, max_side: int, quality: int) -> tuple[bytes, 
     return buf.tobytes(), f
 
 
-def _arrow(pose: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    centre = pose @ np.array([size[0] / 2, size[1] / 2, 1.0])
-    tip = pose @ np.array([size[0], size[1] / 2, 1.0])  # the image's +u direction
-    return centre[:2], tip[:2] - centre[:2]
+def _pose_marks(poses: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(m, 3, 3) poses -> their closed footprints (m, 5, 2), and heading arrows: origins at the
+    image centres (m, 2) and vectors to the middle of the image's +u edge (m, 2)."""
+    from groundret.geometry.overlap import footprints
+
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3, 3)
+    centre = poses @ np.array([size[0] / 2, size[1] / 2, 1.0])
+    tip = poses @ np.array([size[0], size[1] / 2, 1.0])  # the image's +u direction
+    return closed(footprints(poses, size)), centre[:, :2], tip[:, :2] - centre[:, :2]
 
 
 def _entity_name(name: str) -> str:
@@ -136,8 +141,6 @@ def log_query_columns(rec, tv: TextureView) -> None:
     entity, not one log call a query. A query without a true pose has an empty row."""
     import rerun as rr
 
-    from groundret.geometry.overlap import footprints
-
     tex, size, n = tv.name, tv.texture.image_size, len(tv.queries)
     if n == 0:
         return
@@ -146,16 +149,14 @@ def log_query_columns(rec, tv: TextureView) -> None:
     known = np.stack([p for p in poses if p is not None]) if any(have) else np.zeros((0, 3, 3))
     lengths = np.asarray(have, np.int64)
     time = [rr.TimeColumn("query", sequence=np.arange(n))]
-    strips = closed(footprints(known, size)) if len(known) else np.zeros((0, 5, 2), np.float32)
+    strips, origins, vectors = _pose_marks(known, size)
     labels = [f"query {rel}" for (_, rel), h in zip(tv.queries, have) if h]
     rec.send_columns(f"{tex}/map/query", time, [
         *rr.LineStrips2D.columns(strips=strips, labels=labels, colors=[QUERY_COLOR] * len(known),
                                  radii=np.full(len(known), rr.Radius.ui_points(2.5))).partition(lengths),
         *rr.LineStrips2D.columns(draw_order=np.full(n, 5.0))])
-    arrows = [_arrow(p, size) for p in known]
     rec.send_columns(f"{tex}/map/truth", time, [
-        *rr.Arrows2D.columns(origins=np.array([a for a, _ in arrows]).reshape(-1, 2), vectors=np.array([v for _, v in arrows]).reshape(-1, 2),
-                             colors=[TRUTH_COLOR] * len(known), radii=np.full(len(known), rr.Radius.ui_points(1.5))).partition(lengths),
+        *rr.Arrows2D.columns(origins=origins, vectors=vectors, colors=[TRUTH_COLOR] * len(known), radii=np.full(len(known), rr.Radius.ui_points(1.5))).partition(lengths),
         *rr.Arrows2D.columns(draw_order=np.full(n, 6.0))])
 
 
@@ -174,8 +175,6 @@ def log_candidate_columns(rec, tv: TextureView, method: str, views: dict[int, Qu
     ``views``: query index -> its QueryView under ``method`` (queries it did not retrieve are left out)."""
     import rerun as rr
 
-    from groundret.geometry.overlap import footprints
-
     if not views:
         return
     tex, m, size = tv.name, _entity_name(method), tv.texture.image_size
@@ -185,8 +184,7 @@ def log_candidate_columns(rec, tv: TextureView, method: str, views: dict[int, Qu
     rows = len(order)
 
     def strips_of(refs: list[np.ndarray]) -> np.ndarray:
-        refs = np.concatenate(refs).astype(np.int64) if refs else np.zeros(0, np.int64)
-        return closed(tv.ref_footprints[refs]) if len(refs) else np.zeros((0, 5, 2), np.float32)
+        return closed(tv.ref_footprints[np.concatenate(refs).astype(np.int64)])
 
     k = np.array([len(qv.ranked) for qv in qvs], np.int64)
     overlaps = np.concatenate([qv.overlaps for qv in qvs]) if rows else np.zeros(0)
@@ -210,14 +208,12 @@ def log_candidate_columns(rec, tv: TextureView, method: str, views: dict[int, Qu
         return  # not localized by this method
     lengths = np.array([qv.estimated_pose is not None for qv in qvs], np.int64)  # no pose found: an empty row
     est = np.stack(posed) if posed else np.zeros((0, 3, 3))
-    arrows = [_arrow(p, size) for p in est]
+    strips, origins, vectors = _pose_marks(est, size)
     rec.send_columns(f"{tex}/map/{m}/estimate", time, [
-        *rr.LineStrips2D.columns(strips=closed(footprints(est, size)) if len(est) else np.zeros((0, 5, 2), np.float32),
-                                 colors=[ESTIMATE_COLOR] * len(est), labels=["estimate"] * len(est),
+        *rr.LineStrips2D.columns(strips=strips, colors=[ESTIMATE_COLOR] * len(est), labels=["estimate"] * len(est),
                                  radii=np.full(len(est), rr.Radius.ui_points(1.5))).partition(lengths),
         *rr.LineStrips2D.columns(draw_order=np.full(rows, 4.0)),
-        *rr.Arrows2D.columns(origins=np.array([a for a, _ in arrows]).reshape(-1, 2), vectors=np.array([v for _, v in arrows]).reshape(-1, 2),
-                             colors=[ESTIMATE_COLOR] * len(est)).partition(lengths)])
+        *rr.Arrows2D.columns(origins=origins, vectors=vectors, colors=[ESTIMATE_COLOR] * len(est)).partition(lengths)])
 
 
 def log_candidates(rec, tv: TextureView, method: str, qv: QueryView, conf: dict) -> None:

@@ -38,8 +38,7 @@ class View:
 def camera_view(position, look_at, fov: float, aspect: float, image_height: int, frame: MapFrame) -> View:
     """The map rectangle a top-down camera sees (its height above the map, its vertical ``fov`` in
     radians, its ``aspect`` width / height) and the screen's resolution there."""
-    height = 2.0 * abs(float(position[2]) - 0.0) * math.tan(float(fov) / 2)  # world units, top to bottom
-    height = max(height, 1e-9)
+    height = max(2.0 * abs(float(position[2])) * math.tan(float(fov) / 2), 1e-9)  # world units seen top to bottom
     width = height * float(aspect)
     centre = frame.map_point((float(look_at[0]), float(look_at[1]), 1.0), (0.0, 0.0, -1.0))
     half = np.array([width, height]) / frame.scale / 2
