@@ -25,6 +25,7 @@ SECTIONS: dict[str, str] = {
     "dml": "benchmarks.bench_dml",
     "bow": "benchmarks.bench_bow",
     "localize": "benchmarks.bench_localize",
+    "features": "benchmarks.bench_features",
     "scale": "benchmarks.bench_scale",
     "vector_db": "benchmarks.bench_vector_db",
     "engine": "benchmarks.bench_engine",

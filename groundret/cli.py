@@ -19,6 +19,7 @@ from groundret.interrupts import terminate_interrupts
 VERBS: dict[str, tuple[str, str]] = {
     "synth": ("groundret.data.synth.cli", "generate a procedural ground-texture dataset (SPEC layout)"),
     "photos": ("groundret.data.photos", "build the real-photo check set (maps cut from real photographs)"),
+    "stress": ("groundret.data.stress", "a copy of a dataset with its test frames strongly blurred and dimmed"),
     "pairs": ("groundret.training.pairs", "count and write the balanced training pairs of a dataset"),
     "train": ("groundret.training.train", "train the deep metric learning model (overlap loss)"),
     "index": ("groundret.localization.index_map", "a map's stores: its references' vectors in a vector database (Milvus), their features on disk"),

@@ -133,8 +133,7 @@ def live_query(view: ViewData, retrievers: Retrievers, matches: MatchCache, meth
     row = pose_row(tv, expl.pose, true_pose)
     qv = QueryView(texture, "live", name, LIVE_INDEX, ranked, dist, truth["overlaps"], truth["missed"], truth["missed_overlaps"],
                    truth["recall"], truth["failure"], true_pose, expl.pose, row)
-    with matches.lock:
-        matches.explained[(method, texture, LIVE_INDEX)] = expl
+    matches.remember(method, texture, LIVE_INDEX, expl)
     times = {"load": 1e3 * (t1 - t0), "retrieval": 1e3 * (t2 - t1), "localization": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}
     return LiveResult(qv, expl, image, times)
 

@@ -26,11 +26,11 @@ MODES = ("none", "failures", "all")  # which queries `groundviz log` explains
 
 
 class MatchCache:
-    """Inspectors per texture and explanations per (method, texture, query index)."""
+    """Inspectors per texture and explanations per (method, texture, query index, feature type)."""
 
     def __init__(self, keep: int = 256) -> None:
         self.inspectors: dict[tuple[str, str], Inspector] = {}
-        self.explained: dict[tuple[str, str, int], MatchExplanation] = {}
+        self.explained: dict[tuple, MatchExplanation] = {}  # (method, texture, index[, feature])
         self.keep = keep
         self.lock = threading.Lock()
         self.stop = threading.Event()          # ends the background warm-ups
@@ -49,9 +49,32 @@ class MatchCache:
                 self.inspectors[key] = Inspector(tv.texture, conf or {})
             return self.inspectors[key]
 
-    def explain(self, view: ViewData, method: str, qv: QueryView) -> MatchExplanation:
-        """The explanation of ``qv`` (computed once; threads may explain different queries at once)."""
-        key = (method, qv.texture, qv.index)
+    @staticmethod
+    def _key(method: str, texture: str, index: int, feature: str | None) -> tuple:
+        return (method, texture, index) if feature is None else (method, texture, index, feature)
+
+    def remember(self, method: str, texture: str, index: int, expl: MatchExplanation) -> None:
+        """Keep an explanation made elsewhere (a live query's, with the stage's feature type)."""
+        with self.lock:
+            self.forget_locked(method, texture, index)
+            self.explained[self._key(method, texture, index, None)] = expl
+
+    def forget(self, method: str, texture: str, index: int) -> None:
+        """Drop the explanations of one query index (every feature type's): its image changed."""
+        with self.lock:
+            self.forget_locked(method, texture, index)
+
+    def forget_locked(self, method: str, texture: str, index: int) -> None:
+        for key in [k for k in self.explained if k[:3] == (method, texture, index)]:
+            del self.explained[key]
+
+    def explain(self, view: ViewData, method: str, qv: QueryView, feature: str | None = None,
+                image: np.ndarray | None = None) -> MatchExplanation:
+        """The explanation of ``qv`` (computed once; threads may explain different queries at once).
+        ``feature``: with that local feature type instead of the stage's (the stage's other
+        settings kept), to see what another feature would have matched. ``image``: the query's
+        (H, W) uint8 image where it is not a file of the texture (a live query)."""
+        key = self._key(method, qv.texture, qv.index, feature)
         with self.lock:
             hit = self.explained.get(key)
         if hit is not None:
@@ -59,9 +82,12 @@ class MatchCache:
         tv = view.texture(qv.texture)
         loc = view.methods[method].localization
         summary = loc.summary if loc is not None else {}
-        ins = self.inspector(tv, summary.get("conf"))
-        expl = ins.explain(tv.texture.load_image(qv.query), candidates_of(summary, qv.ranked), qv.query,
-                           deeper_of(summary, qv.ranked, ins.conf.retrieval_depth))
+        conf = summary.get("conf")
+        if feature is not None:
+            conf = {**(conf or {}), "feature": feature}
+        ins = self.inspector(tv, conf)
+        expl = ins.explain(tv.texture.load_image(qv.query) if image is None else image, candidates_of(summary, qv.ranked),
+                           qv.query, deeper_of(summary, qv.ranked, ins.conf.retrieval_depth))
         with self.lock:
             if len(self.explained) >= self.keep:
                 self.explained.pop(next(iter(self.explained)))
@@ -149,3 +175,12 @@ def explanation_text(expl: MatchExplanation, reason: str | None) -> str:
             f" ({expl.tries} {'try' if expl.tries == 1 else 'tries'})  \n"
             "<small>lines: <b style='color:#28e628'>inlier</b> · <b style='color:#f0c800'>in the vote, rejected</b> · "
             "<b style='color:#f02828'>other match</b>; dots: query keypoints</small>")
+
+
+def other_feature(conf: dict | None) -> str:
+    """The feature type the matches view sets beside the stage's: the learned one beside SIFT (or
+    any OpenCV type), SIFT beside a learned or pooled one."""
+    from groundret.localization.conf import make_conf
+
+    feature = make_conf(dict(conf or {})).feature
+    return "sift" if feature.learned else "learned"

@@ -14,7 +14,7 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 
 from groundret.errors import InputError
-from groundret.models.local_features import NORMALIZATIONS, FeatureConf, check_feature
+from groundret.models.local_features import NORMALIZATIONS, POOLED, FeatureConf, check_feature
 
 # bf: exact search on the fastest back end here (the bfloat16 screen where the CPU has
 # bfloat16 matrix units; else a torch product for a top-k's few references, faiss flat for
@@ -141,6 +141,12 @@ class LocalizeConf:
             raise InputError(None, f"coarse_min_width must be a positive integer, got {self.coarse_min_width}")
         if self.descriptor_dims is not None and self.descriptor_dims < 1:
             raise InputError(None, f"descriptor_dims must be a positive integer, got {self.descriptor_dims}")
+        if self.descriptor_dims is not None and self.feature.name in POOLED:
+            raise InputError(None, f"descriptor_dims projects one descriptor; {self.feature.name} has several")
+        if self.feature.learned:
+            from groundret.models.learned_features import load_trunk
+
+            load_trunk(self.feature.model)  # a missing or foreign checkpoint: refused before any query
         if self.knn < 2:
             raise InputError(None, f"knn must be at least 2, got {self.knn}")
         return self
@@ -184,6 +190,8 @@ class LocalizeConf:
     def describe(self) -> dict:
         d = asdict(self)
         d["feature"] = self.feature.key()
+        if self.feature.learned:  # the checkpoint's digest is in the key; its file, for a rerun
+            d["feature"]["model"] = self.feature.model
         return d
 
 
@@ -199,14 +207,19 @@ def feature_defaults(name: str) -> FeatureConf:
 
 def make_conf(conf: dict) -> LocalizeConf:
     """A LocalizeConf from a stage conf dict: LocalizeConf field names, plus ``feature``
-    (a name, a dict of FeatureConf fields, or a FeatureConf) and ``keypoints`` (max keypoints)."""
+    (a name, a dict of FeatureConf fields, or a FeatureConf), ``keypoints`` (max keypoints) and
+    ``feature_model`` (the learned descriptor's checkpoint)."""
     feat = conf.get("feature", DEFAULT_FEATURE)
     if isinstance(feat, str):
         feat = feature_defaults(feat)
-    elif isinstance(feat, dict):
-        feat = FeatureConf(**feat)
+    elif isinstance(feat, dict):  # a FeatureConf's fields, or its describe()d record
+        feat = FeatureConf(**{k: v for k, v in feat.items() if k != "descriptor_model"})
     if conf.get("keypoints") is not None:
         feat = replace(feat, max_keypoints=int(conf["keypoints"]))
+    if conf.get("feature_model"):
+        if not feat.learned:
+            raise InputError(None, f"a feature model is for the learned feature types, not {feat.name}")
+        feat = replace(feat, model=str(conf["feature_model"]))
     names = {f.name for f in fields(LocalizeConf)} - {"feature"}
     return LocalizeConf(feature=feat, **{k: conf[k] for k in names if conf.get(k) is not None}).check()
 

@@ -434,7 +434,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k", type=int, default=DEFAULT_K, help="candidates per query from --retrievals (default 100)")
     parser.add_argument("--pipeline", choices=PIPELINES, default="groundret",
                         help="groundret (default) or opencv: the plain OpenCV baseline (SIFT, FLANN, estimateAffinePartial2D)")
-    parser.add_argument("--feature", default=d.feature.name, help=f"local feature type (default {d.feature.name})")
+    parser.add_argument("--feature", default=d.feature.name,
+                        help=f"local feature type: sift, learned (the cnn model's dense descriptors at SIFT's keypoints), "
+                             f"sift+learned (SIFT first; where it finds no pose, both descriptors' matches pooled), "
+                             f"orb, akaze, brisk, latch, brief (default {d.feature.name})")
+    parser.add_argument("--feature-model", type=Path, default=None, metavar="CKPT",
+                        help="the cnn-family model of the learned descriptor (groundret train, e.g. --from-map) "
+                             "(default: the shipped assets/models/dml_general.pt)")
     parser.add_argument("--preset", choices=list(PRESETS), default="default",
                         help="named settings: default; fast: a top k's first ten candidates alone first; big-map: "
                              "approximate search and 100 keypoints a reference (default: default)")
@@ -465,7 +471,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, "give --retrievals RETRIEVALS.tsv (a top k) or --all (every reference)")
     if args.out is None:
         raise InputError(None, "--out is required")
-    lconf = make_conf({**values, "keypoints": values["keypoints"] or None, "feature": args.feature})
+    lconf = make_conf({**values, "keypoints": values["keypoints"] or None, "feature": args.feature,
+                       "feature_model": args.feature_model})
     if args.rerank:
         lconf = for_rerank(lconf, "coarse_scale" in named)
     job = LocalizeJob(lconf, "all" if args.all else "retrievals", args.k, args.pipeline, args.rerank,

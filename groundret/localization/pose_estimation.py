@@ -9,7 +9,7 @@ import numpy as np
 
 from groundret.geometry import rigid as g2
 from groundret.localization.conf import LocalizeConf
-from groundret.localization.texture_map import ANGLE_SIGN, Matcher, TextureMap
+from groundret.localization.texture_map import ANGLE_SIGN, Matcher, PooledMatcher, TextureMap
 
 # Why a query found no pose, each a step a user can act on: the image gives too few keypoints
 # (the stage adds their count and the image's contrast), the candidates hold no match, the
@@ -98,9 +98,23 @@ def explanation(qkps: np.ndarray, q: np.ndarray, r: np.ndarray, voted: np.ndarra
                             np.asarray(candidates, np.int64))
 
 
-def match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher, rows: np.ndarray | None,
-          conf: LocalizeConf) -> tuple[np.ndarray, np.ndarray]:
-    """Ratio-tested matches: (query keypoint indices (M,), map rows (M,))."""
+def match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher | PooledMatcher,
+          rows: np.ndarray | None, conf: LocalizeConf) -> tuple[np.ndarray, np.ndarray]:
+    """Ratio-tested matches: (query keypoint indices (M,), map rows (M,)). A pooled matcher's
+    parts are ratio-tested each on its own descriptors; a (keypoint, row) pair found by several
+    parts counts once. Sorted by keypoint, then row, for a pooled matcher."""
+    if isinstance(matcher, PooledMatcher):
+        found = [_match(qkps, qdesc[:, cols], tmap, part, rows, conf) for cols, part in matcher.parts]
+        q = np.concatenate([f[0] for f in found])
+        r = np.concatenate([f[1] for f in found])
+        pairs = np.unique(q * max(len(tmap.xy), 1) + r)
+        return (pairs // max(len(tmap.xy), 1)).astype(np.int64), (pairs % max(len(tmap.xy), 1)).astype(np.int64)
+    return _match(qkps, qdesc, tmap, matcher, rows, conf)
+
+
+def _match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher, rows: np.ndarray | None,
+           conf: LocalizeConf) -> tuple[np.ndarray, np.ndarray]:
+    """``match`` with one descriptor search."""
     dist, idx = matcher.knn(qdesc, conf.knn)
     if idx.shape[1] == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -224,14 +238,19 @@ def refine(src: np.ndarray, dst: np.ndarray, T: np.ndarray, conf: LocalizeConf) 
 def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int, int], tmap: TextureMap,
                       matcher: Matcher, rows: np.ndarray | None, conf: LocalizeConf,
                       rng: np.random.Generator, candidates: int,
-                      trace: tuple[np.ndarray, np.ndarray] | None = None) -> QueryOutcome:
+                      trace: tuple[np.ndarray, np.ndarray] | None = None, pool: bool = True) -> QueryOutcome:
     """Localize one query from its features (n, 4) / (n, D) against ``matcher``'s descriptors.
+    With a ``PooledMatcher``: the matches of all its parts pooled (``match``), or where not
+    ``pool`` its first part's alone.
 
     ``rows`` maps matcher indices to TextureMap rows (None: the matcher holds every row).
     Timings of matching, voting and RANSAC are filled in (ms); never raises on bad luck.
     ``trace`` (the candidate references (C,), the texture's reference poses (R, 3, 3)): also keep
     every intermediate in ``out.trace`` (a ``MatchExplanation``).
     """
+    if isinstance(matcher, PooledMatcher) and not pool:
+        cols, matcher = matcher.parts[0]
+        qdesc = qdesc[:, cols]
     out = _localize_features(qkps, qdesc, image_size, tmap, matcher, rows, conf, rng, candidates, trace is not None)
     if trace is not None:
         q, r, voted, inlier = out.trace

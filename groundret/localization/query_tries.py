@@ -15,10 +15,10 @@ import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
-from groundret.nn.knn import BF16Screen, TorchSearch
+from groundret.models.local_features import descriptor_parts
 from groundret.localization.pose_estimation import QueryOutcome, localize_features
-from groundret.localization.texture_map import (Matcher, StoredMap, TextureMap, backend_name, to_spec_pixels,
-                                                uses_bf16_screen)
+from groundret.localization.texture_map import (Matcher, PooledMatcher, StoredMap, TextureMap, make_matcher,
+                                                shared_searches, to_spec_pixels)
 
 
 def map_neighbours(state: dict[str, Any], tex: Texture) -> Any:
@@ -126,13 +126,10 @@ def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None, stor
 
         projection = DescriptorProjection.fit(tmap.descriptors, tconf.descriptor_dims, tconf.seed)
         tmap = replace(tmap, descriptors=projection(tmap.descriptors))
-    full = Matcher(tmap.descriptors, tconf) if candidates is None else None
-    screen = (BF16Screen(tmap.descriptors) if candidates is not None and uses_bf16_screen(tconf, tmap.descriptors)
-              else None)
-    # a top-k's torch searches share one copy of the map's float32 rows and norms (the back end
-    # of a top k under SMALL_MAP_ROWS rows; a bigger one's matcher resolves to faiss)
-    torch_search = (TorchSearch(tmap.descriptors) if candidates is not None and screen is None
-                    and backend_name(tconf, tmap.descriptors, 0) == "torch" else None)
+    full = make_matcher(tmap.descriptors, tconf) if candidates is None else None
+    # a top-k's searches share one copy of the map (the bfloat16 screen, or torch's float32 rows
+    # and norms under SMALL_MAP_ROWS rows; a bigger one's matcher resolves to faiss)
+    screen, torch_search = shared_searches(tmap.descriptors, tconf) if candidates is not None else (None, None)
     build_ms = (time.perf_counter() - t0) * 1e3  # the nearest-neighbour index alone, not the features
     extractors = [Extractor(f) for f in tconf.query_features()]
     return {"tconf": tconf, "tmap": tmap, "matcher": full, "screen": screen, "torch_search": torch_search,
@@ -140,12 +137,12 @@ def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None, stor
             "projection": projection, "build_ms": build_ms}
 
 
-def whole_map_matcher(level: dict[str, Any]) -> Matcher:
+def whole_map_matcher(level: dict[str, Any]) -> Matcher | PooledMatcher:
     """The scale's matcher of every reference: the all-references search's, or for a top k
     built on the first query that falls back to it (its time added to ``fallback_build_ms``)."""
     if level["matcher"] is None:
         t0 = time.perf_counter()
-        level["matcher"] = Matcher(level["tmap"].descriptors, level["tconf"])
+        level["matcher"] = make_matcher(level["tmap"].descriptors, level["tconf"])
         level["fallback_build_ms"] = level.get("fallback_build_ms", 0.0) + (time.perf_counter() - t0) * 1e3
     return level["matcher"]
 
@@ -161,7 +158,9 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     then against the retrieval's ranking ``deeper`` (its top ``retrieval_depth`` x k, every
     scale: a retrieval that ranked the right place a little past k); last, the whole map as the
     all-references search tries it (``whole_map_fallback``: a retrieval that found the wrong
-    place). Times add up; the last try's outcome is kept, with ``whole_map`` set where it
+    place). A pooled feature type (``sift+learned``) runs that plan with its first descriptor
+    alone, then, where no try found a pose, again with its descriptors' matches pooled: the
+    queries the first one localizes keep its pose. Times add up; the last try's outcome is kept, with ``whole_map`` set where it
     searched every reference and ``deeper`` where the deeper ranking was searched. ``trace``:
     the outcome's ``trace`` explains its last try (``pose_estimation.MatchExplanation``, with the
     number of tries and the times of them all)."""
@@ -174,7 +173,11 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     features: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, float]] = {}
     res = QueryOutcome(None, "no candidates")
     tries = 0
-    for si, li, coarse in try_plan(sets, len(levels)):
+    plan = try_plan(sets, len(levels))
+    # A pooled feature type (sift+learned): every try with its first descriptor alone, then,
+    # only where none found a pose, every try again with all its descriptors' matches pooled.
+    passes = (False, True) if len(descriptor_parts(tconf.feature)) > 1 else (True,)
+    for pool, (si, li, coarse) in ((p, step) for p in passes for step in plan):
         level, cands = levels[li], sets[si].refs
         lconf, tmap = level["tconf"], level["tmap"]
         whole = covers_map(cands, n_refs)
@@ -183,15 +186,15 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
             tmap, rows = tmap.subset(cands), None
             if level["projection"] is not None:  # fitted on the whole map (the Inspector's; a store has none)
                 tmap = replace(tmap, descriptors=level["projection"](tmap.descriptors))
-            matcher = Matcher(tmap.descriptors, lconf)
+            matcher = make_matcher(tmap.descriptors, lconf)
             spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # reading + index
         elif whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
             matcher, rows = whole_map_matcher(level), None
         else:
             t1 = time.perf_counter()
             rows = tmap.rows(cands)
-            matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
-                              torch_search=level["torch_search"])
+            matcher = make_matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
+                                   torch_search=level["torch_search"])
             spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
         for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
             if (li, e) not in features:
@@ -205,7 +208,7 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
             # RANSAC seeded per query: a query's result does not depend on what else runs.
             rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
             res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands),
-                                    (cands, tex.database.poses) if trace else None)
+                                    (cands, tex.database.poses) if trace else None, pool=pool)
             tries += 1
             # a fallback, not candidates that were every reference
             res.whole_map = whole and si > 0 and sets[si].kind != "candidates"

@@ -11,17 +11,19 @@ from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
 from groundret.nn.bf16 import bf16_supported
 from groundret.nn.knn import BF16Screen, TorchSearch, exact_l2_neighbours
-from groundret.models.local_features import FeatureConf, extraction_threads
+from groundret.models.local_features import FeatureConf, descriptor_parts, extraction_threads
 
 # Sign of a feature's keypoint angle in the y-down image frame: +1 when the angle a means
 # the direction (cos a, sin a) in (u, v) pixels (OpenCV SIFT and ORB: measured with rotated
 # images, see tests). Descriptor-only types take their angle from the SIFT detector.
-ANGLE_SIGN: dict[str, float] = {"sift": 1.0, "orb": 1.0, "akaze": 1.0, "brisk": 1.0, "latch": 1.0, "brief": 1.0}
+ANGLE_SIGN: dict[str, float] = {"sift": 1.0, "orb": 1.0, "akaze": 1.0, "brisk": 1.0, "latch": 1.0, "brief": 1.0,
+                                "learned": 1.0, "sift+learned": 1.0}
 
 # Where a feature's keypoint (x, y) = (0, 0) lies in SPEC pixels (origin at the top-left
 # *corner*): OpenCV reports pixel-centre coordinates, and SIFT's 2x upsampled base octave
 # shifts them by a further -0.25 (measured with Gaussian blobs at known sub-pixel positions).
-KEYPOINT_OFFSET: dict[str, float] = {"sift": 0.25, "latch": 0.25, "brief": 0.25, "orb": 0.5, "akaze": 0.5, "brisk": 0.5}
+KEYPOINT_OFFSET: dict[str, float] = {"sift": 0.25, "latch": 0.25, "brief": 0.25, "learned": 0.25, "sift+learned": 0.25,
+                                     "orb": 0.5, "akaze": 0.5, "brisk": 0.5}
 
 # With matcher "bf", float descriptors up to this many rows (a top-k's references) are matched
 # by one torch product + top-k; more (all references) by faiss's flat index.
@@ -338,3 +340,47 @@ class Matcher:
         if not self.binary:
             dist = np.sqrt(np.maximum(dist, 0.0))  # cv2 FLANN L2 returns squared distances
         return dist, idx.astype(np.int64)
+
+
+class PooledMatcher:
+    """The searches of a pooled feature type (``local_features.POOLED``, e.g. ``sift+learned``):
+    one ``Matcher`` over each part's descriptor columns, the same rows. ``pose_estimation.match``
+    ratio-tests each part on its own and pools the matches, so that a keypoint that one
+    descriptor misses (SIFT's on a blurred image) is still matched by the other.
+
+    ``screen`` / ``torch_search``: one shared search per part (``shared_searches``), or None.
+    """
+
+    def __init__(self, descriptors: np.ndarray, conf: LocalizeConf, screen: list | None = None,
+                 rows: np.ndarray | None = None, torch_search: list | None = None) -> None:
+        self.parts = [(cols, Matcher(descriptors[:, cols], conf, None if screen is None else screen[i], rows,
+                                     None if torch_search is None else torch_search[i]))
+                      for i, cols in enumerate(descriptor_parts(conf.feature))]
+        self.n = self.parts[0][1].n
+        self.backend = self.parts[0][1].backend
+
+
+def make_matcher(descriptors: np.ndarray, conf: LocalizeConf, screen: Any = None, rows: np.ndarray | None = None,
+                 torch_search: Any = None) -> "Matcher | PooledMatcher":
+    """The search of ``conf``'s feature type over (N, D) descriptors: a ``Matcher``, or for a
+    pooled type a ``PooledMatcher``; the arguments are ``Matcher``'s."""
+    cls = PooledMatcher if len(descriptor_parts(conf.feature)) > 1 else Matcher
+    return cls(descriptors, conf, screen=screen, rows=rows, torch_search=torch_search)
+
+
+def shared_searches(descriptors: np.ndarray, conf: LocalizeConf) -> tuple[Any, Any]:
+    """The searches that a texture's top-k matchers share (built once per texture): (the
+    bfloat16 screen, the torch search), either None where the back end is another; for a
+    pooled type, a list of one per part."""
+    pooled = len(descriptor_parts(conf.feature)) > 1
+    out_screen, out_torch = [], []
+    for cols in descriptor_parts(conf.feature):
+        part = descriptors[:, cols]
+        screen = BF16Screen(part) if uses_bf16_screen(conf, part) else None
+        # a top k under SMALL_MAP_ROWS rows resolves to torch; a bigger one's matcher to faiss
+        torch_search = (TorchSearch(part) if screen is None and backend_name(conf, part, 0) == "torch" else None)
+        out_screen.append(screen)
+        out_torch.append(torch_search)
+    if pooled:
+        return (out_screen if out_screen[0] is not None else None), (out_torch if out_torch[0] is not None else None)
+    return out_screen[0], out_torch[0]

@@ -19,7 +19,7 @@ from groundret.cache import file_digest
 from groundret.errors import InputError
 from groundret.io import atomic_path
 
-CHECKPOINT_FORMAT = "groundret-dml-1"
+from groundret.models.checkpoint_file import CHECKPOINT_FORMAT, read_checkpoint
 
 
 def write_state(path: Path, state: dict) -> Path:
@@ -90,29 +90,6 @@ class LoadedModel:
         net = self.model.for_texture(texture.name, self.path)
         size = self.model.input_size_for(texture.image_size)
         return replace(self, model=net, config={**self.config, "input_size": list(size)})
-
-
-def read_checkpoint(path: str | Path) -> dict:
-    """The raw checkpoint dict; a missing, corrupt or foreign file is an InputError."""
-    import torch
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "checkpoint not found" if not path.exists() else "checkpoint is not a file")
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated zip, pickle of foreign objects, not a torch file at all
-        raise InputError(path, f"not a readable groundret checkpoint ({type(exc).__name__})") from None
-    if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(path, f"not a groundret DML checkpoint (no format {CHECKPOINT_FORMAT!r})")
-    try:
-        raw["config"] = json.loads(raw["config"])
-        raw["history"] = json.loads(raw.get("history", "{}"))
-        if "projection_config" in raw:  # optional compact-embedding block (groundret.models.compact)
-            raw["projection_config"] = json.loads(raw["projection_config"])
-    except (KeyError, TypeError, json.JSONDecodeError):
-        raise InputError(path, "checkpoint has no valid configuration") from None
-    return raw
 
 
 def model_from_checkpoint(raw: dict, path: Path) -> Any:

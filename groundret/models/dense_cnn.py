@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from groundret.errors import InputError
-from groundret.models.netvlad import NetVladHead
+from groundret.models.netvlad_head import NetVladHead
 
 DENSE_MODELS = ("cnn",)
 STRIDE = 4  # image pixels per descriptor-grid step

@@ -15,6 +15,8 @@ import numpy as np
 from groundret.cache import cached_arrays, make_key
 from groundret.errors import InputError
 
+LEARNED = "groundret:learned"  # the descriptor of groundret.models.learned_features, not OpenCV's
+
 # name -> (detector factories, descriptor factories, descriptor kind). A factory is a dotted
 # name resolved in cv2 only when the feature is used; the first one found wins, since
 # OpenCV 5 moved AKAZE and BRISK into the contrib module (cv2.xfeatures2d).
@@ -26,7 +28,16 @@ FEATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...], str]] = {
     # Descriptor-only extractors (opencv-contrib): detected with SIFT's detector.
     "latch": (("SIFT_create",), ("xfeatures2d.LATCH_create",), "binary"),
     "brief": (("SIFT_create",), ("xfeatures2d.BriefDescriptorExtractor_create",), "binary"),
+    # Learned (``groundret.models.learned_features``): the cnn family's dense descriptors read at
+    # SIFT's keypoints; "sift+learned" keeps both descriptors of every keypoint, side by side,
+    # and matching pools the matches of each (``descriptor_parts``).
+    "learned": (("SIFT_create",), (LEARNED,), "float"),
+    "sift+learned": (("SIFT_create",), ("SIFT_create",), "float"),
 }
+# Types whose every keypoint carries the descriptors of several types side by side, in this
+# order; matching searches each part on its own and pools their matches before voting and
+# RANSAC (``groundret.localization.texture_map.PooledMatcher``).
+POOLED: dict[str, tuple[str, ...]] = {"sift+learned": ("sift", "learned")}
 
 # Detector arguments that lift the detectors' own caps: ORB keeps only ``nfeatures`` points
 # (500 by default, split over pyramid levels, not the strongest overall), which would cut
@@ -63,6 +74,12 @@ class FeatureConf:
     normalize: str = "none"
     contrast_threshold: float | None = None
     select: str = "response"
+    model: str = ""  # the learned descriptor's cnn checkpoint ("": the shipped one); other types ignore it
+
+    @property
+    def learned(self) -> bool:
+        """Whether this type reads the learned descriptor (``learned`` alone or pooled)."""
+        return LEARNED in FEATURES.get(self.name, ((), (), ""))[1] or "learned" in POOLED.get(self.name, ())
 
     def key(self) -> dict:
         d = asdict(self)
@@ -70,6 +87,11 @@ class FeatureConf:
         for name, default in (("normalize", "none"), ("contrast_threshold", None), ("select", "response")):
             if d[name] == default:
                 del d[name]
+        del d["model"]
+        if self.learned:  # the network's weights, not its file name, decide the descriptors
+            from groundret.models.learned_features import descriptor_digest
+
+            d["descriptor_model"] = descriptor_digest(self.model)
         return d
 
 
@@ -89,6 +111,10 @@ def _factory(paths: tuple[str, ...] | str) -> Callable:
     import cv2
 
     paths = (paths,) if isinstance(paths, str) else paths
+    if paths == (LEARNED,):
+        from groundret.models.learned_features import LearnedDescriptor
+
+        return LearnedDescriptor
     for path in paths:
         obj = _resolve(path)
         if obj is not None:
@@ -105,6 +131,17 @@ def check_feature(name: str) -> str:
     _factory(det)
     _factory(desc)
     return name
+
+
+def descriptor_parts(conf: FeatureConf) -> list[slice]:
+    """The descriptor columns of each part of a pooled type (``POOLED``), in order; one slice
+    of every column for any other type."""
+    parts = POOLED.get(conf.name)
+    if not parts:
+        return [slice(None)]
+    dims = [Extractor(replace(conf, name=p)).descriptor_dim for p in parts]
+    ends = np.cumsum(dims)
+    return [slice(int(e - d), int(e)) for d, e in zip(dims, ends)]
 
 
 def available_features() -> list[str]:
@@ -140,9 +177,14 @@ class Extractor:
             kwargs["contrastThreshold"] = float(conf.contrast_threshold)
         # Detect generously, then keep the strongest: detectors' own caps are not by response.
         self.detector = _factory(det)(**kwargs)
-        self.descriptor = self.detector if desc == det else _factory(desc)()
+        if desc == (LEARNED,):
+            self.descriptor = _factory(desc)(conf.model)
+        else:
+            self.descriptor = self.detector if desc == det else _factory(desc)()
+        # The pooled types' further descriptors, computed at the first one's keypoints.
+        self.extra = [Extractor(replace(conf, name=part)).descriptor for part in POOLED.get(conf.name, ())[1:]]
         # (D, dtype) of the descriptors, so that empty results concatenate with full ones.
-        self.descriptor_dim = int(self.descriptor.descriptorSize())
+        self.descriptor_dim = int(self.descriptor.descriptorSize()) + sum(int(e.descriptorSize()) for e in self.extra)
         self.descriptor_dtype = np.float32 if not is_binary(conf.name) else np.uint8
 
     def _order(self, kps: list) -> np.ndarray:
@@ -191,6 +233,8 @@ class Extractor:
         kps, desc = self.descriptor.compute(work, kps)
         if desc is None or not kps:
             return self.empty()
+        if self.extra:  # side by side, at the first descriptor's keypoints (the learned one keeps them all)
+            desc = np.concatenate([desc.astype(np.float32)] + [e.compute(work, kps)[1] for e in self.extra], axis=1)
         # In selection order, always: the first m rows of an image are then the m it would keep.
         order = self._order(kps)[:n]
         kps, desc = [kps[i] for i in order], desc[order]

@@ -24,8 +24,9 @@ from groundret.metrics import recall_at_k
 from groundret.interrupts import deferred
 from groundret.models.checkpoint import CHECKPOINT_FORMAT, write_state
 from groundret.training.best import BestKeeper
-from groundret.models.netvlad import (NetVladConf, NetVladHead, NetVladModel, embed_descriptors,
-                                      image_descriptors, rank_with_penalties, squared_distances)
+from groundret.models.netvlad import (NetVladConf, NetVladModel, embed_descriptors, image_descriptors,
+                                      rank_with_penalties, squared_distances)
+from groundret.models.netvlad_head import NetVladHead
 from groundret.training.validation import split_validation, val_k
 
 DEFAULT_CHECKPOINT_EVERY = 10  # steps between saved states of a head in training (a few ms each)

@@ -111,7 +111,7 @@ def drop_partial(path: Path) -> None:
 
 def head_from_state(conf: Any, state: dict) -> Any:
     """A finished head (eval mode) from its state dict."""
-    from groundret.models.netvlad import NetVladHead
+    from groundret.models.netvlad_head import NetVladHead
 
     head = NetVladHead(conf.clusters, conf.alpha, conf.variants)
     head.load_state_dict(state)

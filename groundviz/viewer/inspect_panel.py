@@ -13,7 +13,7 @@ import numpy as np
 from groundviz.compare import ALL, COMPARE_FILTERS
 from groundviz.data import QueryView, region_in_image
 from groundviz.drawing import contact_sheet, draw_region, match_colors, srgb_to_linear
-from groundviz.matches import explanation_text
+from groundviz.matches import explanation_text, other_feature
 from groundviz.palette import ESTIMATE_COLOR, QUERY_COLOR, overlap_colors, overlap_text
 from groundviz.recording_inspect import JUMP_COLOR, pair_image
 from groundviz.trajectory import trajectories
@@ -46,6 +46,9 @@ class InspectPanel:
         with gui.add_folder("Matches", expand_by_default=False) as self.matches_folder:
             self.matches_info = gui.add_markdown("")
             self.matches_image = gui.add_image(blank, label="query | best candidates, matches drawn", format="jpeg", jpeg_quality=88)
+            self.other_info = gui.add_markdown("")
+            self.other_image = gui.add_image(blank, label="the other feature type: query | best candidate", format="jpeg",
+                                             jpeg_quality=88)
         with gui.add_folder("Replay", expand_by_default=False) as self.replay_folder:
             self.play = gui.add_button("Play")
             self.pause = gui.add_button("Pause")
@@ -140,9 +143,20 @@ class InspectPanel:
         pairs = [pair_image(tv, qimg, expl, r, ctx.conf.thumb_width) for r in best]
         if pairs:
             self.matches_image.image = np.concatenate(pairs, axis=0)
+        # the other feature type's matches (learned beside SIFT, SIFT beside learned), same candidates
+        conf = (loc.summary.get("conf") if loc is not None else None)
+        other = other_feature(conf)
+        oexpl = ctx.matches.explain(ctx.view, s.method, qv, feature=other, image=qimg)
+        self.other_info.content = (f"**{other}** on the same candidates: {oexpl.inliers} inliers of {oexpl.matches} matches, "
+                                   f"{oexpl.reason or 'localized'}")
+        obest = oexpl.best_references(1)
+        if obest:
+            self.other_image.image = pair_image(tv, qimg, oexpl, obest[0], ctx.conf.thumb_width)
         s.shown["matches"] = {"keypoints": len(expl.keypoints), "matches": expl.matches, "inliers": expl.inliers, "reason": reason,
                               "explained_reason": expl.reason, "best": [tv.texture.database.paths[r] for r in best],
-                              "pose": None if expl.pose is None else expl.pose.tolist()}
+                              "pose": None if expl.pose is None else expl.pose.tolist(),
+                              "other": {"feature": other, "matches": oexpl.matches, "inliers": oexpl.inliers,
+                                        "reason": oexpl.reason, "pose": None if oexpl.pose is None else oexpl.pose.tolist()}}
 
     def render_replay(self, qv: QueryView) -> None:
         """Every sequence's true path and estimates; the current query's sequence travelled so far."""

@@ -135,7 +135,7 @@ class LivePanel:
                 act.set_position(s.order.index(a))
             else:
                 act.set_mode("overlap debug")
-                ctx.matches.explained.pop((s.method, s.texture, PAIR_INDEX), None)
+                ctx.matches.forget(s.method, s.texture, PAIR_INDEX)
                 s.override = (reference_as_query(ctx.texture_view, a, b, float(pts.distance[i])), None)
             s.reference = None
             act.select_reference(b)

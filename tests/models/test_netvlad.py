@@ -39,7 +39,7 @@ def literal_netvlad(x, mask, centroids, projection, alpha, scale):
 def test_head_matches_literal_loop_and_ignores_padding():
     import torch
 
-    from groundret.models.netvlad import DESCRIPTOR_DIM, NetVladHead
+    from groundret.models.netvlad_head import DESCRIPTOR_DIM, NetVladHead
 
     rng = np.random.default_rng(0)
     head = NetVladHead(3, alpha=5.0).double()

@@ -1,0 +1,92 @@
+"""Local features for localization: SIFT, the learned descriptor and both (``--feature``), per condition.
+
+Each floor set is copied by ``groundret stress`` (its own evaluation sequences, plus its
+``test`` frames under a strong motion blur and a dim light), the shipped DML retrieves each
+query's top k, and ``groundret localize --retrievals`` runs once per feature type on every
+sequence. Rows: success per condition, the median translation error of the successes, and the
+per-query time of features and of matching (median and mean, the first query of a texture
+apart, as ``localization.json`` reports them), all on the same back end (matcher ``bf``).
+
+Quick (``make bench``): the demo preset's concrete. ``--full features``: the six demo floors
+(k = 11), the check photos and the held-out ground photos (k = 5).
+"""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from .common import Row, bench_dataset
+
+SECTION = "features"
+FEATURES = ("sift", "learned", "sift+learned")
+FAMILIES = "carpet,coarse_asphalt,concrete,fine_asphalt,tiles,wood"
+
+
+def photo_set(name: str) -> Path:
+    """``groundret photos --set NAME``, built once under the cache."""
+    from groundret.cache import cache_root
+    from groundret.data import photos
+
+    out = cache_root() / "bench-data" / f"photos-{name}"
+    if not (out / "photos.json").is_file():
+        photos.main(photos.PhotoSetConf(), None, out, name)
+    return out
+
+
+def stressed(data: Path) -> Path:
+    """``groundret stress DATA``, built once next to it."""
+    from groundret.data import stress
+
+    out = data.with_name(data.name + "-stress")
+    if not (out / "stress.json").is_file():
+        stress.main(stress.StressConf(), data, out)
+    return out
+
+
+def feature_rows(label: str, data: Path, k: int, work: Path) -> list[Row]:
+    import json
+
+    from groundret.localization import localize
+    from groundret.retrieval import retrieve
+
+    retrievals = retrieve.main({"method": "dml", "k": k}, data, work / "dml.tsv")
+    rows: list[Row] = []
+    for feature in FEATURES:
+        out = localize.main({"mode": "retrievals", "k": k, "feature": feature}, data, work / feature, [retrievals])
+        rep = json.loads((out / "localization.json").read_text(encoding="utf-8"))
+        per_seq: dict[str, list[int]] = {}
+        for tex in rep["textures"].values():
+            for seq, s in tex["sequences"].items():
+                got = per_seq.setdefault(seq, [0, 0])
+                got[0] += int(s["successes"])
+                got[1] += int(s["queries"])
+        textures = list(rep["textures"].values())
+        for seq, (ok, n) in per_seq.items():
+            rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: success, {seq}", 100.0 * ok / n, "%",
+                            f"{ok} of {n}", {"set": label, "feature": feature, "sequence": seq, "k": k,
+                                             "successes": ok, "queries": n}))
+        errors = [t["median_translation_mm"] for t in textures if t.get("median_translation_mm") is not None]
+        rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: median translation error of the successes "
+                                 "(mean over floors)", sum(errors) / max(len(errors), 1), "mm", "",
+                        {"set": label, "feature": feature, "k": k}))
+        for step in ("features", "matching"):
+            for stat, key in (("median", "time_ms_median"), ("mean", "time_ms")):
+                values = [t[key][step] for t in textures]
+                rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: {step}, {stat} (mean over floors)",
+                                sum(values) / len(values), "ms/query", "",
+                                {"set": label, "feature": feature, "k": k, "step": step, "stat": stat}))
+    return rows
+
+
+def run(quick: bool = True) -> list[Row]:
+    sets = [("demo concrete", bench_dataset("demo", "concrete"), 11)] if quick else [
+        ("demo floors", bench_dataset("demo", FAMILIES), 11),
+        ("check photos", photo_set("check"), 5),
+        ("ground photos (held out)", photo_set("ground"), 5)]
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (label, data, k) in enumerate(sets):
+            work = Path(tmp) / str(i)
+            work.mkdir()
+            rows += feature_rows(label, stressed(data), k, work)
+    return rows
