@@ -15,12 +15,14 @@ commands:
 
 The references are linked (hard links, else copies), not changed. Each texture is written to a
 temporary folder and renamed into place when complete; a texture already there is kept (the
-command resumes). Same data and seed, same bytes.
+command resumes; a folder made from other data or settings is refused). Same data and seed, same
+bytes.
 """
 from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import math
 import os
 import shutil
@@ -133,12 +135,16 @@ def main(conf: StressConf, data: Path, out: Path, textures: list[str] | None = N
     if out.resolve() == Path(data).resolve():
         raise InputError(out, "the output folder must not be the dataset itself")
     dataset = load_dataset(data, textures)
+    record = {"generator": "groundret stress", "source": str(data),
+              "conf": {**conf.__dict__, "blur": list(conf.blur), "dark": list(conf.dark)}}
+    made = out / "stress.json"
+    if made.is_file() and json.loads(made.read_text(encoding="utf-8")) != record:
+        raise InputError(made, "this folder was made from another dataset or with other settings; give another --out")
     out.mkdir(parents=True, exist_ok=True)
     for texture in dataset.select(textures):
         if not (out / texture.name / "database.txt").is_file():
             stress_texture(texture, out / texture.name, conf)
-    atomic_write_json(out / "stress.json", {"generator": "groundret stress", "source": str(data),
-                                            "conf": {**conf.__dict__, "blur": list(conf.blur), "dark": list(conf.dark)}})
+    atomic_write_json(made, record)
     return out
 
 

@@ -148,6 +148,9 @@ def test_stress_and_feature_model_bad_input(run_cli, tiny_data, tmp_path):
             "--textures", "wood").assert_input_error("no sequence 'nope'")
     assert not (out / "wood").exists() and not list(out.glob("*.partial"))
     run_cli("groundret", "stress", tiny_data, "--out", out, "--blur", "0.9,0.1").assert_input_error("--blur")
+    assert run_cli("groundret", "stress", tiny_data, "--out", out, "--textures", "wood").code == 0
+    run_cli("groundret", "stress", tiny_data, "--out", out, "--textures", "wood",
+            "--dark", "0.2,0.3").assert_input_error("stress.json", "other settings")
     run_cli("groundret", "localize", tiny_data, "--all", "--feature", "learned", "--feature-model", tmp_path / "none.pt",
             "--out", tmp_path / "loc").assert_input_error("none.pt", "learned descriptor model not found")
     assert not (tmp_path / "loc").exists()
