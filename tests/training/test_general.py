@@ -81,6 +81,13 @@ def test_from_map_raises_recall_on_a_floor_with_no_training_sequence(tiny_data, 
         r0[name] = _r0(run_cli, data, tsv, tmp_path / f"ev_{name}")
     # the test sequence: never read by the adaptation (measured 0.90 -> 0.98)
     assert r0["adapted"] > r0["start"], r0
+    # the adapted model is this floor's learned local feature too (localize --feature-model)
+    res = run_cli("groundret", "localize", data, "--all", "--feature", "learned", "--feature-model", out,
+                  "--out", tmp_path / "loc")
+    assert res.code == 0, res.stderr
+    summary = json.loads((tmp_path / "loc" / "localization.json").read_text())
+    assert summary["conf"]["feature"]["model"] == str(out)
+    assert summary["mean"]["success_rate"] >= 0.75, summary["mean"]  # measured: 16 of 16
 
 
 def test_retrieve_with_the_shipped_default_on_an_unknown_floor_name(tiny_data, tmp_path, run_cli):
