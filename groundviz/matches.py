@@ -17,6 +17,7 @@ from typing import Iterator
 import numpy as np
 
 from groundret.localization.pose_estimation import MatchExplanation
+from groundret.models.local_features import FeatureConf
 from groundret.localization.query_tries import Inspector
 from groundret.localization.localize import deeper_ranking
 
@@ -177,10 +178,7 @@ def explanation_text(expl: MatchExplanation, reason: str | None) -> str:
             "<b style='color:#f02828'>other match</b>; dots: query keypoints</small>")
 
 
-def other_feature(conf: dict | None) -> str:
-    """The feature type the matches view sets beside the stage's: the learned one beside SIFT (or
-    any OpenCV type), SIFT beside a learned or pooled one."""
-    from groundret.localization.conf import make_conf
-
-    feature = make_conf(dict(conf or {})).feature
+def other_feature(feature: FeatureConf) -> str:
+    """The feature type the matches view sets beside the stage's ``feature``: the learned one
+    beside SIFT (or any OpenCV type), SIFT beside a learned or pooled one."""
     return "sift" if feature.learned else "learned"

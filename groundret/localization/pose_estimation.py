@@ -105,10 +105,9 @@ def match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matche
     parts counts once. Sorted by keypoint, then row, for a pooled matcher."""
     if isinstance(matcher, PooledMatcher):
         found = [_match(qkps, qdesc[:, cols], tmap, part, rows, conf) for cols, part in matcher.parts]
-        q = np.concatenate([f[0] for f in found])
-        r = np.concatenate([f[1] for f in found])
-        pairs = np.unique(q * max(len(tmap.xy), 1) + r)
-        return (pairs // max(len(tmap.xy), 1)).astype(np.int64), (pairs % max(len(tmap.xy), 1)).astype(np.int64)
+        n = max(len(tmap.xy), 1)
+        pairs = np.unique(np.concatenate([q * n + r for q, r in found]))  # (keypoint, row), each once
+        return (pairs // n).astype(np.int64), (pairs % n).astype(np.int64)
     return _match(qkps, qdesc, tmap, matcher, rows, conf)
 
 
@@ -249,8 +248,7 @@ def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int
     every intermediate in ``out.trace`` (a ``MatchExplanation``).
     """
     if isinstance(matcher, PooledMatcher) and not pool:
-        cols, matcher = matcher.parts[0]
-        qdesc = qdesc[:, cols]
+        matcher, qdesc = matcher.part(0), qdesc[:, matcher.cols[0]]
     out = _localize_features(qkps, qdesc, image_size, tmap, matcher, rows, conf, rng, candidates, trace is not None)
     if trace is not None:
         q, r, voted, inlier = out.trace

@@ -15,7 +15,7 @@ import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
-from groundret.models.local_features import descriptor_parts
+from groundret.models.local_features import POOLED
 from groundret.localization.pose_estimation import QueryOutcome, localize_features
 from groundret.localization.texture_map import (Matcher, PooledMatcher, StoredMap, TextureMap, make_matcher,
                                                 shared_searches, to_spec_pixels)
@@ -176,7 +176,7 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     plan = try_plan(sets, len(levels))
     # A pooled feature type (sift+learned): every try with its first descriptor alone, then,
     # only where none found a pose, every try again with all its descriptors' matches pooled.
-    passes = (False, True) if len(descriptor_parts(tconf.feature)) > 1 else (True,)
+    passes = (False, True) if tconf.feature.name in POOLED else (True,)
     for pool, (si, li, coarse) in ((p, step) for p in passes for step in plan):
         level, cands = levels[li], sets[si].refs
         lconf, tmap = level["tconf"], level["tmap"]

@@ -63,12 +63,19 @@ def load_trunk(model: str) -> tuple[Any, Any]:
 
 
 def descriptor_digest(model: str) -> str:
-    """The checkpoint's file digest (part of every feature cache key of the learned type)."""
-    from groundret.cache import file_digest
-
+    """The checkpoint's file digest (part of every feature cache key of the learned type), read
+    once per file version (path, size, mtime): a key is made for every reference a viewer extracts."""
     path = descriptor_model_path(model)
     if not path.is_file():
         raise InputError(path, "learned descriptor model not found")
+    stat = path.stat()
+    return _digest(str(path), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=4)
+def _digest(path: str, size: int, mtime_ns: int) -> str:
+    from groundret.cache import file_digest
+
     return file_digest(path)
 
 

@@ -144,8 +144,8 @@ class InspectPanel:
         if pairs:
             self.matches_image.image = np.concatenate(pairs, axis=0)
         # the other feature type's matches (learned beside SIFT, SIFT beside learned), same candidates
-        conf = (loc.summary.get("conf") if loc is not None else None)
-        other = other_feature(conf)
+        stage_conf = loc.summary.get("conf") if loc is not None else None
+        other = other_feature(ctx.matches.inspector(tv, stage_conf).conf.feature)  # the explanation's own inspector
         oexpl = ctx.matches.explain(ctx.view, s.method, qv, feature=other, image=qimg)
         self.other_info.content = (f"**{other}** on the same candidates: {oexpl.inliers} inliers of {oexpl.matches} matches, "
                                    f"{oexpl.reason or 'localized'}")
