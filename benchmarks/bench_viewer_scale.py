@@ -9,8 +9,8 @@ cache (its mosaic levels built), for its wall time and peak memory. The web view
 the time from loading the page until the map view shows the floor (Chromium with software WebGL,
 swiftshader, polled every 2 s). The Viser rows: its start (data, overlap truth, map, first query),
 the change of query (median and mean of 20, the first excluded), and a browser zoomed in on the
-middle of the map: the tiles it was sent and how long until it had them. With ``--full`` the two
-screenshots go to ``assets/``.
+middle of the map: the tiles and reference footprints it was sent (at the overview and zoomed
+in) and how long until it had the tiles. With ``--full`` the two screenshots go to ``assets/``.
 """
 from __future__ import annotations
 
@@ -107,6 +107,16 @@ def rerun_web_open(rrd: Path, timeout_s: float = 300.0) -> tuple[float, bytes]:
             browser.close()
 
 
+def _footprints_sent(viewer, client) -> int:
+    """How many reference footprints ``client``'s scene holds now: all of them on a map within the
+    footprint budget, else those the camera brought (``ViewFootprints``)."""
+    feet = viewer.map.in_view
+    if feet is None:
+        return len(viewer.ctx.texture_view.ref_footprints)
+    shown = feet.shown.get(client.client_id)
+    return 0 if shown is None else len(shown[2])
+
+
 def viser_rows(data: Path, tsv: Path, tag: str, env: dict, screenshot: Path | None) -> list[Row]:
     """The Viser app on the floor: start, change of query, and a browser zoomed in on the middle."""
     from playwright.sync_api import sync_playwright
@@ -135,14 +145,18 @@ def viser_rows(data: Path, tsv: Path, tag: str, env: dict, screenshot: Path | No
                     time.sleep(0.2)
                 client = next(iter(viewer.server.get_clients().values()))
                 time.sleep(3)
-                detail = viewer.map.detail
+                detail, feet = viewer.map.detail, viewer.map.in_view
                 before = len(detail.shown.get(client.client_id, {})) if detail else 0
+                feet_before = _footprints_sent(viewer, client)
                 t0 = time.perf_counter()
                 place_focus(client.camera, viewer.state.frame, viewer.state.frame.centre, 600.0)  # 600 map px top to bottom
                 while detail and not detail.shown.get(client.client_id) and time.perf_counter() - t0 < 120:
                     time.sleep(0.1)
                 zoomed = time.perf_counter() - t0
                 tiles = len(detail.shown.get(client.client_id, {})) if detail else 0
+                while feet is not None and client.client_id not in feet.shown and time.perf_counter() - t0 < 120:
+                    time.sleep(0.1)
+                feet_zoomed = _footprints_sent(viewer, client)
                 total = sum(len(list(m.tiles())) for m in detail.levels()[1:]) if detail else 0
                 if screenshot is not None:
                     from groundviz.browser import save_small_png
@@ -154,6 +168,10 @@ def viser_rows(data: Path, tsv: Path, tag: str, env: dict, screenshot: Path | No
         rows.append(Row(SECTION, f"{tag}: Viser zoomed in on 600 map px, detail tiles sent", tiles, "tiles",
                         f"of {total:,} in the finer levels; {before} at the overview; {zoomed:.2f} s until they were sent "
                         "(the first zoom builds or reads the finer levels)"))
+        refs = len(viewer.ctx.texture_view.ref_footprints)
+        budget = f"of {refs:,}; at most {viewer.conf.footprint_budget:,} a browser"
+        rows.append(Row(SECTION, f"{tag}: Viser reference footprints sent at the overview", feet_before, "footprints", budget))
+        rows.append(Row(SECTION, f"{tag}: Viser reference footprints sent zoomed in on 600 map px", feet_zoomed, "footprints", budget))
         return rows
     finally:
         viewer.stop()

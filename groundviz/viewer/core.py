@@ -68,7 +68,7 @@ class Viewer:
         self.map.on_click = self.on_map_click
         self._connect()
         self.server.on_client_connect(self.on_connect)
-        self.server.on_client_disconnect(lambda client: self.map.detail and self.map.detail.forget(client.client_id))
+        self.server.on_client_disconnect(lambda client: self.map.forget(client.client_id))
         self.set_texture(self.state.texture)
 
     def _connect(self) -> None:

@@ -18,7 +18,7 @@ from groundviz.mosaic import MosaicConf, build_coverage, build_mosaic, level_sid
 from groundviz.palette import ESTIMATE_COLOR, MISSED_COLOR, QUERY_COLOR, overlap_colors, overlap_text
 from groundviz.viewer.scene import add_map_image
 from groundviz.viewer.state import MODES, Context
-from groundviz.viewer.tiles import DetailTiles
+from groundviz.viewer.tiles import DetailTiles, ViewFootprints
 
 if TYPE_CHECKING:  # viser loads only when a viewer starts
     from viser import ClientHandle, GuiApi, SceneNodePointerEvent
@@ -32,6 +32,9 @@ LEGEND = ("<small>map: <b style='color:#00c8ff'>query</b> · candidates by true 
           "<b style='color:#ff2626'>0</b>→<b style='color:#e6e626'>0.5</b>→<b style='color:#26ff26'>1</b> · "
           "<b style='color:#e600e6'>missed</b> · <b style='color:#ff8c00'>estimate</b> · "
           "<b style='color:#aaaaaa'>selected</b>; click a footprint to select it</small>")
+
+
+REFERENCE_COLOR = (175, 200, 230)
 
 
 def _blank() -> np.ndarray:
@@ -59,10 +62,12 @@ class MapPanel:
         self.coverage_info = gui.add_markdown("", visible=False)
         self.coverage_stats: dict = {}
         self.detail: DetailTiles | None = None
+        self.in_view: ViewFootprints | None = None
 
     def draw_map(self) -> None:
-        """The texture's static layers: mosaic, coverage and every reference footprint; on a map
-        larger than the mosaic, its finer levels wait to be sent where a browser zooms in."""
+        """The texture's static layers: mosaic, coverage and the reference footprints. On a map
+        larger than the mosaic, its finer levels wait to be sent where a browser zooms in; on a map
+        with more than ``footprint_budget`` references, so do the footprints (``ViewFootprints``)."""
         ctx = self.ctx
         tv, frame, scene = ctx.texture_view, ctx.state.frame, ctx.server.scene
         mconf = MosaicConf(max_side=ctx.conf.map_side, tile=8192, detail_tile=ctx.conf.detail_tile)
@@ -80,12 +85,26 @@ class MapPanel:
         self.coverage_layer.on_click(lambda event: self.on_click(event))
         self.coverage_stats = cov.stats()
         self.coverage_info.content = coverage_text(ctx.state.texture, len(tv.texture.database), self.coverage_stats)
-        ctx.lines("/map/references", tv.ref_footprints, (175, 200, 230), 0.001, 1.0)
+        if self.in_view is not None:
+            self.in_view.clear()
+        many = len(tv.ref_footprints) > ctx.conf.footprint_budget
+        self.in_view = ViewFootprints(tv.ref_footprints, frame, ctx.conf.footprint_budget, REFERENCE_COLOR) if many else None
+        ctx.lines("/map/references", tv.ref_footprints[:0] if many else tv.ref_footprints, REFERENCE_COLOR, 0.001, 1.0)
+        for client in ctx.server.get_clients().values():
+            self.on_camera(client)
 
     def on_camera(self, client: ClientHandle) -> None:
-        """A browser's camera moved: its detail tiles follow (see ``DetailTiles``)."""
+        """A browser's camera moved: its detail tiles and footprints follow (``groundviz.viewer.tiles``)."""
         if self.detail is not None:
             self.detail.update(client)
+        if self.in_view is not None:
+            self.in_view.update(client)
+
+    def forget(self, client_id: int) -> None:
+        """A browser left: forget what it was sent."""
+        for layer in (self.detail, self.in_view):
+            if layer is not None:
+                layer.forget(client_id)
 
     def render_empty(self) -> None:
         """No query to show: its layers, labels and thumbnails hidden."""

@@ -35,6 +35,7 @@ class ViewerConf:
     warm_keypoints: bool = True  # extract the reference keypoints in the background (live queries)
     detail_tile: int = 512       # px, one tile of the mosaic's finer levels (sent where a browser zooms in)
     detail_budget: int = 16      # the most detail tiles one browser holds
+    footprint_budget: int = 5000  # a map with more references sends each browser only the footprints in its view, at most this many
 
 
 @dataclass

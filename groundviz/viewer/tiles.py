@@ -1,10 +1,14 @@
-"""The map's finer mosaic levels in the web viewer, loaded per browser where its camera looks.
+"""What a browser is sent of a large map follows its camera: the mosaic's finer levels and the
+reference footprints.
 
-The coarse mosaic is sent once, whole. A large map has finer levels (``groundviz.mosaic``): when
-a browser's camera comes close enough that the coarse mosaic's pixels are larger than the
-screen's, the tiles of the coarsest level sharp enough at that zoom that meet the view are
-added to that browser's own scene, and those that left the view are removed. So a browser is
-sent the coarse map and the few tiles it looks at, not the whole map at full resolution.
+The coarse mosaic (at most ``ViewerConf.map_side`` px, whatever the map's size) is sent once,
+whole. A large map has finer levels (``groundviz.mosaic``): when a browser's camera comes close
+enough that the coarse mosaic's pixels are larger than the screen's, the tiles of the coarsest
+level sharp enough at that zoom that meet the view are added to that browser's own scene, and
+those that left the view are removed (``DetailTiles``). A map with more reference footprints than
+a budget sends each browser only the footprints that meet its view, once there are few enough of
+them (``ViewFootprints``). So a browser is sent the coarse map and what it looks at, not the
+whole map at full resolution with every footprint.
 """
 from __future__ import annotations
 
@@ -17,10 +21,10 @@ import numpy as np
 
 from groundviz.drawing import display_levels, gray_to_rgb, level_bounds
 from groundviz.mosaic import Mosaic
-from groundviz.viewer.scene import MapFrame, add_map_image
+from groundviz.viewer.scene import MapFrame, add_footprint_lines, add_map_image
 
 if TYPE_CHECKING:  # viser loads only when a viewer starts
-    from viser import ClientHandle, ImageHandle
+    from viser import ClientHandle, ImageHandle, LineSegmentsHandle
 
 Tile = tuple[int, int, int]  # (level, first row, first column) in that level's mosaic px
 
@@ -72,6 +76,18 @@ def _meeting(mosaic: Mosaic, level: int, view: View) -> list[Tile]:
     return [(level, r * mosaic.tile, c * mosaic.tile) for r in rows for c in cols]
 
 
+def client_view(client: ClientHandle, frame: MapFrame) -> View:
+    """The map rectangle ``client``'s camera sees now."""
+    cam = client.camera
+    return camera_view(cam.position, cam.look_at, cam.fov, cam.aspect, cam.image_height or 800, frame)
+
+
+def boxes_meeting(lo: np.ndarray, hi: np.ndarray, view_lo: np.ndarray, view_hi: np.ndarray) -> np.ndarray:
+    """Indices (ascending) of the axis-aligned boxes ``lo``, ``hi`` (N, 2) that meet the rectangle
+    ``view_lo``, ``view_hi`` (2,); touching counts. (0,) for no box."""
+    return np.flatnonzero(np.all(lo <= view_hi, axis=1) & np.all(hi >= view_lo, axis=1))
+
+
 class DetailTiles:
     """Each browser's detail tiles: ``update(client)`` on every camera move adds the wanted ones
     to its scene and removes the others.
@@ -102,9 +118,8 @@ class DetailTiles:
 
     def update(self, client: ClientHandle) -> list[Tile]:
         """Bring ``client``'s detail tiles in line with its camera; returns the tiles it now has."""
-        cam = client.camera
         with self._lock:
-            view = camera_view(cam.position, cam.look_at, cam.fov, cam.aspect, cam.image_height or 800, self.frame)
+            view = client_view(client, self.frame)
             levels = self.levels() if view.screen_per_map > self.coarse_scale else []
             want = wanted_tiles(levels, view, self.budget) if levels else []
             have = self.shown.setdefault(client.client_id, {})
@@ -137,4 +152,74 @@ class DetailTiles:
             for tiles in self.shown.values():
                 for node in tiles.values():
                     node.remove()
+            self.shown.clear()
+
+
+class ViewFootprints:
+    """Each browser's reference footprints on a map with more of them than ``budget``:
+    ``update(client)`` on every camera move sends the browser the footprints that meet a margin
+    around its view, when there are at most ``budget`` of them, and none when there are more (the
+    mosaic and the coverage layer show the map then). A move that stays inside what was sent
+    sends nothing.
+
+    Args:
+        quads: (N, 4, 2) map px, every reference's footprint. frame: the map's world frame.
+        budget: at most this many footprints a browser. color, z, width: as the map's own
+            footprint layer. margin: the sent region is the view grown by this fraction of its
+            size on every side (when that keeps to ``budget``; else the view itself).
+    """
+
+    NAME = "/map/references_in_view"
+
+    def __init__(self, quads: np.ndarray, frame: MapFrame, budget: int, color=(175, 200, 230), z: float = 0.001,
+                 width: float = 1.0, margin: float = 0.5) -> None:
+        self.quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
+        self.lo, self.hi = self.quads.min(axis=1), self.quads.max(axis=1)
+        self.frame, self.budget, self.margin = frame, int(budget), float(margin)
+        self.style = (color, z, width)
+        self.shown: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # client id -> (region lo, hi, indices)
+        self._nodes: dict[int, LineSegmentsHandle] = {}
+        self.sent = 0  # footprints sent to browsers so far
+        self._lock = threading.Lock()
+
+    def update(self, client: ClientHandle) -> np.ndarray:
+        """Bring ``client``'s footprints in line with its camera; returns the indices it now has."""
+        with self._lock:
+            view = client_view(client, self.frame)
+            cid = client.client_id
+            old = self.shown.get(cid)
+            if old is not None and np.all(old[0] <= view.lo) and np.all(view.hi <= old[1]):
+                return old[2]
+            pad = (view.hi - view.lo) * self.margin
+            lo, hi = view.lo - pad, view.hi + pad
+            idx = boxes_meeting(self.lo, self.hi, lo, hi)
+            if len(idx) > self.budget:
+                lo, hi = view.lo, view.hi
+                idx = boxes_meeting(self.lo, self.hi, lo, hi)
+            if len(idx) > self.budget:
+                self._drop(cid)
+                return idx[:0]
+            color, z, width = self.style
+            self._nodes[cid] = add_footprint_lines(client.scene, self.frame, self.NAME, self.quads[idx], color, z, width)
+            self.shown[cid] = (lo, hi, idx)
+            self.sent += len(idx)
+            return idx
+
+    def _drop(self, cid: int) -> None:
+        node = self._nodes.pop(cid, None)
+        if node is not None:
+            node.remove()
+        self.shown.pop(cid, None)
+
+    def forget(self, client_id: int) -> None:
+        """A browser left: its footprints went with its scene."""
+        with self._lock:
+            self._nodes.pop(client_id, None)
+            self.shown.pop(client_id, None)
+
+    def clear(self) -> None:
+        """Remove every browser's footprints (a new texture: the scene is redrawn)."""
+        with self._lock:
+            for cid in list(self._nodes):
+                self._drop(cid)
             self.shown.clear()

@@ -1,5 +1,6 @@
-"""The web viewer's detail tiles: what a camera sees, which tiles it is sent (against a literal
-scan of every tile), and a real Chromium page that zooms in and gets them."""
+"""The web viewer's detail tiles and footprints in view: what a camera sees, which tiles and
+footprints it is sent (against a literal scan of every one), and a real Chromium page that zooms
+in and gets them."""
 from __future__ import annotations
 
 import math
@@ -75,6 +76,30 @@ def test_wanted_tiles_are_those_meeting_the_view_at_the_right_level(sample):
     assert wanted_tiles(levels[:1], View(lo, lo + span, 1e9), budget=16) == []  # one level: no detail
 
 
+def test_boxes_meeting_a_view_are_those_a_literal_loop_finds():
+    from groundviz.viewer.tiles import boxes_meeting
+
+    rng = np.random.default_rng(3)
+    lo = rng.uniform(0, 100, (400, 2))
+    hi = lo + rng.uniform(0, 20, (400, 2))
+    for _ in range(20):
+        a = rng.uniform(-10, 110, 2)
+        b = a + rng.uniform(0, 40, 2)
+        literal = [i for i in range(len(lo)) if lo[i][0] <= b[0] and hi[i][0] >= a[0] and lo[i][1] <= b[1] and hi[i][1] >= a[1]]
+        assert boxes_meeting(lo, hi, a, b).tolist() == literal
+    assert boxes_meeting(lo[:0], hi[:0], a, b).shape == (0,)
+
+
+def _in_view_literal(quads, lo, hi):
+    """Indices of the footprints (N, 4, 2) with a corner range meeting [lo, hi], one by one."""
+    out = []
+    for i, q in enumerate(quads):
+        qlo, qhi = q.min(axis=0), q.max(axis=0)
+        if all(qlo[d] <= hi[d] and qhi[d] >= lo[d] for d in range(2)):
+            out.append(i)
+    return out
+
+
 @pytest.mark.browser
 @pytest.mark.slow
 def test_browser_zoomed_in_gets_detail_tiles_and_zoomed_out_drops_them(free_port, chromium, sample):
@@ -84,8 +109,11 @@ def test_browser_zoomed_in_gets_detail_tiles_and_zoomed_out_drops_them(free_port
     from groundviz.browser import launch, open_viewer
     from groundviz.viewer.scene import place_focus
     from groundviz.viewer.state import ViewerConf
+    from groundviz.viewer.tiles import client_view
 
-    v = serve(sample["data"], [sample["bow"]], [sample["loc"]], "127.0.0.1", free_port(), ViewerConf(map_side=64, detail_tile=64, detail_budget=16))
+    budget = 6  # footprints: fewer than the floor's references, so they follow the camera too
+    v = serve(sample["data"], [sample["bow"]], [sample["loc"]], "127.0.0.1", free_port(),
+              ViewerConf(map_side=64, detail_tile=64, detail_budget=16, footprint_budget=budget))
     try:
         v.set_texture("wood")
         with sync_playwright() as p:
@@ -103,6 +131,11 @@ def test_browser_zoomed_in_gets_detail_tiles_and_zoomed_out_drops_them(free_port
                 time.sleep(2)
                 assert not detail.shown.get(client.client_id)
                 sent = detail.sent
+                # ... and every footprint is in view, more than the budget: none is sent.
+                feet = v.map.in_view
+                quads = v.ctx.texture_view.ref_footprints
+                assert feet is not None and len(quads) > budget
+                assert client.client_id not in feet.shown and feet.sent == 0
                 # Zoom in on the middle of the map: a span of 40 map px fills the screen.
                 place_focus(client.camera, v.state.frame, v.state.frame.centre, 40.0)
                 deadline = time.time() + 30
@@ -113,11 +146,21 @@ def test_browser_zoomed_in_gets_detail_tiles_and_zoomed_out_drops_them(free_port
                 assert tiles and {t[0] for t in tiles} == {len(detail.levels()) - 1}  # the finest level there
                 assert len(tiles) <= 4 < len(list(finest.tiles()))  # only what is in view, not the whole level
                 assert detail.sent - sent == len(tiles)  # each sent once
+                # The footprints meeting the sent region around the view, as a literal loop finds them.
+                deadline = time.time() + 30
+                while client.client_id not in feet.shown and time.time() < deadline:
+                    time.sleep(0.2)
+                lo, hi, idx = feet.shown[client.client_id]
+                view = client_view(client, v.state.frame)
+                assert np.all(lo <= view.lo) and np.all(view.hi <= hi)
+                assert 0 < len(idx) <= budget < len(quads)
+                assert idx.tolist() == _in_view_literal(quads, lo, hi)
+                assert feet.sent == len(idx)
                 place_focus(client.camera, v.state.frame, v.state.frame.centre, 40000.0)
                 deadline = time.time() + 30
-                while detail.shown.get(client.client_id) and time.time() < deadline:
+                while (detail.shown.get(client.client_id) or client.client_id in feet.shown) and time.time() < deadline:
                     time.sleep(0.2)
-                assert not detail.shown.get(client.client_id)
+                assert not detail.shown.get(client.client_id) and client.client_id not in feet.shown
             finally:
                 browser.close()
     finally:
