@@ -11,7 +11,8 @@ process of its own; its wall time and the peak RSS of its process tree):
    peak memory follows the candidates, the in-memory map's the floor;
 3. with ``--full``, the warehouse floor (``groundret synth --preset warehouse``, 160x120) at 40
    and 1,000 m^2 (100 queries each): ``index --feature-store``,
-   ``retrieve --method dml --k 11`` in-process, and ``localize`` in memory and from the store.
+   ``retrieve --method dml --k 11`` in-process, and ``localize`` in memory and from the store; at
+   40 m^2 (80,000 rows) also ``index --uri`` and ``retrieve --index-uri``.
 
 Whole-map fallback is off and rings are capped at a tenth of the map on both sides (the store
 sets both: it never reads the whole map), so that the two localize the same queries against the
@@ -108,6 +109,14 @@ def warehouse_rows(t: Path) -> list[Row]:
                        f"peak {m:,.0f} MiB; {FeatureStore(store).disk_bytes() / refs / 1024:.0f} KiB a reference"))
         s, m = measured("retrieve", data, "--method", "dml", "--k", "11", "--out", ret)
         out.append(Row(SECTION, f"{tag}: retrieve in-process (k 11)", s, "s", f"peak {m:,.0f} MiB"))
+        if area < 100:  # the engine path: 50 rows a reference in embedded Milvus Lite
+            uri, eng = t / f"maps_{area:g}.db", t / f"engine_{area:g}.tsv"
+            s, m = measured("index", data, "--uri", uri)
+            out.append(Row(SECTION, f"{tag}: index --uri (Milvus Lite)", s, "s", f"peak {m:,.0f} MiB; {refs * 50:,} rows"))
+            s, m = measured("retrieve", data, "--method", "dml", "--k", "11", "--index-uri", uri, "--out", eng)
+            same = eng.read_text() == ret.read_text()
+            out.append(Row(SECTION, f"{tag}: retrieve --index-uri (k 11)", s, "s",
+                           f"peak {m:,.0f} MiB; RETRIEVALS.tsv {'identical to' if same else 'DIFFERENT from'} in-process"))
         loc = ["localize", data, "--retrievals", ret, "--k", "11", *NO_FALLBACK]
         for name, extra in (("in memory", []), ("from the feature store", ["--feature-store", store])):
             folder = t / f"wh_{area:g}_{name.replace(' ', '_')}"

@@ -90,6 +90,8 @@ class MapPanel:
         many = len(tv.ref_footprints) > ctx.conf.footprint_budget
         self.in_view = ViewFootprints(tv.ref_footprints, frame, ctx.conf.footprint_budget, REFERENCE_COLOR) if many else None
         ctx.lines("/map/references", tv.ref_footprints[:0] if many else tv.ref_footprints, REFERENCE_COLOR, 0.001, 1.0)
+        self.legend.content = LEGEND + (f"<small> · {len(tv.ref_footprints):,} references: their footprints appear where "
+                                        "you zoom in</small>" if many else "")
         for client in ctx.server.get_clients().values():
             self.on_camera(client)
 

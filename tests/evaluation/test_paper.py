@@ -45,7 +45,25 @@ def _check_outputs(out: Path) -> None:
     assert summary["wall_s"] > 0 and summary["peak_rss_mb"] > 0 and set(summary["retrieval"]) == set(METHODS)
 
 
-def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, capsys):
+@pytest.fixture(scope="module")
+def paper_run(tiny_data, tmp_path_factory):
+    """One uninterrupted ``groundret paper`` run on tiny: (its output folder, which the end-to-end
+    test goes on changing, and its reports as they were when it finished)."""
+    import subprocess
+
+    from tests.conftest import CliResult, cli_command
+
+    out = tmp_path_factory.mktemp("paper") / "paper"
+    res = CliResult(subprocess.run(cli_command("groundret", "paper", tiny_data, "--out", out, *PAPER),
+                                   capture_output=True, text=True, timeout=600))
+    assert res.code == 0, res.stderr
+    reports = {("retrieval", m): json.loads((out / "retrieval" / m / "report.json").read_text()) for m in METHODS}
+    reports.update({("localization", mode): json.loads((out / "localization" / mode / "localization.json").read_text())
+                    for mode in LOCALIZED})
+    return out, reports
+
+
+def test_paper_end_to_end_on_tiny(paper_run, tiny_data, run_cli, tmp_path, monkeypatch, capsys):
     """End to end, then reused whole; then with one family's default changed (the cnn's input
     norm), only that family's training and what reads its model run again."""
     import argparse
@@ -54,9 +72,7 @@ def test_paper_end_to_end_on_tiny(tiny_data, run_cli, tmp_path, monkeypatch, cap
     from groundret.evaluation import paper
     from groundret.models import dense_cnn
 
-    out = tmp_path / "paper"
-    res = run_cli("groundret", "paper", tiny_data, "--out", out, *PAPER)
-    assert res.code == 0, res.stderr
+    out = paper_run[0]
     _check_outputs(out)
     again = run_cli("groundret", "paper", tiny_data, "--out", out, *PAPER)
     assert again.code == 0 and "ran" not in [line.split()[-1] for line in again.stderr.splitlines() if "paper:" in line]
@@ -164,9 +180,8 @@ def test_family_minutes_gives_each_family_its_own_budget_or_the_shared_one():
 
 
 @pytest.mark.slow
-def test_paper_killed_at_three_stages_resumes_to_the_results_of_one_run(tiny_data, run_cli, sigkill_cli_when, tmp_path):
-    clean = tmp_path / "clean"
-    assert run_cli("groundret", "paper", tiny_data, "--out", clean, *PAPER).code == 0
+def test_paper_killed_at_three_stages_resumes_to_the_results_of_one_run(paper_run, tiny_data, run_cli, sigkill_cli_when, tmp_path):
+    clean = paper_run[1]  # the reports of one uninterrupted run
     out = tmp_path / "out"
     args = ["paper", tiny_data, "--out", out, *PAPER]
     started = lambda stage: (lambda: (out / "stages" / f"{stage}.started").exists())  # noqa: E731
@@ -183,8 +198,8 @@ def test_paper_killed_at_three_stages_resumes_to_the_results_of_one_run(tiny_dat
     assert {p: p.stat().st_mtime_ns for p in kept} == kept  # finished work was kept, not redone
     _check_outputs(out)
     for method in METHODS:
-        got, want = (json.loads((d / "retrieval" / method / "report.json").read_text()) for d in (out, clean))
+        got, want = json.loads((out / "retrieval" / method / "report.json").read_text()), clean["retrieval", method]
         assert got == want, method
     for mode in LOCALIZED:
-        got, want = (json.loads((d / "localization" / mode / "localization.json").read_text()) for d in (out, clean))
+        got, want = json.loads((out / "localization" / mode / "localization.json").read_text()), clean["localization", mode]
         assert got["textures"]["carpet"]["successes"] == want["textures"]["carpet"]["successes"], mode

@@ -136,6 +136,7 @@ def test_browser_zoomed_in_gets_detail_tiles_and_zoomed_out_drops_them(free_port
                 quads = v.ctx.texture_view.ref_footprints
                 assert feet is not None and len(quads) > budget
                 assert client.client_id not in feet.shown and feet.sent == 0
+                assert "footprints appear where you zoom in" in v.map.legend.content
                 # Zoom in on the middle of the map: a span of 40 map px fills the screen.
                 place_focus(client.camera, v.state.frame, v.state.frame.centre, 40.0)
                 deadline = time.time() + 30

@@ -129,3 +129,45 @@ def test_index_on_a_local_ray_cluster_of_two_workers_writes_the_same_collection_
         with h5py.File(tmp_path / "one" / rel) as a, h5py.File(tmp_path / "ray" / rel) as b:
             for name in ("keypoints", "descriptors", "offsets", "images"):
                 assert np.array_equal(a[name][:], b[name][:]), (rel, name)
+
+
+def test_engine_threshold_search_is_the_literal_best_pair_top_k(tmp_path):
+    """A real Milvus Lite collection of 300 references x 4 clustered rows: the engine search
+    (neighbour lists deepened only where they bound the answer) gives each query's exact top k by
+    best pair, ties to the lower index, as a literal loop over every pair finds it; for k from 1
+    to past the map's size, and queries far from every row (whose lists are exhausted)."""
+    from types import SimpleNamespace
+
+    from groundret.nn.vector_db import CollectionInfo, MapCollection
+    from groundret.retrieval.methods.dml import engine_references
+
+    rng = np.random.default_rng(7)
+    n, m, d = 300, 4, 16
+    centres = rng.normal(size=(20, d))
+    rows = (centres[rng.integers(0, 20, n)][:, None, :] + 0.4 * rng.normal(size=(n, m, d))).astype(np.float32)
+    paths = [f"r{i:03d}.png" for i in range(n)]
+    info = CollectionInfo(model_sha256="0" * 64, model="test", form="regions", rows_per_reference=m, dim=d)
+    col = MapCollection.open(str(tmp_path / "t.db"), "t", want=info, create=True)
+    try:
+        poses = np.repeat(np.eye(3)[None], n, axis=0)
+        col.write("floor", paths, poses, rows)
+        col.flush()
+        texture = SimpleNamespace(name="floor", database=SimpleNamespace(paths=paths))
+        vectors = SimpleNamespace(rows_per_reference=m, query_rows=lambda q: np.asarray(q, np.float32))
+        refs = engine_references(texture, vectors, col)
+        near = rows[rng.integers(0, n, 6), :3] + 0.3 * rng.normal(size=(6, 3, d))
+        far = 40.0 + 0.1 * rng.normal(size=(2, 3, d))  # every row of the map far away: lists deepen to the end
+        queries = np.concatenate([near, far]).astype(np.float32)  # 3 rows a query
+        r64 = rows.astype(np.float64)
+        best = [[min(float(np.linalg.norm(a - b)) for a in q for b in r64[j]) for j in range(n)]
+                for q in queries.astype(np.float64)]
+        for k in (1, 5, 30, n + 5):
+            dist, idx = refs.search(queries, k)
+            assert idx.shape == dist.shape == (len(queries), min(k, n))
+            for b, di, ii in zip(best, dist, idx):
+                literal = sorted(range(n), key=lambda j: (b[j], j))[:min(k, n)]
+                assert ii.tolist() == literal
+                np.testing.assert_allclose(di, [b[j] for j in literal], rtol=1e-9, atol=1e-9)
+        assert refs.search(queries[:0], 5)[1].shape == (0, 5)
+    finally:
+        col.close()

@@ -44,8 +44,9 @@ def _agreement(full: dict, proj: dict) -> tuple[float, float]:
 
 @pytest.fixture(scope="session")
 def projected(tiny_data, smallcnn_model, tmp_path_factory) -> dict[str, Path]:
-    from tests.conftest import cli_command
-    import subprocess
+    import argparse
+
+    from groundret.training import projection
 
     out = tmp_path_factory.mktemp("proj")
     paths = {"f32": out / "p.pt", "f16": out / "p16.pt", "cnn": out / "cnn.pt", "dense": out / "dense.pt",
@@ -53,10 +54,10 @@ def projected(tiny_data, smallcnn_model, tmp_path_factory) -> dict[str, Path]:
     jobs = [(NETVLAD, paths["f32"], ["--dims", "256"]), (NETVLAD, paths["f16"], ["--dims", "256", "--float16"]),
             (smallcnn_model, paths["cnn"], ["--dims", "32"]), (DENSE, paths["dense"], ["--dims", "2048", "--power", "0", "--float16"]),
             (DENSE, paths["pq"], ["--dims", "128", "--power", "0", "--pq", "32"])]
-    for model, dst, extra in jobs:
-        proc = subprocess.run(cli_command("groundret", "project", model, tiny_data, "--out", dst, "--textures", TEX, *extra),
-                              capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, proc.stderr
+    parser = argparse.ArgumentParser()
+    projection.add_arguments(parser)
+    for model, dst, extra in jobs:  # in this process: the command's own entry point, without five interpreter starts
+        assert projection.run(parser.parse_args([str(model), str(tiny_data), "--out", str(dst), "--textures", TEX, *extra])) == 0
     return paths
 
 

@@ -35,6 +35,7 @@ from groundret.ranking import first_distinct
 
 DEFAULT_INDEX = "brute"
 DEFAULT_MODEL = "dml_general_compact.pt"  # in assets/models/; its card: dml_general_compact.json
+ROW_CACHE = 1024  # references whose stored rows an engine search keeps (50 x 320 float32: 64 KB each)
 
 
 @dataclass(frozen=True)
@@ -417,15 +418,24 @@ class _Regions(_Vectors):
 
 def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> References:
     """A floor's references in a vector database (``vector_db.MapCollection``), searched as
-    in-process: every query vector asks the engine for enough nearest rows to hold k + margin
-    distinct references (a reference missing from every list is then beaten by k + margin others
-    on its best pair), the first k + margin distinct references of their union are the
-    candidates, and their stored rows re-rank them
-    by the exact float64 best pair (a flat model's one pair; NetVLAD's penalties are a coordinate
-    of the rows), ties to the lower reference index: with the engine's exact ``flat`` index, the
-    top k of in-process search."""
+    in-process: the exact top k by best pair, ties to the lower reference index, found by a
+    threshold search over the engine's per-vector neighbour lists.
+
+    Each query vector asks the engine for its nearest rows (``first_limit`` of them, then four
+    times as many for the vectors that still bound the answer). A reference seen in a list has an
+    upper bound on its best pair (its nearest row seen); one missing from every list is at least
+    the nearest of the lists' last distances away (``bound``). The references whose upper bound
+    is among the k + margin smallest are re-ranked by the exact float64 best pair of their stored
+    rows (a flat model's one pair; NetVLAD's penalties are a coordinate of the rows), and the
+    search stops once every other reference is bounded away from the k-th of them. With the
+    engine's exact ``flat`` index that is the top k of in-process search; the rows of the last
+    references re-ranked are kept (``ROW_CACHE`` references), as a sequence's queries share most
+    of their candidates.
+    """
+    from collections import OrderedDict
+
     from groundret.nn.index_base import RERANK_MARGIN
-    from groundret.nn.vector_db import row_ids
+    from groundret.nn.vector_db import MAX_LIMIT as MAX_ROWS, row_ids
 
     names = {p: i for i, p in enumerate(texture.database.paths)}
     m = vectors.rows_per_reference
@@ -435,6 +445,20 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
     if missing:
         raise InputError(collection.uri, f"collection {collection.name!r} lacks {len(missing)} of the {len(names)} references "
                                          f"of {texture.name} (first {missing[0]!r}); run groundret index again")
+    cache: OrderedDict[int, np.ndarray] = OrderedDict()  # reference -> its (m, d) stored rows
+
+    def stored_rows(refs: list[int]) -> np.ndarray:
+        """(len(refs), m, d) float32 stored rows, from the cache where they are."""
+        new = [r for r in refs if r not in cache]
+        if new:
+            got = collection.vectors_of(texture.name, [texture.database.paths[r] for r in new], m)
+            for r, rows in zip(new, got):
+                cache[r] = rows
+        for r in refs:
+            cache.move_to_end(r)
+        while len(cache) > ROW_CACHE:
+            cache.popitem(last=False)
+        return np.stack([cache[r] for r in refs]) if refs else np.zeros((0, m, 0), np.float32)
 
     def best_pair(q: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """(m', d) query rows, (c, m, d) reference rows -> (c,) float64 best-pair L2 distances."""
@@ -442,49 +466,55 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
         sq = (q64 * q64).sum(1)[:, None] + (r64 * r64).sum(1)[None, :] - 2.0 * (q64 @ r64.T)
         return np.sqrt(np.maximum(sq.reshape(len(q64), len(rows), m).min(axis=(0, 2)), 0.0))
 
-    def nearest_rows(flat: np.ndarray, keep: int) -> list[list[tuple[int, float]]]:
-        """Each query vector's nearest rows, enough of them to hold ``keep`` distinct references:
-        2 keep rows first, four times as many for the vectors whose list holds fewer, up to keep m
-        (which always holds them)."""
-        out: list[list[tuple[int, float]]] = [[] for _ in range(len(flat))]
-        todo, limit = list(range(len(flat))), min(2 * keep, keep * m)
-        while todo:
-            got = collection.search_rows(texture.name, flat[todo], limit)
-            short = []
-            for i, found in zip(todo, got):
-                out[i] = found
-                if limit < keep * m and len({owner.get(row, -1) for row, _ in found}) < keep:
-                    short.append(i)
-            todo, limit = short, min(4 * limit, keep * m)
-        return out
+    def top_k(q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """One query's (m', d) rows -> its k best references and their best pairs."""
+        total = len(names) * m
+        keep = min(len(names), k + RERANK_MARGIN)
+        limit = min(total, MAX_ROWS, max(16, -(-2 * keep // len(q))))
+        lists: list[list[tuple[int, float]]] = [[] for _ in range(len(q))]
+        tau = np.zeros(len(q))          # squared distance each list's last row bounds (inf: all rows seen)
+        exact: dict[int, float] = {}
+        todo = list(range(len(q)))
+        while True:
+            for i, found in zip(todo, collection.search_rows(texture.name, q[todo], limit)):
+                lists[i] = found
+                tau[i] = found[-1][1] if len(found) == limit and limit < total else np.inf
+            seen: dict[int, float] = {}
+            for found in lists:
+                for row, d in found:
+                    ref = owner.get(row, -1)
+                    if ref < 0:
+                        raise InputError(collection.uri, f"collection {collection.name!r} holds a reference of {texture.name} "
+                                                         "that is not in its map now: rebuild it (groundret index)")
+                    if d < seen.get(ref, np.inf):
+                        seen[ref] = d
+            upper = sorted(seen.values())
+            cut = upper[keep - 1] if len(upper) >= keep else np.inf
+            want = sorted(r for r, d in seen.items() if d <= cut * (1 + 1e-5) and r not in exact)
+            if want:
+                for r, d in zip(want, best_pair(q, stored_rows(want))):
+                    exact[r] = float(d)
+            order = sorted(exact, key=lambda r: (exact[r], r))
+            kth = exact[order[k - 1]] ** 2 if len(order) >= k else np.inf
+            # every other reference: unseen (>= the smallest tau) or seen above the cut
+            bound = min(float(tau.min()), min((d for r, d in seen.items() if r not in exact), default=np.inf))
+            if bound > kth * (1 + 1e-4) + 1e-9 or limit >= min(total, MAX_ROWS):
+                idx = np.array(order[:k], np.int64)
+                return idx, np.array([exact[r] for r in idx], np.float64)
+            todo = [i for i in range(len(q)) if tau[i] <= kth * (1 + 1e-4) + 1e-9]
+            limit = min(total, MAX_ROWS, 4 * limit)
 
     def search(queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         rows = vectors.query_rows(queries)
-        per = rows.shape[1] if rows.ndim == 3 else 1
-        keep = min(len(names), k + RERANK_MARGIN)
-        hits = nearest_rows(rows.reshape(len(rows) * per, -1), keep)
+        rows = rows.reshape(len(rows), rows.shape[1] if rows.ndim == 3 else 1, rows.shape[-1])
+        k = max(0, min(int(k), len(names)))
         out_d, out_i = np.zeros((len(rows), k)), np.zeros((len(rows), k), np.int64)
-        for qi in range(len(rows)):
-            merged = sorted((d, owner.get(row, -1)) for j in range(per) for row, d in hits[qi * per + j])
-            cands: list[int] = []
-            for _, ref in merged:
-                if ref < 0:
-                    raise InputError(collection.uri, f"collection {collection.name!r} holds a reference of {texture.name} "
-                                                     "that is not in its map now: rebuild it (groundret index)")
-                if ref not in cands:
-                    cands.append(ref)
-                    if len(cands) == keep:
-                        break
-            idx = np.array(cands, np.int64)
-            best = best_pair(rows[qi], collection.vectors_of(texture.name, [texture.database.paths[i] for i in cands], m))
-            order = np.lexsort((idx, best))[:k]
-            out_i[qi], out_d[qi] = idx[order], best[order]
+        for qi in range(len(rows) if k else 0):
+            out_i[qi], out_d[qi] = top_k(rows[qi], k)
         return out_d, out_i
 
     def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        paths = texture.database.paths
-        return np.array([best_pair(collection.vectors_of(texture.name, [paths[i]], m)[0],
-                                   collection.vectors_of(texture.name, [paths[j]], m))[0] for i, j in zip(a, b)])
+        return np.array([best_pair(stored_rows([int(i)])[0], stored_rows([int(j)]))[0] for i, j in zip(a, b)])
 
     return References(len(names), search, distances)
 
