@@ -26,7 +26,7 @@ browser-deps:
 	       test "$$CI" != true; }; }
 
 test: install browser-deps
-	OMP_NUM_THREADS=2 $(PY) -m pytest -q
+	OMP_NUM_THREADS=2 $(PY) -m pytest -q --durations=15
 
 test-fast: install
 	$(PY) -m pytest -q -m 'not slow and not browser'

@@ -21,11 +21,6 @@ def overlap_colors(overlaps: np.ndarray) -> np.ndarray:
     return out.astype(np.uint8)
 
 
-def overlap_rgb(o: float) -> tuple[int, int, int]:
-    """One overlap's colour as an (r, g, b) tuple."""
-    return tuple(int(v) for v in overlap_colors(np.array([o]))[0])
-
-
 def overlap_text(o: float) -> str:
     """An overlap as the labels print it: two decimals, ``?`` where it is unknown (an upload)."""
     return f"{o:.2f}" if np.isfinite(o) else "?"

@@ -100,9 +100,6 @@ class Texture:
     image_size: tuple[int, int]  # (W, H) of every image of the texture
     calibrated: bool = True
 
-    def image_path(self, rel: str) -> Path:
-        return self.root / rel
-
     def load_image(self, rel: str) -> np.ndarray:
         """Decode one image of this texture to (H, W) uint8 gray, checking its size."""
         image = load_gray(self.root / rel)

@@ -46,10 +46,6 @@ def wrap_deg(a: float | np.ndarray) -> float | np.ndarray:
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 
-def invert(T: np.ndarray) -> np.ndarray:
-    return np.linalg.inv(T)
-
-
 def compose(*Ts: np.ndarray) -> np.ndarray:
     """``compose(A, B, C) = A @ B @ C`` (C applied first)."""
     out = np.eye(3)

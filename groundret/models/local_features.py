@@ -267,10 +267,6 @@ def stretch_contrast(image: np.ndarray, low: float = 0.5, high: float = 99.5) ->
     return np.clip(scaled + 0.5, 0, 255).astype(np.uint8)
 
 
-def _empty(name: str) -> tuple[np.ndarray, np.ndarray]:
-    return Extractor(FeatureConf(name)).empty()
-
-
 @dataclass(frozen=True)
 class FeatureSet:
     """Features of many images, concatenated.
@@ -369,7 +365,3 @@ def texture_features(texture, paths: list[str] | tuple[str, ...] | None = None, 
     except _NotCached:
         return None
     return FeatureSet(arrays["keypoints"], arrays["descriptors"], arrays["offsets"])
-
-
-def with_keypoints(conf: FeatureConf, n: int) -> FeatureConf:
-    return replace(conf, max_keypoints=int(n))

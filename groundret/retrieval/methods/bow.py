@@ -110,10 +110,6 @@ def geo_conf(options: Options, tuned: dict | None = None) -> "GeoConf":
                    candidates=int(options.geo_candidates)).check()
 
 
-def texture_conf(texture: Texture, options: Options) -> BowConf:
-    return texture_confs(texture, options)[0]
-
-
 def texture_confs(texture: Texture, options: Options) -> "tuple[BowConf, GeoConf]":
     """(BowConf, GeoConf) of a texture: the flags, or its tuned setting."""
     conf = base_conf(options)

@@ -421,13 +421,13 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
     in-process: the exact top k by best pair, ties to the lower reference index, found by a
     threshold search over the engine's per-vector neighbour lists.
 
-    Each query vector asks the engine for its nearest rows (``first_limit`` of them, then four
-    times as many for the vectors that still bound the answer). A reference seen in a list has an
-    upper bound on its best pair (its nearest row seen); one missing from every list is at least
-    the nearest of the lists' last distances away (``bound``). The references whose upper bound
-    is among the k + margin smallest are re-ranked by the exact float64 best pair of their stored
-    rows (a flat model's one pair; NetVLAD's penalties are a coordinate of the rows), and the
-    search stops once every other reference is bounded away from the k-th of them. With the
+    Each query vector asks the engine for its nearest rows (max(16, 2 (k + margin) / the query's
+    vectors) of them, then four times as many for the vectors whose list still binds). A
+    reference seen in a list has an upper bound on its best pair (its nearest row seen); the
+    references whose bound is among the k + margin smallest are re-ranked by the exact float64
+    best pair of their stored rows (a flat model's one pair; NetVLAD's penalties are a
+    coordinate of the rows). A list binds while it ends nearer than the k-th of them and holds
+    fewer than k + margin distinct references (``top_k`` says why that is enough). With the
     engine's exact ``flat`` index that is the top k of in-process search; the rows of the last
     references re-ranked are kept (``ROW_CACHE`` references), as a sequence's queries share most
     of their candidates.
@@ -467,19 +467,27 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
         return np.sqrt(np.maximum(sq.reshape(len(q64), len(rows), m).min(axis=(0, 2)), 0.0))
 
     def top_k(q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """One query's (m', d) rows -> its k best references and their best pairs."""
+        """One query's (m', d) rows -> its k best references and their best pairs.
+
+        A true top-k reference t is re-ranked: if the list of t's best-pair row holds that
+        pair, fewer than k references are seen nearer, so t is within the cut; if not, that
+        list ended nearer than t's best pair (it binds, and is deepened) or holds keep distinct
+        references, all nearer than t (then t is not in the top k)."""
         total = len(names) * m
         keep = min(len(names), k + RERANK_MARGIN)
-        limit = min(total, MAX_ROWS, max(16, -(-2 * keep // len(q))))
+        deepest = min(total, MAX_ROWS, keep * m)  # keep * m rows hold keep distinct references
+        limit = min(deepest, max(16, -(-2 * keep // len(q))))
         lists: list[list[tuple[int, float]]] = [[] for _ in range(len(q))]
-        tau = np.zeros(len(q))          # squared distance each list's last row bounds (inf: all rows seen)
+        tau = np.zeros(len(q))       # each list's last squared distance: every row not in it is as far
+        full = np.zeros(len(q), bool)  # the list holds every row, or keep distinct references
         exact: dict[int, float] = {}
         todo = list(range(len(q)))
         while True:
             for i, found in zip(todo, collection.search_rows(texture.name, q[todo], limit)):
                 lists[i] = found
-                tau[i] = found[-1][1] if len(found) == limit and limit < total else np.inf
-            seen: dict[int, float] = {}
+                tau[i] = found[-1][1] if found else np.inf
+                full[i] = len(found) < limit or limit >= deepest or len({owner.get(row, -1) for row, _ in found}) >= keep
+            seen: dict[int, float] = {}  # reference -> its nearest row seen (at least its best pair)
             for found in lists:
                 for row, d in found:
                     ref = owner.get(row, -1)
@@ -496,13 +504,11 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
                     exact[r] = float(d)
             order = sorted(exact, key=lambda r: (exact[r], r))
             kth = exact[order[k - 1]] ** 2 if len(order) >= k else np.inf
-            # every other reference: unseen (>= the smallest tau) or seen above the cut
-            bound = min(float(tau.min()), min((d for r, d in seen.items() if r not in exact), default=np.inf))
-            if bound > kth * (1 + 1e-4) + 1e-9 or limit >= min(total, MAX_ROWS):
+            todo = [i for i in range(len(q)) if not full[i] and tau[i] <= kth * (1 + 1e-4) + 1e-9]
+            if not todo:
                 idx = np.array(order[:k], np.int64)
                 return idx, np.array([exact[r] for r in idx], np.float64)
-            todo = [i for i in range(len(q)) if tau[i] <= kth * (1 + 1e-4) + 1e-9]
-            limit = min(total, MAX_ROWS, 4 * limit)
+            limit = min(deepest, 4 * limit)
 
     def search(queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         rows = vectors.query_rows(queries)
