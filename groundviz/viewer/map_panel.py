@@ -34,7 +34,7 @@ LEGEND = ("<small>map: <b style='color:#00c8ff'>query</b> · candidates by true 
           "<b style='color:#aaaaaa'>selected</b>; click a footprint to select it</small>")
 
 
-REFERENCE_COLOR = (175, 200, 230)
+REFERENCE_LINES = ((175, 200, 230), 0.001, 1.0)  # the reference footprints' colour, height and width
 
 
 def _blank() -> np.ndarray:
@@ -88,12 +88,10 @@ class MapPanel:
         if self.in_view is not None:
             self.in_view.clear()
         many = len(tv.ref_footprints) > ctx.conf.footprint_budget
-        self.in_view = ViewFootprints(tv.ref_footprints, frame, ctx.conf.footprint_budget, REFERENCE_COLOR) if many else None
-        ctx.lines("/map/references", tv.ref_footprints[:0] if many else tv.ref_footprints, REFERENCE_COLOR, 0.001, 1.0)
+        self.in_view = ViewFootprints(tv.ref_footprints, frame, ctx.conf.footprint_budget, *REFERENCE_LINES) if many else None
+        ctx.lines("/map/references", tv.ref_footprints[:0] if many else tv.ref_footprints, *REFERENCE_LINES)
         self.legend.content = LEGEND + (f"<small> · {len(tv.ref_footprints):,} references: their footprints appear where "
                                         "you zoom in</small>" if many else "")
-        for client in ctx.server.get_clients().values():
-            self.on_camera(client)
 
     def on_camera(self, client: ClientHandle) -> None:
         """A browser's camera moved: its detail tiles and footprints follow (``groundviz.viewer.tiles``)."""

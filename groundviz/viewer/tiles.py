@@ -171,8 +171,8 @@ class ViewFootprints:
 
     NAME = "/map/references_in_view"
 
-    def __init__(self, quads: np.ndarray, frame: MapFrame, budget: int, color=(175, 200, 230), z: float = 0.001,
-                 width: float = 1.0, margin: float = 0.5) -> None:
+    def __init__(self, quads: np.ndarray, frame: MapFrame, budget: int, color: tuple[int, int, int], z: float, width: float,
+                 margin: float = 0.5) -> None:
         self.quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
         self.lo, self.hi = self.quads.min(axis=1), self.quads.max(axis=1)
         self.frame, self.budget, self.margin = frame, int(budget), float(margin)
