@@ -16,7 +16,10 @@ process of its own; its wall time and the peak RSS of its process tree):
 
 Whole-map fallback is off and rings are capped at a tenth of the map on both sides (the store
 sets both: it never reads the whole map), so that the two localize the same queries against the
-same candidates.
+same candidates. Each "in memory" run follows an untimed one of the same command, so its map's
+SIFT is in the user feature cache as the store's is on disk: both sides time localization, not a
+first extraction (which ``index --feature-store`` does once, and a cold in-memory run each time
+its cache has been evicted).
 
     python -m benchmarks.bench_engine   (needs data/demo and data/paper6 with benchmarks/paper/retrievals)
 """
@@ -37,6 +40,19 @@ def measured(*args: str) -> tuple[float, float]:
     """``groundret ARGS`` in a child process: (seconds, peak RSS of its process tree in MiB)."""
     seconds, peak, _ = run_measured([sys.executable, "-m", "groundret", *map(str, args)])
     return seconds, peak
+
+
+def localize_both(loc: list, store: Path, folder: Path) -> list[tuple[str, float, float, Path]]:
+    """``localize`` ARGS with the map in memory (after an untimed run that fills the feature cache)
+    and from ``store``: (name, seconds, peak MiB, output folder) each."""
+    got = []
+    for name, extra in (("in memory", []), ("from the feature store", ["--feature-store", store])):
+        out = folder.with_name(f"{folder.name}_{name.replace(' ', '_')}")
+        if not extra:
+            measured(*loc, "--out", out.with_name(out.name + "_warmup"))
+        s, m = measured(*loc, *extra, "--out", out)
+        got.append((name, s, m, out))
+    return got
 
 
 def success(folder: Path) -> tuple[float, int]:
@@ -65,12 +81,12 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
                 Row(SECTION, "demo wood, 120 queries: retrieve --index-uri (k 11)", s_en, "s",
                     f"peak {m_en:,.0f} MiB; RETRIEVALS.tsv {'identical to' if same else 'DIFFERENT from'} in-process")]
         loc = ["localize", demo, "--retrievals", t / "engine.tsv", "--k", "11", *NO_FALLBACK]
-        for name, extra in (("in memory", []), ("from the feature store", ["--feature-store", t / "store"])):
-            folder = t / name.replace(" ", "_")
-            s, m = measured(*loc, *extra, "--out", folder)
+        folders = []
+        for name, s, m, folder in localize_both(loc, t / "store", t / "demo"):
             ok, n = success(folder)
+            folders.append(folder)
             out.append(Row(SECTION, f"demo wood: localize {n} queries {name}", s, "s", f"success {ok:.1f} %; peak {m:,.0f} MiB"))
-        same = (t / "in_memory" / "poses.tsv").read_text() == (t / "from_the_feature_store" / "poses.tsv").read_text()
+        same = (folders[0] / "poses.tsv").read_text() == (folders[1] / "poses.tsv").read_text()
         out.append(Row(SECTION, "demo wood: poses.tsv of the two", float(same), "identical", ""))
         if quick:
             return out
@@ -81,9 +97,7 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
                        f"peak {m:,.0f} MiB; {FeatureStore(t / 'big').disk_bytes() / 4608 / 1024:.0f} KiB a reference"))
         loc = ["localize", paper, "--retrievals", ret, "--k", "100", "--textures", "wood", "--max-queries", str(PAPER_QUERIES),
                *NO_FALLBACK]
-        for name, extra in (("in memory", []), ("from the feature store", ["--feature-store", t / "big"])):
-            folder = t / ("big_" + name.replace(" ", "_"))
-            s, m = measured(*loc, *extra, "--out", folder)
+        for name, s, m, folder in localize_both(loc, t / "big", t / "big"):
             ok, n = success(folder)
             out.append(Row(SECTION, f"paper-scale wood: localize {n} queries {name} (top 100)", s, "s",
                            f"success {ok:.1f} %; peak {m:,.0f} MiB"))
@@ -118,9 +132,7 @@ def warehouse_rows(t: Path) -> list[Row]:
             out.append(Row(SECTION, f"{tag}: retrieve --index-uri (k 11)", s, "s",
                            f"peak {m:,.0f} MiB; RETRIEVALS.tsv {'identical to' if same else 'DIFFERENT from'} in-process"))
         loc = ["localize", data, "--retrievals", ret, "--k", "11", *NO_FALLBACK]
-        for name, extra in (("in memory", []), ("from the feature store", ["--feature-store", store])):
-            folder = t / f"wh_{area:g}_{name.replace(' ', '_')}"
-            s, m = measured(*loc, *extra, "--out", folder)
+        for name, s, m, folder in localize_both(loc, store, t / f"wh_{area:g}"):
             ok, n = success(folder)
             out.append(Row(SECTION, f"{tag}: localize {n} queries {name} (top 11)", s, "s", f"success {ok:.1f} %; peak {m:,.0f} MiB"))
     return out

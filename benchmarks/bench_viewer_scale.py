@@ -81,7 +81,7 @@ def _png(page) -> tuple[bytes, np.ndarray]:
 
 def rerun_web_open(rrd: Path, timeout_s: float = 300.0) -> tuple[float, bytes]:
     """Seconds from loading Rerun's web viewer page until its map view shows the floor, and a
-    screenshot 5 s later."""
+    screenshot once the view has settled (``settled_png``: the recording streamed in whole)."""
     from playwright.sync_api import sync_playwright
 
     from groundviz.browser import launch, rerun_web_viewer
@@ -101,10 +101,23 @@ def rerun_web_open(rrd: Path, timeout_s: float = 300.0) -> tuple[float, bytes]:
             else:
                 raise RuntimeError(f"Rerun's web viewer did not draw the map within {timeout_s:.0f} s")
             opened = time.time() - t0
-            time.sleep(5)
-            return opened, _png(page)[0]
+            return opened, settled_png(page)
         finally:
             browser.close()
+
+
+def settled_png(page, every_s: float = 3.0, timeout_s: float = 180.0) -> bytes:
+    """A screenshot once two taken ``every_s`` apart agree (mean absolute difference under half a
+    grey level): the viewer has drawn what it had streamed. RuntimeError past ``timeout_s``."""
+    image = _png(page)[1]
+    t0 = time.time()
+    while time.time() < t0 + timeout_s:
+        time.sleep(every_s)
+        next_png, next_image = _png(page)
+        if next_image.shape == image.shape and np.abs(next_image.astype(float) - image).mean() < 0.5:
+            return next_png
+        image = next_image
+    raise RuntimeError(f"the view did not settle within {timeout_s:.0f} s")
 
 
 def _footprints_sent(viewer, client) -> int:

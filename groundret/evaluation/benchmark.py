@@ -161,8 +161,8 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
 
     files: dict[str, Path] = {}
     if have_dml:
-        dml_key = {"model": _digest(model_path)}
         dml_options = {"model": model_path}
+        dml_key = {"model": _digest(model_path), **dml_method.ranking_inputs(dml_options)}
         files["dml"] = retrieval_stage("dml", "dml", k, dml_options, ["--model", str(model_path)], dml_key)
         files["dml-wide"] = retrieval_stage("dml-wide", "dml", k_wide, dml_options, ["--model", str(model_path)], dml_key)
     files["bow"] = retrieval_stage("bow", "bow", k, {"tuned": sweep_json, "seed": seed}, ["--bow-tuned", str(sweep_json)],

@@ -223,6 +223,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     from groundret.evaluation.paper_report import write_results
     from groundret.models.dense_cnn import DENSE_MODELS
     from groundret.retrieval import bow_sweep, retrieve
+    from groundret.retrieval.methods import dml
 
     check_conf(conf)
     data, out = Path(data), Path(out_dir)
@@ -305,7 +306,7 @@ def main(conf: dict, data: Path, out_dir: Path) -> Path:
     plans: list[tuple[str, str, dict, dict]] = []
     for family, path in [*models.items(), *given.items()]:
         name = retrieval_name(family)
-        plans.append((name, "dml", {"model": path}, {"model": digest(path)}))
+        plans.append((name, "dml", {"model": path}, {"model": digest(path), **dml.ranking_inputs({"model": path})}))
     for name, (folder, _) in sweeps.items():
         plans.append((name, "bow", {"tuned": folder / "sweep.json", "seed": seed}, {"tuned": digest(folder / "sweep.json")}))
     plans.append(("random", "random", {"seed": seed}, {}))

@@ -10,7 +10,8 @@ Rows (each an unseen floor, its evaluation sequences as queries):
 * the ``ground`` photo set: the ``general`` model (the shipped one: trained on the procedural
   folders and ``check``; ``ground`` is never trained on).
 
-Columns: that model as it is; adapted by ``groundret train --from-map`` (the floor's map alone,
+Columns: that model as it is (searched in each map's own whitening, the retrieval default), and
+the same with ``--map-whitening 0`` (``unwhitened``: its vectors as the network makes them); adapted by ``groundret train --from-map`` (the floor's map alone,
 its training sequences never read) for each of ``from_map_minutes``, from one run validated and
 saved at each mark; the per-floor model trained on the floor's own posed sequences
 (``per_floor``: a shipped one per set where given, else trained here, ``per_floor_minutes`` a
@@ -84,6 +85,7 @@ def main(conf: UnseenConf, out: Path) -> Path:
     """Run the unseen-floor benchmark into ``out``; returns ``out``/unseen.md."""
     from groundret.cache import make_key
     from groundret.data.dataset import load_dataset
+    from groundret.retrieval.methods.dml import ranking_inputs
     from groundret.stages import Runner, Stage
 
     conf = conf.check_inputs()
@@ -179,12 +181,14 @@ def main(conf: UnseenConf, out: Path) -> Path:
         tag = f"{group}-{floor}"
         cells: dict[str, Path] = {}
 
-        def dml(column: str, ckpt: Path) -> None:
-            tsv = retrieve_stage(f"{tag}-{column}", folder, floor, "dml", k, {"model": ckpt},
-                                 {"model": lambda: _digest(ckpt)})
+        def dml(column: str, ckpt: Path, **given: Any) -> None:
+            options = {"model": ckpt, **given}
+            tsv = retrieve_stage(f"{tag}-{column}", folder, floor, "dml", k, options,
+                                 {"model": lambda: _digest(ckpt), **ranking_inputs(options)})
             cells[column] = evaluate_stage(f"{tag}-{column}", folder, floor, k, tsv)
 
         dml("generalized", model)
+        dml("unwhitened", model, map_whitening=0)  # the same model, its vectors as they are
         for m, path in zip(minutes, from_map_stage(tag, folder, floor, model)):
             dml(f"from-map-{m:g}", path)
         if per_floor is not None:
@@ -276,7 +280,7 @@ GROUPS = {"data": "Procedural floors, leave one floor out", "check": "The check 
 
 def write_report(out: Path, conf: UnseenConf, rows: list[dict], minutes: tuple[float, ...]) -> Path:
     """``out``/unseen.json and unseen.md from the evaluations done so far (a missing one: not run)."""
-    columns = ["generalized", *[f"from-map-{m:g}" for m in minutes], "per-floor", "bow", "bow-improved", "random"]
+    columns = ["generalized", "unwhitened", *[f"from-map-{m:g}" for m in minutes], "per-floor", "bow", "bow-improved", "random"]
     result: dict = {"columns": columns, "groups": {}}
     for group in ("data", "check", "ground"):
         mine = [r for r in rows if r["group"] == group]

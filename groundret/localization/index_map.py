@@ -31,6 +31,7 @@ from groundret import parallel
 from groundret.data.dataset import load_dataset, parse_name_list
 from groundret.errors import InputError
 from groundret.nn.vector_db import DEFAULT_COLLECTION, ENGINE_INDEXES, MapCollection, ivf_settings
+from groundret.retrieval.whitening import DIMS as WHITENING_DIMS
 
 ON_INTERRUPT = "the references written so far are kept; rerun the same command to add the rest"
 WRITE_BATCH = 128  # references per insert
@@ -47,6 +48,7 @@ class IndexConf:
     collection: str = DEFAULT_COLLECTION
     engine_index: str = "flat"        # ENGINE_INDEXES: exact FLAT, or IVF_FLAT (approximate)
     batch_size: int = 256
+    map_whitening: int = WHITENING_DIMS  # the rows' map whitening (retrieve --map-whitening); 0: as the model makes them
     ray: parallel.RayConf = field(default_factory=parallel.RayConf)
 
 
@@ -124,10 +126,11 @@ class EmbedBatch:
 
 
 def embed_batch(batch: EmbedBatch) -> np.ndarray:
-    """A Ray task: the (n, m, d) float32 rows of some references, as ``DML.reference_rows``."""
+    """A Ray task: the (n, m, D) float32 rows of some references as the model stores them, before
+    the map's whitening (which the driver fits once and applies: a task never reads the whole map)."""
     from groundret.retrieval.methods.dml import DML, Options
 
-    dml = DML(Options(model=batch.conf.model, regions=batch.conf.regions, batch_size=batch.conf.batch_size))
+    dml = DML(Options(model=batch.conf.model, regions=batch.conf.regions, batch_size=batch.conf.batch_size, map_whitening=0))
     return np.asarray(dml.reference_rows(batch.texture, batch.paths)[1][:], np.float32)
 
 
@@ -136,7 +139,7 @@ def index_vectors(conf: IndexConf, textures: list, uri: str, pool: Any = None) -
     (embedded a batch a Ray task where ``pool`` is given)."""
     from groundret.retrieval.methods.dml import DML, Options
 
-    dml = DML(Options(model=conf.model, regions=conf.regions, batch_size=conf.batch_size))
+    dml = DML(Options(model=conf.model, regions=conf.regions, batch_size=conf.batch_size, map_whitening=conf.map_whitening))
     first = dml.vectors_for(textures[0])  # every floor's vectors have its form, rows and size
     nlist = nprobe = 0
     if conf.engine_index == "ivf":
@@ -145,7 +148,9 @@ def index_vectors(conf: IndexConf, textures: list, uri: str, pool: Any = None) -
     collection = MapCollection.open(uri, conf.collection, want, create=True)
     written = 0
     for texture in textures:
-        done = collection.complete_images(texture.name)
+        vectors = dml.vectors_for(texture)
+        floor = vectors.engine_floor  # the floor and its whitening: rows of another whitening are never topped up
+        done = collection.complete_images(floor)
         paths = list(texture.database.paths)
         todo = [i for i, p in enumerate(paths) if p not in done]
         if not todo:
@@ -153,12 +158,13 @@ def index_vectors(conf: IndexConf, textures: list, uri: str, pool: Any = None) -
         poses = np.asarray(texture.database.poses, np.float64)
         batches = [np.asarray(todo[a:a + WRITE_BATCH], np.int64) for a in range(0, len(todo), WRITE_BATCH)]
         if pool is None:
-            rows = dml.reference_rows(texture)[1]
+            rows = vectors.reference_rows()
             embedded = (np.asarray(rows[pick], np.float32) for pick in batches)
         else:  # one Ray task a batch; the single process's rows, the batches written in their order
-            embedded = iter(pool.map(embed_batch, [EmbedBatch(texture, conf, [paths[i] for i in pick]) for pick in batches]))
+            raw = pool.map(embed_batch, [EmbedBatch(texture, conf, [paths[i] for i in pick]) for pick in batches])
+            embedded = (np.asarray(vectors.white(got), np.float32) for got in raw)
         for a, (pick, got) in enumerate(zip(batches, embedded)):
-            collection.write(texture.name, [paths[i] for i in pick], poses[pick], got)
+            collection.write(floor, [paths[i] for i in pick], poses[pick], got)
             written += len(pick)
             print(f"groundret index: {texture.name}: {written}/{len(todo)} references written", file=sys.stderr, flush=True)
         collection.flush()
@@ -188,6 +194,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the engine's index of a new collection: flat (exact, the same top k as in-process "
                              "search) or ivf (IVF_FLAT, approximate; faster on large maps) (default flat)")
     parser.add_argument("--batch-size", type=int, default=256, help="images per forward pass when embedding (default 256)")
+    parser.add_argument("--map-whitening", type=int, default=WHITENING_DIMS, metavar="DIMS",
+                        help=f"store the vectors in each map's own whitening, as retrieve searches them (default {WHITENING_DIMS}; "
+                             "0: as the model makes them, for retrieve --map-whitening 0)")
     parallel.add_arguments(parser)
 
 
@@ -195,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
     conf = IndexConf(uri=args.uri, feature_store=args.feature_store, feature=args.feature, model=args.model,
                      regions=args.regions, textures=tuple(parse_name_list(args.textures) or ()) or None,
                      collection=args.collection, engine_index=args.engine_index, batch_size=args.batch_size,
-                     ray=parallel.from_args(args))
+                     map_whitening=args.map_whitening, ray=parallel.from_args(args))
     for written in main(conf, args.data):
         print(written)
     return 0

@@ -133,26 +133,32 @@ class Projection:
                 "pq": None if self.codebook is None else int(self.codebook.shape[0])}
 
 
-class CodedVectors:
-    """(N, R, d) product-quantised vectors kept as their (N, R, M) uint8 codes and decoded on
-    indexing: ``coded[a:b]`` or ``coded[rows]`` gives those items' (n, R, d) float32
-    reconstructions, so a search can read a block at a time and hold only the codes (M bytes
-    a vector instead of 4 d)."""
+class DecodedOnRead:
+    """(N, R, d) float32 vectors kept in another form and made on indexing: ``rows[a:b]`` or
+    ``rows[items]`` gives those items' (n, R, d) values, so a search reads a block at a time.
+    Subclasses set ``shape`` and define ``__getitem__``."""
 
-    def __init__(self, codes: np.ndarray, projection: Projection) -> None:
-        self.codes = np.asarray(codes, np.uint8)
-        self.projection = projection
-        n, r, _ = self.codes.shape
-        self.shape = (n, r, projection.dims)
+    shape: tuple[int, int, int]
 
     def __len__(self) -> int:
         return self.shape[0]
 
     @property
     def decoded_bytes(self) -> int:
-        """Bytes of all the reconstructions as float32."""
+        """Bytes of all the vectors as float32."""
         n, r, d = self.shape
         return n * r * d * 4
+
+
+class CodedVectors(DecodedOnRead):
+    """Product-quantised vectors kept as their (N, R, M) uint8 codes, their reconstructions made on
+    reading (M bytes a vector instead of 4 d)."""
+
+    def __init__(self, codes: np.ndarray, projection: Projection) -> None:
+        self.codes = np.asarray(codes, np.uint8)
+        self.projection = projection
+        n, r, _ = self.codes.shape
+        self.shape = (n, r, projection.dims)
 
     def __getitem__(self, items: Any) -> np.ndarray:
         part = self.codes[items]

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from groundret.models.compact import CodedVectors
+from groundret.models.compact import DecodedOnRead
 from groundret.nn.index import EXACT_INDEXES, build_stored_index
 from groundret.nn.index_base import RERANK_MARGIN
 from groundret.ranking import first_distinct
@@ -127,8 +127,8 @@ def best_pair_search(refs: Any, queries: np.ndarray, k: int,
 class RegionSearch:
     """The best-pair search over references' region vectors, for batch and one-image retrieval.
 
-    ``refs`` (N, R, D), an array or ``CodedVectors`` (decoded here if they fit ``DECODED_BUDGET``,
-    else kept as codes); ``storage`` the vectors' stored precision ("float16": exact over those
+    ``refs`` (N, R, D), an array or rows decoded on reading (``CodedVectors``, a map's
+    ``whitening.WhitenedRows``: decoded here if they fit ``DECODED_BUDGET``, else kept as they are); ``storage`` the vectors' stored precision ("float16": exact over those
     values). An exact index name gets ``best_pair_search``; an approximate one is built over the
     N x R rows and ranked by ``rank_by_best_pair``.
     """
@@ -136,7 +136,7 @@ class RegionSearch:
     def __init__(self, refs: Any, index_name: str, storage: str = "float32") -> None:
         self.n, self.regions, dim = refs.shape
         self.index, self.mean = None, None
-        if isinstance(refs, CodedVectors) and refs.decoded_bytes <= DECODED_BUDGET:
+        if isinstance(refs, DecodedOnRead) and refs.decoded_bytes <= DECODED_BUDGET:  # codes, or rows whitened on reading
             refs = refs[:]
         if index_name in EXACT_INDEXES:
             self.refs = refs.astype(np.float16) if storage == "float16" else refs

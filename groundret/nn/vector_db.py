@@ -48,16 +48,17 @@ class CollectionInfo:
     index: str = "flat"  # ENGINE_INDEXES
     nlist: int = 0
     nprobe: int = 0
+    map_whitening: int = 0  # the rows' map whitening (retrieval.whitening) dims; 0: as the model made them
     version: int = INFO_VERSION
 
     def check_same(self, other: "CollectionInfo", where: str) -> None:
         """InputError unless ``other`` (the model now asked for) made vectors like these."""
-        if (self.model_sha256, self.form, self.rows_per_reference, self.dim) != \
-                (other.model_sha256, other.form, other.rows_per_reference, other.dim):
+        if (self.model_sha256, self.form, self.rows_per_reference, self.dim, self.map_whitening) != \
+                (other.model_sha256, other.form, other.rows_per_reference, other.dim, other.map_whitening):
             raise InputError(where, f"this collection was built by model {self.model} (sha256 {self.model_sha256[:12]}, "
-                                    f"{self.form}, {self.rows_per_reference} vectors of {self.dim} a reference), not by "
-                                    f"{other.model} (sha256 {other.model_sha256[:12]}, {other.form}, {other.rows_per_reference} "
-                                    f"of {other.dim}); build another collection (groundret index --collection NAME)")
+                                    f"{self.form}, {self.rows_per_reference} vectors of {self.dim} a reference, map whitening "
+                                    f"{self.map_whitening}), not by {other.model} (sha256 {other.model_sha256[:12]}, {other.form}, "
+                                    f"{other.rows_per_reference} of {other.dim}, map whitening {other.map_whitening}); build another collection (groundret index --collection NAME)")
 
 
 def is_server_uri(uri: str) -> bool:

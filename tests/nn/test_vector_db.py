@@ -54,7 +54,32 @@ def test_milvus_lite_retrievals_equal_in_process_search(run_cli, tiny_data, tmp_
     first = texture.database.paths[3]
     pose = texture.database.poses[3]
     got = [v for v in rows.values() if v[1] == first and v[2] == 0][0]
-    assert got[0] == "wood" and np.allclose(got[3][:2], (pose[0, 2], pose[1, 2]))
+    assert got[0].split("@")[0] == "wood" and np.allclose(got[3][:2], (pose[0, 2], pose[1, 2]))
+    assert ("@" in got[0]) == (model != NETVLAD)  # whitened rows are kept under the floor and its whitening
+
+
+def test_a_map_changed_after_indexing_is_written_again_under_its_new_whitening(run_cli, tiny_data, tmp_path):
+    """A map's whitening depends on its references. After one is dropped, index writes the floor's
+    rows again under the new whitening (never topping up rows whitened the old way), and the
+    engine answers as in-process search does on the new map."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_data / "wood", data / "wood")
+    uri = tmp_path / "maps.db"
+    assert run_cli("groundret", "index", data, "--uri", uri).code == 0
+    listing = data / "wood" / "database.txt"
+    lines = listing.read_text().splitlines()
+    listing.write_text("\n".join(lines[2:]) + "\n")  # the first reference (its path and pose lines) gone
+    again = run_cli("groundret", "index", data, "--uri", uri)
+    kept = (len(lines) - 2) // 2
+    assert again.code == 0 and f" {kept} references added" in again.stderr, again.stderr
+    base = ["retrieve", data, "--method", "dml", "--k", "5"]
+    assert run_cli("groundret", *base, "--out", tmp_path / "local.tsv").code == 0
+    assert run_cli("groundret", *base, "--index-uri", uri, "--out", tmp_path / "engine.tsv").code == 0
+    assert (tmp_path / "engine.tsv").read_text() == (tmp_path / "local.tsv").read_text()
+    floors = {v[0] for v in _rows(uri).values()}
+    assert len(floors) == 2 and all(f.startswith("wood@") for f in floors)  # the old floor's rows are another floor
 
 
 def test_a_killed_index_resumes_to_the_same_collection(run_cli, stop_cli_when, tiny_data, tmp_path):
@@ -153,7 +178,7 @@ def test_engine_threshold_search_is_the_literal_best_pair_top_k(tmp_path):
         col.write("floor", paths, poses, rows)
         col.flush()
         texture = SimpleNamespace(name="floor", database=SimpleNamespace(paths=paths))
-        vectors = SimpleNamespace(rows_per_reference=m, query_rows=lambda q: np.asarray(q, np.float32))
+        vectors = SimpleNamespace(rows_per_reference=m, engine_floor="floor", query_rows=lambda q: np.asarray(q, np.float32))
         refs = engine_references(texture, vectors, col)
         near = rows[rng.integers(0, n, 6), :3] + 0.3 * rng.normal(size=(6, 3, d))
         far = 40.0 + 0.1 * rng.normal(size=(2, 3, d))  # every row of the map far away: lists deepen to the end

@@ -19,6 +19,10 @@ images)`` per batch and ``References.search(queries, k)``. The vectors follow th
   the first k distinct references of the V k nearest vectors (``groundret.models.netvlad``);
 * regions (the cnn family's ``DenseConf.regions``): every image as R vectors, references ranked
   by their best pair (``groundret.nn.best_pair``), compact ones held as their codes.
+
+Flat and region vectors are searched in the map's own whitening (``Options.map_whitening``,
+``groundret.retrieval.whitening``): fitted once per floor on its reference vectors (cached), applied
+to references and queries alike; the RETRIEVALS sidecar records it.
 """
 from __future__ import annotations
 
@@ -32,6 +36,7 @@ import numpy as np
 from groundret.data.dataset import ImageSequence, Texture
 from groundret.errors import InputError
 from groundret.ranking import first_distinct
+from groundret.retrieval import whitening as map_whitening
 
 DEFAULT_INDEX = "brute"
 DEFAULT_MODEL = "dml_general_compact.pt"  # in assets/models/; its card: dml_general_compact.json
@@ -46,6 +51,7 @@ class Options:
     regions: int | None = None  # the cnn family's region scale; None: the model's own (DenseConf.regions)
     index_uri: str | None = None  # a vector database (groundret index): Milvus Lite file or server URI; None: in-process
     collection: str = "groundret_maps"
+    map_whitening: int = map_whitening.DIMS  # dims of the map's own whitening (retrieval.whitening); 0: the model's vectors as they are
 
 
 def default_model() -> Path:
@@ -69,6 +75,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "or a Milvus server's http://HOST:19530 (default: in-process search)")
     parser.add_argument("--collection", default=Options.collection,
                         help=f"the vector database's collection (default {Options.collection})")
+    parser.add_argument("--map-whitening", type=int, default=Options.map_whitening, metavar="DIMS",
+                        help="search in a PCA whitening of the model's vectors fitted on each map's own reference images "
+                             "(no poses, no training; cnn-family and image models), keeping DIMS dimensions "
+                             f"(default {Options.map_whitening}; 0: the vectors as the model makes them)")
 
 
 def _model_path(options: Options) -> Path:
@@ -90,6 +100,7 @@ def describe(options: Options) -> dict:
         out["index_uri"], out["collection"] = str(options.index_uri), options.collection
     if options.regions is not None:
         out["regions"] = int(options.regions)
+    out["map_whitening"] = int(options.map_whitening)
     if path.is_file():
         out.update(describe_projection(path))
     return out
@@ -116,7 +127,15 @@ def options_from_meta(meta: dict) -> Options:
         given["index"] = str(meta["index"])
     if meta.get("regions") is not None:
         given["regions"] = int(meta["regions"])
+    given["map_whitening"] = int(meta.get("map_whitening") or 0)  # files from before the option: none
     return Options(**given)
+
+
+def ranking_inputs(options: dict | None = None) -> dict:
+    """The options (fields of ``Options``; the rest at their defaults) that change a DML ranking
+    besides the model file: a resumable stage's inputs beside the model's digest."""
+    given = Options(**dict(options or {}))
+    return {"map_whitening": int(given.map_whitening), "regions": given.regions}
 
 
 def region_scale(loaded: Any, override: int | None) -> int:
@@ -145,11 +164,20 @@ class DML:
                 raise InputError(None, f"--regions must not be negative, got {self.scale}")
         elif options.regions is not None:
             raise InputError(self.loaded.path, "--regions applies to cnn-family models (groundret train --backbone cnn) only")
+        if options.map_whitening < 0:
+            raise InputError(None, f"--map-whitening must not be negative, got {options.map_whitening}")
+        self._whitenings: dict[int, tuple[Texture, Any]] = {}  # id(texture) -> (texture, its map's whitening)
 
     def vectors_for(self, texture: Texture) -> "_Vectors":
         loaded = self.loaded.for_texture(texture)
         form = _Regions if self.scale > 1 else _Variants if loaded.on_local_features else _Flat
-        return form(texture, loaded, self.batch, self.scale)
+        vectors = form(texture, loaded, self.batch, self.scale)
+        if self.options.map_whitening and form is not _Variants:  # NetVLAD's rows carry their penalties: as they are
+            held = self._whitenings.get(id(texture))
+            if held is None or held[0] is not texture:
+                held = self._whitenings[id(texture)] = (texture, vectors.fit_whitening(self.options.map_whitening))
+            vectors.whitening = held[1]
+        return vectors
 
     def encode_references(self, texture: Texture) -> "References":
         """The reference side of one floor: its vectors (cached) in the index of ``options.index``,
@@ -168,7 +196,8 @@ class DML:
 
         return CollectionInfo(model_sha256=self.loaded.digest, model=self.loaded.path.name, form=vectors.form,
                               rows_per_reference=vectors.rows_per_reference, dim=vectors.row_dim,
-                              index=index, nlist=nlist, nprobe=nprobe)
+                              index=index, nlist=nlist, nprobe=nprobe,
+                              map_whitening=0 if vectors.form == "variants" else int(self.options.map_whitening))
 
     def reference_rows(self, texture: Texture, paths: list[str] | None = None) -> tuple["_Vectors", Any]:
         """The floor's vector form and its references' (of ``paths``, default all) (N, m, d)
@@ -222,7 +251,12 @@ def _l2_rows(vectors: Callable[[], np.ndarray]) -> Callable[[np.ndarray, np.ndar
 
 
 class _Vectors:
-    """How one floor's network makes vectors: references, queries from paths, queries from images."""
+    """How one floor's network makes vectors: references, queries from paths, queries from images.
+
+    ``whitening`` (set by ``DML.vectors_for``): the map's ``whitening.MapWhitening``, which every
+    reference and query row then goes through, or None (the rows as the model makes them)."""
+
+    whitening: Any = None
 
     def __init__(self, texture: Texture, loaded: Any, batch: int, scale: int) -> None:
         self.texture, self.loaded, self.batch, self.scale = texture, loaded, batch, scale
@@ -231,8 +265,48 @@ class _Vectors:
 
     @property
     def row_dim(self) -> int:
-        """The dimension of one stored row: the projection's, else the embedding's."""
+        """The dimension of one stored row: the whitening's, else the projection's, else the embedding's."""
+        if self.whitening is not None:
+            return int(self.whitening.dims)
         return int(self.proj.dims) if self.proj is not None else int(self.loaded.model.embedding_dim)
+
+    def raw_reference_rows(self, paths: list[str] | None = None) -> Any:
+        """(N, m, D) the references' (of ``paths``, default all) rows as the model stores them,
+        before any whitening."""
+        raise NotImplementedError
+
+    @property
+    def engine_floor(self) -> str:
+        """The floor's name in a vector database: the texture's, and its whitening's digest (rows
+        of another whitening, say of the map before references were added, are another floor)."""
+        return self.texture.name if self.whitening is None else f"{self.texture.name}@{self.whitening.digest[:16]}"
+
+    def fit_whitening(self, dims: int) -> Any:
+        """The map's ``MapWhitening`` of ``dims`` fitted on the raw rows of the references that
+        ``whitening.fit_paths`` picks (cached), or None."""
+        from groundret.cache import cached_arrays, make_key
+        from groundret.data.images import digest_paths
+
+        sample = map_whitening.fit_paths(list(self.texture.database.paths), self.rows_per_reference)
+        key = make_key(kind="map-whitening", checkpoint=self.loaded.digest, texture=self.texture.fingerprint(),
+                       paths=digest_paths(sample), form=self.form, scale=int(self.scale), dims=int(dims),
+                       power=map_whitening.POWER, shrinkage=map_whitening.SHRINKAGE)
+
+        def fit() -> dict[str, np.ndarray]:
+            found = map_whitening.fit_map_whitening(self.raw_reference_rows(sample), dims)
+            return {"none": np.zeros(0)} if found is None else found.arrays()
+
+        arrays = cached_arrays("embeddings", key, fit)
+        return None if "none" in arrays else map_whitening.MapWhitening.from_arrays(arrays)
+
+    def white(self, rows: Any) -> Any:
+        """``rows`` (..., D) through the map's whitening (an array in, an array out; lazily
+        decoded rows such as ``CodedVectors`` in, ``WhitenedRows`` out), or as they are."""
+        if self.whitening is None:
+            return rows
+        if isinstance(rows, np.ndarray):
+            return self.whitening.apply(rows)
+        return map_whitening.WhitenedRows(rows, self.whitening)
 
     def _resized(self, images: np.ndarray) -> np.ndarray:
         """(Q, H, W) uint8 -> (Q, h, w) uint8 at the model's input size, as the image store."""
@@ -267,8 +341,11 @@ class _Flat(_Vectors):
     def rows_per_reference(self) -> int:
         return 1
 
-    def reference_rows(self, paths: list[str] | None = None) -> np.ndarray:
+    def raw_reference_rows(self, paths: list[str] | None = None) -> np.ndarray:
         return np.asarray(self._stored(paths=paths), np.float32)[:, None]
+
+    def reference_rows(self, paths: list[str] | None = None) -> np.ndarray:
+        return self.white(np.asarray(self._stored(paths=paths), np.float32))[:, None]
 
     def query_rows(self, queries: np.ndarray) -> np.ndarray:
         return np.asarray(queries, np.float32)[:, None]
@@ -276,15 +353,20 @@ class _Flat(_Vectors):
     def references(self, index_name: str) -> References:
         from groundret.nn.index import build_stored_index
 
-        refs = self._stored()
+        refs = self.white(self._stored())
+        if self.whitening is not None and self.storage == "float16":
+            refs = refs.astype(np.float16)  # held at the model's storage precision
         index = build_stored_index(index_name, refs, self.storage)
         return References(len(refs), index.search, _l2_rows(lambda: refs))
+
+    def of_paths(self, paths: list[str]) -> np.ndarray:
+        return self.white(super().of_paths(paths))
 
     def of_images(self, images: np.ndarray) -> np.ndarray:
         from groundret.retrieval.embed import embed_pixels
 
         out = embed_pixels(self.loaded.model, self._resized(images))
-        return out if self.proj is None else np.asarray(self.proj.apply(out), np.float32)
+        return self.white(out if self.proj is None else np.asarray(self.proj.apply(out), np.float32))
 
 
 class _Variants(_Vectors):
@@ -371,8 +453,11 @@ class _Regions(_Vectors):
 
         return region_count(self.scale)
 
-    def reference_rows(self, paths: list[str] | None = None) -> Any:
+    def raw_reference_rows(self, paths: list[str] | None = None) -> Any:
         return self._regions(list(self.texture.database.paths if paths is None else paths), True)
+
+    def reference_rows(self, paths: list[str] | None = None) -> Any:
+        return self.white(self._regions(list(self.texture.database.paths if paths is None else paths), True))
 
     def query_rows(self, queries: np.ndarray) -> np.ndarray:
         return np.asarray(queries, np.float32)
@@ -388,12 +473,16 @@ class _Regions(_Vectors):
         from groundret.nn.best_pair import RegionSearch
         from groundret.retrieval.embed import embed_texture
 
-        stored = self._regions(list(self.texture.database.paths), True)
+        stored = self.white(self._regions(list(self.texture.database.paths), True))
+        if self.whitening is not None and self.storage == "float16" and isinstance(stored, np.ndarray):
+            stored = stored.astype(np.float16)  # held at the model's storage precision
         search = RegionSearch(stored, index_name, self.storage)
 
-        def whole() -> np.ndarray:  # the whole images' vectors: full ones, never the map's N x R full vectors
-            if self.proj is None:
-                return np.ascontiguousarray(stored[:, 0])
+        def whole() -> np.ndarray:
+            """The whole images' vectors: as searched where whitened, else the full ones (never
+            the map's N x R full vectors)."""
+            if self.whitening is not None or self.proj is None:
+                return np.ascontiguousarray(np.asarray(stored[:, 0], np.float32))
             return embed_texture(self.texture, self.texture.database.paths, self.loaded, self.batch)
 
         def ranked(queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -403,7 +492,7 @@ class _Regions(_Vectors):
         return References(len(stored), ranked, _l2_rows(whole))
 
     def of_paths(self, paths: list[str]) -> np.ndarray:
-        return self._regions(paths, False)
+        return self.white(self._regions(paths, False))
 
     def of_images(self, images: np.ndarray) -> np.ndarray:
         import torch
@@ -413,7 +502,7 @@ class _Regions(_Vectors):
         px = torch.from_numpy(self._resized(images)).float().div_(255.0)
         with torch.inference_mode():
             emb = self.loaded.model.region_embeddings(px[:, None], self.scale).numpy()
-        return project_regions(emb, self.proj)
+        return self.white(project_regions(emb, self.proj))
 
 
 def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> References:
@@ -439,8 +528,9 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
 
     names = {p: i for i, p in enumerate(texture.database.paths)}
     m = vectors.rows_per_reference
-    owner = {int(r): i // m for i, r in enumerate(row_ids(texture.name, texture.database.paths, m))}
-    stored = collection.complete_images(texture.name)
+    floor = vectors.engine_floor
+    owner = {int(r): i // m for i, r in enumerate(row_ids(floor, texture.database.paths, m))}
+    stored = collection.complete_images(floor)
     missing = [p for p in names if p not in stored]
     if missing:
         raise InputError(collection.uri, f"collection {collection.name!r} lacks {len(missing)} of the {len(names)} references "
@@ -451,7 +541,7 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
         """(len(refs), m, d) float32 stored rows, from the cache where they are."""
         new = [r for r in refs if r not in cache]
         if new:
-            got = collection.vectors_of(texture.name, [texture.database.paths[r] for r in new], m)
+            got = collection.vectors_of(floor, [texture.database.paths[r] for r in new], m)
             for r, rows in zip(new, got):
                 cache[r] = rows
         for r in refs:
@@ -483,7 +573,7 @@ def engine_references(texture: Texture, vectors: _Vectors, collection: Any) -> R
         exact: dict[int, float] = {}
         todo = list(range(len(q)))
         while True:
-            for i, found in zip(todo, collection.search_rows(texture.name, q[todo], limit)):
+            for i, found in zip(todo, collection.search_rows(floor, q[todo], limit)):
                 lists[i] = found
                 tau[i] = found[-1][1] if found else np.inf
                 full[i] = len(found) < limit or limit >= deepest or len({owner.get(row, -1) for row, _ in found}) >= keep
