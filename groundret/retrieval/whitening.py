@@ -32,7 +32,6 @@ DIMS = 1024        # outputs kept (retrieve --map-whitening); fewer where the ma
 POWER = 0.5        # 0: plain PCA, 1: full whitening
 SHRINKAGE = 0.1    # added to each eigenvalue, in units of their mean: small ones are not blown up
 FIT_ROWS = 16384   # rows the fit reads at most (the map's cost stays bounded)
-APPLY_ROWS = 8192  # rows whitened at a time where the input is not (N, R, D) images
 
 
 @dataclass(frozen=True)
@@ -52,18 +51,18 @@ class MapWhitening:
     def apply(self, x: np.ndarray) -> np.ndarray:
         """(..., D) float -> (..., d) float32, centred, whitened, of unit L2 length (empty in, empty out).
 
-        (N, R, D) rows (images of R vectors) are multiplied an image at a time, so an image's
-        values are the same to the bit in any batch (the whole map, a vector database's write
-        batch, one query); other shapes ``APPLY_ROWS`` rows at a time."""
+        (N, R, D) rows (images of R vectors) are multiplied an image at a time, other shapes a
+        row at a time, so an image's values are the same to the bit in any batch (the whole map, a
+        vector database's write batch, one query)."""
         x = np.asarray(x, np.float32)
         if x.shape[-1] != self.input_dim:
             raise ValueError(f"map whitening expects vectors of {self.input_dim}, got {x.shape}")
         p = self.projection
         flat = x.reshape(-1, x.shape[-1])
-        per, step = (max(x.shape[1], 1), 1) if x.ndim == 3 else (1, APPLY_ROWS)  # rows an image, images a product
+        per = max(x.shape[1], 1) if x.ndim == 3 else 1  # rows an image (other shapes: a row an image); an image a product
         out = np.empty((len(flat), self.dims), np.float32)
-        for a in range(0, len(flat) // per, step):
-            lo, hi = a * per, min(len(flat), (a + step) * per)
+        for a in range(0, len(flat) // per):
+            lo, hi = a * per, (a + 1) * per
             y = (flat[lo:hi] - p.mean) @ p.components.T
             y /= np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12)
             out[lo:hi] = y

@@ -182,7 +182,7 @@ def test_retrieve_with_regions_matches_the_literal_best_pair(run_cli, tiny_data,
 
     out = tmp_path / "r2.tsv"
     res = run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", DENSE, "--regions", "2",
-                  "--textures", "wood", "--k", "3", "--out", out)
+                  "--textures", "wood", "--k", "3", "--map-whitening", "0", "--out", out)
     assert res.code == 0, res.stderr
     assert json.loads(Path(str(out) + ".json").read_text())["regions"] == 2
     table = read_retrievals(out)
@@ -206,7 +206,7 @@ def test_retrieve_with_regions_matches_the_literal_best_pair(run_cli, tiny_data,
 
     whole = tmp_path / "r0.tsv"
     assert run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", DENSE, "--regions", "0",
-                   "--textures", "wood", "--k", "3", "--out", whole).code == 0
+                   "--textures", "wood", "--k", "3", "--map-whitening", "0", "--out", whole).code == 0
     plain = read_retrievals(whole).blocks[("wood", seq.name)]
     assert any(plain[p].references != block[p].references for p in seq.paths)  # the windows change some answers
     run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", DENSE, "--regions", "-1",

@@ -20,7 +20,7 @@ TEX = "concrete,wood"
 def _retrieve(run_cli, data: Path, out: Path, model: Path | None = None, k: int = 5, extra: tuple = ()) -> dict:
     from groundret.formats import read_retrievals
 
-    args = ["retrieve", data, "--method", "dml", "--k", k, "--textures", TEX, "--out", out, *extra]
+    args = ["retrieve", data, "--method", "dml", "--k", k, "--textures", TEX, "--map-whitening", "0", "--out", out, *extra]
     res = run_cli("groundret", *args, *(["--model", model] if model else []))
     assert res.code == 0, res.stderr
     table = read_retrievals(out)
@@ -321,7 +321,7 @@ def test_pq_storage_retrieves_as_the_literal_best_pair_over_the_reconstructions(
     seq = texture.sequences[texture.test_sequences[0]]
     queries = embed_regions(texture, seq.paths, own, 4, 64)
     names = list(texture.database.paths)
-    single = TextureRetriever(texture, "dml", {"model": str(projected["pq"])})
+    single = TextureRetriever(texture, "dml", {"model": str(projected["pq"]), "map_whitening": 0})
     for q, path in enumerate(seq.paths):
         qv = proj.apply(queries[q]).astype(np.float64)
         best = [min(float(np.linalg.norm(a - b)) for a in qv for b in ref_v[r]) for r in range(len(refs))]
