@@ -41,9 +41,9 @@ def real_rows(floors: int = 6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(codes (N, 160) uint8 of the demo floors' reference region vectors, the quantiser's
     (M, 256, 2) codebook, real query vectors (Q, 320) float32)."""
     from groundret.data.dataset import load_dataset
-    from groundret.retrieval.methods.dml import DML
+    from groundret.retrieval.methods.dml import DML, Options
 
-    dml = DML()
+    dml = DML(Options(map_whitening=0))  # the model's own rows, as their codes
     dataset = load_dataset(Path("data/demo"))
     codes, queries = [], []
     for texture in list(dataset.textures.values())[:floors]:
