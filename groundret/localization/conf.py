@@ -45,8 +45,9 @@ class LocalizeConf:
     keypoints_at_320x240: int = 1000
     min_keypoints: int = 150
     reference_keypoint_factor: float = 1.0
-    # A query that finds no pose is tried once more with its illumination flattened (an LED's
-    # spot, a vignette at night): "none" turns the second try off.
+    # A query that finds no pose is tried again with each of these normalizations in turn,
+    # comma-separated: "flatten" its illumination flattened (an LED's spot, a vignette at night),
+    # "denoise" smoothed first (a dim image's sensor noise); "none" turns the retries off.
     retry_normalize: str = "flatten"
     # A top k's first this many candidates (the retrieval's best) are tried alone first, at
     # every scale as the candidates are: where the retrieval ranks the place near the top, as
@@ -121,8 +122,9 @@ class LocalizeConf:
             value = getattr(self, name)
             if value is not None and not value > 0:
                 raise InputError(None, f"{name} must be positive, got {value}")
-        if self.retry_normalize not in NORMALIZATIONS:
-            raise InputError(None, f"unknown retry normalization {self.retry_normalize!r} (known: {', '.join(NORMALIZATIONS)})")
+        for name in self.retry_normalize.split(","):
+            if name not in NORMALIZATIONS:
+                raise InputError(None, f"unknown retry normalization {name!r} (known: {', '.join(NORMALIZATIONS)})")
         if self.first_candidates < 0:
             raise InputError(None, f"first_candidates must be 0 (off) or more, got {self.first_candidates}")
         if self.expand_candidates < 0:
@@ -177,10 +179,9 @@ class LocalizeConf:
         return replace(full, feature=feature, coarse_scale=1.0)
 
     def query_features(self) -> list[FeatureConf]:
-        """The query's features, try by try: as detected, then with the retry's normalization."""
-        if self.retry_normalize in ("none", self.feature.normalize):
-            return [self.feature]
-        return [self.feature, replace(self.feature, normalize=self.retry_normalize)]
+        """The query's features, try by try: as detected, then with each retry normalization."""
+        retries = [n for n in dict.fromkeys(self.retry_normalize.split(",")) if n not in ("none", self.feature.normalize)]
+        return [self.feature] + [replace(self.feature, normalize=n) for n in retries]
 
     def reference_feature(self, image_size: tuple[int, int]) -> FeatureConf:
         """The features of the map's references: the query's, with ``reference_keypoint_factor`` x the budget."""

@@ -152,7 +152,7 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     """This project's pipeline on one query image, in tries, each only where the ones before
     found no pose (``try_plan`` over ``candidate_sets``): at the coarse scale (``coarse_scale``),
     the query as detected against the candidates; then at full resolution, the candidates with
-    the query as detected, with its illumination flattened (``retry_normalize``), then both again
+    the query as detected, then as each of ``retry_normalize`` makes it (flattened, denoised), then all again
     against the candidates and every reference that overlaps them (``expand_candidates`` rings:
     a retrieval that found the right neighbourhood but few of its references), ring after ring;
     then against the retrieval's ranking ``deeper`` (its top ``retrieval_depth`` x k, every

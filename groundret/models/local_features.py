@@ -49,7 +49,8 @@ DETECTOR_KWARGS: dict[str, dict] = {
 }
 
 
-NORMALIZATIONS = ("none", "stretch", "flatten")
+NORMALIZATIONS = ("none", "stretch", "flatten", "denoise")
+DENOISE_SIGMA_PX = 1.5  # the Gaussian of ``denoise``, in pixels of the image as detected
 
 
 @dataclass(frozen=True)
@@ -58,8 +59,10 @@ class FeatureConf:
 
     ``normalize``: ``stretch`` maps the image's 0.5th to 99.5th intensity percentiles onto
     0-255 before detection, so that a dim or flat image (night, a 4x gain drop, a worn floor)
-    gives its detector the same contrast as a bright one; ``none`` detects on the image as it
-    is. ``contrast_threshold``: SIFT's (and the SIFT detector's of latch/brief) contrast
+    gives its detector the same contrast as a bright one; ``flatten`` first divides the image by
+    its own low-pass (``flatten_illumination``: a spot light or vignette); ``denoise`` smooths it
+    by a Gaussian of ``DENOISE_SIGMA_PX`` before flattening, for dim images whose sensor noise
+    outweighs the texture's finest detail; ``none`` detects on the image as it is. ``contrast_threshold``: SIFT's (and the SIFT detector's of latch/brief) contrast
     threshold, None for OpenCV's default (0.04); a lower one finds the weaker keypoints of
     blurred or low-contrast images, and ``max_keypoints`` still keeps only the strongest.
     ``select``: ``response`` keeps the strongest keypoints overall (rows strongest first);
@@ -221,6 +224,8 @@ class Extractor:
             work = stretch_contrast(work)
         elif self.conf.normalize == "flatten":
             work = stretch_contrast(flatten_illumination(work))
+        elif self.conf.normalize == "denoise":
+            work = stretch_contrast(flatten_illumination(cv2.GaussianBlur(work.astype(np.float32), (0, 0), DENOISE_SIGMA_PX)))
         n = self.conf.max_keypoints
         kps = self.detector.detect(work, None)
         # A separate descriptor drops keypoints near the border: describe a margin more, then cut.
