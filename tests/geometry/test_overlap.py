@@ -111,8 +111,19 @@ def test_empty_inputs_give_empty_outputs():
     assert pair_overlap(np.zeros((0, 4, 2)), np.zeros((0, 4, 2))).shape == (0,)
 
 
-finite = st.floats(-2000, 2000, allow_nan=False)
-angle = st.floats(-np.pi, np.pi, allow_nan=False)
+# Values under 1e-9 (pixels, radians) are taken as 0: at coordinates near 1e-289, GEOS (shapely's
+# engine, the reference here) misjudges the intersection (see the test below).
+finite = st.floats(-2000, 2000, allow_nan=False).map(lambda v: 0.0 if abs(v) < 1e-9 else v)
+angle = st.floats(-np.pi, np.pi, allow_nan=False).map(lambda v: 0.0 if abs(v) < 1e-9 else v)
+
+
+def test_footprints_touching_at_a_corner_do_not_overlap_even_at_tiny_coordinates():
+    """Two footprints turned 2 rad apart about one shared corner meet only there: overlap 0, for
+    a corner at 0 and at 5.6e-289 (where shapely reported 0.85, the example Hypothesis found)."""
+    e = 5.6027460621731475e-289
+    assert one(pose(0, 0, 0), pose(0, 0, 2.0)) == 0.0
+    assert one(pose(e, e, e), pose(0, e, 2.0)) == 0.0
+    assert one(pose(0, 0, 0), pose(0, 0, 1.0)) == pytest.approx(overlap_shapely(pose(0, 0, 0)[None], pose(0, 0, 1.0)[None], (W, H))[0, 0])
 
 
 @settings(max_examples=150, deadline=None)
