@@ -5,6 +5,12 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Property tests draw the same examples on every run (a CI failure is then reproducible, and a run
+# never fails on an example no run before it drew); their per-test settings add to this profile.
+settings.register_profile("groundret", derandomize=True, database=None)
+settings.load_profile("groundret")
 
 
 @pytest.fixture(autouse=True)
