@@ -220,12 +220,7 @@ class Extractor:
 
         scale = self.conf.downscale
         work = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        if self.conf.normalize == "stretch":
-            work = stretch_contrast(work)
-        elif self.conf.normalize == "flatten":
-            work = stretch_contrast(flatten_illumination(work))
-        elif self.conf.normalize == "denoise":
-            work = stretch_contrast(flatten_illumination(cv2.GaussianBlur(work.astype(np.float32), (0, 0), DENOISE_SIGMA_PX)))
+        work = normalized(work, self.conf.normalize)
         n = self.conf.max_keypoints
         kps = self.detector.detect(work, None)
         # A separate descriptor drops keypoints near the border: describe a margin more, then cut.
@@ -245,6 +240,20 @@ class Extractor:
         kps, desc = [kps[i] for i in order], desc[order]
         pts = np.array([(k.pt[0] / scale, k.pt[1] / scale, k.response, k.angle) for k in kps], dtype=np.float32)
         return pts, desc
+
+
+def normalized(image: np.ndarray, normalize: str) -> np.ndarray:
+    """(H, W) uint8 -> the image a detector sees under ``normalize`` (NORMALIZATIONS; see
+    ``FeatureConf``): uint8, except ``none``, which returns ``image`` itself."""
+    import cv2
+
+    if normalize == "stretch":
+        return stretch_contrast(image)
+    if normalize == "flatten":
+        return stretch_contrast(flatten_illumination(image))
+    if normalize == "denoise":
+        return stretch_contrast(flatten_illumination(cv2.GaussianBlur(image.astype(np.float32), (0, 0), DENOISE_SIGMA_PX)))
+    return image
 
 
 def image_contrast(image: np.ndarray, low: float = 0.5, high: float = 99.5) -> float:

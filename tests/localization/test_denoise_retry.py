@@ -20,24 +20,23 @@ def test_retries_are_tried_in_the_order_given_after_the_detection_itself():
 
 
 def test_denoise_recovers_the_texture_under_sensor_noise(tiny_data):
-    """A tiny floor's image at a tenth of the light with shot and read noise: the denoised
-    detection image is closer to the clean one's than the flattened one is."""
+    """A tiny floor's image at a tenth of the light with shot and read noise: the image the
+    detector sees under ``denoise`` is closer to the clean one's than under ``flatten``."""
     import cv2
 
-    from groundret.models.local_features import DENOISE_SIGMA_PX, flatten_illumination, stretch_contrast
+    from groundret.models.local_features import normalized
 
     clean = cv2.imread(str(sorted((tiny_data / "wood" / "database").glob("*.png"))[0]), cv2.IMREAD_GRAYSCALE)
     rng = np.random.default_rng(0)
     electrons = rng.poisson(clean.astype(np.float64) * 0.1 * 16.0) / 16.0
     dim = np.clip(np.round(electrons + rng.normal(0, 1.5, clean.shape)), 0, 255).astype(np.uint8)
-    target = stretch_contrast(flatten_illumination(cv2.GaussianBlur(clean.astype(np.float32), (0, 0), DENOISE_SIGMA_PX))).astype(float)
+    target = normalized(clean, "denoise").astype(float)
 
     def corr(a: np.ndarray) -> float:
         return float(np.corrcoef(a.astype(float).ravel(), target.ravel())[0, 1])
 
-    flattened = stretch_contrast(flatten_illumination(dim))
-    denoised = stretch_contrast(flatten_illumination(cv2.GaussianBlur(dim.astype(np.float32), (0, 0), DENOISE_SIGMA_PX)))
-    assert corr(denoised) > corr(flattened) + 0.1, (corr(denoised), corr(flattened))
+    assert corr(normalized(dim, "denoise")) > corr(normalized(dim, "flatten")) + 0.1, \
+        (corr(normalized(dim, "denoise")), corr(normalized(dim, "flatten")))
 
 
 def test_the_denoise_retry_keeps_every_query_localized_before(run_cli, tiny_data, tmp_path):

@@ -275,6 +275,10 @@ class _Vectors:
         before any whitening."""
         raise NotImplementedError
 
+    def reference_rows(self, paths: list[str] | None = None) -> Any:
+        """(N, m, d) the references' rows as searched: ``raw_reference_rows`` through the map's whitening."""
+        return self.white(self.raw_reference_rows(paths))
+
     @property
     def engine_floor(self) -> str:
         """The floor's name in a vector database: the texture's, and its whitening's digest (rows
@@ -307,6 +311,13 @@ class _Vectors:
         if isinstance(rows, np.ndarray):
             return self.whitening.apply(rows)
         return map_whitening.WhitenedRows(rows, self.whitening)
+
+    def _held(self, rows: Any) -> Any:
+        """Whitened reference rows held at the model's storage precision (a float16 model's in
+        float16); rows whitened on reading, and unwhitened ones, as they are."""
+        if self.whitening is not None and self.storage == "float16" and isinstance(rows, np.ndarray):
+            return rows.astype(np.float16)
+        return rows
 
     def _resized(self, images: np.ndarray) -> np.ndarray:
         """(Q, H, W) uint8 -> (Q, h, w) uint8 at the model's input size, as the image store."""
@@ -344,18 +355,13 @@ class _Flat(_Vectors):
     def raw_reference_rows(self, paths: list[str] | None = None) -> np.ndarray:
         return np.asarray(self._stored(paths=paths), np.float32)[:, None]
 
-    def reference_rows(self, paths: list[str] | None = None) -> np.ndarray:
-        return self.white(np.asarray(self._stored(paths=paths), np.float32))[:, None]
-
     def query_rows(self, queries: np.ndarray) -> np.ndarray:
         return np.asarray(queries, np.float32)[:, None]
 
     def references(self, index_name: str) -> References:
         from groundret.nn.index import build_stored_index
 
-        refs = self.white(self._stored())
-        if self.whitening is not None and self.storage == "float16":
-            refs = refs.astype(np.float16)  # held at the model's storage precision
+        refs = self._held(self.white(self._stored()))
         index = build_stored_index(index_name, refs, self.storage)
         return References(len(refs), index.search, _l2_rows(lambda: refs))
 
@@ -456,9 +462,6 @@ class _Regions(_Vectors):
     def raw_reference_rows(self, paths: list[str] | None = None) -> Any:
         return self._regions(list(self.texture.database.paths if paths is None else paths), True)
 
-    def reference_rows(self, paths: list[str] | None = None) -> Any:
-        return self.white(self._regions(list(self.texture.database.paths if paths is None else paths), True))
-
     def query_rows(self, queries: np.ndarray) -> np.ndarray:
         return np.asarray(queries, np.float32)
 
@@ -473,9 +476,7 @@ class _Regions(_Vectors):
         from groundret.nn.best_pair import RegionSearch
         from groundret.retrieval.embed import embed_texture
 
-        stored = self.white(self._regions(list(self.texture.database.paths), True))
-        if self.whitening is not None and self.storage == "float16" and isinstance(stored, np.ndarray):
-            stored = stored.astype(np.float16)  # held at the model's storage precision
+        stored = self._held(self.reference_rows())
         search = RegionSearch(stored, index_name, self.storage)
 
         def whole() -> np.ndarray:
