@@ -212,7 +212,8 @@ def cached_arrays(kind: str, key: str, compute: Callable[[], dict[str, np.ndarra
     arrays: dict[str, np.ndarray] | None = None
     if path.exists():
         try:
-            with np.load(path, allow_pickle=False) as data:
+            # The file handle is ours: np.load leaves its own open when a truncated file fails to parse.
+            with open(path, "rb") as handle, np.load(handle, allow_pickle=False) as data:
                 if str(data["__key__"]) == full:
                     arrays = {k: data[k] for k in data.files if k != "__key__"}
             if arrays is not None:

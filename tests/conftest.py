@@ -5,12 +5,37 @@ import os
 from pathlib import Path
 
 import pytest
+from cli_runner import OWN_PROCESS_FLAGS, CliResult, cli_command, fresh_torch, run_in_process
 from hypothesis import settings
 
 # Property tests draw the same examples on every run (a CI failure is then reproducible, and a run
 # never fails on an example no run before it drew); their per-test settings add to this profile.
 settings.register_profile("groundret", derandomize=True, database=None)
 settings.load_profile("groundret")
+
+
+FRESH_TORCH_THREADS = pytest.StashKey[int]()
+
+
+def pytest_sessionstart(session) -> None:
+    """Torch's intra-op threads in a new interpreter, read before any test changes them."""
+    import torch
+
+    session.config.stash[FRESH_TORCH_THREADS] = torch.get_num_threads()
+
+
+@pytest.fixture(scope="session")
+def torch_threads(request) -> int:
+    return request.config.stash[FRESH_TORCH_THREADS]
+
+
+@pytest.fixture(autouse=True)
+def _fresh_torch(torch_threads):
+    """Each test starts, and leaves, torch as a new process has it (a test that trains with one
+    thread, or deterministic algorithms, does not slow or change the tests after it)."""
+    fresh_torch(torch_threads)
+    yield
+    fresh_torch(torch_threads)
 
 
 @pytest.fixture(autouse=True)
@@ -55,43 +80,22 @@ def tiny_copy(tiny_data, tmp_path) -> Path:
     return dst
 
 
-class CliResult:
-    def __init__(self, proc) -> None:
-        self.code = proc.returncode
-        self.stdout = proc.stdout
-        self.stderr = proc.stderr
-
-    def assert_input_error(self, *fragments: str) -> str:
-        """Exit 2, exactly one line on stderr (no traceback) containing every fragment."""
-        lines = [ln for ln in self.stderr.splitlines() if ln.strip() and "warning:" not in ln]
-        assert self.code == 2, (self.code, self.stderr)
-        assert len(lines) == 1, self.stderr
-        assert "Traceback" not in self.stderr
-        for fragment in fragments:
-            assert fragment in lines[0], (fragment, lines[0])
-        return lines[0]
-
-
 @pytest.fixture
-def run_cli():
-    """Run ``groundret``/``groundviz`` in a subprocess, as a user would."""
+def run_cli(torch_threads):
+    """Run ``groundret``/``groundviz`` as a user would: the console script's entry point with its
+    exit status, stdout and stderr. In this process by default (a new interpreter would pay the
+    import of torch again, seconds a call); ``process=True``, or an engine flag such as ``--ray``,
+    runs it in a subprocess instead."""
     import subprocess
 
-    def run(prog: str, *args, timeout: float = 300, **kwargs) -> CliResult:
+    def run(prog: str, *args, timeout: float = 300, process: bool = False, env: dict | None = None, **kwargs) -> CliResult:
+        if not process and not kwargs and not any(str(a) in OWN_PROCESS_FLAGS for a in args):
+            return run_in_process(prog, *args, env=env, torch_threads=torch_threads)
         proc = subprocess.run(cli_command(prog, *args), capture_output=True, text=True,
-                              timeout=timeout, env={**os.environ, **kwargs.pop("env", {})}, **kwargs)
-        return CliResult(proc)
+                              timeout=timeout, env={**os.environ, **(env or {})}, **kwargs)
+        return CliResult(proc.returncode, proc.stdout, proc.stderr)
 
     return run
-
-
-def cli_command(prog: str, *args) -> list[str]:
-    """argv that runs ``prog ARGS`` with this interpreter (no reliance on PATH)."""
-    import sys
-
-    module = {"groundret": "groundret.cli", "groundviz": "groundviz.cli"}[prog]
-    code = f"import sys; from {module} import main; sys.argv[0] = {prog!r}; main()"
-    return [sys.executable, "-c", code, *map(str, args)]
 
 
 @pytest.fixture

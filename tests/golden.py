@@ -1,4 +1,5 @@
-"""The golden pipeline: every stage on ``tiny`` through the command line, outputs normalised.
+"""The golden pipeline: every stage on ``tiny`` through the command line (its entry point, in this
+process), outputs normalised.
 
 ``run_pipeline(work)`` runs synth, retrieve with every method (and each shipped DML
 model), evaluate, localize (all references and top-k) and ``groundviz log``, then returns
@@ -29,9 +30,10 @@ import json
 import math
 import os
 import re
-import subprocess
 import sys
 from pathlib import Path
+
+from cli_runner import run_in_process
 
 EXPECTED = Path(__file__).parent / "golden" / "tiny.json"
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,11 +59,9 @@ RETRIEVALS = (
 
 
 def _cli(prog: str, *args: str, env: dict[str, str]) -> None:
-    module = {"groundret": "groundret.cli", "groundviz": "groundviz.cli"}[prog]
-    code = f"import sys; from {module} import main; sys.argv[0] = {prog!r}; main()"
-    proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=env, timeout=900)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{prog} {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
+    res = run_in_process(prog, *args, env=env)
+    if res.code != 0:
+        raise RuntimeError(f"{prog} {' '.join(args)} failed ({res.code}):\n{res.stderr}")
 
 
 def _drop_timing(value):
@@ -141,7 +141,7 @@ def same(got, expected, key: str = "") -> bool:
 def run_pipeline(work: Path) -> dict:
     """Run every stage on ``tiny`` under ``work``; return the normalised outputs."""
     work = Path(work)
-    env = {**os.environ, "GROUNDRET_CACHE": str(work / "cache"), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "2")}
+    env = {"GROUNDRET_CACHE": str(work / "cache")}
     data, out = work / "data", work / "out"
     _cli("groundret", "synth", str(data), "--preset", "tiny", "--seed", "0", env=env)
     for name, method, extra in RETRIEVALS:

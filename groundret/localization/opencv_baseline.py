@@ -27,6 +27,10 @@ from groundret.localization.pose_estimation import QueryOutcome
 from groundret.localization.texture_map import KEYPOINT_OFFSET
 
 FLANN_KDTREE = 1  # cv2 FLANN algorithm id of randomised kd-trees
+# The kd-trees draw from OpenCV's per-thread RNG (``cv::theRNG``) when they are built; it is seeded
+# at every build, so that a query's result depends on nothing else that ran in the process before
+# it (other queries, other tests, another worker's history).
+FLANN_SEED = 0
 
 
 @dataclass(frozen=True)
@@ -107,6 +111,7 @@ class OpenCVBaseline:
 
         if len(descriptors) == 0:
             return None
+        cv2.setRNGSeed(FLANN_SEED)
         matcher = cv2.FlannBasedMatcher(dict(algorithm=FLANN_KDTREE, trees=self.conf.flann_trees),
                                         dict(checks=self.conf.flann_checks))
         matcher.add([descriptors])

@@ -318,6 +318,7 @@ class Matcher:
             params = (dict(algorithm=6, table_number=6, key_size=12, multi_probe_level=1) if self.binary
                       else dict(algorithm=1, trees=conf.flann_trees))
             self.data = np.ascontiguousarray(descriptors, dtype=np.uint8 if self.binary else np.float32)  # no copy if already so
+            cv2.setRNGSeed(conf.seed)  # its trees draw from OpenCV's per-thread RNG: the same index whatever ran before
             self.index = cv2.flann_Index(self.data, params)
 
     def knn(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -2,10 +2,9 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
+from cli_runner import run_in_process
 
 from groundret.evaluation.benchmark import dml_missing_heads, main as benchmark_main
 from groundret.evaluation.benchmark_report import condition_table, sequence_rates
@@ -78,9 +77,8 @@ def test_benchmark_tiny_end_to_end_and_resume(tiny_data, tmp_path):
 
 
 def test_benchmark_cli_errors(tiny_data, tmp_path):
-    res = subprocess.run([sys.executable, "-m", "groundret", "benchmark", str(tiny_data), "--out", str(tmp_path / "b"),
-                          "--bow-tuned", str(tmp_path / "missing.json")], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 2
+    res = run_in_process("groundret", "benchmark", tiny_data, "--out", tmp_path / "b", "--bow-tuned", tmp_path / "missing.json")
+    assert res.code == 2
     assert len(res.stderr.strip().splitlines()) == 1 and "missing.json" in res.stderr
     assert not (tmp_path / "b").exists()
 

@@ -2,12 +2,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_runner import CliResult, run_in_process
 
 from groundret.data.dataset import load_dataset
 from groundret.geometry.overlap import overlap_shapely
@@ -17,8 +16,8 @@ SPEC_TEXTURE_KEYS = {"queries", "recall", "failures", "correct_below_40", "avail
                      "correct_at_least_40", "available_at_least_40"}
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "groundret", *map(str, args)], capture_output=True, text=True, timeout=300)
+def _cli(*args: str) -> CliResult:
+    return run_in_process("groundret", *args)
 
 
 def _oracle_file(data: Path, out: Path, k: int, method: str = "oracle") -> Path:
@@ -75,7 +74,7 @@ def test_report_json_is_the_spec_shape_and_values(tiny_data, tmp_path):
     tsv = tmp_path / "random.tsv"
     retrieve.main({"method": "random", "k": 4, "textures": None, "sequence": None, "options": {"seed": 3}}, tiny_data, tsv)
     res = _cli("evaluate", tiny_data, tsv, "--out", tmp_path / "ev")
-    assert res.returncode == 0, res.stderr
+    assert res.code == 0, res.stderr
     report = json.loads((tmp_path / "ev" / "report.json").read_text())
     assert list(report) == ["method", "k", "thresholds", "textures", "mean"]
     assert report["method"] == "random" and report["k"] == 4 and report["thresholds"] == [0, 20, 40, 60, 80]
@@ -106,7 +105,7 @@ def test_oracle_scores_one_and_comparison_of_several(tiny_data, tmp_path):
     oracle = _oracle_file(tiny_data, tmp_path / "oracle.tsv", k)
     other = _oracle_file(tiny_data, tmp_path / "oracle2.tsv", k)  # same method name twice: labels by file
     res = _cli("evaluate", tiny_data, oracle, other, "--out", tmp_path / "ev", "--no-plots")
-    assert res.returncode == 0, res.stderr
+    assert res.code == 0, res.stderr
     comp = json.loads((tmp_path / "ev" / "comparison.json").read_text())
     assert comp["methods"] == ["oracle (oracle)", "oracle (oracle2)"]
     for label in comp["methods"]:
@@ -129,7 +128,7 @@ def test_cli_errors_exit_2_with_one_line(tiny_data, tmp_path, content, needle):
     tsv.write_text(content)
     out = tmp_path / "ev"
     res = _cli("evaluate", tiny_data, tsv, "--out", out)
-    assert res.returncode == 2
+    assert res.code == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "bad.tsv" in lines[0], res.stderr
     assert not out.exists()  # no partial output
@@ -137,10 +136,10 @@ def test_cli_errors_exit_2_with_one_line(tiny_data, tmp_path, content, needle):
 
 def test_missing_file_and_bad_k(tiny_data, tmp_path):
     res = _cli("evaluate", tiny_data, tmp_path / "none.tsv", "--out", tmp_path / "ev")
-    assert res.returncode == 2 and "file not found" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert res.code == 2 and "file not found" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     tsv = _oracle_file(tiny_data, tmp_path / "o.tsv", 2)
     res = _cli("evaluate", tiny_data, tsv, "--out", tmp_path / "ev", "--k", "0")
-    assert res.returncode == 2 and "--k" in res.stderr
+    assert res.code == 2 and "--k" in res.stderr
 
 
 def test_sequence_without_poses_is_not_scored(tiny_copy, tmp_path):
@@ -148,4 +147,4 @@ def test_sequence_without_poses_is_not_scored(tiny_copy, tmp_path):
     for tex in tiny_copy.iterdir():
         (tex / "test.txt").unlink()
     res = _cli("evaluate", tiny_copy, tsv, "--out", tmp_path / "ev")
-    assert res.returncode == 2 and "nothing to score" in res.stderr
+    assert res.code == 2 and "nothing to score" in res.stderr

@@ -46,16 +46,16 @@ def _check_outputs(out: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def paper_run(tiny_data, tmp_path_factory):
+def paper_run(tiny_data, tmp_path_factory, torch_threads):
     """One uninterrupted ``groundret paper`` run on tiny: (its output folder, which the end-to-end
     test goes on changing, and its reports as they were when it finished)."""
-    import subprocess
-
-    from tests.conftest import CliResult, cli_command
+    from cli_runner import run_in_process
 
     out = tmp_path_factory.mktemp("paper") / "paper"
-    res = CliResult(subprocess.run(cli_command("groundret", "paper", tiny_data, "--out", out, *PAPER),
-                                   capture_output=True, text=True, timeout=600))
+    # the session's cache, as every test's (a module fixture runs before the per-test one that sets it)
+    res = run_in_process("groundret", "paper", tiny_data, "--out", out, *PAPER,
+                         env={"GROUNDRET_CACHE": str(tmp_path_factory.getbasetemp() / "cache"), "GROUNDRET_CACHE_MAX_GB": "1000"},
+                         torch_threads=torch_threads)
     assert res.code == 0, res.stderr
     reports = {("retrieval", m): json.loads((out / "retrieval" / m / "report.json").read_text()) for m in METHODS}
     reports.update({("localization", mode): json.loads((out / "localization" / mode / "localization.json").read_text())
@@ -78,8 +78,12 @@ def test_paper_end_to_end_on_tiny(paper_run, tiny_data, run_cli, tmp_path, monke
     assert again.code == 0 and "ran" not in [line.split()[-1] for line in again.stderr.splitlines() if "paper:" in line]
     assert "localize-bow: up to date, reused" in again.stderr
 
+    from groundret.training import dense, train
+
     real = dense_cnn.dense_conf
-    monkeypatch.setattr(dense_cnn, "dense_conf", lambda **kw: dataclasses.replace(real(**kw), local_norm=0.05))
+    changed = lambda **kw: dataclasses.replace(real(**kw), local_norm=0.05)  # noqa: E731
+    for module in (dense_cnn, dense, train):  # every binding of the name, each restored after the test
+        monkeypatch.setattr(module, "dense_conf", changed)
     parser = argparse.ArgumentParser()
     paper.add_arguments(parser)
     capsys.readouterr()

@@ -59,6 +59,29 @@ def test_queries_localized_against_all_references_and_candidates(carpet):
     assert ok_all >= 0.9 * len(seq) and ok_cand >= 0.9 * len(seq)
 
 
+def test_a_query_gives_the_same_answer_whatever_drew_from_opencvs_rng_before(carpet):
+    """FLANN's kd-trees are randomised from OpenCV's RNG: a per-query index over candidates is the
+    same index, and the query the same matches and pose, after anything else used that RNG."""
+    import cv2
+
+    tex, base = carpet
+    seq = tex.sequences[tex.test_sequences[0]]
+    overlaps = overlap_matrix(seq.poses, tex.database.poses, tex.image_size).toarray()
+    changed = 0
+    for qi, rel in enumerate(seq.paths[:6]):
+        image = tex.load_image(rel)
+        cands = np.argsort(-overlaps[qi])[:6]
+        first = base.localize(image, cands)
+        cv2.randu(np.zeros((64, 64), np.float32), 0, 1)  # another user of the RNG in between
+        cv2.setRNGSeed(qi + 1)
+        again = base.localize(image, cands)
+        assert first.ref_matches == again.ref_matches and first.inliers == again.inliers
+        assert (first.pose is None) == (again.pose is None)
+        if first.pose is not None:
+            changed += not np.array_equal(first.pose, again.pose)
+    assert changed == 0
+
+
 def test_failures_have_a_reason_and_no_pose(carpet):
     tex, base = carpet
     w, h = tex.image_size

@@ -127,7 +127,8 @@ def test_what_the_engine_cannot_search_honestly_is_refused(run_cli, tiny_data, t
 
     held = MapCollection.open(str(uri), DEFAULT_COLLECTION)
     try:
-        run_cli("groundret", *base, "--textures", "wood", "--index-uri", uri).assert_input_error("in use by another process")
+        run_cli("groundret", *base, "--textures", "wood", "--index-uri", uri, process=True).assert_input_error(
+            "in use by another process")
     finally:
         held.close()
     assert not out.exists() and not (tmp_path / "none.db").exists()
