@@ -48,7 +48,7 @@ class LocalizeConf:
     # A query that finds no pose is tried again with each of these normalizations in turn,
     # comma-separated: "flatten" its illumination flattened (an LED's spot, a vignette at night),
     # "denoise" smoothed first (a dim image's sensor noise); "none" turns the retries off.
-    retry_normalize: str = "flatten"
+    retry_normalize: str = "flatten,denoise"
     # A top k's first this many candidates (the retrieval's best) are tried alone first, at
     # every scale as the candidates are: where the retrieval ranks the place near the top, as
     # it does for most queries, the pose is found against a fraction of the rows; the others

@@ -1,5 +1,5 @@
-"""The dim-light retry: ``--set retry_normalize=flatten,denoise`` tries a query that neither its
-first detection nor its flattened one localizes once more, smoothed by a Gaussian first."""
+"""The dim-light retry, the default (``retry_normalize=flatten,denoise``): a query that neither its
+first detection nor its flattened one localizes is tried once more, smoothed by a Gaussian first."""
 from __future__ import annotations
 
 import json
@@ -10,9 +10,8 @@ from groundret.localization.conf import LocalizeConf
 
 
 def test_retries_are_tried_in_the_order_given_after_the_detection_itself():
-    conf = LocalizeConf(retry_normalize="flatten,denoise")
-    assert [f.normalize for f in conf.query_features()] == ["stretch", "flatten", "denoise"]
-    assert [f.normalize for f in LocalizeConf().query_features()] == ["stretch", "flatten"]
+    assert [f.normalize for f in LocalizeConf().query_features()] == ["stretch", "flatten", "denoise"]
+    assert [f.normalize for f in LocalizeConf(retry_normalize="flatten").query_features()] == ["stretch", "flatten"]
     assert [f.normalize for f in LocalizeConf(retry_normalize="none").query_features()] == ["stretch"]
     # the detection's own normalization and repeats are not tried twice
     assert [f.normalize for f in LocalizeConf(retry_normalize="stretch,denoise,denoise").query_features()] == \
