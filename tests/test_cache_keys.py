@@ -123,3 +123,39 @@ def test_a_cache_hit_is_the_last_entry_pruned_and_the_limit_is_read_from_the_env
     disk = shutil.disk_usage(tmp_path)  # the default: the limit that keeps 5 % of the disk free
     expected = max(0, 10**9 + disk.free - int(0.05 * disk.total))
     assert abs(cache_limit_bytes(tmp_path, 10**9) - expected) < 10**8  # the free space may move meanwhile
+
+
+def test_a_new_query_sequence_reuses_every_cache_entry_of_the_references(run_cli, tiny_copy, tmp_path):
+    """What is computed from the map alone (the references' features and embeddings, BoW, the
+    map's whitening) is keyed by the map or by the image files it read: a query sequence added
+    to a floor reuses all of it. Only the decoded image store, which holds every image of the
+    floor, queries too, is made again. A reference file changed makes its entries again."""
+    import os
+    import shutil
+
+    cache = tmp_path / "cache"
+    env = {"GROUNDRET_CACHE": str(cache)}
+    root = tiny_copy / "wood"
+    for method in ("dml", "bow"):
+        assert run_cli("groundret", "retrieve", tiny_copy, "--method", method, "--textures", "wood", "--k", "3",
+                       "--out", tmp_path / f"{method}.tsv", env=env).code == 0
+    old = sorted(p for p in cache.rglob("*.npz") if p.parent.name != "images")
+    assert len(old) >= 4
+    for path in old:
+        os.utime(path, (1_000, 1_000))  # a hit makes an entry the most recently used: its time changes
+    shutil.copytree(root / "test", root / "test_extra")
+    for suffix in (".txt", ".test"):
+        shutil.copy(root / f"test{suffix}", root / f"test_extra{suffix}")
+    for method in ("dml", "bow"):
+        assert run_cli("groundret", "retrieve", tiny_copy, "--method", method, "--textures", "wood", "--k", "3",
+                       "--out", tmp_path / f"{method}2.tsv", env=env).code == 0
+    assert "wood\ttest_extra\t" in (tmp_path / "dml2.tsv").read_text()
+    assert [p for p in old if p.stat().st_mtime == 1_000] == []  # every entry reused
+    # a reference image rewritten (the same pixels, a new file): the map's entries are made again
+    first = root / "database" / sorted(os.listdir(root / "database"))[0]
+    first.write_bytes(first.read_bytes())
+    for path in old:
+        os.utime(path, (1_000, 1_000))
+    assert run_cli("groundret", "retrieve", tiny_copy, "--method", "bow", "--textures", "wood", "--k", "3",
+                   "--out", tmp_path / "bow3.tsv", env=env).code == 0
+    assert any(p.stat().st_mtime == 1_000 for p in old if "bow" in p.parent.name)

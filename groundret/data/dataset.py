@@ -15,7 +15,7 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -117,9 +117,7 @@ class Texture:
 
     def fingerprint(self) -> str:
         """A key that changes when the map, the sequences or any listed image file changes."""
-        digest = hashlib.sha256()
-        digest.update(self.name.encode())
-        digest.update(repr(self.image_size).encode())
+        digest = self._digest(())
         digest.update(self.database.poses.tobytes())
         files = list(self.database.paths)
         for name in sorted(self.sequences):
@@ -128,10 +126,32 @@ class Texture:
             if seq.poses is not None:
                 digest.update(seq.poses.tobytes())
             files.extend(seq.paths)
-        for rel in files:
+        self._add_files(digest, files)
+        return digest.hexdigest()[:24]
+
+    def map_fingerprint(self) -> str:
+        """A key that changes when the map changes (its poses or a reference image file), and not
+        when a query sequence is added or changed: the key of what is computed from the map alone."""
+        digest = self._digest(self.database.paths)
+        digest.update(self.database.poses.tobytes())
+        return digest.hexdigest()[:24]
+
+    def files_fingerprint(self, paths: Iterable[str]) -> str:
+        """A key that changes when one of the image files ``paths`` changes (its size or time):
+        the key of per-image results, which no other file of the texture changes."""
+        return self._digest(paths).hexdigest()[:24]
+
+    def _digest(self, paths: Iterable[str]) -> Any:
+        digest = hashlib.sha256()
+        digest.update(self.name.encode())
+        digest.update(repr(self.image_size).encode())
+        self._add_files(digest, paths)
+        return digest
+
+    def _add_files(self, digest: Any, paths: Iterable[str]) -> None:
+        for rel in paths:
             stat = (self.root / rel).stat()
             digest.update(f"{rel}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
-        return digest.hexdigest()[:24]
 
 
 @dataclass(frozen=True)

@@ -361,7 +361,7 @@ def texture_features(texture, paths: list[str] | tuple[str, ...] | None = None, 
 
     paths = tuple(texture.database.paths if paths is None else paths)
     blur = {"blur_sigma": float(blur_sigma)} if blur_sigma > 0 else {}
-    key = make_key(kind="features", version=EXTRACTION_VERSION, texture=texture.fingerprint(), paths=paths,
+    key = make_key(kind="features", version=EXTRACTION_VERSION, texture=texture.files_fingerprint(paths), paths=paths,
                    conf=conf.key(), opencv=cv2.__version__, **blur)
 
     def load(rel: str) -> np.ndarray:

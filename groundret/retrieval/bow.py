@@ -255,7 +255,7 @@ def texture_vocabulary(texture: Texture, conf: BowConf, ref_features: FeatureSet
     import cv2
 
     conf = conf.check()
-    key = make_key(kind="bow-vocabulary", version=BOW_VERSION, texture=texture.fingerprint(),
+    key = make_key(kind="bow-vocabulary", version=BOW_VERSION, texture=texture.map_fingerprint(),
                    refs=list(texture.database.paths), conf=conf.vocab_key(), opencv=cv2.__version__)
 
     def compute() -> dict[str, np.ndarray]:
@@ -346,7 +346,7 @@ def build_index(texture: Texture, conf: BowConf) -> BowIndex:
     conf = conf.check()
     fs = texture_features(texture, None, conf.extraction())
     vocab = texture_vocabulary(texture, conf, fs)
-    key = make_key(kind="bow-references", version=BOW_VERSION, texture=texture.fingerprint(),
+    key = make_key(kind="bow-references", version=BOW_VERSION, texture=texture.map_fingerprint(),
                    refs=list(texture.database.paths), conf=asdict(conf), opencv=cv2.__version__)
 
     def compute() -> dict[str, np.ndarray]:

@@ -250,7 +250,7 @@ def build_geo_index(texture: Texture, conf: BowConf, geo: GeoConf) -> GeoIndex:
     fs = texture_features(texture, None, conf.extraction())
     vocab = texture_vocabulary(texture, conf, fs)
     soft_key = {"soft": geo.soft, "sigma": geo.sigma, "beam": geo.beam}
-    key = make_key(kind="bow-geo-references", version=[BOW_VERSION, GEO_VERSION], texture=texture.fingerprint(),
+    key = make_key(kind="bow-geo-references", version=[BOW_VERSION, GEO_VERSION], texture=texture.map_fingerprint(),
                    refs=list(texture.database.paths), conf=asdict(conf), soft=soft_key, opencv=cv2.__version__)
 
     def compute() -> dict[str, np.ndarray]:

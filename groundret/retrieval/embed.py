@@ -99,7 +99,7 @@ def embed_texture(texture: Texture, paths: Sequence[str], checkpoint: str | Path
 
         prep = preprocessing(loaded.input_size)
     if transform is None:
-        key = make_key(kind="dml-embeddings", checkpoint=loaded.digest, texture=texture.fingerprint(),
+        key = make_key(kind="dml-embeddings", checkpoint=loaded.digest, texture=texture.files_fingerprint(paths),
                        paths=digest_paths(paths), prep=prep)
         return cached_arrays("embeddings", key, lambda: {"embeddings": full(paths)})["embeddings"]
 
@@ -109,7 +109,7 @@ def embed_texture(texture: Texture, paths: Sequence[str], checkpoint: str | Path
         parts = [transform(full(paths[a:a + step])).astype(dtype) for a in range(0, len(paths), step)]
         return {"embeddings": np.concatenate(parts)}
 
-    key = make_key(kind="dml-embeddings-projected", checkpoint=loaded.digest, texture=texture.fingerprint(),
+    key = make_key(kind="dml-embeddings-projected", checkpoint=loaded.digest, texture=texture.files_fingerprint(paths),
                    paths=digest_paths(paths), prep=prep, projection=transform_key, dtype=np.dtype(dtype).name)
     return cached_arrays("embeddings", key, streamed)["embeddings"]
 
@@ -141,7 +141,7 @@ def region_batches(texture: Texture, paths: list[str], loaded: Any, scale: int, 
 
 
 def _region_key(texture: Texture, paths: list[str], loaded: Any, scale: int, form: str) -> str:
-    return make_key(kind="dml-region-embeddings", checkpoint=loaded.digest, texture=texture.fingerprint(),
+    return make_key(kind="dml-region-embeddings", checkpoint=loaded.digest, texture=texture.files_fingerprint(paths),
                     paths=digest_paths(paths), prep=preprocessing(loaded.input_size), scale=int(scale), form=form)
 
 

@@ -292,7 +292,7 @@ class _Vectors:
         from groundret.data.images import digest_paths
 
         sample = map_whitening.fit_paths(list(self.texture.database.paths), self.rows_per_reference)
-        key = make_key(kind="map-whitening", checkpoint=self.loaded.digest, texture=self.texture.fingerprint(),
+        key = make_key(kind="map-whitening", checkpoint=self.loaded.digest, texture=self.texture.map_fingerprint(),
                        paths=digest_paths(sample), form=self.form, scale=int(self.scale), dims=int(dims),
                        power=map_whitening.POWER, shrinkage=map_whitening.SHRINKAGE)
 

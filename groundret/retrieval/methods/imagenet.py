@@ -87,7 +87,7 @@ def texture_descriptors(texture: Texture, settings: dict, paths: list[str], batc
 
     size = _input_size(settings, texture.image_size)
     digest = file_digest(settings["weights"]) if settings["weights"] else None
-    key = make_key(kind="cnn-features", version=CNN_VERSION, texture=texture.fingerprint(), paths=list(paths),
+    key = make_key(kind="cnn-features", version=CNN_VERSION, texture=texture.files_fingerprint(paths), paths=list(paths),
                    backbone=settings["backbone"], weights=digest, seed=settings["seed"], prep=preprocessing(size))
 
     def compute() -> dict[str, np.ndarray]:
