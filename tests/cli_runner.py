@@ -1,7 +1,7 @@
 """Running ``groundret`` / ``groundviz`` as a user would, for the tests and the golden run:
-``run_in_process`` through the console script's own entry point (``run_verbs``) in this
-interpreter, ``cli_command`` the argv of a new one (for what needs its own process: a signal,
-a lock held by another process, an engine with process-wide state)."""
+``run_in_process`` through the console script's own ``main`` in this interpreter,
+``cli_command`` the argv of a new one (for what needs its own process: a signal, a lock held by
+another process, an engine with process-wide state)."""
 from __future__ import annotations
 
 import os
@@ -25,6 +25,8 @@ class CliResult:
         return lines[0]
 
 
+# The module whose ``main(argv)`` each console script runs (pyproject's [project.scripts]).
+ENTRY_MODULES = {"groundret": "groundret.cli", "groundviz": "groundviz.cli"}
 # Commands that start engines holding process-wide state (a Ray driver) run in their own process.
 OWN_PROCESS_FLAGS = ("--ray", "--ray-address")
 
@@ -40,23 +42,18 @@ def fresh_torch(threads: int | None) -> None:
 
 
 def run_in_process(prog: str, *args, env: dict | None = None, torch_threads: int | None = None) -> CliResult:
-    """``prog ARGS`` through the same entry point as the console script (``run_verbs``), in this
+    """``prog ARGS`` through the console script's own function (``main`` of ``ENTRY_MODULES``), in this
     process, as a new interpreter would run it: stdout and stderr captured, ``env`` set for the
     call, ``sys.argv`` the command's, torch's threads and modes a new process's (``fresh_torch``),
     warnings shown again, and an exception the entry point lets through a traceback on stderr
     with exit status 1."""
     import contextlib
+    import importlib
     import io
     import traceback
     import warnings
 
-    if prog == "groundret":
-        from groundret.cli import VERBS, run_verbs
-        description = "Retrieval and initial localization for ground cameras."
-    else:
-        from groundviz.cli import VERBS
-        from groundret.cli import run_verbs
-        description = "groundviz: inspect ground-camera retrieval and localization."
+    main = importlib.import_module(ENTRY_MODULES[prog]).main  # the console script's function
     out, err = io.StringIO(), io.StringIO()
     saved_env = {k: os.environ.get(k) for k in (env or {})}
     cwd, argv = os.getcwd(), sys.argv
@@ -67,8 +64,9 @@ def run_in_process(prog: str, *args, env: dict | None = None, torch_threads: int
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
             warnings.simplefilter("default")
             try:
-                code = run_verbs(prog, VERBS, description, [str(a) for a in args])
-            except SystemExit as exc:  # argparse's usage errors and --help
+                main([str(a) for a in args])
+                code = 0
+            except SystemExit as exc:  # main's exit status (argparse's usage errors and --help too)
                 code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
             except Exception:  # noqa: BLE001 - reported as the interpreter would, for the test to see
                 traceback.print_exc()
@@ -86,6 +84,6 @@ def run_in_process(prog: str, *args, env: dict | None = None, torch_threads: int
 
 def cli_command(prog: str, *args) -> list[str]:
     """argv that runs ``prog ARGS`` with this interpreter (no reliance on PATH)."""
-    module = {"groundret": "groundret.cli", "groundviz": "groundviz.cli"}[prog]
+    module = ENTRY_MODULES[prog]
     code = f"import sys; from {module} import main; sys.argv[0] = {prog!r}; main()"
     return [sys.executable, "-c", code, *map(str, args)]
