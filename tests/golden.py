@@ -13,7 +13,11 @@ expectation computes them: numbers (in JSON, and the numeric fields of TSV rows)
 units round floats differently (seen: a few rendered pixels one gray level off, distances off
 in their sixth digit; the default model's, through its float16 components and product-quantised
 codes, up to 7.8e-4 relative on an Intel Xeon against the AMD EPYC that wrote the expectation,
-every ranking the same), so byte digests failed on a correct run.
+every ranking the same; 1.5e-3 the other way round), so byte digests failed on a correct run.
+A retrieval's distances (``RETRIEVAL_DISTANCE``, the last field of a ``retrievals/*.tsv`` row) are
+therefore compared to a relative 5e-3: a reference whose float features move by such rounding can
+land a sub-vector on the neighbouring product-quantiser code; the references and their order
+are still compared exactly.
 
 The expectation lives in ``tests/golden/tiny.json``. When a change means to change outputs,
 regenerate it with::
@@ -45,6 +49,8 @@ TIMING = re.compile(r"(^|_)(time|times|seconds|ms|elapsed|duration)(_|$)|time_ms
 MACHINE = {"backends"}
 IMAGE_SUFFIXES = {".png", ".pgm", ".jpg", ".jpeg", ".tif", ".tiff"}
 REL_TOL, ABS_TOL = 1e-3, 1e-6  # numbers
+DISTANCE_REL_TOL = 5e-3        # the distance of a retrievals/*.tsv row (see the docstring)
+RETRIEVAL_DISTANCE = re.compile(r"(^|/)retrievals/[^/]+\.tsv$")
 GRAY_TOL = 0.5                 # image block means, gray levels
 BLOCKS = 8
 
@@ -107,18 +113,19 @@ def _image_fingerprint(path: Path) -> dict:
     return {"image": list(img.shape), "blocks": " ".join(f"{m:.2f}" for m in means)}  # one line in the file
 
 
-def _same_field(a: str, b: str) -> bool:
+def _same_field(a: str, b: str, rel_tol: float = REL_TOL) -> bool:
     if a == b:
         return True
     try:
         x, y = float(a), float(b)
     except ValueError:
         return False
-    return math.isclose(x, y, rel_tol=REL_TOL, abs_tol=ABS_TOL)
+    return math.isclose(x, y, rel_tol=rel_tol, abs_tol=ABS_TOL)
 
 
 def same(got, expected, key: str = "") -> bool:
-    """Whether a normalised output matches its expectation up to another machine's rounding."""
+    """Whether a normalised output matches its expectation up to another machine's rounding
+    (``key``: the output's file name, or the JSON key above the value)."""
     if isinstance(got, dict) and isinstance(expected, dict):
         if got.keys() != expected.keys():
             return False
@@ -134,7 +141,10 @@ def same(got, expected, key: str = "") -> bool:
         return math.isclose(got, expected, rel_tol=REL_TOL, abs_tol=ABS_TOL)
     if isinstance(got, str) and isinstance(expected, str) and "\t" in got:
         fa, fb = got.split("\t"), expected.split("\t")
-        return len(fa) == len(fb) and all(_same_field(a, b) for a, b in zip(fa, fb))
+        tols = [REL_TOL] * len(fa)
+        if RETRIEVAL_DISTANCE.search(key) and tols:
+            tols[-1] = DISTANCE_REL_TOL
+        return len(fa) == len(fb) and all(_same_field(a, b, t) for a, b, t in zip(fa, fb, tols))
     return got == expected
 
 
@@ -177,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {EXPECTED} ({len(got)} files)")
         return 0
     expected = json.loads(EXPECTED.read_text(encoding="utf-8"))
-    differ = sorted(k for k in set(got) | set(expected) if k not in got or k not in expected or not same(got[k], expected[k]))
+    differ = sorted(k for k in set(got) | set(expected) if k not in got or k not in expected or not same(got[k], expected[k], k))
     print("\n".join(differ) if differ else "golden outputs match")
     return 1 if differ else 0
 

@@ -23,6 +23,11 @@ def test_same_allows_another_machines_rounding_and_nothing_more():
     assert not same([row], [row.replace("000014", "000015")])
     assert not same([row], [row.replace("0.0658896", "0.0665")])
     assert not same([row], [row, row])
+    # a retrieval's distance: a product-quantiser code flip on another CPU passes, 1 % off fails
+    tsv = "out/retrievals/dml.tsv"
+    assert same([row], [row.replace("0.0658896", "0.0659880")], tsv) and not same([row], [row.replace("0.0658896", "0.0659880")])
+    assert not same([row], [row.replace("0.0658896", "0.0665")], tsv)
+    assert not same([row], [row.replace("000014", "000015")], tsv)
     assert same({"median_mm": 0.025122544714099977, "n": 16}, {"median_mm": 0.025122544714074158, "n": 16})
     assert not same({"n": 16}, {"n": 15}) and not same({"n": 16}, {"n": 16, "m": 1})
     assert not same({"ok": True}, {"ok": False}) and not same("a", "b")
@@ -41,7 +46,7 @@ def golden(tmp_path_factory) -> dict:
 def test_every_output_equals_the_expectation(golden):
     expected = json.loads(EXPECTED.read_text(encoding="utf-8"))
     assert sorted(golden) == sorted(expected), "the set of output files changed"
-    differ = [name for name in expected if not same(golden[name], expected[name])]
+    differ = [name for name in expected if not same(golden[name], expected[name], name)]
     assert not differ, f"{len(differ)} outputs differ from {EXPECTED.name}, first: {differ[:5]}"
 
 
