@@ -38,6 +38,10 @@ from groundret.errors import InputError
 PROJECTION_FORMAT = "groundret-projection-1"
 STORAGES = ("float32", "float16", "pq")
 PQ_CENTROIDS = 256  # one byte a code
+# A streamed fit asks LAPACK for the leading ``dims`` eigenpairs only (MRRR) where the covariance
+# has at least this many times as many dimensions: on a 4,096-d covariance, 2 cores, 128 to
+# 1,024 of them took 4.7-6.9 s against 9.7-11.2 s for all (2,048: 18.6 s).
+SUBSET_SHARE = 4
 ENCODE_ROWS = 4096  # vectors encoded at a time: bounded memory
 SHARED = "*"
 
@@ -228,16 +232,25 @@ def fit_projection_from_moments(moments: "MomentAccumulator", dims: int, power: 
     if moments.n < 2:
         raise InputError(None, f"a projection needs at least 2 fit embeddings, got {moments.n}")
     mean, cov = moments.mean_and_covariance()
-    lam, vec = np.linalg.eigh(cov)
+    d = len(cov)
+    if 0 < dims and SUBSET_SHARE * dims <= d:  # only the leading dims pairs: about twice as fast (see SUBSET_SHARE)
+        from scipy.linalg import eigh
+
+        lam, vec = eigh(cov, subset_by_index=[d - dims, d - 1], driver="evr")
+    else:
+        lam, vec = np.linalg.eigh(cov)
     lam = np.maximum(lam, 0.0)  # rounding: a covariance has no negative eigenvalue
     order = np.argsort(lam)[::-1]
-    return _whitened(mean, lam[order], vec[:, order].T, np.zeros(len(lam), np.int64), 1, moments.n, dims, power, shrinkage)
+    return _whitened(mean, lam[order], vec[:, order].T, np.zeros(len(lam), np.int64), 1, moments.n, dims, power, shrinkage,
+                     total=float(np.trace(cov)))
 
 
 def _whitened(mean: np.ndarray, lam: np.ndarray, vec: np.ndarray, owner: np.ndarray, blocks: int, n: int, dims: int,
-              power: float, shrinkage: float) -> Projection:
+              power: float, shrinkage: float, total: float | None = None) -> Projection:
     """The projection onto the ``dims`` largest of eigenvalues ``lam`` (m,) with eigenvectors
-    ``vec`` (m, S) of blocks ``owner`` (m,), whitened (module docstring)."""
+    ``vec`` (m, S) of blocks ``owner`` (m,), whitened (module docstring). ``total``: the sum of
+    all the covariance's eigenvalues where ``lam`` holds only the leading ones (its trace)."""
+    total = float(lam.sum()) if total is None else total
     keep = np.flatnonzero(lam > max(float(lam.max()), 1e-30) * 1e-9)
     keep = keep[np.argsort(-lam[keep], kind="stable")][:dims]
     keep = keep[np.lexsort((-lam[keep], owner[keep]))]  # by block, then by eigenvalue
@@ -246,7 +259,7 @@ def _whitened(mean: np.ndarray, lam: np.ndarray, vec: np.ndarray, owner: np.ndar
     scale = ((lam_k + shrinkage * mean_lam) / mean_lam) ** (-power / 2.0)
     scale *= np.sqrt(lam_k.sum() / max(float((scale * scale * lam_k).sum()), 1e-30))
     info = {"fit_embeddings": int(n), "requested_dims": int(dims), "power": float(power), "shrinkage": float(shrinkage),
-            "variance_kept": float(lam_k.sum() / lam.sum()) if lam.sum() > 0 else 1.0}
+            "variance_kept": float(lam_k.sum() / total) if total > 0 else 1.0}
     return Projection(mean.astype(np.float32), (vec[keep] * scale[:, None]).astype(np.float32), owner[keep].astype(np.int64),
                       blocks, None, info)
 
