@@ -73,13 +73,13 @@ def fit_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(image, np.uint8)
 
 
-def decode_image(content: bytes) -> np.ndarray:
-    """An uploaded file's bytes -> (H, W) uint8 gray."""
+def decode_image(content: bytes, name: str = "the uploaded file") -> np.ndarray:
+    """An uploaded file's bytes -> (H, W) uint8 gray; InputError naming the file ``name``."""
     import cv2
 
-    image = cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_GRAYSCALE)
+    image = cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_GRAYSCALE) if content else None
     if image is None:
-        raise InputError(None, "the uploaded file is not an image OpenCV can read")
+        raise InputError(name, "not an image OpenCV can read" if content else "empty file (0 bytes)")
     return image
 
 

@@ -58,11 +58,11 @@ DATA_CASES = [
     ("calibration-broken", lambda d: _set(d / TEX / "calibration.json", "{\"mm_per_px\": "), ["calibration.json:1:", "invalid JSON"]),
     ("calibration-zero", lambda d: _set(d / TEX / "calibration.json", "{\"mm_per_px\": 0}"), ["calibration.json", "positive"]),
     ("splits-unknown", lambda d: _set(d / TEX / "splits.json", "{\"test\": [\"nosuch\"]}"), ["splits.json", "nosuch"]),
-    ("image-missing", lambda d: _first_ref(d).unlink(), ["000000.png", "missing"]),
-    ("image-zero-bytes", lambda d: _set(_first_ref(d), b""), ["000000.png", "0 bytes"]),
-    ("image-unreadable", lambda d: _set(_first_ref(d), b"GIF89a not an image"), ["000000.png", "unreadable"]),
-    ("image-other-size", lambda d: cv2.imwrite(str(_first_query(d)), np.zeros((10, 12), np.uint8)), ["must share one size"]),
-    ("image-16-bit", lambda d: cv2.imwrite(str(_first_ref(d)), np.zeros((120, 160), np.uint16)), ["000000.png", "8-bit"]),
+    ("image-missing", lambda d: _first_ref(d).unlink(), ["database/000000.png", "missing"]),
+    ("image-zero-bytes", lambda d: _set(_first_ref(d), b""), ["database/000000.png", "0 bytes"]),
+    ("image-unreadable", lambda d: _set(_first_ref(d), b"GIF89a not an image"), ["database/000000.png", "unreadable"]),
+    ("image-other-size", lambda d: cv2.imwrite(str(_first_query(d)), np.zeros((10, 12), np.uint8)), ["test/000000.png: image is 12x10", "160x120", "must share one size"]),
+    ("image-16-bit", lambda d: cv2.imwrite(str(_first_ref(d)), np.zeros((120, 160), np.uint16)), ["database/000000.png", "8-bit"]),
 ]
 
 
@@ -122,10 +122,16 @@ def test_k_larger_than_the_map_is_clipped_with_a_warning(run_cli, tiny_data, tmp
     out = tmp_path / "r.tsv"
     result = _retrieve(run_cli, tiny_data, out, "--k", "100000")
     assert result.code == 0 and "larger than the map" in result.stderr
+    from groundret.data.dataset import load_dataset
     from groundret.formats import read_retrievals
 
-    n_refs = len((tiny_data / TEX / "database.txt").read_text().split()) // 10
-    assert all(len(r.references) <= n_refs for b in read_retrievals(out).blocks.values() for r in b.values())
+    dataset = load_dataset(tiny_data)
+    blocks = read_retrievals(out).blocks
+    assert {t for t, _ in blocks} == {TEX}
+    refs = sorted(dataset.textures[TEX].database.paths)
+    for block in blocks.values():  # clipped to the whole map: every reference once
+        assert block and all(sorted(r.references) == refs for r in block.values())
+    assert f"{TEX}: k = 100000 is larger than the map ({len(refs)} references); using k = {len(refs)}" in result.stderr
 
 
 def test_unwritable_output(run_cli, tiny_data, tmp_path):
@@ -173,14 +179,14 @@ def test_corrupt_checkpoint_is_one_line(run_cli, tiny_data, tmp_path):
     bad.write_bytes(b"PK\x03\x04 this is not a checkpoint")
     out = tmp_path / "r.tsv"
     run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", bad, "--textures", TEX, "--out", out) \
-        .assert_input_error("model.pt")
+        .assert_input_error("model.pt: not a readable groundret checkpoint")
     assert not out.exists()
 
 
 def test_missing_checkpoint_is_one_line(run_cli, tiny_data, tmp_path):
     out = tmp_path / "r.tsv"
     run_cli("groundret", "retrieve", tiny_data, "--method", "dml", "--model", tmp_path / "none.pt", "--textures", TEX,
-            "--out", out).assert_input_error("none.pt")
+            "--out", out).assert_input_error("none.pt: checkpoint not found")
     assert not out.exists()
 
 

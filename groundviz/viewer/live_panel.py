@@ -207,8 +207,8 @@ class LivePanel:
 
     def run_upload(self, name: str, content: bytes) -> None:
         try:
-            image = decode_image(content)
-        except Exception as exc:
+            image = decode_image(content, name or "upload")
+        except InputError as exc:
             self._failed(str(exc))
             return
         self.run_live(image, name or "upload")

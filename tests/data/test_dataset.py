@@ -71,12 +71,35 @@ def test_a_single_texture_folder_is_a_dataset(tmp_path):
     assert list(load_dataset(tex).textures) == [tex.name]
 
 
-@pytest.mark.parametrize("suffix", [".png", ".pgm", ".jpg", ".tif"])
-def test_image_formats_and_color(tmp_path, suffix):
+def _luma(bgr: np.ndarray) -> np.ndarray:
+    """The ITU-R BT.601 luma of (H, W, 3) BGR, a literal weighted sum."""
+    b, g, r = (bgr[..., i].astype(np.float64) for i in range(3))
+    return 0.299 * r + 0.587 * g + 0.114 * b
+
+
+@pytest.mark.parametrize("suffix,alpha", [(".png", False), (".png", True), (".pgm", False), (".jpg", False), (".tif", False)])
+def test_image_formats_and_color(tmp_path, suffix, alpha):
+    """A color image (BGR, or BGRA with a random alpha) is read as its luma, not as one of its
+    channels nor their plain mean; the gray formats as they are."""
     tex = make_texture(tmp_path, suffix=suffix)
-    cv2.imwrite(str(tex / f"database/frame000000{suffix}"), _image(0, color=True))
-    t = load_texture(tex)
-    assert t.load_image(f"database/frame000000{suffix}").ndim == 2
+    color = _image(0, color=True)
+    if alpha:
+        color = np.dstack([color, np.random.default_rng(1).integers(0, 256, color.shape[:2]).astype(np.uint8)])
+    path = tex / f"database/frame000000{suffix}"
+    cv2.imwrite(str(path), color)
+    got = load_texture(tex).load_image(f"database/frame000000{suffix}")
+    assert got.ndim == 2 and got.dtype == np.uint8
+    stored = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)  # what the file holds (a lossy or gray format's own values)
+    if stored.ndim == 2:
+        assert np.array_equal(got, stored)
+        return
+    want = _luma(stored[..., :3])
+    assert np.abs(got - want).max() <= 1.0  # rounding
+    if suffix == ".jpg":
+        return  # its chroma is subsampled: the channels are too alike to tell apart
+    for c in range(3):
+        assert np.abs(got - stored[..., c].astype(np.float64)).mean() > 20, c
+    assert np.abs(got - stored[..., :3].mean(-1)).mean() > 5
 
 
 def test_pose_round_trip_is_exact(tmp_path):
@@ -156,7 +179,10 @@ def test_bad_images_name_the_image(tmp_path, damage, fragment):
     damage(tex)
     with pytest.raises(InputError) as err:
         load_texture(tex)
-    assert fragment in str(err.value)
+    msg = str(err.value)
+    assert fragment in msg and "\n" not in msg
+    # the file named first is the damaged image, not its folder or the first image
+    assert err.value.path.endswith("test00/0001.png" if "test00" in err.value.path else "database/frame000002.png"), msg
 
 
 def test_bad_test_list_and_sequence_poses(tmp_path):

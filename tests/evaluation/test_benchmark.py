@@ -79,7 +79,7 @@ def test_benchmark_tiny_end_to_end_and_resume(tiny_data, tmp_path):
 def test_benchmark_cli_errors(tiny_data, tmp_path):
     res = run_in_process("groundret", "benchmark", tiny_data, "--out", tmp_path / "b", "--bow-tuned", tmp_path / "missing.json")
     assert res.code == 2
-    assert len(res.stderr.strip().splitlines()) == 1 and "missing.json" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "missing.json: tuned BoW settings file not found" in res.stderr
     assert not (tmp_path / "b").exists()
 
 

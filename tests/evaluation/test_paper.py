@@ -17,16 +17,26 @@ LOCALIZED = ("all", "dml", "dml-cnn", "dml-cnn+map", "bow")
 
 
 def _check_outputs(out: Path) -> None:
+    from groundret.evaluation.paper_report import THRESHOLDS
+    from groundret.markdown import percent
+
+    md = (out / "results.paper.md").read_text()
+    summary = json.loads((out / "paper.json").read_text())
     for method in METHODS:
         rep = json.loads((out / "retrieval" / method / "report.json").read_text())
         assert rep["k"] == 5 and set(rep["textures"]) == {"carpet"}  # SPEC section 4
         assert set(rep["mean"]["recall"]) == {"0", "20", "40", "60", "80"} and "failures" in rep["mean"]
+        # the summary and the table quote this run's own evaluation of the method
+        m = rep["mean"]
+        assert summary["retrieval"][method] == {"recall": m["recall"], "failures": m["failures"]}, method
+        assert " | ".join([percent(m["recall"][str(x)]) for x in THRESHOLDS] + [str(m["failures"])]) + " |" in md, method
     for mode in LOCALIZED:
         loc = json.loads((out / "localization" / mode / "localization.json").read_text())
         assert loc["textures"]["carpet"]["queries"] > 0
+        mean = loc["mean"]
+        assert f"| {percent(mean['success_rate'])} | {mean['time_ms']['matching']:.1f} | " in md, mode
     for png in ("recall_at_k.png", "below_above_40.png"):
         assert (out / "evaluation" / png).stat().st_size > 0
-    md = (out / "results.paper.md").read_text()
     for text in ("55.7", "22.7", "286.47", "15.25", "Cut from the paper's scale", "Peak memory", "improved BoW",
                  "DML (cnn, trained here, compact): top 5", "DML (NetVLAD over SIFT, trained here): top 5",
                  "DML (cnn, trained here, compact), re-ranked on the map: top 5",
@@ -41,7 +51,6 @@ def _check_outputs(out: Path) -> None:
     for family in ("sift_netvlad", "cnn", "smallcnn"):  # every card names the command that trained it
         card = json.loads((out / "models" / f"{family}.json").read_text())
         assert card["command"] == f"groundret paper (family {family})", card["command"]
-    summary = json.loads((out / "paper.json").read_text())
     assert summary["wall_s"] > 0 and summary["peak_rss_mb"] > 0 and set(summary["retrieval"]) == set(METHODS)
 
 

@@ -218,8 +218,13 @@ def test_live_query_of_a_dataset_image_and_of_an_upload(viewer, sample):
     assert "nan" not in v.map.info.content and "no true pose to check it" in v.map.info.content
     v.set_mode("matches")  # the matches view explains the live query too
     assert v.shown["matches"]["inliers"] == live["inliers"] > 0
-    v.live.run_upload("junk.png", b"not an image")
-    assert "error" in v.shown["live"]
+    live_query_shown = v.shown["query"]
+    v.live.run_upload("junk.png", b"not an image")  # one line naming the upload; the query shown stays
+    assert v.shown["live"]["error"] == "junk.png: not an image OpenCV can read"
+    assert v.live.live_info.content == "**live query failed**: junk.png: not an image OpenCV can read"
+    assert v.shown["query"] == live_query_shown
+    v.live.run_upload("empty.png", b"")
+    assert v.shown["live"]["error"] == "empty.png: empty file (0 bytes)"
     v.set_method("random")  # a method with no retriever says so
     v.live.run_dataset_image("test", 0)
     assert "live queries need a dml or bow" in v.shown["live"]["error"]

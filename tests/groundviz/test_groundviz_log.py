@@ -270,6 +270,20 @@ def test_log_cli_writes_recording_read_back(sample):
     # The oracle's localization has a query without a pose: its estimate row is empty, the others one footprint.
     estimates = _column(chunks["/concrete/map/oracle/estimate"], "LineStrips2D:strips")
     assert len(estimates) == len(ds["concrete"].sequences["test"]) and [] in estimates and any(len(e) == 1 for e in estimates)
+    # ... each at the pose the localization wrote (``sample.write_localization``: every third
+    # query unlocalized, the others the true centre shifted by 2 px x its index), its error the shift
+    from groundret.geometry.overlap import centres
+
+    concrete = ds["concrete"]
+    truth = centres(concrete.sequences["test"].poses, concrete.image_size)
+    for i, estimate in enumerate(estimates):
+        if i % 3 == 2:
+            assert estimate == [], i
+        else:
+            assert len(estimate) == 1, i
+            np.testing.assert_allclose(np.array(estimate[0])[:4].mean(0), truth[i] + (2.0 * i, 0.0), atol=1e-2)
+    errors = _column(chunks["/concrete/oracle/metrics/translation_error_mm"], "Scalars:scalars")
+    assert [e[0] for e in errors] == pytest.approx([float(i) for i in range(len(estimates)) if i % 3 != 2])
     missed = _column(chunks["/wood/map/shuffled/missed"], "LineStrips2D:strips")
     assert [len(m) for m in missed] == [int(np.sum(dense[i] > 0)) - int(np.sum(dense[i, [tex.database.paths.index(r) for r in
                                         ret.blocks[("wood", "test")][q].references]] > 0)) for i, q in enumerate(seq.paths)]

@@ -452,7 +452,15 @@ def test_cli_writes_outputs(hand_data, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cli_main(["localize", str(hand_data), "--all", "--sequence", "test_free", "--out", str(tmp_path / "c")])
     assert exc.value.code == 0
-    assert (tmp_path / "c" / "localization.json").exists() and (tmp_path / "c" / "poses.tsv").exists()
+    assert (tmp_path / "c" / "localization.json").exists()
+    from groundret.formats import read_poses
+
+    poses = read_poses(tmp_path / "c" / "poses.tsv")  # the sequence asked for, each query at its pose
+    assert [(s, q) for _, s, q in poses] == [("test_free", "test/q0.png"), ("test_free", FAR)]
+    q0, far = poses.values()
+    cx, cy, th = QUERY_POSES["test/q0.png"]
+    assert q0.success and np.hypot(q0.x_px - cx, q0.y_px - cy) < 2.0 and abs(g2.wrap_deg(q0.theta_deg - th)) < 0.5
+    assert not far.success
 
 
 def test_cli_preset_and_set_reach_the_stage(hand_data, tmp_path, capsys):

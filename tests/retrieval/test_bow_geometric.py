@@ -173,6 +173,8 @@ def test_improved_bow_through_the_method_and_a_tuned_file(tiny_data, tmp_path):
     for s in seqs:
         assert improved[s.name][1].shape == plain[s.name][1].shape == (len(s), 4)
         assert np.all(np.diff(improved[s.name][0], axis=1) >= -1e-12)
+    # soft assignment and geometric votes reach the search: other scores in every sequence
+    assert all(not np.allclose(improved[s.name][0], plain[s.name][0]) for s in seqs)
     assert "bow_improved" not in method.describe(method.Options(**base))  # plain BoW's sidecar is unchanged
     tuned = tmp_path / "sweep.json"
     tuned.write_text(json.dumps({"best": {"carpet": {"feature": "sift", "keypoints": 200, "soft": 3, "geo_weight": 1.0}}}))

@@ -91,6 +91,27 @@ def test_retrieve_method_dml_writes_retrievals_and_indexes_agree(tiny_data, tiny
     assert outs["brute"][0].split("\t") == ["texture", "sequence", "query", "rank", "reference", "distance"]
     assert len(outs["brute"]) > 10
     assert outs["brute"] == outs["kdtree"] == outs["faiss"]
+    # Without the map's whitening: each query's k nearest references by the literal distance of
+    # the embeddings, nearest first (what all back ends could share a bug in).
+    from groundret.data.dataset import load_dataset
+    from groundret.formats import read_retrievals
+    from groundret.retrieval.embed import embed_texture
+
+    out = tmp_path / "plain.tsv"
+    assert run_verbs("groundret", VERBS, "", ["retrieve", str(tiny_data), "--method", "dml", "--model", str(tiny_ckpts[1]),
+                                             "--map-whitening", "0", "--k", "5", "--textures", "wood", "--out", str(out)]) == 0
+    tex = load_dataset(tiny_data, ["wood"])["wood"]
+    refs = embed_texture(tex, list(tex.database.paths), tiny_ckpts[1])
+    got = read_retrievals(out).blocks
+    for name in tex.test_sequences:
+        seq = tex.sequences[name]
+        queries = embed_texture(tex, list(seq.paths), tiny_ckpts[1])
+        for qi, q in enumerate(seq.paths):
+            d = np.sqrt(((refs.astype(np.float64) - queries[qi]) ** 2).sum(1))
+            order = np.argsort(d, kind="stable")[:5]
+            row = got[("wood", name)][q]
+            assert list(row.references) == [tex.database.paths[j] for j in order], q
+            assert np.allclose(row.distances, d[order], rtol=1e-4, atol=1e-5), (row.distances, d[order])
 
 
 def test_default_model_location_and_missing_default(monkeypatch, tiny_data, tmp_path, capsys):

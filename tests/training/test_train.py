@@ -245,6 +245,8 @@ def test_cli_bad_options_are_one_line_errors(world_data, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "none.pth" in err and len(err.strip().splitlines()) == 1
     assert run_verbs("groundret", VERBS, "", ["train", str(world_data), "--backbone", "smallcnn", "--out", str(out), "--set", "input_size=3x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--set input_size=3x: size '3x' must look like WIDTHxHEIGHT" in err[0], err
     assert not out.exists()
 
 
