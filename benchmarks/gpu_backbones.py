@@ -23,12 +23,14 @@ state dicts; nothing is downloaded). Without a GPU it runs on the CPU (slowly: u
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 from groundret.io import atomic_write_json, atomic_write_text
 
@@ -36,14 +38,19 @@ BACKBONES = ("resnet50", "densenet161")
 THRESHOLDS = ("0", "20", "40", "60", "80")
 
 
-def _groundret(args: list, env: dict | None = None) -> float:
-    """Run one ``groundret`` command (echoed); its wall time in seconds. A failure stops the run."""
-    cmd = [sys.executable, "-m", "groundret", *map(str, args)]
-    print("+ " + " ".join(cmd[2:]), file=sys.stderr, flush=True)
+def in_subprocess(args: list[str], env: dict[str, str]) -> int:
+    """``python -m groundret ARGS`` in a new process with ``env`` over this one's; its exit status."""
+    return subprocess.run([sys.executable, "-m", "groundret", *args], env={**os.environ, **env}).returncode
+
+
+def _groundret(args: list, env: dict | None = None, execute: Callable[[list[str], dict[str, str]], int] = in_subprocess) -> float:
+    """Run one ``groundret`` command (echoed) by ``execute``; its wall time in seconds. A failure stops the run."""
+    args = [str(a) for a in args]
+    print("+ groundret " + " ".join(args), file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    done = subprocess.run(cmd, env={**os.environ, **(env or {})})
-    if done.returncode != 0:
-        raise SystemExit(f"gpu_backbones: {' '.join(map(str, args[:2]))} failed (exit status {done.returncode})")
+    code = execute(args, dict(env or {}))
+    if code != 0:
+        raise SystemExit(f"gpu_backbones: {' '.join(args[:2])} failed (exit status {code})")
     return time.perf_counter() - t0
 
 
@@ -59,14 +66,16 @@ def _row(name: str, report: Path, card: Path | None, times: dict) -> dict:
     return row
 
 
-def main(conf: argparse.Namespace) -> Path:
+def main(conf: argparse.Namespace, execute: Callable[[list[str], dict[str, str]], int] = in_subprocess) -> Path:
+    """The run of ``conf``; ``execute`` runs each groundret command (default: a process each)."""
     out: Path = conf.out
+    run = functools.partial(_groundret, execute=execute)
     data = out / "data"
     out.mkdir(parents=True, exist_ok=True)
     synth_seconds = None  # None: the data was there already
     if not (data / conf.texture / "database.txt").exists():
         synth = ["synth", "--preset", conf.preset, "--textures", conf.texture, "--jobs", str(os.cpu_count() or 1), data]
-        synth_seconds = _groundret(synth)
+        synth_seconds = run(synth)
     gpu = {"GROUNDRET_DEVICE": "cuda"}
     rows = []
     for backbone in conf.backbones:
@@ -76,13 +85,13 @@ def main(conf: argparse.Namespace) -> Path:
         train += ["--steps", conf.steps] if conf.steps else ["--minutes", conf.minutes]
         if conf.weights_dir is not None:
             train += ["--weights", conf.weights_dir / f"{backbone}.pth"]
-        t = {"train": _groundret(train, gpu)}
+        t = {"train": run(train, gpu)}
         tsv = out / f"{backbone}.tsv"
-        t["retrieve"] = _groundret(["retrieve", data, "--method", "dml", "--model", model, "--k", conf.k, "--out", tsv], gpu)
-        t["evaluate"] = _groundret(["evaluate", data, tsv, "--out", out / f"eval_{backbone}"])
+        t["retrieve"] = run(["retrieve", data, "--method", "dml", "--model", model, "--k", conf.k, "--out", tsv], gpu)
+        t["evaluate"] = run(["evaluate", data, tsv, "--out", out / f"eval_{backbone}"])
         rows.append(_row(backbone, out / f"eval_{backbone}" / "report.json", card, t))
-    t = {"retrieve": _groundret(["retrieve", data, "--method", "bow", "--k", conf.k, "--out", out / "bow.tsv"])}
-    t["evaluate"] = _groundret(["evaluate", data, out / "bow.tsv", "--out", out / "eval_bow"])
+    t = {"retrieve": run(["retrieve", data, "--method", "bow", "--k", conf.k, "--out", out / "bow.tsv"])}
+    t["evaluate"] = run(["evaluate", data, out / "bow.tsv", "--out", out / "eval_bow"])
     rows.append(_row("bow", out / "eval_bow" / "report.json", None, t))
 
     import torch

@@ -52,11 +52,15 @@ def test_gpu_backbones_script_runs_end_to_end_on_the_cpu(tmp_path):
     import pytest
 
     from benchmarks import gpu_backbones
+    from cli_runner import run_in_process
+
+    def in_process(args: list[str], env: dict[str, str]) -> int:  # each command as its own process runs it
+        return run_in_process("groundret", *args, env=env).code
 
     out = tmp_path / "gpu"
     args = gpu_backbones.parse_args(["--out", str(out), "--preset", "tiny", "--backbones", "smallcnn",
                                      "--steps", "2", "--k", "5"])
-    assert gpu_backbones.main(args) == out / "summary.md"
+    assert gpu_backbones.main(args, in_process) == out / "summary.md"
     summary = json.loads((out / "summary.json").read_text())
     assert [r["method"] for r in summary["rows"]] == ["smallcnn", "bow"]
     model_row = summary["rows"][0]
@@ -67,7 +71,7 @@ def test_gpu_backbones_script_runs_end_to_end_on_the_cpu(tmp_path):
     bad = gpu_backbones.parse_args(["--out", str(tmp_path / "bad"), "--preset", "tiny", "--backbones", "resnet50",
                                     "--steps", "1", "--weights-dir", str(tmp_path / "none")])
     with pytest.raises(SystemExit, match="train .* failed"):
-        gpu_backbones.main(bad)
+        gpu_backbones.main(bad, in_process)
     assert not (tmp_path / "bad" / "summary.md").exists()
     assert subprocess.run([sys.executable, "-m", "benchmarks.gpu_backbones", "--help"], capture_output=True).returncode == 0
 

@@ -211,18 +211,18 @@ def test_from_map_stopped_by_ctrl_c_resumes_where_it_stopped(tiny_data, tmp_path
 
     data = _new_floor(tiny_data, tmp_path / "mapped", "carpet", "lab_2", keep_training=False)
     out = tmp_path / "adapted.pt"
-    args = ["train", data, "--from-map", "--init", two_floor_model, "--steps", "90", "--set", "val_every=30",
+    args = ["train", data, "--from-map", "--init", two_floor_model, "--steps", "30", "--set", "val_every=10",
             "--threads", "2", "--out", out]
-    stopped = stop_cli_when("groundret", args, lambda lines: any("step 30 " in ln for ln in lines), signal.SIGINT)
+    stopped = stop_cli_when("groundret", args, lambda lines: any("step 10 " in ln for ln in lines), signal.SIGINT)
     stopped.assert_interrupted("groundret train", "--resume")
     partial = out.with_name(out.name + ".partial")
     assert partial.exists() and not out.exists()
     res = run_cli("groundret", *args, "--resume")
     assert res.code == 0, res.stderr
     resumed_at = [ln for ln in res.stderr.splitlines() if "resuming at step" in ln]
-    assert resumed_at and int(resumed_at[0].split("resuming at step ")[1].split()[0]) >= 30, res.stderr
+    assert resumed_at and int(resumed_at[0].split("resuming at step ")[1].split()[0]) >= 10, res.stderr
     history = read_checkpoint(out)["history"]["*"]
-    assert history["steps"] == 90 and [v["step"] for v in history["val"]][-3:] == [30, 60, 90]
+    assert history["steps"] == 30 and [v["step"] for v in history["val"]][-3:] == [10, 20, 30]
     assert not partial.exists()
 
 
