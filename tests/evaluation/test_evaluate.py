@@ -113,6 +113,7 @@ def test_oracle_scores_one_and_comparison_of_several(tiny_data, tmp_path):
         for t in rep["textures"].values():
             # Perfect ranking: R_x@k = 1 wherever defined, no failures unless a query overlaps nothing.
             assert all(v is None or v == pytest.approx(1.0) for v in t["recall"].values())
+            assert t["recall"]["0"] == pytest.approx(1.0) and t["failures"] == 0  # every query overlaps some reference
     assert (tmp_path / "ev" / "oracle_oracle" / "report.json").exists()
     md = (tmp_path / "ev" / "report.md").read_text()
     assert "| oracle (oracle) | 100.0 |" in md

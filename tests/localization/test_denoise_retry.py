@@ -56,7 +56,8 @@ def test_the_denoise_retry_keeps_every_query_localized_before(run_cli, tiny_data
     before, after = rows["flatten"], rows["flatten,denoise"]
     assert before.keys() == after.keys() and len(before) > 0
     found = {q for q, ln in before.items() if ln.split("\t")[3] == "1"}
-    assert found <= {q for q, ln in after.items() if ln.split("\t")[3] == "1"}
+    assert found and found <= {q for q, ln in after.items() if ln.split("\t")[3] == "1"}
+    assert all(after[q] == before[q] for q in found)  # the same pose, to the last digit: the retry never ran for them
     bad = run_cli("groundret", "localize", stressed, "--all", "--set", "retry_normalize=flatten,sharpen",
                   "--out", tmp_path / "bad")
     bad.assert_input_error("unknown retry normalization 'sharpen'")
