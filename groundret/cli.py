@@ -84,6 +84,7 @@ def _dispatch(prog: str, verbs: dict[str, tuple[str, str]], description: str, ar
     parser = argparse.ArgumentParser(prog=f"{prog} {verb}", description=help_text)
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
+    args.argv = [prog, *argv]  # the command line as given, for what records it (model cards, reports)
     return module.run(args)
 
 

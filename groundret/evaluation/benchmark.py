@@ -328,7 +328,8 @@ def run_unseen(args: argparse.Namespace) -> int:
     from groundret.io import atomic_write_text
 
     conf.check_inputs()
-    atomic_write_text(Path(args.out) / "command.txt", "groundret " + " ".join(shlex.quote(a) for a in sys.argv[1:]) + "\n")
+    command = getattr(args, "argv", None) or ["groundret", "benchmark", str(args.data), "--unseen", "--out", str(args.out)]
+    atomic_write_text(Path(args.out) / "command.txt", shlex.join(command) + "\n")
     print(unseen.main(conf, args.out))
     return 0
 

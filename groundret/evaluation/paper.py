@@ -419,6 +419,6 @@ def run(args: argparse.Namespace) -> int:
             "map_rerank": None if args.map_rerank is None else parse_name_list(args.map_rerank) or [],
             "compact": None if args.compact is None else parse_name_list(args.compact) or [], "compact_dims": args.compact_dims, "compact_pq": args.compact_pq,
             "compact_power": args.compact_power, "loc_queries": args.loc_queries, "loc_sequence": args.loc_sequence,
-            "matcher": args.loc_matcher, "first_candidates": args.first_candidates, "seed": args.seed, "argv": sys.argv[2:]}
+            "matcher": args.loc_matcher, "first_candidates": args.first_candidates, "seed": args.seed, "argv": (getattr(args, "argv", None) or [])[2:]}
     print(main(conf, args.data, args.out))
     return 0

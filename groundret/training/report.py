@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import math
-import shlex
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -46,19 +44,12 @@ def write_curve(history: dict, png: Path, title: str = "") -> Path:
 
 
 
-def train_command() -> str:
-    """This process's ``groundret train`` command line, as a model card records it ("" without arguments)."""
-    return "groundret train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
-
-
 def write_card(path: Path, ckpt: Path, conf: dict, history: dict, seconds: float, step: int, data: Path,
                command: str | None = None) -> Path:
-    """The model card: command (``command``, else this process's ``groundret train`` argv), time,
+    """The model card: command (``command``, the command line that trained it; "" if none), time,
     data, configuration and last validation recall."""
     last = history["val"][-1] if history.get("val") else None
-    if command is None:
-        command = train_command()
-    card = {"checkpoint": ckpt.name, "command": command,
+    card = {"checkpoint": ckpt.name, "command": command or "",
             "training_minutes": round(seconds / 60.0, 2), "steps": step,
             # allpairs batches are images (every same-texture pair of them supervised); pairs batches are pairs
             ("images_seen" if conf.get("loss") == "allpairs" else "pairs_seen"): step * conf["batch_size"],

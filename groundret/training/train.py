@@ -177,7 +177,7 @@ def run_image(args: argparse.Namespace, conf: dict, command: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from groundret.training.report import train_command
+    import shlex
 
     from groundret.models.backbones import BACKBONES
 
@@ -198,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(None, f"--{name} must be positive, got {value}")
     if args.minutes is not None and not args.minutes > 0:
         raise InputError(None, f"--minutes must be positive, got {args.minutes}")
-    command = train_command()
+    command = shlex.join(args.argv) if getattr(args, "argv", None) else ""
     if family_of(args.backbone) == "cnn":
         code = run_dense(args, conf, named, command)
     else:

@@ -1,7 +1,9 @@
 """Training: augmentation truth, data order, exact resume, time budget, DDP with two processes."""
 from __future__ import annotations
 
+import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -230,8 +232,11 @@ def test_cli_train_with_time_budget_then_resume(world_data, tmp_path, capsys):
     assert run_verbs("groundret", VERBS, "", ["train", "--backbone", "smallcnn", *args, "--minutes", "0.02"]) == 0
     first = _state(out)["step"]
     assert first >= 1 and out.exists()
-    assert run_verbs("groundret", VERBS, "", ["train", "--backbone", "smallcnn", *args, "--resume", "--steps", str(first + 2)]) == 0
+    resume = ["train", "--backbone", "smallcnn", *args, "--resume", "--steps", str(first + 2), "--card", str(tmp_path / "m.json")]
+    assert run_verbs("groundret", VERBS, "", resume) == 0
     assert _state(out)["step"] == first + 2
+    # the card records the command line given to the dispatcher, not this process's (pytest's) argv
+    assert json.loads((tmp_path / "m.json").read_text())["command"] == shlex.join(["groundret", *resume])
     loaded = load_model(out)
     assert loaded.input_size == (32, 24)
     assert not list(tmp_path.glob(".*tmp"))  # no temporary file left behind
