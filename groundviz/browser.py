@@ -151,22 +151,24 @@ def screenshots(viewer, out: Path, texture_map: str, texture_failure: str, settl
     return made
 
 
-def screenshot_main(argv: list[str] | None, prog: str, description: str, options: dict[str, str], port: int,
+def screenshot_main(argv: list[str] | None, prog: str, description: str, options: dict[str, tuple[str, str]], port: int,
                     take: Callable[..., list[Path]]) -> int:
     """The screenshot scripts' command line: ``DATA --retrievals A.tsv[,B.tsv] [--localization
-    DIR[,DIR]]``, the script's own string ``options`` (name -> default; passed to ``take``
+    DIR[,DIR]]``, the script's own string ``options`` (name -> (default, help); passed to ``take``
     after the viewer and the output folder, in this order) and ``--out``. The viewer is served
     on 127.0.0.1:``port`` for the shots and stopped after; each PNG's path is printed."""
     from groundviz.app import serve
     from groundviz.data import split_paths
 
     parser = argparse.ArgumentParser(prog=prog, description=description)
-    parser.add_argument("data", type=Path)
-    parser.add_argument("--retrievals", action="append", required=True)
-    parser.add_argument("--localization", action="append", default=[])
-    for name, default in options.items():
-        parser.add_argument("--" + name.replace("_", "-"), default=default)
-    parser.add_argument("--out", type=Path, default=Path("assets"))
+    parser.add_argument("data", type=Path, help="the dataset folder the viewer serves")
+    parser.add_argument("--retrievals", action="append", required=True,
+                        help="RETRIEVALS.tsv files (comma-separated or repeated), as groundviz serve takes them")
+    parser.add_argument("--localization", action="append", default=[],
+                        help="localization folders (comma-separated or repeated; default none)")
+    for name, (default, text) in options.items():
+        parser.add_argument("--" + name.replace("_", "-"), default=default, help=f"{text} (default {default})")
+    parser.add_argument("--out", type=Path, default=Path("assets"), help="folder of the PNGs (default assets)")
     args = parser.parse_args(argv)
     viewer = serve(args.data, split_paths(args.retrievals), split_paths(args.localization), "127.0.0.1", port)
     try:
@@ -179,7 +181,8 @@ def screenshot_main(argv: list[str] | None, prog: str, description: str, options
 
 def main(argv: list[str] | None = None) -> int:
     return screenshot_main(argv, "python -m groundviz.browser", __doc__.splitlines()[0],
-                           {"map_texture": "concrete", "failure_texture": "wood"}, 8090, screenshots)
+                           {"map_texture": ("concrete", "the texture of the map view's shot"),
+                            "failure_texture": ("wood", "the texture of the failure view's shot")}, 8090, screenshots)
 
 
 if __name__ == "__main__":

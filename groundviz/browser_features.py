@@ -42,7 +42,8 @@ def screenshots(viewer, out: Path, texture: str, sequence: str, settle_s: float 
 
 def main(argv: list[str] | None = None) -> int:
     return screenshot_main(argv, "python -m groundviz.browser_features", __doc__.splitlines()[0],
-                           {"texture": "wood", "sequence": "stress_blur"}, 8092, screenshots)
+                           {"texture": ("wood", "the texture whose query is shown"),
+                            "sequence": ("stress_blur", "the sequence whose query is shown")}, 8092, screenshots)
 
 
 if __name__ == "__main__":

@@ -60,7 +60,8 @@ def screenshots(viewer, out: Path, texture: str, sequence: str | None = None, se
 
 def main(argv: list[str] | None = None) -> int:
     return screenshot_main(argv, "python -m groundviz.browser_inspect", __doc__.splitlines()[0],
-                           {"texture": "wood", "sequence": "test_night"}, 8091, screenshots)
+                           {"texture": ("wood", "the texture of the compare, matches and replay shots"),
+                            "sequence": ("test_night", "the sequence the replay plays")}, 8091, screenshots)
 
 
 if __name__ == "__main__":

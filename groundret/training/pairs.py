@@ -127,7 +127,7 @@ def main(conf: dict, data: Path, out: Path | None = None) -> Path | None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", type=Path, help="dataset folder (SPEC layout)")
     parser.add_argument("--textures", help="comma-separated texture names (default: all)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the negative pairs' draw and of the shuffle (default 0)")
     parser.add_argument("--out", type=Path, help="write the pairs as TSV here")
 
 
