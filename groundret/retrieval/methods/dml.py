@@ -102,15 +102,19 @@ def describe(options: Options) -> dict:
         out["regions"] = int(options.regions)
     out["map_whitening"] = int(options.map_whitening)
     if path.is_file():
-        out.update(describe_projection(path))
+        from groundret.models.checkpoint import read_checkpoint
+        from groundret.models.netvlad import LOCAL_MODELS
+
+        raw = read_checkpoint(path)
+        if raw["config"].get("backbone") in LOCAL_MODELS:
+            out["map_whitening"] = 0  # NetVLAD's rows carry their penalties: searched as they are (vectors_for)
+        out.update(describe_projection(raw))
     return out
 
 
-def describe_projection(path: Path) -> dict:
-    """Retrieval metadata of a projected model ({} for a full-embedding one)."""
-    from groundret.models.checkpoint import read_checkpoint
-
-    conf = read_checkpoint(path).get("projection_config")
+def describe_projection(raw: dict) -> dict:
+    """Retrieval metadata of a projected model's raw checkpoint ({} for a full-embedding one)."""
+    conf = raw.get("projection_config")
     if conf is None:
         return {}
     dims = sorted({int(e["dims"]) for e in conf["entries"].values()})
