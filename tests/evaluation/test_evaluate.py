@@ -42,6 +42,7 @@ def _literal(data: Path, tsv_rows: dict, k: int) -> dict:
         num = {x: 0 for x in (0, 20, 40, 60, 80)}
         den = {x: 0 for x in (0, 20, 40, 60, 80)}
         failures = queries = 0
+        band = {"below_40": [0, 0], "at_least_40": [0, 0]}  # [correct, available]: the paper's 40 % split
         for name in tex.test_sequences:
             seq = tex.sequences[name]
             dense = overlap_shapely(seq.poses, tex.database.poses, tex.image_size)
@@ -55,8 +56,13 @@ def _literal(data: Path, tsv_rows: dict, k: int) -> dict:
                         num[x] += len(top & good)
                         den[x] += min(k, len(good))
                 failures += not any(o[ref] > 0 for ref in top)
+                for key, inside in (("below_40", lambda v: 0 < v < 0.4), ("at_least_40", lambda v: v >= 0.4)):
+                    good = {ref for ref, v in o.items() if inside(v)}
+                    band[key][0] += len(top & good)
+                    band[key][1] += min(k, len(good))
         out[tex.name] = {"queries": queries, "failures": failures,
-                         "recall": {str(x): (num[x] / den[x] if den[x] else None) for x in num}}
+                         "recall": {str(x): (num[x] / den[x] if den[x] else None) for x in num},
+                         **{f"{w}_{key}": band[key][i] for key in band for i, w in enumerate(("correct", "available"))}}
     return out
 
 
@@ -89,6 +95,8 @@ def test_report_json_is_the_spec_shape_and_values(tiny_data, tmp_path):
             assert (t["recall"][x] is None) == (v is None)
             if v is not None:
                 assert t["recall"][x] == pytest.approx(v, abs=1e-12)
+        for key in ("correct_below_40", "available_below_40", "correct_at_least_40", "available_at_least_40"):
+            assert t[key] == want[name][key], (name, key)
         assert t["correct_at_least_40"] <= t["available_at_least_40"]
         if t["recall"]["40"] is not None:  # correct/available at >= 40 % is R_40@k by definition
             assert t["correct_at_least_40"] / t["available_at_least_40"] == pytest.approx(t["recall"]["40"])
