@@ -54,6 +54,14 @@ def save_checkpoint(path: Path, model: Any, optimizer: Any, conf: dict, step: in
     write_state(path, state)
 
 
+def reads_local_features(config: dict) -> bool:
+    """Whether a checkpoint's ``config`` is a NetVLAD model's (``groundret.models.netvlad``): one
+    that reads SIFT descriptors, not pixels."""
+    from groundret.models.netvlad import LOCAL_MODELS
+
+    return config.get("backbone") in LOCAL_MODELS
+
+
 @dataclass
 class LoadedModel:
     """A model ready for inference, with what made it."""
@@ -68,9 +76,7 @@ class LoadedModel:
     @property
     def on_local_features(self) -> bool:
         """A NetVLAD model (``groundret.models.netvlad``): it reads SIFT descriptors, not pixels."""
-        from groundret.models.netvlad import LOCAL_MODELS
-
-        return self.config.get("backbone") in LOCAL_MODELS
+        return reads_local_features(self.config)
 
     @property
     def input_size(self) -> tuple[int, int]:

@@ -102,12 +102,11 @@ def describe(options: Options) -> dict:
         out["regions"] = int(options.regions)
     out["map_whitening"] = int(options.map_whitening)
     if path.is_file():
-        from groundret.models.checkpoint import read_checkpoint
-        from groundret.models.netvlad import LOCAL_MODELS
+        from groundret.models.checkpoint import read_checkpoint, reads_local_features
 
         raw = read_checkpoint(path)
-        if raw["config"].get("backbone") in LOCAL_MODELS:
-            out["map_whitening"] = 0  # NetVLAD's rows carry their penalties: searched as they are (vectors_for)
+        if reads_local_features(raw["config"]):  # its rows are variants (DML.__init__): searched as they are
+            out["map_whitening"] = searched_whitening(_Variants, options.map_whitening)
         out.update(describe_projection(raw))
     return out
 
@@ -150,6 +149,12 @@ def region_scale(loaded: Any, override: int | None) -> int:
     return int(getattr(conf, "regions", 0) or 0)
 
 
+def searched_whitening(form: type, dims: int) -> int:
+    """The map-whitening dims a ``_Vectors`` form is searched in under ``--map-whitening dims``:
+    NetVLAD's variant rows carry their penalties and are searched as they are (0)."""
+    return 0 if form is _Variants else int(dims)
+
+
 class DML:
     """A DML model loaded once: ``encode_references(texture)`` and ``encode_queries(texture, ...)``."""
 
@@ -176,10 +181,11 @@ class DML:
         loaded = self.loaded.for_texture(texture)
         form = _Regions if self.scale > 1 else _Variants if loaded.on_local_features else _Flat
         vectors = form(texture, loaded, self.batch, self.scale)
-        if self.options.map_whitening and form is not _Variants:  # NetVLAD's rows carry their penalties: as they are
+        dims = searched_whitening(form, self.options.map_whitening)
+        if dims:
             held = self._whitenings.get(id(texture))
             if held is None or held[0] is not texture:
-                held = self._whitenings[id(texture)] = (texture, vectors.fit_whitening(self.options.map_whitening))
+                held = self._whitenings[id(texture)] = (texture, vectors.fit_whitening(dims))
             vectors.whitening = held[1]
         return vectors
 
@@ -201,7 +207,7 @@ class DML:
         return CollectionInfo(model_sha256=self.loaded.digest, model=self.loaded.path.name, form=vectors.form,
                               rows_per_reference=vectors.rows_per_reference, dim=vectors.row_dim,
                               index=index, nlist=nlist, nprobe=nprobe,
-                              map_whitening=0 if vectors.form == "variants" else int(self.options.map_whitening))
+                              map_whitening=searched_whitening(type(vectors), self.options.map_whitening))
 
     def reference_rows(self, texture: Texture, paths: list[str] | None = None) -> tuple["_Vectors", Any]:
         """The floor's vector form and its references' (of ``paths``, default all) (N, m, d)
