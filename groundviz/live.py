@@ -77,7 +77,10 @@ def decode_image(content: bytes, name: str = "the uploaded file") -> np.ndarray:
     """An uploaded file's bytes -> (H, W) uint8 gray; InputError naming the file ``name``."""
     import cv2
 
-    image = cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_GRAYSCALE) if content else None
+    try:
+        image = cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_GRAYSCALE) if content else None
+    except cv2.error:  # OpenCV's decoders report most damage as None, a few by raising
+        image = None
     if image is None:
         raise InputError(name, "not an image OpenCV can read" if content else "empty file (0 bytes)")
     return image

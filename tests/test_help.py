@@ -20,20 +20,29 @@ def _actions(parser: argparse.ArgumentParser) -> list[argparse.Action]:
     return [a for a in parser._actions if not isinstance(a, argparse._HelpAction)]
 
 
+def _bare(parser: argparse.ArgumentParser) -> list[list[str]]:
+    """The options (or positionals) without a help text."""
+    return [a.option_strings or [a.dest] for a in _actions(parser) if not a.help]
+
+
+def _quoting(parser: argparse.ArgumentParser) -> list[list[str]]:
+    """The options whose help text quotes results, the README or history."""
+    return [a.option_strings or [a.dest] for a in _actions(parser)
+            if a.help and a.help is not argparse.SUPPRESS and HISTORY.search(str(a.help))]
+
+
 @pytest.mark.parametrize("prog,verb,module", VERBS, ids=[f"{p} {v}" for p, v, _ in VERBS])
 def test_every_option_says_what_it_does(prog, verb, module):
     parser = argparse.ArgumentParser(prog=f"{prog} {verb}")
     importlib.import_module(module).add_arguments(parser)
-    bare = [a.option_strings or [a.dest] for a in _actions(parser) if not a.help]
-    assert not bare, f"{prog} {verb}: options without a help text: {bare}"
-    quoting = [(a.option_strings or [a.dest], a.help) for a in _actions(parser)
-               if a.help is not argparse.SUPPRESS and HISTORY.search(str(a.help))]
-    assert not quoting, f"{prog} {verb}: help texts that quote results or history: {quoting}"
+    assert not _bare(parser), f"{prog} {verb}: options without a help text: {_bare(parser)}"
+    assert not _quoting(parser), f"{prog} {verb}: help texts that quote results or history: {_quoting(parser)}"
 
 
 def test_the_checks_catch_a_bare_option_and_a_figure():
     parser = argparse.ArgumentParser()
     parser.add_argument("--bare")
     parser.add_argument("--quoting", help="faster: 93.1 % R_0 in the README")
-    assert [a.option_strings for a in _actions(parser) if not a.help] == [["--bare"]]
-    assert [a.option_strings for a in _actions(parser) if a.help and HISTORY.search(a.help)] == [["--quoting"]]
+    parser.add_argument("--fine", help="the seed of the draw (default 0)")
+    assert _bare(parser) == [["--bare"]]
+    assert _quoting(parser) == [["--quoting"]]
