@@ -246,7 +246,8 @@ def train_floors(tds: list[DenseData], names: list[str], conf: DenseConf, budget
     net.train()
     warm_steps = int(conf.warmup * max_steps)
     warm_budget = None if budget_s is None else conf.warmup * budget_s
-    pending = sorted(m for m in milestones if m > clock.spent())
+    # those a resumed run had not reached; any the start's validation ran past come at the first step
+    pending = sorted(m for m in milestones if m > clock.before)
     last_save = time.monotonic()
 
     def snapshot(opt: Any) -> dict:

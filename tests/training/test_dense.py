@@ -196,6 +196,19 @@ def test_cnn_warmup_share_hands_over_to_the_joint_phase(tiny_data, tmp_path):
     assert np.isfinite(overlap_terms[overlap_terms[:, 0] > 20, 1]).all()   # then the overlap loss too
 
 
+def test_every_milestone_is_handed_out_even_one_the_start_ran_past(tiny_data, tmp_path):
+    """A milestone earlier than the start's validation takes (a short budget on a loaded machine)
+    is still handed out, once, as is one the run ends before; none is handed out twice."""
+    from groundret.models.dense_cnn import dense_conf
+    from groundret.training import dense
+
+    marks: list[float] = []
+    conf = dense_conf(steps=3, warmup=0.0, val_every=10, references=8, val_fraction=0.3)
+    dense.main(conf, tiny_data, tmp_path / "cnn.pt", ["wood"], threads=2, size=(64, 48),
+               milestones=(1e-6, 2e-6, 3600.0), at_milestone=lambda mark, net: marks.append(mark))
+    assert marks == [1e-6, 2e-6, 3600.0]
+
+
 def test_head_fit_hands_validation_the_fitted_models_reference_embeddings(tiny_data, monkeypatch):
     """``fit_head`` returns the references' embeddings under the head it fitted (the validation
     after it uses them instead of embedding the map again), also when it reads only a few
