@@ -9,10 +9,7 @@ process of its own; its wall time and the peak RSS of its process tree):
    320x240): ``index --feature-store`` and ``localize`` of the committed paper run's DML top
    100 (its first ``PAPER_QUERIES`` queries a sequence) in memory and from the store: the store's
    peak memory follows the candidates, the in-memory map's the floor;
-3. with ``--full``, the warehouse floor (``groundret synth --preset warehouse``, 160x120) at 40
-   and 1,000 m^2 (100 queries each): ``index --feature-store``,
-   ``retrieve --method dml --k 11`` in-process, and ``localize`` in memory and from the store; at
-   40 m^2 (80,000 rows) also ``index --uri`` and ``retrieve --index-uri``.
+(the warehouse floor at 40 and 1,000 m^2 is the ``warehouse`` section, ``bench_warehouse``).
 
 Whole-map fallback is off and rings are capped at a tenth of the map on both sides (the store
 sets both: it never reads the whole map), so that the two localize the same queries against the
@@ -29,7 +26,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .common import Row, bench_dataset, run_measured
+from .common import Row, run_measured
 
 SECTION = "engine"
 PAPER_QUERIES = 20
@@ -61,7 +58,7 @@ def success(folder: Path) -> tuple[float, int]:
     return 100.0 * sum(r[3] == "1" for r in rows) / max(1, len(rows)), len(rows)
 
 
-def run(quick: bool = False, full: bool = False) -> list[Row]:
+def run(quick: bool = False) -> list[Row]:
     from groundret.models.feature_store import FeatureStore
 
     out: list[Row] = []
@@ -101,40 +98,6 @@ def run(quick: bool = False, full: bool = False) -> list[Row]:
             ok, n = success(folder)
             out.append(Row(SECTION, f"paper-scale wood: localize {n} queries {name} (top 100)", s, "s",
                            f"success {ok:.1f} %; peak {m:,.0f} MiB"))
-        if full:
-            out += warehouse_rows(t)
-    return out
-
-
-def warehouse_rows(t: Path) -> list[Row]:
-    """The warehouse floor at 40 and 1,000 m^2: the feature store, the shipped model's top 11 in-process,
-    and localize in memory and from the store."""
-    from groundret.data.dataset import load_dataset
-    from groundret.models.feature_store import FeatureStore
-
-    out: list[Row] = []
-    for area in (40.0, 1000.0):
-        data = bench_dataset("warehouse", "concrete", area_m2=area)
-        refs = len(load_dataset(data)["concrete"].database)
-        tag = f"warehouse {area:g} m^2 ({refs:,} refs)"
-        store, ret = t / f"store_{area:g}", t / f"dml_{area:g}.tsv"
-        s, m = measured("index", data, "--feature-store", store)
-        out.append(Row(SECTION, f"{tag}: index --feature-store", s, "s",
-                       f"peak {m:,.0f} MiB; {FeatureStore(store).disk_bytes() / refs / 1024:.0f} KiB a reference"))
-        s, m = measured("retrieve", data, "--method", "dml", "--k", "11", "--out", ret)
-        out.append(Row(SECTION, f"{tag}: retrieve in-process (k 11)", s, "s", f"peak {m:,.0f} MiB"))
-        if area < 100:  # the engine path: 50 rows a reference in embedded Milvus Lite
-            uri, eng = t / f"maps_{area:g}.db", t / f"engine_{area:g}.tsv"
-            s, m = measured("index", data, "--uri", uri)
-            out.append(Row(SECTION, f"{tag}: index --uri (Milvus Lite)", s, "s", f"peak {m:,.0f} MiB; {refs * 50:,} rows"))
-            s, m = measured("retrieve", data, "--method", "dml", "--k", "11", "--index-uri", uri, "--out", eng)
-            same = eng.read_text() == ret.read_text()
-            out.append(Row(SECTION, f"{tag}: retrieve --index-uri (k 11)", s, "s",
-                           f"peak {m:,.0f} MiB; RETRIEVALS.tsv {'identical to' if same else 'DIFFERENT from'} in-process"))
-        loc = ["localize", data, "--retrievals", ret, "--k", "11", *NO_FALLBACK]
-        for name, s, m, folder in localize_both(loc, store, t / f"wh_{area:g}"):
-            ok, n = success(folder)
-            out.append(Row(SECTION, f"{tag}: localize {n} queries {name} (top 11)", s, "s", f"success {ok:.1f} %; peak {m:,.0f} MiB"))
     return out
 
 

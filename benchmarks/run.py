@@ -29,6 +29,7 @@ SECTIONS: dict[str, str] = {
     "scale": "benchmarks.bench_scale",
     "vector_db": "benchmarks.bench_vector_db",
     "engine": "benchmarks.bench_engine",
+    "warehouse": "benchmarks.bench_warehouse",
     "regions": "benchmarks.bench_regions",
     "groundviz": "benchmarks.bench_groundviz",
     "viewer_scale": "benchmarks.bench_viewer_scale",
