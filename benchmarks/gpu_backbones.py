@@ -101,7 +101,7 @@ def main(conf: argparse.Namespace, execute: Callable[[list[str], dict[str, str]]
                "minutes": None if conf.steps else conf.minutes, "steps": conf.steps, "rows": rows, "synth_seconds": synth_seconds}
     atomic_write_json(out / "summary.json", summary)
     lines = [f"# The paper's backbones on `{conf.preset}` {conf.texture}, k = {conf.k}", "",
-             f"Device: {device}. Made by `python -m benchmarks.gpu_backbones {' '.join(sys.argv[1:])}`.", "",
+             f"Device: {device}. Made by `python -m benchmarks.gpu_backbones {' '.join(conf.argv)}`.", "",
              "| method | " + " | ".join(f"R_{t}@{conf.k}" for t in THRESHOLDS) + " | failures | kept step / steps | train / retrieve (s) |",
              "|---|" + "---|" * (len(THRESHOLDS) + 3)]
     for r in rows:
@@ -125,6 +125,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--k", type=int, default=100, help="references retrieved per query (default 100, as the paper)")
     p.add_argument("--weights-dir", type=Path, default=None, help="folder of local ImageNet weights <backbone>.pth")
     args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, for the summary
     args.backbones = [b for b in args.backbones.split(",") if b]
     return args
 

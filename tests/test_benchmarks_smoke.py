@@ -68,6 +68,7 @@ def test_gpu_backbones_script_runs_end_to_end_on_the_cpu(tmp_path):
     assert set(model_row["recall"]) == {"0", "20", "40", "60", "80"} and model_row["seconds"]["train"] > 0
     md = (out / "summary.md").read_text()
     assert "| smallcnn |" in md and "| bow |" in md and "R_0@5" in md
+    assert f"Made by `python -m benchmarks.gpu_backbones --out {out} --preset tiny --backbones smallcnn --steps 2 --k 5`" in md
     bad = gpu_backbones.parse_args(["--out", str(tmp_path / "bad"), "--preset", "tiny", "--backbones", "resnet50",
                                     "--steps", "1", "--weights-dir", str(tmp_path / "none")])
     with pytest.raises(SystemExit, match="train .* failed"):
