@@ -14,7 +14,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	@# opencv-contrib replaces opencv-python-headless (both own cv2/): never keep the two side by side.
 	-$(PY) -m pip uninstall -q -y opencv-python-headless 2>/dev/null
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q --no-compile -e '.[test]'
+	@# byte-code on every core (pip compiles one file at a time); as pip's own, it skips a file that
+	@# does not compile (torch ships a test helper in Python 3.12 syntax), so its status is not the install's
+	-$(PY) -m compileall -q -j 0 $(VENV)/lib >/dev/null
 	touch $(STAMP)
 
 # Debian's Chromium for the real-browser tests (Playwright cannot download its own here) and

@@ -194,9 +194,14 @@ def fit_codebook(y: np.ndarray, subquantizers: int, seed: int = 1234) -> np.ndar
 def _block_eigen(xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centred (N, S) -> eigenvalues (m,) descending and eigenvectors (m, S) of its covariance."""
     n = max(len(xc) - 1, 1)
-    if xc.shape[1] > len(xc):  # more dimensions than samples: the SVD, rank <= N
-        _, s, vt = np.linalg.svd(xc, full_matrices=False)
-        return s * s / n, vt
+    if xc.shape[1] > len(xc):  # more dimensions than samples (rank <= N): the (N, N) Gram matrix's
+        # eigenpairs, each mapped back through xc (as the SVD's, several times faster for N << S)
+        lam, u = np.linalg.eigh(xc @ xc.T)
+        order = np.argsort(lam)[::-1]
+        lam, u = lam[order], u[:, order]
+        keep = lam > max(float(lam[0]), 1e-300) * 1e-12  # directions the rounding did not make up
+        vt = (u[:, keep].T @ xc) / np.sqrt(lam[keep])[:, None]
+        return lam[keep] / n, vt
     vals, vecs = np.linalg.eigh(xc.T @ xc / n)
     order = np.argsort(vals)[::-1]
     return vals[order], vecs[:, order].T
@@ -231,6 +236,9 @@ def fit_projection_from_moments(moments: "MomentAccumulator", dims: int, power: 
     never held: (D, D) memory however many rows were added)."""
     if moments.n < 2:
         raise InputError(None, f"a projection needs at least 2 fit embeddings, got {moments.n}")
+    rows = moments.rows()
+    if rows is not None:  # fewer rows than dimensions, all kept: the exact fit of them (their Gram matrix)
+        return fit_projection(rows, dims, 1, power, shrinkage)
     mean, cov = moments.mean_and_covariance()
     d = len(cov)
     if 0 < dims and SUBSET_SHARE * dims <= d:  # only the leading dims pairs: about twice as fast (see SUBSET_SHARE)
@@ -268,7 +276,8 @@ class MomentAccumulator:
     """Streaming mean and covariance of (N, D) rows: ``add`` batches of rows, memory (D, D)
     float64 whatever N. Rows are shifted by the first batch's mean before their products are
     summed (float32 products per ``ROWS`` rows, float64 totals), which keeps the covariance from
-    cancelling where the mean is large against the spread."""
+    cancelling where the mean is large against the spread. While there are fewer rows than
+    dimensions they are kept as well (at most (D, D) float32): ``rows`` gives them."""
 
     ROWS = 4096
 
@@ -277,12 +286,23 @@ class MomentAccumulator:
         self.shift: np.ndarray | None = None
         self.total = np.zeros(dim, np.float64)
         self.scatter = np.zeros((dim, dim), np.float64)
+        self._kept: list[np.ndarray] | None = []
+
+    def rows(self) -> np.ndarray | None:
+        """(N, D) float32: every row added, while N < D; None past that."""
+        if self._kept is None:
+            return None
+        return np.concatenate(self._kept) if self._kept else np.zeros((0, len(self.total)), np.float32)
 
     def add(self, x: np.ndarray) -> None:
         """(n, D) rows more."""
         x = np.asarray(x, np.float32)
         if not len(x):
             return
+        if self._kept is not None and self.n + len(x) < len(self.total):
+            self._kept.append(x.copy())
+        else:
+            self._kept = None
         if self.shift is None:
             self.shift = x.mean(0, dtype=np.float64).astype(np.float32)
         for a in range(0, len(x), self.ROWS):

@@ -183,11 +183,11 @@ def test_unseen_benchmark_table_is_made_of_its_evaluations(tiny_data, tmp_path, 
     for name in ("carpet", "wood"):
         shutil.copytree(tiny_data / name, data / name)
     out = tmp_path / "unseen"
-    res = run_cli("groundret", "benchmark", data, "--unseen", "--out", out, "--train-minutes", "0.05",
-                  "--from-map-minutes", "0.02,0.04", "--per-floor-minutes", "0.02", "--threads", "2")
+    res = run_cli("groundret", "benchmark", data, "--unseen", "--out", out, "--train-minutes", "0.03",
+                  "--from-map-minutes", "0.01,0.02", "--per-floor-minutes", "0.01", "--threads", "2")
     assert res.code == 0, res.stderr
     table = json.loads((out / "unseen.json").read_text())
-    assert table["columns"] == ["generalized", "unwhitened", "from-map-0.02", "from-map-0.04", "per-floor", "bow", "bow-improved", "random"]
+    assert table["columns"] == ["generalized", "unwhitened", "from-map-0.01", "from-map-0.02", "per-floor", "bow", "bow-improved", "random"]
     floors = table["groups"]["data"]["floors"]
     assert set(floors) == {"carpet", "wood"}
     for floor, cells in floors.items():

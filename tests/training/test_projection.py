@@ -103,6 +103,18 @@ def test_streamed_moments_and_projection_against_the_whole_fit_set():
         assert np.allclose(got.components * sign, want.components, atol=1e-3), power
     with pytest.raises(InputError):
         fit_projection_from_moments(MomentAccumulator(24), 5)
+    # fewer rows than dimensions: kept, and the fit is fit_projection's of them; one row more, streamed
+    few = MomentAccumulator(24)
+    for a, b in [(0, 7), (7, 23)]:
+        few.add(x[a:b])
+    assert np.array_equal(few.rows(), x[:23])
+    got, want = fit_projection_from_moments(few, 5, 0.5, 0.1), fit_projection(x[:23], 5, 1, 0.5, 0.1)
+    assert np.array_equal(got.components, want.components) and np.array_equal(got.mean, want.mean)
+    few.add(x[23:24])
+    assert few.rows() is None and few.n == 24
+    streamed, exact = fit_projection_from_moments(few, 5, 0.5, 0.1), fit_projection(x[:24], 5, 1, 0.5, 0.1)
+    sign = np.sign((streamed.components * exact.components).sum(1))[:, None]
+    assert np.allclose(streamed.components * sign, exact.components, atol=1e-2)
 
 
 def test_region_fit_set_is_every_region_vector_of_the_sampled_images(tiny_data):
