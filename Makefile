@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --no-compile -e '.[test]'
 	@# byte-code on every core (pip compiles one file at a time); as pip's own, it skips a file that
 	@# does not compile (torch ships a test helper in Python 3.12 syntax), so its status is not the install's
-	-$(PY) -m compileall -q -j 0 $(VENV)/lib >/dev/null
+	$(PY) -m compileall -q -j 0 $(VENV)/lib >/dev/null || true
 	touch $(STAMP)
 
 # Debian's Chromium for the real-browser tests (Playwright cannot download its own here) and

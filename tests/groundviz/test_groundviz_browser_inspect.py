@@ -63,9 +63,14 @@ def test_browser_compare_matches_and_replay(free_port, chromium, sample):
                 page.get_by_text("Matches", exact=True).first.click()
                 wait_for_text(page, "ratio-tested matches")
                 wait_for_text(page, "too few inliers")
-                time.sleep(2.0)
-                shot = _png(page, "inspect_matches_browser.png")
-                assert _near(shot, (40, 230, 40)) + _near(shot, (240, 40, 40)) > 30  # match lines / points drawn
+                deadline = time.time() + 20  # until the panel's image shows match lines / points
+                while True:
+                    time.sleep(0.5)
+                    shot = _png(page, "inspect_matches_browser.png")
+                    drawn = _near(shot, (40, 230, 40)) + _near(shot, (240, 40, 40))
+                    if drawn > 30 or time.time() > deadline:
+                        break
+                assert drawn > 30, drawn  # match lines / points drawn
                 # Replay: the Play button clicked in the page moves the server through the path.
                 v.inspect.reason.value = "all"
                 v.set_mode("replay")
@@ -108,7 +113,7 @@ def test_rerun_web_viewer_opens_the_recording_and_draws_the_map(free_port, chrom
             # Software WebGL needs tens of seconds before the first frame: poll the screenshot.
             found, deadline = 0, time.time() + 120
             while time.time() < deadline:
-                time.sleep(5)
+                time.sleep(2)
                 shot = _png(page, "rerun_web_viewer_browser.png")
                 h, w = shot.shape[:2]
                 found = _map_pixels(shot[int(0.13 * h):int(0.70 * h), int(0.17 * w):int(0.50 * w)])  # the map view only
