@@ -81,7 +81,8 @@ def _png(page) -> tuple[bytes, np.ndarray]:
 
 def rerun_web_open(rrd: Path, timeout_s: float = 300.0) -> tuple[float, bytes]:
     """Seconds from loading Rerun's web viewer page until its map view shows the floor, and a
-    screenshot once the view has settled (``settled_png``: the recording streamed in whole)."""
+    screenshot once the query panel shows its image too (the map is the first entity to stream
+    in, the queries come after) and the view has settled (``settled_png``)."""
     from playwright.sync_api import sync_playwright
 
     from groundviz.browser import launch, rerun_web_viewer
@@ -101,6 +102,12 @@ def rerun_web_open(rrd: Path, timeout_s: float = 300.0) -> tuple[float, bytes]:
             else:
                 raise RuntimeError(f"Rerun's web viewer did not draw the map within {timeout_s:.0f} s")
             opened = time.time() - t0
+            while time.time() < t0 + timeout_s:
+                _, image = _png(page)
+                h, w = image.shape[:2]
+                if floor_pixels(image[int(0.11 * h):int(0.30 * h), int(0.53 * w):int(0.76 * w)]) > 5_000:  # the query panel
+                    break
+                time.sleep(2)
             return opened, settled_png(page)
         finally:
             browser.close()

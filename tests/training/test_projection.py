@@ -77,6 +77,25 @@ def test_fit_projection_dims_and_variance():
     assert fit_projection(x[:5], 64, blocks=1).dims <= 4
 
 
+def test_principal_directions_of_fewer_rows_than_dimensions_are_the_svds():
+    """More dimensions than rows (their Gram matrix's eigenpairs): the variances and directions of
+    the literal SVD of the centred rows, a direction of a rank-deficient set dropped, not made up."""
+    from groundret.models.compact import _block_eigen
+
+    rng = np.random.default_rng(5)
+    for n, s, rank in ((40, 300, 40), (40, 300, 12), (2, 50, 2)):
+        x = rng.normal(size=(n, rank)) @ rng.normal(size=(rank, s)) * np.linspace(3.0, 0.1, s)
+        xc = x - x.mean(0)
+        lam, vecs = _block_eigen(xc)
+        _, sv, vt = np.linalg.svd(xc, full_matrices=False)
+        want = sv[sv > sv[0] * 1e-6] ** 2 / (n - 1)
+        assert len(lam) == len(want) == min(rank, n - 1), (n, rank, len(lam))
+        assert np.allclose(lam, want, rtol=1e-9)
+        sign = np.sign((vecs * vt[:len(lam)]).sum(1))[:, None]
+        assert np.allclose(vecs * sign, vt[:len(lam)], atol=1e-8)
+        assert np.allclose(vecs @ vecs.T, np.eye(len(lam)), atol=1e-9)
+
+
 def test_streamed_moments_and_projection_against_the_whole_fit_set():
     """``MomentAccumulator`` over uneven batches (one longer than its ROWS) against numpy's mean
     and covariance of all rows at once, far from the origin (a shift keeps it from cancelling);
