@@ -79,6 +79,19 @@ def _png(page) -> tuple[bytes, np.ndarray]:
     return png, cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
 
 
+def _until_floor(page, box: tuple[float, float, float, float], pixels: int, deadline: float) -> bool:
+    """Poll screenshots every 2 s until the part ``box`` (top, bottom, left, right as fractions of
+    the page) shows more than ``pixels`` of drawn floor (``floor_pixels``); False past ``deadline``."""
+    top, bottom, left, right = box
+    while time.time() < deadline:
+        time.sleep(2)
+        _, image = _png(page)
+        h, w = image.shape[:2]
+        if floor_pixels(image[int(top * h):int(bottom * h), int(left * w):int(right * w)]) > pixels:
+            return True
+    return False
+
+
 def rerun_web_open(rrd: Path, timeout_s: float = 300.0) -> tuple[float, bytes]:
     """Seconds from loading Rerun's web viewer page until its map view shows the floor, and a
     screenshot once the query panel shows its image too (the map is the first entity to stream
@@ -93,21 +106,11 @@ def rerun_web_open(rrd: Path, timeout_s: float = 300.0) -> tuple[float, bytes]:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             t0 = time.time()
             page.goto(url)
-            while time.time() < t0 + timeout_s:
-                time.sleep(2)
-                _, image = _png(page)
-                h, w = image.shape[:2]
-                if floor_pixels(image[int(0.13 * h):int(0.70 * h), int(0.17 * w):int(0.50 * w)]) > 60_000:  # the map view
-                    break
-            else:
+            if not _until_floor(page, (0.13, 0.70, 0.17, 0.50), 60_000, t0 + timeout_s):  # the map view
                 raise RuntimeError(f"Rerun's web viewer did not draw the map within {timeout_s:.0f} s")
             opened = time.time() - t0
-            while time.time() < t0 + timeout_s:
-                _, image = _png(page)
-                h, w = image.shape[:2]
-                if floor_pixels(image[int(0.11 * h):int(0.30 * h), int(0.53 * w):int(0.76 * w)]) > 5_000:  # the query panel
-                    break
-                time.sleep(2)
+            if not _until_floor(page, (0.11, 0.30, 0.53, 0.76), 5_000, t0 + timeout_s):  # the query panel
+                raise RuntimeError(f"Rerun's web viewer did not draw the query image within {timeout_s:.0f} s")
             return opened, settled_png(page)
         finally:
             browser.close()
