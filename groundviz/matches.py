@@ -180,5 +180,5 @@ def explanation_text(expl: MatchExplanation, reason: str | None) -> str:
 
 def other_feature(feature: FeatureConf) -> str:
     """The feature type the matches view sets beside the stage's ``feature``: the learned one
-    beside SIFT (or any OpenCV type), SIFT beside a learned or pooled one."""
+    beside SIFT (or any OpenCV type), SIFT beside a learned or combined one."""
     return "sift" if feature.learned else "learned"

@@ -110,7 +110,7 @@ def pair_image(tv: TextureView, qimg: np.ndarray, expl: MatchExplanation, ref: i
     sel = expl.reference == ref
     colors = match_colors(expl.voted[sel], expl.inlier[sel])
     rimg = tv.texture.load_image(tv.texture.database.paths[ref])
-    q_uv = expl.keypoints[expl.query_kp[sel]]
+    q_uv = expl.query_xy[sel]
     caption = f"reference {ref}: {int(sel.sum())} matches, {int(expl.inlier[sel].sum())} inliers"
     return match_pair(qimg, rimg, expl.keypoints, q_uv, expl.ref_uv[sel], colors, width, caption)
 

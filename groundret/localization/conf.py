@@ -14,7 +14,7 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 
 from groundret.errors import InputError
-from groundret.models.local_features import NORMALIZATIONS, POOLED, FeatureConf, check_feature
+from groundret.models.local_features import COMBINED, NORMALIZATIONS, FeatureConf, check_feature
 
 # bf: exact search on the fastest back end here (the bfloat16 screen where the CPU has
 # bfloat16 matrix units; else a torch product for a top-k's few references, faiss flat for
@@ -25,6 +25,9 @@ MATCHERS = ("bf", "bf16", "torch", "faiss", "ivf", "flann")
 # Settings of a top k's wider tries (rings, the whole map): against all references they do nothing.
 TOP_K_ONLY = ("first_candidates", "expand_candidates", "retrieval_depth", "whole_map_fallback", "max_ring_fraction",
               "bounded_rings")
+# The RANSAC inlier threshold is at least this many grid steps where the keypoints lie on a grid
+# (``FeatureConf.grid_px``): a grid point's true match falls anywhere between the map's grid points.
+GRID_INLIER = 0.75
 DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01, select="scale")
 
 
@@ -143,7 +146,7 @@ class LocalizeConf:
             raise InputError(None, f"coarse_min_width must be a positive integer, got {self.coarse_min_width}")
         if self.descriptor_dims is not None and self.descriptor_dims < 1:
             raise InputError(None, f"descriptor_dims must be a positive integer, got {self.descriptor_dims}")
-        if self.descriptor_dims is not None and self.feature.name in POOLED:
+        if self.descriptor_dims is not None and self.feature.name in COMBINED:
             raise InputError(None, f"descriptor_dims projects one descriptor; {self.feature.name} has several")
         if self.feature.learned:
             from groundret.models.learned_features import load_trunk
@@ -156,6 +159,9 @@ class LocalizeConf:
     def query_keypoints(self, image_size: tuple[int, int]) -> int:
         if self.feature.max_keypoints:
             return int(self.feature.max_keypoints)
+        grid = self.feature.grid(image_size)[1]
+        if grid:  # every point of a keypoint grid (at most 48 x 36): subcell reads their neighbours
+            return grid
         w, h = image_size
         return max(self.min_keypoints, int(round(self.keypoints_at_320x240 * math.sqrt(w * h / (320.0 * 240.0)))))
 
@@ -164,7 +170,7 @@ class LocalizeConf:
         w = float(image_size[0])
         return replace(self, feature=replace(self.feature, max_keypoints=self.query_keypoints(image_size)),
                        cell_px=self.cell_px or self.cell * w,
-                       inlier_px=self.inlier_px or max(1.5, self.inlier * w),
+                       inlier_px=self.inlier_px or max(1.5, self.inlier * w, GRID_INLIER * self.feature.grid(image_size)[0]),
                        distinct_px=self.distinct_px or self.distinct * w)
 
     def coarse(self, image_size: tuple[int, int]) -> "LocalizeConf | None":
@@ -176,7 +182,19 @@ class LocalizeConf:
         full = self.for_image(image_size)
         budget = max(self.min_keypoints, int(round(full.feature.max_keypoints * self.coarse_scale)))
         feature = replace(full.feature, downscale=self.feature.downscale * self.coarse_scale, max_keypoints=budget)
+        if not self.feature.max_keypoints and feature.grid(image_size)[1]:  # a grid's every point, as at full size
+            feature = replace(feature, max_keypoints=feature.grid(image_size)[1])
         return replace(full, feature=feature, coarse_scale=1.0)
+
+    def tries(self, image_size: tuple[int, int]) -> list[list["LocalizeConf"]]:
+        """The configurations of a query's tries on images of ``image_size`` (W, H), pass by pass:
+        a combined feature type's parts in turn (``FeatureConf.parts``), each at the coarse
+        scale (where there is one) and then at full resolution, in pixels (``for_image``)."""
+        out = []
+        for feature in self.feature.parts():
+            part = replace(self, feature=feature)
+            out.append([c for c in (part.coarse(image_size), part.for_image(image_size)) if c is not None])
+        return out
 
     def query_features(self) -> list[FeatureConf]:
         """The query's features, try by try: as detected, then with each retry normalization."""
@@ -202,7 +220,7 @@ def feature_defaults(name: str) -> FeatureConf:
     from groundret.models.local_features import FEATURES
 
     check_feature(name)
-    sift_detector = FEATURES[name][0] == ("SIFT_create",)
+    sift_detector = any(FEATURES[part][0] == ("SIFT_create",) for part in COMBINED.get(name, (name,)))
     return replace(DEFAULT_FEATURE, name=name, contrast_threshold=DEFAULT_FEATURE.contrast_threshold if sift_detector else None)
 
 

@@ -98,9 +98,7 @@ def store_features(conf: IndexConf, textures: list, root: Path, pool: Any = None
     store.entries()  # a folder that is not a store is refused before anything is written
     for texture in textures:
         size = texture.image_size
-        for level in (lconf.coarse(size), lconf.for_image(size)):
-            if level is None:
-                continue
+        for level in (level for levels in lconf.tries(size) for level in levels):
             feature = level.reference_feature(size)
 
             def progress(done: int, total: int) -> None:

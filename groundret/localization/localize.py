@@ -200,16 +200,16 @@ def texture_state(tex: Texture, lconf: LocalizeConf, candidates: list | None, pi
 
         baseline = OpenCVBaseline(tex)
         return {"texture": tex.name, "baseline": baseline}, baseline.build_ms["index_ms"], None
-    levels = [level_state(tex, c, candidates, store) for c in (lconf.coarse(tex.image_size), tconf) if c is not None]
-    build_ms = sum(level["build_ms"] for level in levels)
-    full = levels[-1]
+    passes = [[level_state(tex, c, candidates, store) for c in confs] for confs in lconf.tries(tex.image_size)]
+    build_ms = sum(level["build_ms"] for levels in passes for level in levels)
+    full = passes[0][-1]
     if store is not None:
         backend = "feature store, each query's candidates read alone"
     else:
         searched = (len(full["tmap"].descriptors) if candidates is None else  # rows of a top-k's references
                     len(full["tmap"].descriptors) * max(map(len, candidates), default=0) // max(1, len(tex.database)))
         backend = backend_name(tconf, full["tmap"].descriptors, searched)
-    return {"texture": tex.name, "tconf": tconf, "levels": levels}, build_ms, backend
+    return {"texture": tex.name, "tconf": tconf, "passes": passes}, build_ms, backend
 
 
 def localize_one(state: dict[str, Any], job: Job, qi: int, lconf: LocalizeConf, k: int | None, pipeline: str) -> Any:
@@ -360,7 +360,7 @@ def main(conf: "dict | LocalizeJob", data: Path, out: Path, retrievals: Path | S
                 tally.add(seq.name, condition_of(seq.name), bool(success), res.pose is not None, seq.has_poses, errors,
                           res.reason, res.candidates, res.times, res.whole_map, res.deeper)
                 if res.whole_map and pool is None:  # the query that built the whole map's index is one of these
-                    tally.whole_map_index_build_ms = sum(lv.get("fallback_build_ms", 0.0) for lv in state["levels"])
+                    tally.whole_map_index_build_ms = sum(lv.get("fallback_build_ms", 0.0) for levels in state["passes"] for lv in levels)
                 x = y = th = math.nan  # empty cells: no pose found
                 if res.pose is not None:
                     cx, cy = g2.apply(res.pose, np.array([[tex.image_size[0] / 2.0, tex.image_size[1] / 2.0]]))[0]
@@ -435,8 +435,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pipeline", choices=PIPELINES, default="groundret",
                         help="groundret (default) or opencv: the plain OpenCV baseline (SIFT, FLANN, estimateAffinePartial2D)")
     parser.add_argument("--feature", default=d.feature.name,
-                        help=f"local feature type: sift, learned (the cnn model's dense descriptors at SIFT's keypoints), "
-                             f"sift+learned (SIFT first; where it finds no pose, both descriptors' matches pooled), "
+                        help=f"local feature type: sift, learned (the cnn model's dense descriptors on a grid of keypoints), "
+                             f"sift+learned (SIFT's tries first; where none finds a pose, the learned feature's), "
                              f"orb, akaze, brisk, latch, brief (default {d.feature.name})")
     parser.add_argument("--feature-model", type=Path, default=None, metavar="CKPT",
                         help="the cnn-family model of the learned descriptor (groundret train, e.g. --from-map) "

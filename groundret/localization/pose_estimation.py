@@ -9,7 +9,7 @@ import numpy as np
 
 from groundret.geometry import rigid as g2
 from groundret.localization.conf import LocalizeConf
-from groundret.localization.texture_map import ANGLE_SIGN, Matcher, PooledMatcher, TextureMap
+from groundret.localization.texture_map import ANGLE_SIGN, Matcher, TextureMap
 
 # Why a query found no pose, each a step a user can act on: the image gives too few keypoints
 # (the stage adds their count and the image's contrast), the candidates hold no match, the
@@ -44,7 +44,9 @@ class MatchExplanation:
     and throws away.
 
     keypoints: (n, 2) query keypoints, SPEC image px. For each ratio-tested match m:
-    ``query_kp[m]`` its query keypoint, ``reference[m]`` its reference index, ``ref_uv[m]`` the
+    ``query_kp[m]`` its query keypoint, ``query_xy[m]`` the query position it pairs with the map
+    point (the keypoint's own, or on a grid of keypoints its sub-cell refinement, ``subcell``),
+    ``reference[m]`` its reference index, ``ref_uv[m]`` the
     matched keypoint in that reference's image px, ``map_xy[m]`` in map px, ``voted[m]`` in the
     winning vote's neighbourhood, ``inlier[m]`` a final RANSAC inlier. ``candidates``: the
     references matched against; ``tries`` and ``times_ms``: of the whole query.
@@ -52,6 +54,7 @@ class MatchExplanation:
 
     keypoints: np.ndarray
     query_kp: np.ndarray
+    query_xy: np.ndarray
     reference: np.ndarray
     ref_uv: np.ndarray
     map_xy: np.ndarray
@@ -82,10 +85,11 @@ class MatchExplanation:
         return [int(refs[i]) for i in order[:n]]
 
 
-def explanation(qkps: np.ndarray, q: np.ndarray, r: np.ndarray, voted: np.ndarray, inlier: np.ndarray,
-                pose: np.ndarray | None, reason: str, tmap: TextureMap, candidates: np.ndarray,
+def explanation(qkps: np.ndarray, q: np.ndarray, src: np.ndarray, r: np.ndarray, voted: np.ndarray,
+                inlier: np.ndarray, pose: np.ndarray | None, reason: str, tmap: TextureMap, candidates: np.ndarray,
                 poses: np.ndarray) -> MatchExplanation:
-    """A try's ``MatchExplanation``; ``poses`` (R, 3, 3) the texture's reference poses."""
+    """A try's ``MatchExplanation``; ``src`` (M, 2) the matches' query positions, ``poses``
+    (R, 3, 3) the texture's reference poses."""
     refs = tmap.ref_of[r] if len(r) else np.zeros(0, np.int64)
     uv = np.zeros((len(r), 2))
     if len(r):
@@ -93,27 +97,20 @@ def explanation(qkps: np.ndarray, q: np.ndarray, r: np.ndarray, voted: np.ndarra
         h = np.concatenate([tmap.xy[r], np.ones((len(r), 1))], axis=1)
         uv = np.einsum("nij,nj->ni", inv, h)[:, :2]
     none = np.zeros(len(q), bool)
-    return MatchExplanation(qkps[:, :2].astype(np.float64), q, refs, uv, tmap.xy[r] if len(r) else np.zeros((0, 2)),
+    return MatchExplanation(qkps[:, :2].astype(np.float64), q, np.asarray(src, np.float64).reshape(-1, 2), refs, uv,
+                            tmap.xy[r] if len(r) else np.zeros((0, 2)),
                             none if voted is None else voted, none if inlier is None else inlier, pose, reason,
                             np.asarray(candidates, np.int64))
 
 
-def match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher | PooledMatcher,
-          rows: np.ndarray | None, conf: LocalizeConf) -> tuple[np.ndarray, np.ndarray]:
-    """Ratio-tested matches: (query keypoint indices (M,), map rows (M,)). A pooled matcher's
-    parts are ratio-tested each on its own descriptors; a (keypoint, row) pair found by several
-    parts counts once. Sorted by keypoint, then row, for a pooled matcher."""
-    if isinstance(matcher, PooledMatcher):
-        found = [_match(qkps, qdesc[:, cols], tmap, part, rows, conf) for cols, part in matcher.parts]
-        n = max(len(tmap.xy), 1)
-        pairs = np.unique(np.concatenate([q * n + r for q, r in found]))  # (keypoint, row), each once
-        return (pairs // n).astype(np.int64), (pairs % n).astype(np.int64)
-    return _match(qkps, qdesc, tmap, matcher, rows, conf)
+def match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher, rows: np.ndarray | None,
+          conf: LocalizeConf) -> tuple[np.ndarray, np.ndarray]:
+    """Ratio-tested matches: (query keypoint indices (M,), map rows (M,)).
 
-
-def _match(qkps: np.ndarray, qdesc: np.ndarray, tmap: TextureMap, matcher: Matcher, rows: np.ndarray | None,
-           conf: LocalizeConf) -> tuple[np.ndarray, np.ndarray]:
-    """``match`` with one descriptor search."""
+    ``rows`` maps matcher indices to TextureMap rows (None: the matcher holds every row). Each
+    query descriptor's nearest map descriptor is kept where it is nearer, by ``conf.ratio``, than
+    the nearest one at another map location (the same point seen in another overlapping
+    reference is not a competitor)."""
     dist, idx = matcher.knn(qdesc, conf.knn)
     if idx.shape[1] == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -234,37 +231,75 @@ def refine(src: np.ndarray, dst: np.ndarray, T: np.ndarray, conf: LocalizeConf) 
     return T, inl
 
 
+def subcell(qkps: np.ndarray, qdesc: np.ndarray, q: np.ndarray, mdesc: np.ndarray) -> np.ndarray:
+    """Query positions of grid matches refined between the grid's points.
+
+    A grid keypoint's true match lies up to half a step from it. Along each axis the similarity
+    of the map point's descriptor to the query's descriptors at the keypoint and at its two grid
+    neighbours is fitted by a parabola, and the position moves to the parabola's peak where it
+    is one (and within a step; else, or where a neighbour was not kept, it stays).
+
+    Args:
+        qkps: (n, >=2) the query's keypoints, x, y on a regular grid (its spacing read from them).
+        qdesc: (n, D) their L2-normalised descriptors.
+        q: (M,) each match's query keypoint.
+        mdesc: (M, D) each match's map descriptor.
+    Returns:
+        (M, 2) float64 positions; empty input gives (0, 2).
+    """
+    pos = np.asarray(qkps[:, :2], np.float64)
+    out = pos[q].copy()
+    if len(q) == 0:
+        return out.reshape(0, 2)
+    steps = [np.diff(np.unique(pos[:, a])) for a in (0, 1)]
+    if min(len(d) for d in steps) == 0:
+        return out
+    step = float(min(d.min() for d in steps))
+    cell = np.rint((pos - pos.min(0)) / step).astype(np.int64)
+    lo = cell.min(0)
+    index = np.full(tuple(cell.max(0) - lo + 3), -1, np.int64)  # one cell of margin each side
+    gx, gy = (cell - lo + 1).T
+    index[gx, gy] = np.arange(len(pos))
+    qd, md = np.asarray(qdesc, np.float32), np.asarray(mdesc, np.float32)
+    s0 = np.einsum("md,md->m", qd[q], md)
+    for axis, (dx, dy) in enumerate(((1, 0), (0, 1))):
+        a, b = index[gx[q] - dx, gy[q] - dy], index[gx[q] + dx, gy[q] + dy]
+        sa = np.einsum("md,md->m", qd[np.maximum(a, 0)], md)
+        sb = np.einsum("md,md->m", qd[np.maximum(b, 0)], md)
+        curv = sa - 2.0 * s0 + sb
+        peak = (a >= 0) & (b >= 0) & (curv < 0)
+        shift = np.where(peak, 0.5 * (sa - sb) / np.where(peak, curv, -1.0), 0.0)
+        out[:, axis] += step * np.where(np.abs(shift) <= 1.0, shift, 0.0)
+    return out
+
+
 def localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int, int], tmap: TextureMap,
                       matcher: Matcher, rows: np.ndarray | None, conf: LocalizeConf,
                       rng: np.random.Generator, candidates: int,
-                      trace: tuple[np.ndarray, np.ndarray] | None = None, pool: bool = True) -> QueryOutcome:
+                      trace: tuple[np.ndarray, np.ndarray] | None = None) -> QueryOutcome:
     """Localize one query from its features (n, 4) / (n, D) against ``matcher``'s descriptors.
-    With a ``PooledMatcher``: the matches of all its parts pooled (``match``), or where not
-    ``pool`` its first part's alone.
 
     ``rows`` maps matcher indices to TextureMap rows (None: the matcher holds every row).
     Timings of matching, voting and RANSAC are filled in (ms); never raises on bad luck.
     ``trace`` (the candidate references (C,), the texture's reference poses (R, 3, 3)): also keep
     every intermediate in ``out.trace`` (a ``MatchExplanation``).
     """
-    if isinstance(matcher, PooledMatcher) and not pool:
-        matcher, qdesc = matcher.part(0), qdesc[:, matcher.cols[0]]
     out = _localize_features(qkps, qdesc, image_size, tmap, matcher, rows, conf, rng, candidates, trace is not None)
     if trace is not None:
-        q, r, voted, inlier = out.trace
-        out.trace = explanation(qkps, q, r, voted, inlier, out.pose, out.reason, tmap, trace[0], trace[1])
+        q, src, r, voted, inlier = out.trace
+        out.trace = explanation(qkps, q, src, r, voted, inlier, out.pose, out.reason, tmap, trace[0], trace[1])
     return out
 
 
 def _localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[int, int], tmap: TextureMap,
                        matcher: Matcher, rows: np.ndarray | None, conf: LocalizeConf,
                        rng: np.random.Generator, candidates: int, keep: bool) -> QueryOutcome:
-    """``localize_features``; where ``keep``, ``out.trace`` is (q, r, voted, inlier) of the try."""
+    """``localize_features``; where ``keep``, ``out.trace`` is (q, src, r, voted, inlier) of the try."""
     times: dict[str, float] = {}
     out = QueryOutcome(None, "", candidates=candidates, keypoints=len(qkps), times=times)
     empty = np.zeros(0, np.int64)
     if keep:
-        out.trace = (empty, empty, None, None)
+        out.trace = (empty, np.zeros((0, 2)), empty, None, None)
     if candidates == 0 or tmap.xy.shape[0] == 0:
         out.reason = "no candidates"
         return out
@@ -276,8 +311,11 @@ def _localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[in
     t1 = time.perf_counter()
     times["matching"] = (t1 - t0) * 1e3
     out.matches = len(q)
+    src_all = qkps[q, :2].astype(np.float64)
+    if conf.feature.grid(image_size)[0] and len(q):
+        src_all = subcell(qkps, qdesc, q, tmap.descriptors[r])
     if keep:
-        out.trace = (q, r, None, None)
+        out.trace = (q, src_all, r, None, None)
     refs, counts = np.unique(tmap.ref_of[r], return_counts=True)
     out.ref_matches = dict(zip(refs.tolist(), counts.tolist()))
     if len(q) < conf.min_matches:
@@ -290,11 +328,10 @@ def _localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[in
     times["voting"] = (t2 - t1) * 1e3
     out.votes = int(mask.sum())
     if keep:
-        out.trace = (q, r, mask, None)
+        out.trace = (q, src_all, r, mask, None)
     if votes < conf.min_votes:
         out.reason = "no consistent vote"
         return out
-    src_all = qkps[q, :2].astype(np.float64)
     dst_all = tmap.xy[r]
     T, inl = ransac_rigid(src_all[mask], dst_all[mask], conf, rng)
     if T is not None:
@@ -303,7 +340,7 @@ def _localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[in
     times["ransac"] = (time.perf_counter() - t2) * 1e3
     out.inliers = int(inl.sum()) if T is not None else 0
     if keep and T is not None:
-        out.trace = (q, r, mask, inl)
+        out.trace = (q, src_all, r, mask, inl)
     if T is None or out.inliers < conf.min_inliers:
         out.reason = "too few inliers"
         return out

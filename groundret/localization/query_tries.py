@@ -15,10 +15,8 @@ import numpy as np
 
 from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
-from groundret.models.local_features import POOLED
 from groundret.localization.pose_estimation import QueryOutcome, localize_features
-from groundret.localization.texture_map import (Matcher, PooledMatcher, StoredMap, TextureMap, make_matcher,
-                                                shared_searches, to_spec_pixels)
+from groundret.localization.texture_map import Matcher, StoredMap, TextureMap, shared_searches, to_spec_pixels
 
 
 def map_neighbours(state: dict[str, Any], tex: Texture) -> Any:
@@ -126,7 +124,7 @@ def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None, stor
 
         projection = DescriptorProjection.fit(tmap.descriptors, tconf.descriptor_dims, tconf.seed)
         tmap = replace(tmap, descriptors=projection(tmap.descriptors))
-    full = make_matcher(tmap.descriptors, tconf) if candidates is None else None
+    full = Matcher(tmap.descriptors, tconf) if candidates is None else None
     # a top-k's searches share one copy of the map (the bfloat16 screen, or torch's float32 rows
     # and norms under SMALL_MAP_ROWS rows; a bigger one's matcher resolves to faiss)
     screen, torch_search = shared_searches(tmap.descriptors, tconf) if candidates is not None else (None, None)
@@ -137,12 +135,12 @@ def level_state(tex: Texture, tconf: LocalizeConf, candidates: list | None, stor
             "projection": projection, "build_ms": build_ms}
 
 
-def whole_map_matcher(level: dict[str, Any]) -> Matcher | PooledMatcher:
+def whole_map_matcher(level: dict[str, Any]) -> Matcher:
     """The scale's matcher of every reference: the all-references search's, or for a top k
     built on the first query that falls back to it (its time added to ``fallback_build_ms``)."""
     if level["matcher"] is None:
         t0 = time.perf_counter()
-        level["matcher"] = make_matcher(level["tmap"].descriptors, level["tconf"])
+        level["matcher"] = Matcher(level["tmap"].descriptors, level["tconf"])
         level["fallback_build_ms"] = level.get("fallback_build_ms", 0.0) + (time.perf_counter() - t0) * 1e3
     return level["matcher"]
 
@@ -158,9 +156,9 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     then against the retrieval's ranking ``deeper`` (its top ``retrieval_depth`` x k, every
     scale: a retrieval that ranked the right place a little past k); last, the whole map as the
     all-references search tries it (``whole_map_fallback``: a retrieval that found the wrong
-    place). A pooled feature type (``sift+learned``) runs that plan with its first descriptor
-    alone, then, where no try found a pose, again with its descriptors' matches pooled: the
-    queries the first one localizes keep its pose. Times add up; the last try's outcome is kept, with ``whole_map`` set where it
+    place). A combined feature type (``sift+learned``) runs that plan with each of its parts in
+    turn (``state["passes"]``: the levels of each), the next only where no try of the one before
+    found a pose: the queries the first one localizes keep its pose. Times add up; the last try's outcome is kept, with ``whole_map`` set where it
     searched every reference and ``deeper`` where the deeper ranking was searched. ``trace``:
     the outcome's ``trace`` explains its last try (``pose_estimation.MatchExplanation``, with the
     number of tries and the times of them all)."""
@@ -169,16 +167,12 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     sets = candidate_sets(None if against_all else refs, n_refs, tconf, lambda: map_neighbours(state, tex),
                           None if against_all else deeper)
     spent: dict[str, float] = {}
-    levels = state["levels"]
-    features: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, float]] = {}
+    passes = state["passes"]
+    features: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, float]] = {}
     res = QueryOutcome(None, "no candidates")
     tries = 0
-    plan = try_plan(sets, len(levels))
-    # A pooled feature type (sift+learned): every try with its first descriptor alone, then,
-    # only where none found a pose, every try again with all its descriptors' matches pooled.
-    passes = (False, True) if tconf.feature.name in POOLED else (True,)
-    for pool, (si, li, coarse) in ((p, step) for p in passes for step in plan):
-        level, cands = levels[li], sets[si].refs
+    for pi, (si, li, coarse) in ((p, step) for p, levels in enumerate(passes) for step in try_plan(sets, len(levels))):
+        level, cands = passes[pi][li], sets[si].refs
         lconf, tmap = level["tconf"], level["tmap"]
         whole = covers_map(cands, n_refs)
         if level.get("stored"):  # the candidates' features read as they are needed, searched alone
@@ -186,29 +180,29 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
             tmap, rows = tmap.subset(cands), None
             if level["projection"] is not None:  # fitted on the whole map (the Inspector's; a store has none)
                 tmap = replace(tmap, descriptors=level["projection"](tmap.descriptors))
-            matcher = make_matcher(tmap.descriptors, lconf)
+            matcher = Matcher(tmap.descriptors, lconf)
             spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # reading + index
         elif whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
             matcher, rows = whole_map_matcher(level), None
         else:
             t1 = time.perf_counter()
             rows = tmap.rows(cands)
-            matcher = make_matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
-                                   torch_search=level["torch_search"])
+            matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
+                              torch_search=level["torch_search"])
             spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
         for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
-            if (li, e) not in features:
+            if (pi, li, e) not in features:
                 t0 = time.perf_counter()
                 qkps, qdesc = extractor(image)
                 if level["projection"] is not None:
                     qdesc = level["projection"](qdesc)
-                features[li, e] = (to_spec_pixels(qkps, lconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
-                spent["features"] = spent.get("features", 0.0) + features[li, e][2]
-            qkps, qdesc, _ = features[li, e]
+                features[pi, li, e] = (to_spec_pixels(qkps, lconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
+                spent["features"] = spent.get("features", 0.0) + features[pi, li, e][2]
+            qkps, qdesc, _ = features[pi, li, e]
             # RANSAC seeded per query: a query's result does not depend on what else runs.
             rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
             res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands),
-                                    (cands, tex.database.poses) if trace else None, pool=pool)
+                                    (cands, tex.database.poses) if trace else None)
             tries += 1
             # a fallback, not candidates that were every reference
             res.whole_map = whole and si > 0 and sets[si].kind != "candidates"
@@ -245,9 +239,10 @@ class Inspector:
         self.texture, self.seed = texture, lconf.seed
         self.conf = lconf.for_image(texture.image_size)
         t0 = time.perf_counter()
-        self.levels = []
-        for c in (lconf.coarse(texture.image_size), self.conf):
-            if c is not None:
+        self.passes = []
+        for confs in lconf.tries(texture.image_size):
+            self.passes.append([])
+            for c in confs:
                 refmap = ReferenceMap(texture, c)
                 projection = None
                 if c.descriptor_dims is not None:  # fitted as the stage fits it: on the scale's whole map
@@ -255,7 +250,7 @@ class Inspector:
 
                     whole = refmap.subset(np.arange(len(texture.database)))
                     projection = DescriptorProjection.fit(whole.descriptors, c.descriptor_dims, c.seed)
-                self.levels.append({"tconf": c, "tmap": refmap, "stored": True, "projection": projection})
+                self.passes[-1].append({"tconf": c, "tmap": refmap, "stored": True, "projection": projection})
         self.build_ms = (time.perf_counter() - t0) * 1e3
         self.local = threading.local()
         self.neighbours = map_neighbours({}, texture)
@@ -264,14 +259,15 @@ class Inspector:
         from groundret.models.local_features import Extractor
 
         if not hasattr(self.local, "state"):  # extractors are not thread-safe: one set per thread
-            levels = [dict(level, extractors=[Extractor(f) for f in level["tconf"].query_features()]) for level in self.levels]
-            self.local.state = {"tconf": self.conf, "levels": levels, "texture": self.texture.name,
+            passes = [[dict(level, extractors=[Extractor(f) for f in level["tconf"].query_features()]) for level in levels]
+                      for levels in self.passes]
+            self.local.state = {"tconf": self.conf, "passes": passes, "texture": self.texture.name,
                                 "neighbours": self.neighbours}
         return self.local.state
 
     def warm(self, stop: Any = None) -> None:
         """Every reference's keypoints in memory, at each scale the tries use (``ReferenceMap.warm``)."""
-        for level in self.levels:
+        for level in (level for levels in self.passes for level in levels):
             if not (stop is not None and stop.is_set()):
                 level["tmap"].warm(stop)
 

@@ -11,19 +11,19 @@ from groundret.data.dataset import Texture
 from groundret.localization.conf import LocalizeConf
 from groundret.nn.bf16 import bf16_supported
 from groundret.nn.knn import BF16Screen, TorchSearch, exact_l2_neighbours
-from groundret.models.local_features import POOLED, FeatureConf, descriptor_parts, extraction_threads
+from groundret.models.local_features import FeatureConf, extraction_threads
 
 # Sign of a feature's keypoint angle in the y-down image frame: +1 when the angle a means
 # the direction (cos a, sin a) in (u, v) pixels (OpenCV SIFT and ORB: measured with rotated
 # images, see tests). Descriptor-only types take their angle from the SIFT detector.
 ANGLE_SIGN: dict[str, float] = {"sift": 1.0, "orb": 1.0, "akaze": 1.0, "brisk": 1.0, "latch": 1.0, "brief": 1.0,
-                                "learned": 1.0, "sift+learned": 1.0}
+                                "learned": 1.0}
 
 # Where a feature's keypoint (x, y) = (0, 0) lies in SPEC pixels (origin at the top-left
 # *corner*): OpenCV reports pixel-centre coordinates, and SIFT's 2x upsampled base octave
 # shifts them by a further -0.25 (measured with Gaussian blobs at known sub-pixel positions).
-KEYPOINT_OFFSET: dict[str, float] = {"sift": 0.25, "latch": 0.25, "brief": 0.25, "learned": 0.25, "sift+learned": 0.25,
-                                     "orb": 0.5, "akaze": 0.5, "brisk": 0.5}
+KEYPOINT_OFFSET: dict[str, float] = {"sift": 0.25, "latch": 0.25, "brief": 0.25,
+                                     "learned": 0.5, "orb": 0.5, "akaze": 0.5, "brisk": 0.5}
 
 # With matcher "bf", float descriptors up to this many rows (a top-k's references) are matched
 # by one torch product + top-k; more (all references) by faiss's flat index.
@@ -343,55 +343,10 @@ class Matcher:
         return dist, idx.astype(np.int64)
 
 
-class PooledMatcher:
-    """The searches of a pooled feature type (``local_features.POOLED``, e.g. ``sift+learned``):
-    one ``Matcher`` over each part's descriptor columns, the same rows. ``pose_estimation.match``
-    ratio-tests each part on its own and pools the matches, so that a keypoint that one
-    descriptor misses (SIFT's on a blurred image) is still matched by the other. A part's search
-    is built when it is first asked for (``part``): a try with the first part alone builds no other.
-
-    ``screen`` / ``torch_search``: one shared search per part (``shared_searches``), or None.
-    """
-
-    def __init__(self, descriptors: np.ndarray, conf: LocalizeConf, screen: list | None = None,
-                 rows: np.ndarray | None = None, torch_search: list | None = None) -> None:
-        self.cols = descriptor_parts(conf.feature)
-        self._make = lambda i: Matcher(descriptors[:, self.cols[i]], conf, None if screen is None else screen[i], rows,
-                                       None if torch_search is None else torch_search[i])
-        self._built: dict[int, Matcher] = {}
-        self.n, self.backend = self.part(0).n, self.part(0).backend
-
-    def part(self, i: int) -> Matcher:
-        """The search over part ``i``'s columns ``cols[i]``."""
-        if i not in self._built:
-            self._built[i] = self._make(i)
-        return self._built[i]
-
-    @property
-    def parts(self) -> list[tuple[slice, Matcher]]:
-        """(columns, search) of every part, in order."""
-        return [(cols, self.part(i)) for i, cols in enumerate(self.cols)]
-
-
-def make_matcher(descriptors: np.ndarray, conf: LocalizeConf, screen: Any = None, rows: np.ndarray | None = None,
-                 torch_search: Any = None) -> "Matcher | PooledMatcher":
-    """The search of ``conf``'s feature type over (N, D) descriptors: a ``Matcher``, or for a
-    pooled type a ``PooledMatcher``; the arguments are ``Matcher``'s."""
-    cls = PooledMatcher if conf.feature.name in POOLED else Matcher
-    return cls(descriptors, conf, screen=screen, rows=rows, torch_search=torch_search)
-
-
 def shared_searches(descriptors: np.ndarray, conf: LocalizeConf) -> tuple[Any, Any]:
     """The searches that a texture's top-k matchers share (built once per texture): (the
-    bfloat16 screen, the torch search), either None where the back end is another; for a
-    pooled type, a list of one per part (the parts share one back end)."""
-    screens, torches = [], []
-    for cols in descriptor_parts(conf.feature):
-        part = descriptors[:, cols]
-        screen = BF16Screen(part) if uses_bf16_screen(conf, part) else None
-        # a top k under SMALL_MAP_ROWS rows resolves to torch; a bigger one's matcher to faiss
-        screens.append(screen)
-        torches.append(TorchSearch(part) if screen is None and backend_name(conf, part, 0) == "torch" else None)
-    if conf.feature.name not in POOLED:
-        return screens[0], torches[0]
-    return (screens if screens[0] is not None else None), (torches if torches[0] is not None else None)
+    bfloat16 screen, the torch search), either None where the back end is another."""
+    screen = BF16Screen(descriptors) if uses_bf16_screen(conf, descriptors) else None
+    # a top k under SMALL_MAP_ROWS rows resolves to torch; a bigger one's matcher to faiss
+    torch_search = TorchSearch(descriptors) if screen is None and backend_name(conf, descriptors, 0) == "torch" else None
+    return screen, torch_search

@@ -1,20 +1,24 @@
-"""The learned local descriptor (feature type ``learned``): the cnn family's dense descriptors,
-read at the SIFT detector's keypoints.
+"""The learned local feature (feature type ``learned``): the cnn family's dense descriptors, read
+on a grid of keypoints.
 
-What SIFT loses on a blurred or dim image of fine-grained ground is its *description*: its
-gradient histograms change when the grains smear or drown in noise, while its detector still
-finds the coarse blobs (keypoints kept by octave of size, ``FeatureConf.select``). The cnn
-family's trunk (``groundret.models.dense_cnn``) was trained for exactly that: an InfoNCE over
-the descriptors of corresponding ground points of overlapping images, the correspondences
-given to the pixel by the poses, with the queries turned, blurred, dimmed and noised. Its C4
-read-out does not change when the image turns, so the SIFT keypoint's own angle still gives the
-voting its orientation, and the SIFT detector's sub-pixel positions keep the pose as accurate
-as SIFT's. The detector is not learned: on a floor seen from one height there is one scale, and
-the difference-of-Gaussians peaks at the coarse octaves are the ones a blur leaves in place.
+On a blurred or dim image of fine-grained ground SIFT loses both halves of a feature: its
+gradient histograms change when the grains smear or drown in noise, and its difference-of-
+Gaussians extrema move, vanish or come from the noise, so a query and its reference no longer
+share keypoints. The cnn family's trunk (``groundret.models.dense_cnn``) was trained for exactly
+that: an InfoNCE over the descriptors of corresponding ground points of overlapping images, the
+correspondences given to the pixel by the poses, with the queries turned, blurred, dimmed and
+noised. Its C4 read-out does not change when the image turns. ``GridDetector`` reads it at the
+centre of every cell of the trunk's grid (``STRIDE`` input pixels apart; at most 48 x 36 cells,
+since images are read at most ``MAX_INPUT_WIDTH`` wide), so a keypoint needs no extremum. A grid
+point's true match lies between the map's grid points, up to half a step off: the localization
+moves each match's query position to the peak of a parabola through the similarities at the
+point and its grid neighbours (``pose_estimation.subcell``), and RANSAC's inlier threshold is at
+least ``GRID_INLIER`` steps (``localization.conf``).
 
-``LearnedDescriptor`` has the two methods of an OpenCV descriptor that ``local_features``
-calls (``descriptorSize``, ``compute``), so that the matching, voting and RANSAC path is the
-one of every other feature type.
+``GridDetector`` (``detect``) and ``LearnedDescriptor`` (``descriptorSize``, ``compute``) have the
+methods of an OpenCV detector and descriptor that ``local_features`` calls, so that the
+matching, voting and RANSAC path is the one of every other feature type; ``sift+learned`` runs
+SIFT's tries first and this feature's only where they find no pose.
 """
 from __future__ import annotations
 
@@ -100,6 +104,65 @@ def sample_grid(dense: Any, uv: np.ndarray) -> np.ndarray:
     out = F.grid_sample(dense[None], norm.view(1, 1, -1, 2), mode="bilinear", padding_mode="border",
                         align_corners=True)[0, :, 0].T                           # (n, dim)
     return F.normalize(out, dim=1).numpy().astype(np.float32)
+
+
+def grid_layout(model: str, image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float]:
+    """The learned feature's keypoint grid on images of ``image_size`` (W, H): one point at the
+    centre of every cell of the trunk's descriptor grid, as ``LearnedDescriptor`` reads it.
+
+    Returns:
+        xs (nx,), ys (ny,) float64 pixel-centre coordinates, and the spacing in pixels.
+    """
+    net_model, _ = load_trunk(model)
+    w, h = int(image_size[0]), int(image_size[1])
+    iw, ih = net_model.input_size_for((w, h))
+    scale = iw / float(w)  # input pixels per image pixel, as LearnedDescriptor.dense reads it
+    # cell i is centred on input pixel STRIDE i: image pixel (STRIDE i + 0.5) / scale - 0.5
+    xs = (STRIDE * np.arange((iw + STRIDE - 1) // STRIDE) + 0.5) / scale - 0.5
+    ys = (STRIDE * np.arange((ih + STRIDE - 1) // STRIDE) + 0.5) / scale - 0.5
+    return xs[xs <= w - 1], ys[ys <= h - 1], STRIDE / scale
+
+
+class GridDetector:
+    """Keypoints of the learned feature: the centres of the trunk's descriptor cells
+    (``grid_layout``), ranked by how well they are localized and oriented by the image around
+    them, not found by a difference of Gaussians.
+
+    A blur or a dim, noisy exposure moves, drops or invents the fine extrema a scale-space detector
+    keys on; a grid needs none, and the learned descriptor, read at every one of its points, does
+    the matching. Each point's ``response`` is the smaller eigenvalue of the structure tensor of
+    the image smoothed by ``sigma`` (``cv2.cornerMinEigenVal``: large where the intensity changes
+    in two directions, so a match there fixes both coordinates); its ``angle`` is the direction of
+    the intensity centroid of a disc of ``radius`` pixels (ORB's orientation), which turns with
+    the image, for the voting's orientation bins. ``detect(image, mask)``: (H, W) uint8 ->
+    cv2.KeyPoint list, OpenCV's pixel-centre coordinates; a detector in the sense that
+    ``local_features.Extractor`` calls.
+    """
+
+    def __init__(self, model: str = "", sigma: float = 1.5, radius: int = 8) -> None:
+        self.model, self.sigma, self.radius = model, float(sigma), int(radius)
+
+    def detect(self, image: np.ndarray, mask: Any = None) -> list:
+        import cv2
+
+        h, w = image.shape[:2]
+        if h < 2 * STRIDE or w < 2 * STRIDE:
+            return []
+        xs, ys, step = grid_layout(self.model, (w, h))
+        smooth = cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), self.sigma)
+        response = cv2.cornerMinEigenVal(smooth, blockSize=7, ksize=3)
+        r = self.radius
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float32)
+        disc = (xx * xx + yy * yy <= r * r).astype(np.float32)
+        m10 = cv2.filter2D(smooth, cv2.CV_32F, xx * disc, borderType=cv2.BORDER_REFLECT)
+        m01 = cv2.filter2D(smooth, cv2.CV_32F, yy * disc, borderType=cv2.BORDER_REFLECT)
+        gx, gy = np.meshgrid(xs, ys)
+        gx, gy = gx.ravel(), gy.ravel()
+        ix, iy = np.rint(gx).astype(np.int64), np.rint(gy).astype(np.int64)
+        angle = np.degrees(np.arctan2(m01[iy, ix], m10[iy, ix])) % 360.0
+        size = float(max(2 * r, step))
+        return [cv2.KeyPoint(float(x), float(y), size, float(a), float(v))
+                for x, y, a, v in zip(gx, gy, angle, response[iy, ix])]
 
 
 class LearnedDescriptor:

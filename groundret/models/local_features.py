@@ -16,6 +16,7 @@ from groundret.cache import cached_arrays, make_key
 from groundret.errors import InputError
 
 LEARNED = "groundret:learned"  # the descriptor of groundret.models.learned_features, not OpenCV's
+GRID = "groundret:grid"  # the learned feature's keypoints (learned_features.GridDetector)
 
 # name -> (detector factories, descriptor factories, descriptor kind). A factory is a dotted
 # name resolved in cv2 only when the feature is used; the first one found wins, since
@@ -28,21 +29,18 @@ FEATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...], str]] = {
     # Descriptor-only extractors (opencv-contrib): detected with SIFT's detector.
     "latch": (("SIFT_create",), ("xfeatures2d.LATCH_create",), "binary"),
     "brief": (("SIFT_create",), ("xfeatures2d.BriefDescriptorExtractor_create",), "binary"),
-    # Learned (``groundret.models.learned_features``): the cnn family's dense descriptors read at
-    # SIFT's keypoints; "sift+learned" keeps both descriptors of every keypoint, side by side,
-    # and matching pools the matches of each (``descriptor_parts``).
-    "learned": (("SIFT_create",), (LEARNED,), "float"),
-    "sift+learned": (("SIFT_create",), ("SIFT_create",), "float"),
+    # Learned (``groundret.models.learned_features``): the cnn family's dense descriptors read on
+    # a grid of keypoints.
+    "learned": ((GRID,), (LEARNED,), "float"),
 }
-# Types whose every keypoint carries the descriptors of several types side by side, in this
-# order; matching searches each part on its own and pools their matches before voting and
-# RANSAC (``groundret.localization.texture_map.PooledMatcher``).
-POOLED: dict[str, tuple[str, ...]] = {"sift+learned": ("sift", "learned")}
+# Combined types: the localize stage runs every try of the first type, then, only where none
+# found a pose, every try of the next, each on its own map (``FeatureConf.parts``).
+COMBINED: dict[str, tuple[str, ...]] = {"sift+learned": ("sift", "learned")}
 
 # Detector arguments that lift the detectors' own caps: ORB keeps only ``nfeatures`` points
 # (500 by default, split over pyramid levels, not the strongest overall), which would cut
 # keypoints before our strongest-by-response selection.
-EXTRACTION_VERSION = 2  # bump when extraction changes: part of every feature cache key
+EXTRACTION_VERSION = 3  # bump when extraction changes: part of every feature cache key
 
 DETECTOR_KWARGS: dict[str, dict] = {
     "orb": {"nfeatures": 100_000},
@@ -81,8 +79,25 @@ class FeatureConf:
 
     @property
     def learned(self) -> bool:
-        """Whether this type reads the learned descriptor (``learned`` alone or pooled)."""
-        return LEARNED in FEATURES.get(self.name, ((), (), ""))[1] or "learned" in POOLED.get(self.name, ())
+        """Whether this type reads the learned descriptor (``learned`` alone or combined)."""
+        return any(LEARNED in FEATURES.get(p, ((), (), ""))[1] for p in COMBINED.get(self.name, (self.name,)))
+
+    def parts(self) -> list["FeatureConf"]:
+        """The types a combined type tries in turn (``COMBINED``), each with these settings;
+        ``[self]`` for any other type."""
+        return [replace(self, name=p) for p in COMBINED[self.name]] if self.name in COMBINED else [self]
+
+    def grid(self, image_size: tuple[int, int]) -> tuple[float, int]:
+        """Where the detector places keypoints on a grid (``learned``: ``GridDetector``), on full-
+        resolution images of ``image_size`` (W, H): (its spacing in full-resolution pixels, its
+        number of points); (0.0, 0) for the detectors that find their keypoints in the image."""
+        if FEATURES.get(self.name, ((), (), ""))[0] != (GRID,):
+            return 0.0, 0
+        from groundret.models.learned_features import grid_layout
+
+        size = (max(1, int(round(image_size[0] * self.downscale))), max(1, int(round(image_size[1] * self.downscale))))
+        xs, ys, step = grid_layout(self.model, size)
+        return step / self.downscale, len(xs) * len(ys)
 
     def key(self) -> dict:
         d = asdict(self)
@@ -118,6 +133,10 @@ def _factory(paths: tuple[str, ...] | str) -> Callable:
         from groundret.models.learned_features import LearnedDescriptor
 
         return LearnedDescriptor
+    if paths == (GRID,):
+        from groundret.models.learned_features import GridDetector
+
+        return GridDetector
     for path in paths:
         obj = _resolve(path)
         if obj is not None:
@@ -127,29 +146,23 @@ def _factory(paths: tuple[str, ...] | str) -> Callable:
 
 
 def check_feature(name: str) -> str:
-    """Validate a feature name against the registry and the installed OpenCV."""
+    """Validate a feature name (a combined one: each of its parts) against the registry and the
+    installed OpenCV."""
+    if name in COMBINED:
+        for part in COMBINED[name]:
+            check_feature(part)
+        return name
     if name not in FEATURES:
-        raise InputError(None, f"unknown feature type {name!r} (known: {', '.join(FEATURES)})")
+        raise InputError(None, f"unknown feature type {name!r} (known: {', '.join((*FEATURES, *COMBINED))})")
     det, desc, _ = FEATURES[name]
     _factory(det)
     _factory(desc)
     return name
 
 
-def descriptor_parts(conf: FeatureConf) -> list[slice]:
-    """The descriptor columns of each part of a pooled type (``POOLED``), in order; one slice
-    of every column for any other type."""
-    parts = POOLED.get(conf.name)
-    if not parts:
-        return [slice(None)]
-    dims = [Extractor(replace(conf, name=p)).descriptor_dim for p in parts]
-    ends = np.cumsum(dims)
-    return [slice(int(e - d), int(e)) for d, e in zip(dims, ends)]
-
-
 def available_features() -> list[str]:
     out = []
-    for name in FEATURES:
+    for name in (*FEATURES, *COMBINED):
         try:
             check_feature(name)
         except InputError:
@@ -166,6 +179,8 @@ class Extractor:
     """A configured OpenCV detector + descriptor. Not thread-safe; make one per worker."""
 
     def __init__(self, conf: FeatureConf) -> None:
+        if conf.name in COMBINED:
+            raise ValueError(f"{conf.name} is tried part by part: make an Extractor of each of conf.parts()")
         check_feature(conf.name)
         det, desc, _ = FEATURES[conf.name]
         self.conf = conf
@@ -174,20 +189,18 @@ class Extractor:
         if conf.normalize not in NORMALIZATIONS:
             raise InputError(None, f"unknown normalization {conf.normalize!r} (known: {', '.join(NORMALIZATIONS)})")
         kwargs = dict(DETECTOR_KWARGS.get(conf.name, {}))
-        if conf.contrast_threshold is not None:
+        if conf.contrast_threshold is not None and det != (GRID,):  # the grid has no threshold
             if det != ("SIFT_create",):
                 raise InputError(None, f"a contrast threshold applies to SIFT detection, not to {conf.name}")
             kwargs["contrastThreshold"] = float(conf.contrast_threshold)
         # Detect generously, then keep the strongest: detectors' own caps are not by response.
-        self.detector = _factory(det)(**kwargs)
+        self.detector = _factory(det)(conf.model) if det == (GRID,) else _factory(det)(**kwargs)
         if desc == (LEARNED,):
             self.descriptor = _factory(desc)(conf.model)
         else:
             self.descriptor = self.detector if desc == det else _factory(desc)()
-        # The pooled types' further descriptors, computed at the first one's keypoints.
-        self.extra = [Extractor(replace(conf, name=part)).descriptor for part in POOLED.get(conf.name, ())[1:]]
         # (D, dtype) of the descriptors, so that empty results concatenate with full ones.
-        self.descriptor_dim = int(self.descriptor.descriptorSize()) + sum(int(e.descriptorSize()) for e in self.extra)
+        self.descriptor_dim = int(self.descriptor.descriptorSize())
         self.descriptor_dtype = np.float32 if not is_binary(conf.name) else np.uint8
 
     def _order(self, kps: list) -> np.ndarray:
@@ -233,8 +246,6 @@ class Extractor:
         kps, desc = self.descriptor.compute(work, kps)
         if desc is None or not kps:
             return self.empty()
-        if self.extra:  # side by side, at the first descriptor's keypoints (the learned one keeps them all)
-            desc = np.concatenate([desc.astype(np.float32)] + [e.compute(work, kps)[1] for e in self.extra], axis=1)
         # In selection order, always: the first m rows of an image are then the m it would keep.
         order = self._order(kps)[:n]
         kps, desc = [kps[i] for i in order], desc[order]

@@ -158,7 +158,8 @@ def test_inspector_makes_the_stage_s_tries_with_the_coarse_one_first(worlds, tmp
     _localize(data, tmp_path / "loc")
     tex = load_texture(data / "concrete")
     inspector = Inspector(tex)
-    assert len(inspector.levels) == 2 and inspector.levels[0]["tconf"].feature.downscale < 1  # the coarse scale first
+    (levels,) = inspector.passes  # one feature type: one pass
+    assert len(levels) == 2 and levels[0]["tconf"].feature.downscale < 1  # the coarse scale first
     for query, row in _stage_rows(tmp_path / "loc").items():
         got = inspector.explain(tex.load_image(query), None, query)
         assert np.allclose(got.pose, row.pose), query

@@ -1,6 +1,6 @@
-"""The learned local feature (``learned``, ``sift+learned``) and the stressed queries it is for
-(``groundret stress``): the shipped model's dense descriptors at SIFT's keypoints, real
-OpenCV SIFT, real torch, on the tiny preset."""
+"""The learned local feature (``learned``: the shipped model's dense descriptors on a grid of
+keypoints; ``sift+learned``: SIFT's tries, then the learned ones) and the stressed queries it is for
+(``groundret stress``): real OpenCV SIFT, real torch, on the tiny preset."""
 from __future__ import annotations
 
 import json
@@ -9,16 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import groundret.geometry.rigid as g2
 from groundret.data.dataset import load_dataset
 from groundret.formats import read_poses
 from groundret.geometry.overlap import overlap_matrix
 from groundret.localization import localize as loc
-from groundret.localization.conf import LocalizeConf, make_conf
-from groundret.localization.pose_estimation import _match, match
+from groundret.localization.conf import make_conf
 from groundret.localization.query_tries import Inspector
-from groundret.localization.texture_map import PooledMatcher, TextureMap
-from groundret.models.learned_features import STRIDE, sample_grid
-from groundret.models.local_features import Extractor, FeatureConf, descriptor_parts
+from groundret.localization.texture_map import ANGLE_SIGN
+from groundret.models.learned_features import STRIDE, GridDetector, sample_grid
+from groundret.models.local_features import Extractor, FeatureConf
 
 
 @pytest.fixture(scope="module")
@@ -47,60 +47,90 @@ def test_sample_grid_equals_a_literal_bilinear_read():
     assert sample_grid(dense, np.zeros((0, 2))).shape == (0, 5)
 
 
-def test_descriptors_side_by_side_are_each_types_own(tiny_data):
-    tex = load_dataset(tiny_data).textures["concrete"]
-    image = tex.load_image(tex.database.paths[0])
-    conf = FeatureConf("sift+learned", max_keypoints=200, normalize="stretch", contrast_threshold=0.01, select="scale")
-    kps, desc = Extractor(conf)(image)
-    sift_cols, learned_cols = descriptor_parts(conf)
-    assert (sift_cols.stop - sift_cols.start, learned_cols.stop - learned_cols.start) == (128, 32)
-    skps, sdesc = Extractor(FeatureConf("sift", 200, normalize="stretch", contrast_threshold=0.01, select="scale"))(image)
-    np.testing.assert_array_equal(kps, skps)
-    np.testing.assert_array_equal(desc[:, sift_cols], sdesc)
-    np.testing.assert_allclose(np.linalg.norm(desc[:, learned_cols], axis=1), 1.0, atol=1e-5)
-    # the cache key names the network's weights
-    assert len(conf.key()["descriptor_model"]) == 64 and "descriptor_model" not in FeatureConf("sift").key()
+def test_a_combined_type_is_its_parts_in_turn(tiny_data):
+    """``sift+learned``: the tries of SIFT, then of the learned feature, each with its own
+    settings for the image size (the grid's every point and inlier threshold for the learned);
+    no one extractor serves it; the cache key names the network's weights."""
+    conf = make_conf({"feature": "sift+learned"})
+    size = load_dataset(tiny_data).textures["concrete"].image_size
+    sift, learned = conf.tries(size)
+    assert [c.feature.name for c in sift] == ["sift"] * len(sift) and [c.feature.name for c in learned] == ["learned"] * len(learned)
+    alone = make_conf({"feature": "learned"}).tries(size)
+    assert len(alone) == 1 and learned[-1].inlier_px == alone[0][-1].inlier_px > sift[-1].inlier_px
+    assert learned[-1].feature.max_keypoints == learned[-1].feature.grid(size)[1] == -(-size[0] // STRIDE) * -(-size[1] // STRIDE)  # a point a cell
+    with pytest.raises(ValueError, match="part by part"):
+        Extractor(conf.feature)
+    assert len(conf.feature.key()["descriptor_model"]) == 64 and "descriptor_model" not in FeatureConf("sift").key()
 
 
-def test_pooled_matches_are_the_union_of_each_parts(tiny_data):
-    tex = load_dataset(tiny_data).textures["concrete"]
-    lconf = make_conf({"feature": "sift+learned"}).for_image(tex.image_size)
-    ref = replace_budget(lconf, 300)
-    fs = [Extractor(ref)(tex.load_image(p)) for p in tex.database.paths[:4]]
-    offsets = np.cumsum([0] + [len(k) for k, _ in fs])
-    from groundret.localization.texture_map import to_spec_pixels
+def test_grid_keypoints_turn_with_the_image():
+    """The grid is the centres of the trunk's cells, every STRIDE pixels of an image read at its
+    own size; a quarter turn (129 = 4 x 32 + 1 pixels a side) maps it onto itself, and every point
+    keeps its response while its angle turns by the quarter, with ANGLE_SIGN's sign."""
+    import cv2
 
-    tmap = TextureMap.from_features(to_spec_pixels(np.concatenate([k for k, _ in fs]), ref),
-                                    np.concatenate([d for _, d in fs]), offsets, tex.database.poses[:4], "sift+learned")
-    qkps, qdesc = Extractor(ref)(tex.load_image(tex.sequences["test"].paths[0]))
-    matcher = PooledMatcher(tmap.descriptors, lconf)
-    q, r = match(qkps, qdesc, tmap, matcher, None, lconf)
-    literal = set()
-    for cols, part in matcher.parts:
-        pq, pr = _match(qkps, qdesc[:, cols], tmap, part, None, lconf)
-        literal |= set(zip(pq.tolist(), pr.tolist()))
-    assert set(zip(q.tolist(), r.tolist())) == literal and len(q) == len(literal) > 0
+    rng = np.random.default_rng(3)
+    image = cv2.GaussianBlur(rng.integers(0, 256, (129, 129)).astype(np.uint8), (0, 0), 2.0)
+    image = cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX)
+    det = GridDetector()
+    a = {(round(k.pt[0]), round(k.pt[1])): k for k in det.detect(image)}
+    b = {(round(k.pt[0]), round(k.pt[1])): k for k in det.detect(np.ascontiguousarray(np.rot90(image)))}
+    assert len(a) == len(b) == 33 * 33 and {x % STRIDE for x, _ in a} == {y % STRIDE for _, y in a} == {0}
+    strong = np.median([k.response for k in a.values()])
+    turned = 0
+    for (x, y), ka in a.items():
+        kb = b[(y, 128 - x)]  # np.rot90: pixel (x, y) goes to (y, W - 1 - x)
+        assert kb.response == pytest.approx(ka.response, rel=1e-3, abs=1e-6)
+        if ka.response > strong:  # a flat patch's centroid has no direction to keep
+            turn = (kb.angle - ka.angle + 180.0) % 360.0 - 180.0
+            assert abs(turn + ANGLE_SIGN["learned"] * 90.0) < 1e-2, ((x, y), ka.angle, kb.angle)
+            turned += 1
+    assert turned > 500
+    assert det.detect(np.zeros((5, 5), np.uint8)) == []
 
 
-def replace_budget(conf: LocalizeConf, n: int) -> FeatureConf:
-    from dataclasses import replace
+def test_subcell_moves_a_grid_match_to_the_peak_of_its_similarity():
+    """Where the similarity to the map descriptor is a parabola over the query's grid, each axis
+    moves exactly to its peak; a keypoint without both neighbours on an axis stays; empty in,
+    empty out."""
+    from groundret.localization.pose_estimation import subcell
 
-    return replace(conf.feature, max_keypoints=n)
+    step, peak = 4.0, np.array([9.3, 6.1])
+    xy = np.array([(x, y) for y in np.arange(5) * step for x in np.arange(5) * step]) + 0.5
+    sim = 1.0 - np.sum((xy - (peak + 0.5)) ** 2, axis=1) / 400.0
+    qdesc = np.stack([sim, np.zeros_like(sim), np.sqrt(1.0 - sim ** 2)], 1)
+    mdesc = np.array([[1.0, 0.0, 0.0]] * 3)
+    q = np.array([12, 7, 2])  # (8, 8): inside; (8, 4): inside; (8, 0): no neighbour above
+    got = subcell(xy, qdesc, q, mdesc)
+    np.testing.assert_allclose(got[0], peak + 0.5, atol=1e-4)
+    np.testing.assert_allclose(got[1], peak + 0.5, atol=1e-4)  # a step away: the parabola is the same
+    np.testing.assert_allclose(got[2], [peak[0] + 0.5, xy[2, 1]], atol=1e-4)
+    assert subcell(xy, qdesc, np.zeros(0, np.int64), np.zeros((0, 3))).shape == (0, 2)
 
 
 def test_learned_correspondences_agree_with_the_true_transform(tiny_data):
+    """Grid keypoints refined between the grid's points (``subcell``): most inliers pair a map
+    point with a query position within 1 px of its true image, far closer than the grid point
+    itself, and the pose is sub-pixel."""
     tex = load_dataset(tiny_data).textures["concrete"]
     seq = tex.sequences["test"]
     overlap = overlap_matrix(seq.poses, tex.database.poses, tex.image_size).toarray()
     inspector = Inspector(tex, make_conf({"feature": "learned"}))
+    centre = np.array([[tex.image_size[0] / 2, tex.image_size[1] / 2]])
     for qi in range(3):
         ref = int(np.argmax(overlap[qi]))
         ex = inspector.explain(tex.load_image(seq.paths[qi]), np.array([ref]), seq.paths[qi])
         assert ex.pose is not None and ex.inliers >= 30, (qi, ex.reason, ex.inliers)
         T = seq.poses[qi]
-        uv = ex.keypoints[ex.query_kp[ex.inlier]]
-        err = np.linalg.norm(uv @ T[:2, :2].T + T[:2, 2] - ex.map_xy[ex.inlier], axis=1)  # map px = image px here
-        assert np.mean(err < 1.0) >= 0.8, (qi, np.round(np.sort(err)[::-1][:10], 2))
+        err = {}
+        for name, uv in (("grid", ex.keypoints[ex.query_kp[ex.inlier]]), ("refined", ex.query_xy[ex.inlier])):
+            err[name] = np.linalg.norm(uv @ T[:2, :2].T + T[:2, 2] - ex.map_xy[ex.inlier], axis=1)  # map px = image px
+        # measured: 77-80 % within 1 px, median 0.7 px, against 35 % and 1.3 px on the grid alone
+        assert np.mean(err["refined"] < 1.0) >= 0.7 and np.median(err["refined"]) < 0.8, \
+            (qi, np.round(np.sort(err["refined"])[::-1][:10], 2))
+        assert np.median(err["refined"]) < 0.65 * np.median(err["grid"]), qi
+        assert np.linalg.norm(g2.apply(ex.pose, centre) - g2.apply(T, centre)) < 0.5, qi
+        assert abs(g2.wrap_deg(g2.angle_deg(ex.pose) - g2.angle_deg(T))) < 0.3, qi
 
 
 def _successes(out: Path) -> dict[str, tuple[float, float, float] | None]:
@@ -190,7 +220,7 @@ def test_viewer_draws_the_learned_matches_beside_sifts(stressed, tmp_path):
         v.stop()
 
 
-def test_pooled_features_from_the_store_give_the_in_memory_poses(run_cli, stressed, tmp_path):
+def test_combined_features_from_the_store_give_the_in_memory_poses(run_cli, stressed, tmp_path):
     rfile = tmp_path / "dml.tsv"
     assert run_cli("groundret", "retrieve", stressed, "--method", "dml", "--k", "5", "--sequence", "stress_blur",
                    "--out", rfile).code == 0
@@ -201,9 +231,12 @@ def test_pooled_features_from_the_store_give_the_in_memory_poses(run_cli, stress
                      "--set", "bounded_rings=true", "--out", tmp_path / "b")
     assert stored.code == memory.code == 0, stored.stderr + memory.stderr
     assert (tmp_path / "a" / "poses.tsv").read_bytes() == (tmp_path / "b" / "poses.tsv").read_bytes()
-    # a store of the pooled features is not a SIFT store
-    run_cli("groundret", "localize", stressed, "--retrievals", rfile, "--k", "5", "--feature", "sift",
-            "--feature-store", tmp_path / "store", "--out", tmp_path / "c").assert_input_error("other settings")
+    # the store holds each part's features: SIFT alone reads its own, a store of SIFT alone has no learned ones
+    assert run_cli("groundret", "localize", stressed, "--retrievals", rfile, "--k", "5", "--feature", "sift",
+                   "--feature-store", tmp_path / "store", "--out", tmp_path / "c").code == 0
+    assert run_cli("groundret", "index", stressed, "--feature-store", tmp_path / "sift_store").code == 0
+    run_cli("groundret", "localize", stressed, *common, "--feature-store", tmp_path / "sift_store",
+            "--out", tmp_path / "d").assert_input_error("other settings")
 
 
 def test_features_benchmark_section_on_tiny(stressed, tmp_path):
