@@ -26,7 +26,7 @@ MATCHERS = ("bf", "bf16", "torch", "faiss", "ivf", "flann")
 TOP_K_ONLY = ("first_candidates", "expand_candidates", "retrieval_depth", "whole_map_fallback", "max_ring_fraction",
               "bounded_rings")
 # The RANSAC inlier threshold is at least this many grid steps where the keypoints lie on a grid
-# (``FeatureConf.grid_px``): a grid point's true match falls anywhere between the map's grid points.
+# (``FeatureConf.grid``): a grid point's true match falls anywhere between the map's grid points.
 GRID_INLIER = 0.75
 DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01, select="scale")
 
