@@ -28,6 +28,11 @@ TOP_K_ONLY = ("first_candidates", "expand_candidates", "retrieval_depth", "whole
 # The RANSAC inlier threshold is at least this many grid steps where the keypoints lie on a grid
 # (``FeatureConf.grid``): a grid point's true match falls anywhere between the map's grid points.
 GRID_INLIER = 0.75
+# A reference keeps this share of its grid points, the strongest; the query keeps them all, since
+# ``pose_estimation.subcell`` reads a match's grid neighbours on the query's side. Half the map's
+# rows: half the matching time, and on the check photos and the demo floors' stressed queries no
+# fewer localized.
+GRID_REFERENCE_SHARE = 0.5
 DEFAULT_FEATURE = FeatureConf("sift", max_keypoints=0, normalize="stretch", contrast_threshold=0.01, select="scale")
 
 
@@ -202,9 +207,11 @@ class LocalizeConf:
         return [self.feature] + [replace(self.feature, normalize=n) for n in retries]
 
     def reference_feature(self, image_size: tuple[int, int]) -> FeatureConf:
-        """The features of the map's references: the query's, with ``reference_keypoint_factor`` x the budget."""
+        """The features of the map's references: the query's, with ``reference_keypoint_factor`` x the budget
+        (on a keypoint grid, ``GRID_REFERENCE_SHARE`` of it: the strongest points)."""
         n = self.query_keypoints(image_size)
-        return replace(self.feature, max_keypoints=int(math.ceil(n * self.reference_keypoint_factor)))
+        share = GRID_REFERENCE_SHARE if self.feature.grid(image_size)[1] else 1.0
+        return replace(self.feature, max_keypoints=int(math.ceil(n * self.reference_keypoint_factor * share)))
 
     def describe(self) -> dict:
         d = asdict(self)
