@@ -173,9 +173,10 @@ class LocalizeConf:
     def for_image(self, image_size: tuple[int, int]) -> "LocalizeConf":
         """This configuration in pixels for images of ``image_size`` (W, H)."""
         w = float(image_size[0])
+        grid_step = self.feature.grid(image_size)[0]
         return replace(self, feature=replace(self.feature, max_keypoints=self.query_keypoints(image_size)),
                        cell_px=self.cell_px or self.cell * w,
-                       inlier_px=self.inlier_px or max(1.5, self.inlier * w, GRID_INLIER * self.feature.grid(image_size)[0]),
+                       inlier_px=self.inlier_px or max(1.5, self.inlier * w, GRID_INLIER * grid_step),
                        distinct_px=self.distinct_px or self.distinct * w)
 
     def coarse(self, image_size: tuple[int, int]) -> "LocalizeConf | None":
@@ -187,7 +188,7 @@ class LocalizeConf:
         full = self.for_image(image_size)
         budget = max(self.min_keypoints, int(round(full.feature.max_keypoints * self.coarse_scale)))
         feature = replace(full.feature, downscale=self.feature.downscale * self.coarse_scale, max_keypoints=budget)
-        if not self.feature.max_keypoints and feature.grid(image_size)[1]:  # a grid's every point, as at full size
+        if not self.feature.max_keypoints and feature.on_grid:  # a grid's every point, as at full size
             feature = replace(feature, max_keypoints=feature.grid(image_size)[1])
         return replace(full, feature=feature, coarse_scale=1.0)
 
@@ -210,7 +211,7 @@ class LocalizeConf:
         """The features of the map's references: the query's, with ``reference_keypoint_factor`` x the budget
         (on a keypoint grid, ``GRID_REFERENCE_SHARE`` of it: the strongest points)."""
         n = self.query_keypoints(image_size)
-        share = GRID_REFERENCE_SHARE if self.feature.grid(image_size)[1] else 1.0
+        share = GRID_REFERENCE_SHARE if self.feature.on_grid else 1.0
         return replace(self.feature, max_keypoints=int(math.ceil(n * self.reference_keypoint_factor * share)))
 
     def describe(self) -> dict:

@@ -312,7 +312,7 @@ def _localize_features(qkps: np.ndarray, qdesc: np.ndarray, image_size: tuple[in
     times["matching"] = (t1 - t0) * 1e3
     out.matches = len(q)
     src_all = qkps[q, :2].astype(np.float64)
-    if conf.feature.grid(image_size)[0] and len(q):
+    if conf.feature.on_grid and len(q):
         src_all = subcell(qkps, qdesc, q, tmap.descriptors[r])
     if keep:
         out.trace = (q, src_all, r, None, None)

@@ -87,11 +87,16 @@ class FeatureConf:
         ``[self]`` for any other type."""
         return [replace(self, name=p) for p in COMBINED[self.name]] if self.name in COMBINED else [self]
 
+    @property
+    def on_grid(self) -> bool:
+        """Whether the detector places the keypoints on a grid (``learned``: ``GridDetector``)."""
+        return FEATURES.get(self.name, ((), (), ""))[0] == (GRID,)
+
     def grid(self, image_size: tuple[int, int]) -> tuple[float, int]:
-        """Where the detector places keypoints on a grid (``learned``: ``GridDetector``), on full-
-        resolution images of ``image_size`` (W, H): (its spacing in full-resolution pixels, its
-        number of points); (0.0, 0) for the detectors that find their keypoints in the image."""
-        if FEATURES.get(self.name, ((), (), ""))[0] != (GRID,):
+        """Where the detector places keypoints on a grid (``on_grid``), on full-resolution images
+        of ``image_size`` (W, H): (its spacing in full-resolution pixels, its number of points);
+        (0.0, 0) for the detectors that find their keypoints in the image."""
+        if not self.on_grid:
             return 0.0, 0
         from groundret.models.learned_features import grid_layout
 
