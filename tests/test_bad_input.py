@@ -114,6 +114,14 @@ def test_unknown_texture(run_cli, tiny_data, tmp_path):
     assert not out.exists()
 
 
+def test_bow_refuses_a_combined_feature_type(run_cli, tiny_data, tmp_path):
+    """sift+learned is tried part by part by localize; BoW's one vocabulary has no such thing."""
+    out = tmp_path / "r.tsv"
+    run_cli("groundret", "retrieve", tiny_data, "--method", "bow", "--bow-feature", "sift+learned", "--textures", TEX,
+            "--out", out).assert_input_error("unknown feature type 'sift+learned'", "only localize")
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
 def test_missing_dataset(run_cli, tmp_path):
     _retrieve(run_cli, tmp_path / "nowhere", tmp_path / "r.tsv").assert_input_error("nowhere", "not found")
 

@@ -116,7 +116,7 @@ class LocalizeConf:
     distinct_px: float | None = None
 
     def check(self) -> "LocalizeConf":
-        check_feature(self.feature.name)
+        check_feature(self.feature.name, combined=True)
         if self.matcher not in MATCHERS:
             raise InputError(None, f"unknown matcher {self.matcher!r} (known: {', '.join(MATCHERS)})")
         if not 0 < self.ratio <= 1:
@@ -227,7 +227,7 @@ def feature_defaults(name: str) -> FeatureConf:
     size, and SIFT's low contrast threshold where the type detects with SIFT."""
     from groundret.models.local_features import FEATURES
 
-    check_feature(name)
+    check_feature(name, combined=True)
     sift_detector = any(FEATURES[part][0] == ("SIFT_create",) for part in COMBINED.get(name, (name,)))
     return replace(DEFAULT_FEATURE, name=name, contrast_threshold=DEFAULT_FEATURE.contrast_threshold if sift_detector else None)
 

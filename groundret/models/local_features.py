@@ -150,15 +150,20 @@ def _factory(paths: tuple[str, ...] | str) -> Callable:
                      "install opencv-contrib-python-headless (the same version, in place of opencv-python-headless) for it")
 
 
-def check_feature(name: str) -> str:
-    """Validate a feature name (a combined one: each of its parts) against the registry and the
-    installed OpenCV."""
+def check_feature(name: str, combined: bool = False) -> str:
+    """Validate a feature name against the registry and the installed OpenCV. ``combined``: a
+    combined type (``COMBINED``, each of its parts checked) is accepted; only the localize stage,
+    which tries the parts in turn, takes one. Elsewhere one is refused as unknown."""
     if name in COMBINED:
+        if not combined:
+            raise InputError(None, f"unknown feature type {name!r} here: it tries {' then '.join(COMBINED[name])} in turn, "
+                                   f"which only localize does (known: {', '.join(FEATURES)})")
         for part in COMBINED[name]:
             check_feature(part)
         return name
     if name not in FEATURES:
-        raise InputError(None, f"unknown feature type {name!r} (known: {', '.join((*FEATURES, *COMBINED))})")
+        known = (*FEATURES, *COMBINED) if combined else FEATURES
+        raise InputError(None, f"unknown feature type {name!r} (known: {', '.join(known)})")
     det, desc, _ = FEATURES[name]
     _factory(det)
     _factory(desc)
@@ -169,7 +174,7 @@ def available_features() -> list[str]:
     out = []
     for name in (*FEATURES, *COMBINED):
         try:
-            check_feature(name)
+            check_feature(name, combined=True)
         except InputError:
             continue
         out.append(name)
