@@ -3,7 +3,9 @@
 Each floor set is copied by ``groundret stress`` (its own evaluation sequences, plus its
 ``test`` frames under a strong motion blur and a dim light), the shipped DML retrieves each
 query's top k, and ``groundret localize --retrievals`` runs once per feature type on every
-sequence. Rows: success per condition, the median translation error of the successes, and the
+sequence. Rows: success per condition, the median translation error of the poses found (as
+``localization.json`` reports it) and of the successes on the queries that SIFT localizes too
+(the same queries on both sides), and the
 per-query time of features and of matching (median and mean, the first query of a texture
 apart, as ``localization.json`` reports them), all on the same back end (matcher ``bf``).
 
@@ -45,14 +47,20 @@ def stressed(data: Path) -> Path:
 
 def feature_rows(label: str, data: Path, k: int, work: Path) -> list[Row]:
     import json
+    import statistics
 
+    from groundret.formats import read_poses
     from groundret.localization import localize
     from groundret.retrieval import retrieve
 
     retrievals = retrieve.main({"method": "dml", "k": k}, data, work / "dml.tsv")
     rows: list[Row] = []
-    for feature in FEATURES:
+    sift_successes: set = set()
+    for feature in FEATURES:  # SIFT first
         out = localize.main({"mode": "retrievals", "k": k, "feature": feature}, data, work / feature, [retrievals])
+        poses = read_poses(out / "poses.tsv")
+        if feature == "sift":
+            sift_successes = {key for key, r in poses.items() if r.success}
         rep = json.loads((out / "localization.json").read_text(encoding="utf-8"))
         per_seq: dict[str, list[int]] = {}
         for tex in rep["textures"].values():
@@ -66,9 +74,18 @@ def feature_rows(label: str, data: Path, k: int, work: Path) -> list[Row]:
                             f"{ok} of {n}", {"set": label, "feature": feature, "sequence": seq, "k": k,
                                              "successes": ok, "queries": n}))
         errors = [t["median_translation_mm"] for t in textures if t.get("median_translation_mm") is not None]
-        rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: median translation error of the successes "
+        rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: median translation error of the poses found "
                                  "(mean over floors)", sum(errors) / max(len(errors), 1), "mm", "",
                         {"set": label, "feature": feature, "k": k}))
+        both: dict[str, list[float]] = {}  # texture -> errors of the queries SIFT localizes too
+        for key, r in poses.items():
+            if r.success and key in sift_successes:
+                both.setdefault(key[0], []).append(r.translation_error_mm)
+        medians = [statistics.median(e) for e in both.values()]
+        rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: median translation error of the queries SIFT "
+                                 "localizes too (mean over floors)", sum(medians) / max(len(medians), 1), "mm",
+                        f"{sum(map(len, both.values()))} queries", {"set": label, "feature": feature, "k": k,
+                                                                      "common": True}))
         for step in ("features", "matching"):
             for stat, key in (("median", "time_ms_median"), ("mean", "time_ms")):
                 values = [t[key][step] for t in textures]

@@ -100,6 +100,10 @@ class LocalizeConf:
     ransac_iters: int = 1000
     inlier: float = 0.0125       # x width: RANSAC inlier threshold (at least 1.5 px)
     min_inliers: int = 6
+    # A combined feature type (``sift+learned``): a pose of one part with fewer inliers than
+    # this is weak (a few agreeing matches can be chance), so the next part is tried too and
+    # the pose with more inliers kept. 0: the first part's pose is always kept.
+    confirm_inliers: int = 10
     refine_iters: int = 3
     seed: int = 0
     flann_trees: int = 4
@@ -157,6 +161,8 @@ class LocalizeConf:
             from groundret.models.learned_features import load_trunk
 
             load_trunk(self.feature.model)  # a missing or foreign checkpoint: refused before any query
+        if self.confirm_inliers < 0:
+            raise InputError(None, f"confirm_inliers must be 0 (off) or more, got {self.confirm_inliers}")
         if self.knn < 2:
             raise InputError(None, f"knn must be at least 2, got {self.knn}")
         return self

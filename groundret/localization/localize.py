@@ -436,7 +436,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="groundret (default) or opencv: the plain OpenCV baseline (SIFT, FLANN, estimateAffinePartial2D)")
     parser.add_argument("--feature", default=d.feature.name,
                         help=f"local feature type: sift, learned (the cnn model's dense descriptors on a grid of keypoints), "
-                             f"sift+learned (SIFT's tries first; where none finds a pose, the learned feature's), "
+                             f"sift+learned (SIFT's tries first; where none finds a pose, or one with fewer than "
+                             f"{d.confirm_inliers} inliers, the learned feature's; of two poses the one with more inliers), "
                              f"orb, akaze, brisk, latch, brief (default {d.feature.name})")
     parser.add_argument("--feature-model", type=Path, default=None, metavar="CKPT",
                         help="the cnn-family model of the learned descriptor (groundret train, e.g. --from-map) "

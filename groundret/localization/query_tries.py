@@ -157,11 +157,13 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     scale: a retrieval that ranked the right place a little past k); last, the whole map as the
     all-references search tries it (``whole_map_fallback``: a retrieval that found the wrong
     place). A combined feature type (``sift+learned``) runs that plan with each of its parts in
-    turn (``state["passes"]``: the levels of each), the next only where no try of the one before
-    found a pose: the queries the first one localizes keep its pose. Times add up; the last try's outcome is kept, with ``whole_map`` set where it
-    searched every reference and ``deeper`` where the deeper ranking was searched. ``trace``:
-    the outcome's ``trace`` explains its last try (``pose_estimation.MatchExplanation``, with the
-    number of tries and the times of them all)."""
+    turn (``state["passes"]``: the levels of each), the next only where the one before found no
+    pose or a weak one (fewer inliers than ``confirm_inliers``), of the two poses the one with
+    more inliers kept: a query that the first part localizes with enough inliers keeps its
+    pose. Times add up; the outcome of the try that found the kept pose is returned (else the
+    last try's), with ``whole_map`` set where it searched every reference and ``deeper`` where
+    the deeper ranking was searched. ``trace``: the outcome's ``trace`` explains that try
+    (``pose_estimation.MatchExplanation``, with the number of tries and the times of them all)."""
     n_refs = len(tex.database)
     tconf = state["tconf"]
     sets = candidate_sets(None if against_all else refs, n_refs, tconf, lambda: map_neighbours(state, tex),
@@ -171,47 +173,72 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     features: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, float]] = {}
     res = QueryOutcome(None, "no candidates")
     tries = 0
-    for pi, (si, li, coarse) in ((p, step) for p, levels in enumerate(passes) for step in try_plan(sets, len(levels))):
-        level, cands = passes[pi][li], sets[si].refs
-        lconf, tmap = level["tconf"], level["tmap"]
-        whole = covers_map(cands, n_refs)
-        if level.get("stored"):  # the candidates' features read as they are needed, searched alone
-            t1 = time.perf_counter()
-            tmap, rows = tmap.subset(cands), None
-            if level["projection"] is not None:  # fitted on the whole map (the Inspector's; a store has none)
-                tmap = replace(tmap, descriptors=level["projection"](tmap.descriptors))
-            matcher = Matcher(tmap.descriptors, lconf)
-            spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # reading + index
-        elif whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
-            matcher, rows = whole_map_matcher(level), None
-        else:
-            t1 = time.perf_counter()
-            rows = tmap.rows(cands)
-            matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
-                              torch_search=level["torch_search"])
-            spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
-        for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
-            if (pi, li, e) not in features:
-                t0 = time.perf_counter()
-                qkps, qdesc = extractor(image)
-                if level["projection"] is not None:
-                    qdesc = level["projection"](qdesc)
-                features[pi, li, e] = (to_spec_pixels(qkps, lconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
-                spent["features"] = spent.get("features", 0.0) + features[pi, li, e][2]
-            qkps, qdesc, _ = features[pi, li, e]
-            # RANSAC seeded per query: a query's result does not depend on what else runs.
-            rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
-            res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands),
-                                    (cands, tex.database.poses) if trace else None)
-            tries += 1
-            # a fallback, not candidates that were every reference
-            res.whole_map = whole and si > 0 and sets[si].kind != "candidates"
-            res.deeper = any(s.kind == "deeper" for s in sets[:si + 1])
-            for step, ms in res.times.items():
-                spent[step] = spent.get(step, 0.0) + ms
+    held: QueryOutcome | None = None  # a part's pose, weak or kept for the next part's to beat
+    for pi, levels in enumerate(passes):
+        for si, li, coarse in try_plan(sets, len(levels)):
+            res, ran = _try(tex, query, image, levels[li], (pi, li), sets, si, coarse, seed, trace, features, spent)
+            tries += ran
             if res.pose is not None:
+                break
+        if res.pose is not None:
+            if held is not None and held.inliers >= res.inliers:
+                res = held
+            held = res
+            if pi == len(passes) - 1 or res.inliers >= tconf.confirm_inliers:
                 return _finished(res, spent, tries)
-    return _finished(res, spent, tries)
+    return _finished(held or res, spent, tries)
+
+
+def _try(tex: Texture, query: str, image: np.ndarray, level: dict[str, Any], key: tuple[int, int],
+         sets: list[CandidateSet], si: int, coarse: bool, seed: int, trace: bool,
+         features: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, float]],
+         spent: dict[str, float]) -> tuple[QueryOutcome, int]:
+    """One step of ``localize_query``'s plan: the query's features of ``level`` (extracted once,
+    then kept in ``features``; at full resolution as detected and then as each retry
+    normalization makes them, the first that finds a pose kept) against candidate set ``si``.
+    Returns the outcome and the number of tries; adds the times to ``spent``."""
+    n_refs = len(tex.database)
+    cands = sets[si].refs
+    lconf, tmap = level["tconf"], level["tmap"]
+    whole = covers_map(cands, n_refs)
+    if level.get("stored"):  # the candidates' features read as they are needed, searched alone
+        t1 = time.perf_counter()
+        tmap, rows = tmap.subset(cands), None
+        if level["projection"] is not None:  # fitted on the whole map (the Inspector's; a store has none)
+            tmap = replace(tmap, descriptors=level["projection"](tmap.descriptors))
+        matcher = Matcher(tmap.descriptors, lconf)
+        spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # reading + index
+    elif whole:  # every reference: the prebuilt search (its build is index time, not the query's), rows as they are
+        matcher, rows = whole_map_matcher(level), None
+    else:
+        t1 = time.perf_counter()
+        rows = tmap.rows(cands)
+        matcher = Matcher(tmap.descriptors, lconf, screen=level["screen"], rows=rows,
+                          torch_search=level["torch_search"])
+        spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
+    res, tries = QueryOutcome(None, "no candidates"), 0
+    for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
+        if (*key, e) not in features:
+            t0 = time.perf_counter()
+            qkps, qdesc = extractor(image)
+            if level["projection"] is not None:
+                qdesc = level["projection"](qdesc)
+            features[(*key, e)] = (to_spec_pixels(qkps, lconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
+            spent["features"] = spent.get("features", 0.0) + features[(*key, e)][2]
+        qkps, qdesc, _ = features[(*key, e)]
+        # RANSAC seeded per query: a query's result does not depend on what else runs.
+        rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
+        res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands),
+                                (cands, tex.database.poses) if trace else None)
+        tries += 1
+        # a fallback, not candidates that were every reference
+        res.whole_map = whole and si > 0 and sets[si].kind != "candidates"
+        res.deeper = any(s.kind == "deeper" for s in sets[:si + 1])
+        for step, ms in res.times.items():
+            spent[step] = spent.get(step, 0.0) + ms
+        if res.pose is not None:
+            break
+    return res, tries
 
 
 def _finished(res: QueryOutcome, spent: dict[str, float], tries: int) -> QueryOutcome:

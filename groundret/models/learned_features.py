@@ -18,7 +18,7 @@ least ``GRID_INLIER`` steps (``localization.conf``).
 ``GridDetector`` (``detect``) and ``LearnedDescriptor`` (``descriptorSize``, ``compute``) have the
 methods of an OpenCV detector and descriptor that ``local_features`` calls, so that the
 matching, voting and RANSAC path is the one of every other feature type; ``sift+learned`` runs
-SIFT's tries first and this feature's only where they find no pose.
+SIFT's tries first and this feature's only where they find no pose or a weak one.
 """
 from __future__ import annotations
 

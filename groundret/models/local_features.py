@@ -34,7 +34,8 @@ FEATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...], str]] = {
     "learned": ((GRID,), (LEARNED,), "float"),
 }
 # Combined types: the localize stage runs every try of the first type, then, only where none
-# found a pose, every try of the next, each on its own map (``FeatureConf.parts``).
+# found a pose or the pose is weak (``LocalizeConf.confirm_inliers``), every try of the next,
+# each on its own map (``FeatureConf.parts``).
 COMBINED: dict[str, tuple[str, ...]] = {"sift+learned": ("sift", "learned")}
 
 # Detector arguments that lift the detectors' own caps: ORB keeps only ``nfeatures`` points

@@ -138,22 +138,55 @@ def _successes(out: Path) -> dict[str, tuple[float, float, float] | None]:
     return {key[2]: ((r.x_px, r.y_px, r.theta_deg) if r.success else None) for key, r in rows.items()}
 
 
-def test_combined_localizes_blurred_queries_that_sift_misses(stressed, tmp_path):
+def _runs(stressed: Path, tmp_path: Path, features: dict[str, dict]) -> dict[str, dict]:
+    """Each named run's localize --all on stress_blur: query -> (pose, inliers), pose None where it failed."""
+    from groundret.formats import read_details
+
     runs = {}
-    for feature in ("sift", "sift+learned"):
-        loc.main({"mode": "all", "sequence": "stress_blur", "feature": feature}, stressed, tmp_path / feature)
-        runs[feature] = _successes(tmp_path / feature)
+    for name, conf in features.items():
+        loc.main({"mode": "all", "sequence": "stress_blur", **conf}, stressed, tmp_path / name)
+        poses, details = _successes(tmp_path / name), read_details(tmp_path / name / "details.tsv")
+        runs[name] = {q: (poses[q], details[key].inliers) for key in details for q in [key[2]]}
+    return runs
+
+
+def test_combined_localizes_blurred_queries_that_sift_misses(stressed, tmp_path):
+    confirm = make_conf({}).confirm_inliers
+    runs = _runs(stressed, tmp_path, {"sift": {"feature": "sift"}, "sift+learned": {"feature": "sift+learned"}})
     sift, both = runs["sift"], runs["sift+learned"]
     assert sift.keys() == both.keys() and len(sift) == 16
-    # SIFT's successes are kept, pose for pose (SIFT is tried first) ...
-    for query, pose in sift.items():
-        if pose is not None:
-            assert both[query] == pose, query
+    # SIFT's poses with enough inliers are kept, pose for pose (SIFT is tried first); a weak one
+    # only gives way to a pose with more inliers ...
+    for query, (pose, inliers) in sift.items():
+        if pose is not None and inliers >= confirm:
+            assert both[query] == (pose, inliers), query
+        elif pose is not None:
+            assert both[query][1] >= inliers, query
     # ... and blurred queries that SIFT misses are found
-    rescued = [q for q in sift if sift[q] is None and both[q] is not None]
-    assert len(rescued) >= 3, (sum(p is not None for p in sift.values()), sum(p is not None for p in both.values()))
+    rescued = [q for q in sift if sift[q][0] is None and both[q][0] is not None]
+    assert len(rescued) >= 3, (sum(p is not None for p, _ in sift.values()), sum(p is not None for p, _ in both.values()))
     summary = json.loads((tmp_path / "sift+learned" / "localization.json").read_text(encoding="utf-8"))
     assert summary["conf"]["feature"]["name"] == "sift+learned"
+
+
+def test_combined_keeps_the_pose_with_more_inliers(stressed, tmp_path):
+    """Every SIFT pose confirmed (``confirm_inliers`` above any count): each query's pose is, of
+    SIFT's and the learned feature's, the one with more inliers (SIFT's on a tie); with 0, SIFT's
+    wherever it has one."""
+    runs = _runs(stressed, tmp_path, {"sift": {"feature": "sift"}, "learned": {"feature": "learned"},
+                                      "always": {"feature": "sift+learned", "confirm_inliers": 10 ** 6},
+                                      "never": {"feature": "sift+learned", "confirm_inliers": 0}})
+    replaced = 0
+    for query, (pose, inliers) in runs["sift"].items():
+        learned = runs["learned"][query]
+        if pose is None:
+            want = learned
+        else:
+            want = (pose, inliers) if learned[0] is None or inliers >= learned[1] else learned
+        replaced += want != (pose, inliers) and pose is not None
+        assert runs["always"][query] == want, query
+        assert runs["never"][query] == ((pose, inliers) if pose is not None else learned), query
+    assert replaced >= 1  # the literal rule is exercised, not SIFT's poses alone
 
 
 def test_stress_writes_the_degraded_sequences_at_the_same_poses(tiny_data, stressed):
@@ -248,6 +281,12 @@ def test_features_benchmark_section_on_tiny(stressed, tmp_path):
     for seq in ("test", "stress_blur", "stress_dark"):
         both, sift = success["sift+learned", seq], success["sift", seq]
         assert both.extra["queries"] == sift.extra["queries"] == 16
-        assert both.extra["successes"] >= sift.extra["successes"]  # SIFT's poses are kept
+        assert both.extra["successes"] >= sift.extra["successes"]
+    error = {(r.extra["feature"], bool(r.extra.get("common"))): r for r in rows if "translation error" in r.name}
+    assert len(error) == 2 * len(bench_features.FEATURES)
+    # on SIFT's own successes, SIFT's median is that of all the poses it finds (the localize
+    # summary's): on tiny each of them is a success
+    assert error["sift", True].value == pytest.approx(error["sift", False].value, abs=1e-5)  # poses.tsv: 5 decimals
+    assert int(error["sift+learned", True].note.split()[0]) >= int(error["learned", True].note.split()[0])
     timed = [r for r in rows if r.extra.get("step")]
     assert len(timed) == 3 * 2 * 2 and all(r.value > 0 for r in timed)
