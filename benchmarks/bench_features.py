@@ -7,7 +7,8 @@ sequence. Rows: success per condition, the median translation error of the poses
 ``localization.json`` reports it) and of the successes on the queries that SIFT localizes too
 (the same queries on both sides), and the
 per-query time of features and of matching (median and mean, the first query of a texture
-apart, as ``localization.json`` reports them), all on the same back end (matcher ``bf``).
+apart, as ``localization.json`` reports them; and matching's median on the normal queries
+alone, from ``details.tsv``), all on the same back end (matcher ``bf``).
 
 Quick (``make bench``): the demo preset's concrete. ``--full features``: the six demo floors
 (k = 11), the check photos and the held-out ground photos (k = 5).
@@ -49,7 +50,7 @@ def feature_rows(label: str, data: Path, k: int, work: Path) -> list[Row]:
     import json
     import statistics
 
-    from groundret.formats import read_poses
+    from groundret.formats import read_details, read_poses
     from groundret.localization import localize
     from groundret.retrieval import retrieve
 
@@ -86,6 +87,17 @@ def feature_rows(label: str, data: Path, k: int, work: Path) -> list[Row]:
                                  "localizes too (mean over floors)", sum(medians) / max(len(medians), 1), "mm",
                         f"{sum(map(len, both.values()))} queries", {"set": label, "feature": feature, "k": k,
                                                                       "common": True}))
+        normal: dict[str, list[float]] = {}  # texture -> matching ms of its normal queries, its first query apart
+        seen: set[str] = set()
+        for key, d in read_details(out / "details.tsv").items():  # in the order localized
+            if key[1] == "test" and key[0] in seen:
+                normal.setdefault(key[0], []).append(d.times_ms["matching"])
+            seen.add(key[0])
+        medians = [statistics.median(v) for v in normal.values()]
+        rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: matching on the normal queries (test), median "
+                                 "(mean over floors)", sum(medians) / max(len(medians), 1), "ms/query", "",
+                        {"set": label, "feature": feature, "k": k, "step": "matching", "stat": "median",
+                         "sequence_timed": "test"}))
         for step in ("features", "matching"):
             for stat, key in (("median", "time_ms_median"), ("mean", "time_ms")):
                 values = [t[key][step] for t in textures]

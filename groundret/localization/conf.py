@@ -101,8 +101,9 @@ class LocalizeConf:
     inlier: float = 0.0125       # x width: RANSAC inlier threshold (at least 1.5 px)
     min_inliers: int = 6
     # A combined feature type (``sift+learned``): a pose of one part with fewer inliers than
-    # this is weak (a few agreeing matches can be chance), so the next part is tried too and
-    # the pose with more inliers kept. 0: the first part's pose is always kept.
+    # this is weak (a few agreeing matches can be chance), so the next part is tried too, on
+    # the candidate set that gave it, and the pose with more inliers kept. 0: the first part's
+    # pose is always kept.
     confirm_inliers: int = 10
     refine_iters: int = 3
     seed: int = 0

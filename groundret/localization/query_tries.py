@@ -158,9 +158,9 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     all-references search tries it (``whole_map_fallback``: a retrieval that found the wrong
     place). A combined feature type (``sift+learned``) runs that plan with each of its parts in
     turn (``state["passes"]``: the levels of each), the next only where the one before found no
-    pose or a weak one (fewer inliers than ``confirm_inliers``), of the two poses the one with
-    more inliers kept: a query that the first part localizes with enough inliers keeps its
-    pose. Times add up; the outcome of the try that found the kept pose is returned (else the
+    pose or a weak one (fewer inliers than ``confirm_inliers``); a weak pose is tried again only
+    on the candidate set that gave it, and of the two poses the one with more inliers is kept:
+    a query that the first part localizes with enough inliers keeps its pose. Times add up; the outcome of the try that found the kept pose is returned (else the
     last try's), with ``whole_map`` set where it searched every reference and ``deeper`` where
     the deeper ranking was searched. ``trace``: the outcome's ``trace`` explains that try
     (``pose_estimation.MatchExplanation``, with the number of tries and the times of them all)."""
@@ -173,20 +173,23 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     features: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, float]] = {}
     res = QueryOutcome(None, "no candidates")
     tries = 0
-    held: QueryOutcome | None = None  # a part's pose, weak or kept for the next part's to beat
+    held: tuple[QueryOutcome, int] | None = None  # a weak pose and its candidate set, for the next part to beat
     for pi, levels in enumerate(passes):
-        for si, li, coarse in try_plan(sets, len(levels)):
+        plan = try_plan(sets, len(levels))
+        if held is not None:  # a weak pose is checked on the candidates that gave it, not searched for elsewhere
+            plan = [step for step in plan if step[0] == held[1]]
+        for si, li, coarse in plan:
             res, ran = _try(tex, query, image, levels[li], (pi, li), sets, si, coarse, seed, trace, features, spent)
             tries += ran
             if res.pose is not None:
                 break
         if res.pose is not None:
-            if held is not None and held.inliers >= res.inliers:
-                res = held
-            held = res
+            if held is not None and held[0].inliers >= res.inliers:
+                res, si = held
+            held = res, si
             if pi == len(passes) - 1 or res.inliers >= tconf.confirm_inliers:
                 return _finished(res, spent, tries)
-    return _finished(held or res, spent, tries)
+    return _finished(held[0] if held is not None else res, spent, tries)
 
 
 def _try(tex: Texture, query: str, image: np.ndarray, level: dict[str, Any], key: tuple[int, int],

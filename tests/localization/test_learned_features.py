@@ -172,7 +172,8 @@ def test_combined_localizes_blurred_queries_that_sift_misses(stressed, tmp_path)
 def test_combined_keeps_the_pose_with_more_inliers(stressed, tmp_path):
     """Every SIFT pose confirmed (``confirm_inliers`` above any count): each query's pose is, of
     SIFT's and the learned feature's, the one with more inliers (SIFT's on a tie); with 0, SIFT's
-    wherever it has one."""
+    wherever it has one. Against all references there is one candidate set, so the learned
+    feature's confirming tries are those it makes alone."""
     runs = _runs(stressed, tmp_path, {"sift": {"feature": "sift"}, "learned": {"feature": "learned"},
                                       "always": {"feature": "sift+learned", "confirm_inliers": 10 ** 6},
                                       "never": {"feature": "sift+learned", "confirm_inliers": 0}})
@@ -289,4 +290,5 @@ def test_features_benchmark_section_on_tiny(stressed, tmp_path):
     assert error["sift", True].value == pytest.approx(error["sift", False].value, abs=1e-5)  # poses.tsv: 5 decimals
     assert int(error["sift+learned", True].note.split()[0]) >= int(error["learned", True].note.split()[0])
     timed = [r for r in rows if r.extra.get("step")]
-    assert len(timed) == 3 * 2 * 2 and all(r.value > 0 for r in timed)
+    assert len(timed) == 3 * (2 * 2 + 1) and all(r.value > 0 for r in timed)
+    assert {r.extra["feature"] for r in timed if r.extra.get("sequence_timed") == "test"} == set(bench_features.FEATURES)
