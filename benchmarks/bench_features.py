@@ -11,7 +11,9 @@ apart, as ``localization.json`` reports them; and matching's median on the norma
 alone, from ``details.tsv``), all on the same back end (matcher ``bf``).
 
 Quick (``make bench``): the demo preset's concrete. ``--full features``: the six demo floors
-(k = 11), the check photos and the held-out ground photos (k = 5).
+(k = 11), the check photos and the held-out ground photos (k = 5); on the ground photos, which
+the shipped model never saw, also the learned feature of a model adapted to them from their
+maps alone (``groundret train DATA --from-map --minutes 3``: no query read), alone and after SIFT.
 """
 from __future__ import annotations
 
@@ -22,6 +24,8 @@ from .common import Row, bench_dataset
 
 SECTION = "features"
 FEATURES = ("sift", "learned", "sift+learned")
+ADAPTED = " (from-map)"  # the name suffix of a run with the adapted model
+ADAPT_MINUTES = 3.0
 FAMILIES = "carpet,coarse_asphalt,concrete,fine_asphalt,tiles,wood"
 
 
@@ -46,7 +50,20 @@ def stressed(data: Path) -> Path:
     return out
 
 
-def feature_rows(label: str, data: Path, k: int, work: Path) -> list[Row]:
+def adapted_model(data: Path, out: Path, minutes: float) -> Path:
+    """``groundret train DATA --from-map --minutes M`` from the shipped model, as a user runs it."""
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-m", "groundret", "train", str(data), "--from-map", "--minutes", f"{minutes:g}",
+                    "--threads", "2", "--out", str(out), "--card", str(out.with_suffix(".json"))],
+                   check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def feature_rows(label: str, data: Path, k: int, work: Path, adapt_minutes: float = 0.0) -> list[Row]:
+    """Each feature type's rows (``FEATURES``); with ``adapt_minutes``, also the learned ones
+    with a model adapted from the map for that long (named with ``ADAPTED``)."""
     import json
     import statistics
 
@@ -57,8 +74,12 @@ def feature_rows(label: str, data: Path, k: int, work: Path) -> list[Row]:
     retrievals = retrieve.main({"method": "dml", "k": k}, data, work / "dml.tsv")
     rows: list[Row] = []
     sift_successes: set = set()
-    for feature in FEATURES:  # SIFT first
-        out = localize.main({"mode": "retrievals", "k": k, "feature": feature}, data, work / feature, [retrievals])
+    runs = [(f, {"feature": f}) for f in FEATURES]  # SIFT first
+    if adapt_minutes:
+        model = adapted_model(data, work / "adapted.pt", adapt_minutes)
+        runs += [(f + ADAPTED, {"feature": f, "feature_model": str(model)}) for f in FEATURES if f != "sift"]
+    for feature, conf in runs:
+        out = localize.main({"mode": "retrievals", "k": k, **conf}, data, work / feature.replace(" ", "_"), [retrievals])
         poses = read_poses(out / "poses.tsv")
         if feature == "sift":
             sift_successes = {key for key, r in poses.items() if r.success}
@@ -108,14 +129,14 @@ def feature_rows(label: str, data: Path, k: int, work: Path) -> list[Row]:
 
 
 def run(quick: bool = True) -> list[Row]:
-    sets = [("demo concrete", bench_dataset("demo", "concrete"), 11)] if quick else [
-        ("demo floors", bench_dataset("demo", FAMILIES), 11),
-        ("check photos", photo_set("check"), 5),
-        ("ground photos (held out)", photo_set("ground"), 5)]
+    sets = [("demo concrete", bench_dataset("demo", "concrete"), 11, 0.0)] if quick else [
+        ("demo floors", bench_dataset("demo", FAMILIES), 11, 0.0),
+        ("check photos", photo_set("check"), 5, 0.0),
+        ("ground photos (held out)", photo_set("ground"), 5, ADAPT_MINUTES)]
     rows: list[Row] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, (label, data, k) in enumerate(sets):
+        for i, (label, data, k, minutes) in enumerate(sets):
             work = Path(tmp) / str(i)
             work.mkdir()
-            rows += feature_rows(label, stressed(data), k, work)
+            rows += feature_rows(label, stressed(data), k, work, minutes)
     return rows

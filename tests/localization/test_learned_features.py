@@ -276,9 +276,17 @@ def test_combined_features_from_the_store_give_the_in_memory_poses(run_cli, stre
 def test_features_benchmark_section_on_tiny(stressed, tmp_path):
     from benchmarks import bench_features
 
-    rows = bench_features.feature_rows("tiny", stressed, 5, tmp_path)
+    rows = bench_features.feature_rows("tiny", stressed, 5, tmp_path, adapt_minutes=0.02)
+    adapted = {f + bench_features.ADAPTED for f in bench_features.FEATURES if f != "sift"}
     success = {(r.extra["feature"], r.extra["sequence"]): r for r in rows if "sequence" in r.extra}
-    assert set(success) == {(f, s) for f in bench_features.FEATURES for s in ("test", "stress_blur", "stress_dark")}
+    assert set(success) == {(f, s) for f in {*bench_features.FEATURES, *adapted}
+                            for s in ("test", "stress_blur", "stress_dark")}
+    # the adapted runs read the model that train --from-map wrote
+    for name in adapted:
+        summary = json.loads((tmp_path / name.replace(" ", "_") / "localization.json").read_text(encoding="utf-8"))
+        assert summary["conf"]["feature"]["model"] == str(tmp_path / "adapted.pt")
+    assert json.loads((tmp_path / "adapted.json").read_text())["data"]["from_map"]
+    rows = [r for r in rows if not r.extra["feature"].endswith(bench_features.ADAPTED)]
     for seq in ("test", "stress_blur", "stress_dark"):
         both, sift = success["sift+learned", seq], success["sift", seq]
         assert both.extra["queries"] == sift.extra["queries"] == 16
