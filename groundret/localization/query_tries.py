@@ -160,9 +160,10 @@ def localize_query(state: dict[str, Any], tex: Texture, query: str, image: np.nd
     turn (``state["passes"]``: the levels of each), the next only where the one before found no
     pose or a weak one (fewer inliers than ``confirm_inliers``); a weak pose is tried again only
     on the candidate set that gave it, and of the two poses the one with more inliers is kept:
-    a query that the first part localizes with enough inliers keeps its pose. Times add up; the outcome of the try that found the kept pose is returned (else the
-    last try's), with ``whole_map`` set where it searched every reference and ``deeper`` where
-    the deeper ranking was searched. ``trace``: the outcome's ``trace`` explains that try
+    a query that the first part localizes with enough inliers keeps its pose. Times add up; the
+    outcome of the try that found the kept pose is returned (else the last try's), with
+    ``whole_map`` set where it searched every reference and ``deeper`` where the deeper ranking
+    was searched. ``trace``: the outcome's ``trace`` explains that try
     (``pose_estimation.MatchExplanation``, with the number of tries and the times of them all)."""
     n_refs = len(tex.database)
     tconf = state["tconf"]
@@ -221,14 +222,15 @@ def _try(tex: Texture, query: str, image: np.ndarray, level: dict[str, Any], key
         spent["matching"] = spent.get("matching", 0.0) + (time.perf_counter() - t1) * 1e3  # gathering + index
     res, tries = QueryOutcome(None, "no candidates"), 0
     for e, extractor in enumerate(level["extractors"][:1] if coarse else level["extractors"]):
-        if (*key, e) not in features:
+        fkey = (*key, e)
+        if fkey not in features:
             t0 = time.perf_counter()
             qkps, qdesc = extractor(image)
             if level["projection"] is not None:
                 qdesc = level["projection"](qdesc)
-            features[(*key, e)] = (to_spec_pixels(qkps, lconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
-            spent["features"] = spent.get("features", 0.0) + features[(*key, e)][2]
-        qkps, qdesc, _ = features[(*key, e)]
+            features[fkey] = (to_spec_pixels(qkps, lconf.feature), qdesc, (time.perf_counter() - t0) * 1e3)
+            spent["features"] = spent.get("features", 0.0) + features[fkey][2]
+        qkps, qdesc, _ = features[fkey]
         # RANSAC seeded per query: a query's result does not depend on what else runs.
         rng = np.random.default_rng([seed, zlib.crc32(f"{tex.name}/{query}".encode())])
         res = localize_features(qkps, qdesc, tex.image_size, tmap, matcher, rows, lconf, rng, len(cands),

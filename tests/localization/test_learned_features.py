@@ -139,14 +139,16 @@ def _successes(out: Path) -> dict[str, tuple[float, float, float] | None]:
 
 
 def _runs(stressed: Path, tmp_path: Path, features: dict[str, dict]) -> dict[str, dict]:
-    """Each named run's localize --all on stress_blur: query -> (pose, inliers), pose None where it failed."""
+    """Each named run's localize --all on stress_blur: query -> (pose found, its inliers, success);
+    the pose a tuple of the 3x3 matrix's numbers, None where none was found."""
     from groundret.formats import read_details
 
     runs = {}
     for name, conf in features.items():
         loc.main({"mode": "all", "sequence": "stress_blur", **conf}, stressed, tmp_path / name)
-        poses, details = _successes(tmp_path / name), read_details(tmp_path / name / "details.tsv")
-        runs[name] = {q: (poses[q], details[key].inliers) for key in details for q in [key[2]]}
+        success = _successes(tmp_path / name)
+        runs[name] = {key[2]: (None if d.pose is None else tuple(d.pose.ravel()), d.inliers, success[key[2]] is not None)
+                      for key, d in read_details(tmp_path / name / "details.tsv").items()}
     return runs
 
 
@@ -157,14 +159,14 @@ def test_combined_localizes_blurred_queries_that_sift_misses(stressed, tmp_path)
     assert sift.keys() == both.keys() and len(sift) == 16
     # SIFT's poses with enough inliers are kept, pose for pose (SIFT is tried first); a weak one
     # only gives way to a pose with more inliers ...
-    for query, (pose, inliers) in sift.items():
+    for query, (pose, inliers, _) in sift.items():
         if pose is not None and inliers >= confirm:
-            assert both[query] == (pose, inliers), query
+            assert both[query] == sift[query], query
         elif pose is not None:
             assert both[query][1] >= inliers, query
     # ... and blurred queries that SIFT misses are found
-    rescued = [q for q in sift if sift[q][0] is None and both[q][0] is not None]
-    assert len(rescued) >= 3, (sum(p is not None for p, _ in sift.values()), sum(p is not None for p, _ in both.values()))
+    rescued = [q for q in sift if not sift[q][2] and both[q][2]]
+    assert len(rescued) >= 3, (sum(ok for *_, ok in sift.values()), sum(ok for *_, ok in both.values()))
     summary = json.loads((tmp_path / "sift+learned" / "localization.json").read_text(encoding="utf-8"))
     assert summary["conf"]["feature"]["name"] == "sift+learned"
 
@@ -178,15 +180,15 @@ def test_combined_keeps_the_pose_with_more_inliers(stressed, tmp_path):
                                       "always": {"feature": "sift+learned", "confirm_inliers": 10 ** 6},
                                       "never": {"feature": "sift+learned", "confirm_inliers": 0}})
     replaced = 0
-    for query, (pose, inliers) in runs["sift"].items():
+    for query, sift in runs["sift"].items():
         learned = runs["learned"][query]
-        if pose is None:
+        if sift[0] is None:
             want = learned
         else:
-            want = (pose, inliers) if learned[0] is None or inliers >= learned[1] else learned
-        replaced += want != (pose, inliers) and pose is not None
-        assert runs["always"][query] == want, query
-        assert runs["never"][query] == ((pose, inliers) if pose is not None else learned), query
+            want = sift if learned[0] is None or sift[1] >= learned[1] else learned
+        replaced += want != sift and sift[0] is not None
+        assert runs["always"][query][:2] == want[:2], query
+        assert runs["never"][query][:2] == (sift if sift[0] is not None else learned)[:2], query
     assert replaced >= 1  # the literal rule is exercised, not SIFT's poses alone
 
 
