@@ -7,8 +7,8 @@ sequence. Rows: success per condition, the median translation error of the poses
 ``localization.json`` reports it) and of the successes on the queries that SIFT localizes too
 (the same queries on both sides), and the
 per-query time of features and of matching (median and mean, the first query of a texture
-apart, as ``localization.json`` reports them; and matching's median on the normal queries
-alone, from ``details.tsv``), all on the same back end (matcher ``bf``).
+apart, as ``localization.json`` reports them; and matching's on the normal queries alone,
+from ``details.tsv``), all on the same back end (matcher ``bf``).
 
 Quick (``make bench``): the demo preset's concrete. ``--full features``: the six demo floors
 (k = 11), the check photos and the held-out ground photos (k = 5); on the ground photos, which
@@ -114,11 +114,12 @@ def feature_rows(label: str, data: Path, k: int, work: Path, adapt_minutes: floa
             if key[1] == "test" and key[0] in seen:
                 normal.setdefault(key[0], []).append(d.times_ms["matching"])
             seen.add(key[0])
-        medians = [statistics.median(v) for v in normal.values()]
-        rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: matching on the normal queries (test), median "
-                                 "(mean over floors)", sum(medians) / max(len(medians), 1), "ms/query", "",
-                        {"set": label, "feature": feature, "k": k, "step": "matching", "stat": "median",
-                         "sequence_timed": "test"}))
+        for stat, of in (("median", statistics.median), ("mean", statistics.fmean)):
+            values = [of(v) for v in normal.values()]
+            rows.append(Row(SECTION, f"{label}, DML top {k}, {feature}: matching on the normal queries (test), {stat} "
+                                     "(mean over floors)", sum(values) / max(len(values), 1), "ms/query", "",
+                            {"set": label, "feature": feature, "k": k, "step": "matching", "stat": stat,
+                             "sequence_timed": "test"}))
         for step in ("features", "matching"):
             for stat, key in (("median", "time_ms_median"), ("mean", "time_ms")):
                 values = [t[key][step] for t in textures]

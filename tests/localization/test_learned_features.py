@@ -300,5 +300,6 @@ def test_features_benchmark_section_on_tiny(stressed, tmp_path):
     assert error["sift", True].value == pytest.approx(error["sift", False].value, abs=1e-5)  # poses.tsv: 5 decimals
     assert int(error["sift+learned", True].note.split()[0]) >= int(error["learned", True].note.split()[0])
     timed = [r for r in rows if r.extra.get("step")]
-    assert len(timed) == 3 * (2 * 2 + 1) and all(r.value > 0 for r in timed)
-    assert {r.extra["feature"] for r in timed if r.extra.get("sequence_timed") == "test"} == set(bench_features.FEATURES)
+    assert len(timed) == 3 * (2 * 2 + 2) and all(r.value > 0 for r in timed)
+    normal = {(r.extra["feature"], r.extra["stat"]) for r in timed if r.extra.get("sequence_timed") == "test"}
+    assert normal == {(f, stat) for f in bench_features.FEATURES for stat in ("median", "mean")}
